@@ -1,0 +1,1316 @@
+#!/usr/bin/env python3
+"""VFM exploration kit: spatial action maps + visit frequency maps, in one file.
+
+Reproduces "Spatial Action Maps Augmented with Visit Frequency Maps for Exploration Tasks":
+a robot in a PyBullet room explores until it sees a target cube. Sections, in data-flow order:
+config, world, sensing and maps, actions and rewards, metrics, environment, evaluation,
+rendering, benchmark, CLI. `python vfm.py --help` lists the commands.
+"""
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import numpy as np
+
+
+@contextlib.contextmanager
+def _quiet_stdout() -> Iterator[None]:
+    """Silence C-level prints on fds 1 and 2 (pybullet's banner and 'argv[0]=' clutter every command)."""
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        saved = [os.dup(1), os.dup(2)]
+    except (OSError, ValueError):  # no real fds (e.g. captured by a test runner)
+        yield
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        os.dup2(devnull, 2)
+        yield
+    finally:
+        with contextlib.suppress(Exception):  # C stdio buffers what it printed: flush it here, not at exit
+            import ctypes
+            ctypes.CDLL(None).fflush(None)
+        for fd, copy in ((1, saved[0]), (2, saved[1])):
+            os.dup2(copy, fd)
+            os.close(copy)
+        os.close(devnull)
+
+
+with _quiet_stdout():
+    import pybullet as pb
+    from pybullet_utils import bullet_client
+
+import gymnasium as gym
+from skimage.draw import line as draw_line
+from skimage.graph import MCP_Geometric
+
+
+class KitError(Exception):
+    """A user-facing error: the CLI prints its message as one line and exits non-zero."""
+
+
+# =====================================================================================
+# config
+# =====================================================================================
+
+METHODS = ("sam-vfm-sig", "sam-vfm", "sam", "st-com", "rand")
+PENALTIES = ("sigmoid", "incremental", "none")
+ACTIONS = ("spatial", "steering")
+POLICIES = ("learned", "random")
+
+# Each method is a preset over the same config fields; a config file may override any of them
+# (that is how an ablation is written: a config, not a code branch).
+METHOD_PRESETS: dict[str, dict[str, Any]] = {
+    "sam-vfm-sig": dict(use_vfm=True, action="spatial", penalty="sigmoid", policy="learned"),
+    "sam-vfm": dict(use_vfm=True, action="spatial", penalty="incremental", policy="learned"),
+    "sam": dict(use_vfm=False, action="spatial", penalty="none", policy="learned"),
+    "st-com": dict(use_vfm=True, action="steering", penalty="incremental", policy="learned"),
+    "rand": dict(use_vfm=True, action="spatial", penalty="sigmoid", policy="random"),
+}
+
+
+@dataclass(frozen=True)
+class Config:
+    """Every knob of the kit; defaults are the paper's (REFERENCE.md where the paper is vague)."""
+
+    method: str = "sam-vfm-sig"  # name of the method preset these settings came from
+    # --- world ---
+    room_size_m: float = 3.0  # side of the square room's interior
+    obstacles_min: int = 1  # fewest obstacle cubes per room
+    obstacles_max: int = 20  # most obstacle cubes per room
+    obstacle_size_m: float = 0.1  # side of an obstacle cube
+    obstacle_gap_m: float = 0.16  # least free gap between two obstacles and between obstacle and wall
+    target_size_m: float = 0.044  # side of the target cube
+    min_target_distance_m: float = 0.5  # target spawns at least this far from the robot (never seen at reset)
+    # --- sensing ---
+    sensor_range_m: float = 0.25  # depth sensor range
+    sensor_fov_deg: float = 90.0  # depth sensor horizontal field of view
+    sensor_rays: int = 91  # rays per scan (1 deg apart at the defaults: 4.4 mm at full range)
+    scan_every_m: float = 0.05  # a scan at least every this much travel (and at every action's end)
+    scan_every_deg: float = 45.0  # a scan at least every this much turning on the spot
+    # --- state ---
+    use_vfm: bool = True  # include the visit frequency map channel (4 channels; 3 without)
+    # --- actions and rewards ---
+    action: str = "spatial"  # "spatial" (128x128 pixel map) or "steering" (fixed headings)
+    steering_directions: int = 18  # number of steering headings, evenly spaced, straight ahead first
+    steering_step_m: float = 0.25  # length of one steering command
+    penalty: str = "sigmoid"  # revisit penalty: "sigmoid", "incremental" or "none"
+    collision_penalty: float = 15000.0  # reward for a collision or no movement (replaces the step's)
+    command_budget: int = 500  # commands before an episode is truncated and counted as failed
+    # --- policy ---
+    policy: str = "learned"  # "learned" (Q-network) or "random" (uniform over valid actions)
+
+    def with_method(self, method: str) -> "Config":
+        """This config with a method preset applied (the preset's fields only)."""
+        if method not in METHOD_PRESETS:
+            raise KitError(f"unknown method '{method}' (choose from: {', '.join(METHODS)})")
+        return dataclasses.replace(self, method=method, **METHOD_PRESETS[method])
+
+    @property
+    def channels(self) -> int:
+        """Number of state channels."""
+        return 4 if self.use_vfm else 3
+
+    @property
+    def n_actions(self) -> int:
+        """Size of the discrete action space."""
+        return LOCAL_PX * LOCAL_PX if self.action == "spatial" else self.steering_directions
+
+
+def validate_config(cfg: Config) -> Config:
+    """Raise KitError naming the first field whose value makes no sense."""
+    def bad(name: str, why: str) -> KitError:
+        return KitError(f"config field '{name}' = {getattr(cfg, name)!r}: {why}")
+
+    for name in ("room_size_m", "obstacle_size_m", "target_size_m", "sensor_range_m",
+                 "scan_every_m", "scan_every_deg", "steering_step_m"):
+        value = getattr(cfg, name)
+        if not math.isfinite(value) or value <= 0:
+            raise bad(name, "must be a positive number")
+    for name in ("obstacle_gap_m", "min_target_distance_m", "collision_penalty"):
+        value = getattr(cfg, name)
+        if not math.isfinite(value) or value < 0:
+            raise bad(name, "must be a finite number >= 0")
+    if cfg.method not in METHODS:
+        raise bad("method", f"choose from {', '.join(METHODS)}")
+    if cfg.penalty not in PENALTIES:
+        raise bad("penalty", f"choose from {', '.join(PENALTIES)}")
+    if cfg.action not in ACTIONS:
+        raise bad("action", f"choose from {', '.join(ACTIONS)}")
+    if cfg.policy not in POLICIES:
+        raise bad("policy", f"choose from {', '.join(POLICIES)}")
+    if cfg.obstacles_min < 0:
+        raise bad("obstacles_min", "must be >= 0")
+    if cfg.obstacles_max < cfg.obstacles_min:
+        raise bad("obstacles_max", f"must be >= obstacles_min ({cfg.obstacles_min})")
+    if not 1.0 <= cfg.room_size_m <= 20.0:
+        raise bad("room_size_m", "must lie in [1, 20] m")
+    if not 0 < cfg.sensor_fov_deg <= 180:
+        raise bad("sensor_fov_deg", "must lie in (0, 180]")
+    if cfg.sensor_range_m > LOCAL_HALF_M:
+        raise bad("sensor_range_m", f"must be <= {LOCAL_HALF_M} m (half the local map)")
+    if cfg.sensor_rays < 2:
+        raise bad("sensor_rays", "must be >= 2")
+    if cfg.steering_directions < 1:
+        raise bad("steering_directions", "must be >= 1")
+    if cfg.steering_step_m > LOCAL_HALF_M:
+        raise bad("steering_step_m", f"must be <= {LOCAL_HALF_M} m")
+    if cfg.command_budget < 1:
+        raise bad("command_budget", "must be >= 1")
+    return cfg
+
+
+_FIELD_TYPES = {f.name: f.type for f in dataclasses.fields(Config)}
+
+
+def _coerce(name: str, value: Any) -> Any:
+    """Check one TOML value against the field's type (ints are accepted for floats)."""
+    kind = _FIELD_TYPES[name]
+    ok = {
+        "float": isinstance(value, (int, float)) and not isinstance(value, bool),
+        "int": isinstance(value, int) and not isinstance(value, bool),
+        "bool": isinstance(value, bool),
+        "str": isinstance(value, str),
+    }[kind]
+    if not ok:
+        raise KitError(f"config field '{name}' = {value!r}: expected {kind}")
+    return float(value) if kind == "float" else value
+
+
+def load_config(path: Path | None, method: str, overrides: dict[str, Any] | None = None) -> Config:
+    """Defaults <- method preset <- TOML file <- explicit overrides, validated."""
+    cfg = Config().with_method(method)
+    values: dict[str, Any] = {}
+    if path is not None:
+        try:
+            with open(path, "rb") as fh:
+                data = tomllib.load(fh)
+        except FileNotFoundError:
+            raise KitError(f"config file not found: {path}") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise KitError(f"config file {path} is not valid TOML: {exc}") from None
+        for key, value in data.items():
+            if key not in _FIELD_TYPES:
+                raise KitError(f"config file {path}: unknown field '{key}'")
+            if key == "method":
+                raise KitError(f"config file {path}: 'method' is chosen with --method, not in a config")
+            values[key] = _coerce(key, value)
+    for key, value in (overrides or {}).items():
+        if value is not None:
+            values[key] = _coerce(key, value)
+    return validate_config(dataclasses.replace(cfg, **values))
+
+
+def config_to_toml(cfg: Config) -> str:
+    """The resolved config as TOML (what is saved beside every run)."""
+    lines = ["# resolved config written by vfm.py; every field, defaults included"]
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if isinstance(value, bool):
+            text = "true" if value else "false"
+        elif isinstance(value, str):
+            text = json.dumps(value)
+        else:
+            text = repr(value)
+        lines.append(f"{f.name} = {text}")
+    return "\n".join(lines) + "\n"
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write a file via a temp file and rename, so a crash never leaves half a file."""
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "w") as fh:
+        fh.write(text)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+# =====================================================================================
+# world
+# =====================================================================================
+
+ROBOT_LENGTH_M = 0.10  # upstream robot footprint, along its heading
+ROBOT_WIDTH_M = 0.06
+ROBOT_HEIGHT_M = 0.07
+ROBOT_RADIUS_M = 0.064  # bounding radius used for the configuration space and spawn clearance
+# Collision hull: the cylinder around the 0.10 x 0.06 footprint (a bumper ring). Rotation-symmetric,
+# so a robot stopped against a wall can still turn away (a box's corners would pin it there).
+ROBOT_HULL_RADIUS_M = math.hypot(ROBOT_LENGTH_M / 2, ROBOT_WIDTH_M / 2)
+ROBOT_Z_M = ROBOT_HEIGHT_M / 2 + 0.001  # hovering 1 mm: there is no floor body to touch
+WALL_THICKNESS_M = 0.10
+WALL_HEIGHT_M = 0.10
+SPAWN_CLEARANCE_M = 0.02  # extra gap around the robot at spawn, so it can turn on the spot
+RAY_HEIGHT_M = 0.02  # sensor rays run below the target's top (0.044 m), above the floor
+SENSOR_OFFSET_M = ROBOT_LENGTH_M / 2 + 0.001  # sensor sits on the robot's front face
+MOVE_STEP_M = 0.01  # collision check spacing while driving (less than half the robot width)
+TURN_STEP_DEG = 5.0  # collision check spacing while turning on the spot
+ROOM_STREAM, POLICY_STREAM = 0, 1  # independent random streams per (seed, episode)
+
+KIND_NONE, KIND_OBSTACLE, KIND_TARGET = 0, 1, 2  # what a sensor ray hit (walls count as obstacles)
+
+
+@dataclass(frozen=True)
+class Room:
+    """One sampled room: obstacle centres, target centre and the robot's start pose."""
+
+    obstacles: np.ndarray  # (N, 2) obstacle centres, metres
+    target: np.ndarray  # (2,) target centre
+    robot_xy: np.ndarray  # (2,) robot centre at spawn
+    robot_yaw: float  # robot heading at spawn, radians
+
+
+def _square_distance(points: np.ndarray, centres: np.ndarray, half: float) -> np.ndarray:
+    """Euclidean distance from each point (P,2) to each axis-aligned square (N,2) -> (P,N)."""
+    d = np.maximum(np.abs(points[:, None, :] - centres[None, :, :]) - half, 0.0)
+    return np.hypot(d[..., 0], d[..., 1])
+
+
+def sample_room(cfg: Config, seed: int, index: int) -> Room:
+    """Room `index` of seed `seed`: a function of (seed, index) alone, collision-free by construction."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, index, ROOM_STREAM]))
+    half = cfg.room_size_m / 2
+    size = cfg.obstacle_size_m
+    n = int(rng.integers(cfg.obstacles_min, cfg.obstacles_max + 1))
+    lim = half - cfg.obstacle_gap_m - size / 2
+    if n and lim <= 0:
+        raise KitError("room_size_m is too small for obstacle_gap_m and obstacle_size_m")
+    obstacles = np.zeros((0, 2))
+    for _ in range(200 * max(n, 1)):
+        if len(obstacles) == n:
+            break
+        c = rng.uniform(-lim, lim, 2)
+        if len(obstacles) == 0 or np.abs(obstacles - c).max(axis=1).min() >= size + cfg.obstacle_gap_m:
+            obstacles = np.vstack([obstacles, c])
+    if len(obstacles) < n:
+        raise KitError(f"could not place {n} obstacles with gap {cfg.obstacle_gap_m} m; "
+                       "lower obstacles_max or obstacle_gap_m")
+
+    def free_point(margin: float, clearance: float, away_from: np.ndarray | None, away: float) -> np.ndarray:
+        for _ in range(10000):
+            pt = rng.uniform(-(half - margin), half - margin, 2)
+            if len(obstacles) and _square_distance(pt[None], obstacles, size / 2).min() <= clearance:
+                continue
+            if away_from is not None and np.hypot(*(pt - away_from)) < away:
+                continue
+            return pt
+        raise KitError("could not place the robot and target in free space; "
+                       "lower obstacles_max or min_target_distance_m")
+
+    robot_margin = ROBOT_RADIUS_M + SPAWN_CLEARANCE_M
+    robot_xy = free_point(robot_margin, robot_margin, None, 0.0)
+    yaw = float(rng.uniform(-math.pi, math.pi))
+    t_half_diag = cfg.target_size_m / math.sqrt(2)
+    target = free_point(t_half_diag + 0.01, t_half_diag + 0.01, robot_xy, cfg.min_target_distance_m)
+    return Room(obstacles=obstacles, target=target, robot_xy=robot_xy, robot_yaw=yaw)
+
+
+def _quat(yaw: float) -> tuple[float, float, float, float]:
+    return (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
+
+
+class World:
+    """The PyBullet side: an explicit DIRECT client holding walls, obstacles, target and robot."""
+
+    def __init__(self, cfg: Config):
+        self.cfg = cfg
+        with _quiet_stdout():
+            self.client = bullet_client.BulletClient(connection_mode=pb.DIRECT)
+        self.xy = np.zeros(2)
+        self.yaw = 0.0
+        n = cfg.sensor_rays
+        self.ray_offsets = np.deg2rad(np.linspace(-cfg.sensor_fov_deg / 2, cfg.sensor_fov_deg / 2, n))
+
+    def load(self, room: Room) -> None:
+        """Rebuild the scene for a room (resetSimulation keeps no state between episodes)."""
+        c, cfg = self.client, self.cfg
+        c.resetSimulation()
+        half, t = cfg.room_size_m / 2, WALL_THICKNESS_M
+        span = half + t
+        wall_half = [[span, t / 2, WALL_HEIGHT_M / 2]] * 2 + [[t / 2, span, WALL_HEIGHT_M / 2]] * 2
+        wall_pos = [[0, half + t / 2, WALL_HEIGHT_M / 2], [0, -half - t / 2, WALL_HEIGHT_M / 2],
+                    [half + t / 2, 0, WALL_HEIGHT_M / 2], [-half - t / 2, 0, WALL_HEIGHT_M / 2]]
+        walls = c.createCollisionShapeArray([pb.GEOM_BOX] * 4, halfExtents=wall_half,
+                                            collisionFramePositions=wall_pos)
+        self.static_ids = [c.createMultiBody(0, walls)]
+        if len(room.obstacles):
+            h = cfg.obstacle_size_m / 2
+            shape = c.createCollisionShapeArray(
+                [pb.GEOM_BOX] * len(room.obstacles), halfExtents=[[h, h, h]] * len(room.obstacles),
+                collisionFramePositions=[[x, y, h] for x, y in room.obstacles])
+            self.static_ids.append(c.createMultiBody(0, shape))
+        th = cfg.target_size_m / 2
+        self.target_id = c.createMultiBody(
+            0, c.createCollisionShape(pb.GEOM_BOX, halfExtents=[th, th, th]),
+            basePosition=[room.target[0], room.target[1], th])
+        self.robot_id = c.createMultiBody(
+            0, c.createCollisionShape(pb.GEOM_CYLINDER, radius=ROBOT_HULL_RADIUS_M, height=ROBOT_HEIGHT_M))
+        self.set_pose(room.robot_xy, room.robot_yaw)
+
+    def set_pose(self, xy: np.ndarray, yaw: float) -> None:
+        """Teleport the robot (kinematic driving: motion is a sequence of checked poses)."""
+        self.xy = np.asarray(xy, dtype=float).copy()
+        self.yaw = float(yaw)
+        self.client.resetBasePositionAndOrientation(self.robot_id, [self.xy[0], self.xy[1], ROBOT_Z_M],
+                                                    _quat(self.yaw))
+
+    def collides(self) -> bool:
+        """True when the robot touches a wall, an obstacle or the target (a PyBullet contact)."""
+        c = self.client
+        return any(c.getClosestPoints(self.robot_id, b, 0.0) for b in (*self.static_ids, self.target_id))
+
+    def cast(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """One depth scan: (hit distance per ray, what each ray hit, ray angles, origin) from the pose."""
+        r = self.cfg.sensor_range_m
+        angles = self.yaw + self.ray_offsets
+        origin = self.xy + SENSOR_OFFSET_M * np.array([math.cos(self.yaw), math.sin(self.yaw)])
+        dirs = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+        start = np.column_stack([np.broadcast_to(origin, dirs.shape), np.full(len(dirs), RAY_HEIGHT_M)])
+        end = start.copy()
+        end[:, :2] += r * dirs
+        hits = self.client.rayTestBatch(start.tolist(), end.tolist())
+        frac = np.array([h[2] for h in hits])
+        ids = np.array([h[0] for h in hits])
+        kind = np.where(ids == self.target_id, KIND_TARGET, np.where(ids >= 0, KIND_OBSTACLE, KIND_NONE))
+        return frac * r, kind, angles, origin
+
+    def close(self) -> None:
+        """Disconnect this environment's PyBullet client."""
+        with contextlib.suppress(Exception):
+            self.client.disconnect()
+
+
+# =====================================================================================
+# sensing and maps
+# =====================================================================================
+
+PIXELS_PER_M = 128  # all maps: 1 px = 7.8 mm
+LOCAL_PX = 128  # local state and action maps are 128 x 128 px ...
+LOCAL_HALF_M = LOCAL_PX / PIXELS_PER_M / 2  # ... covering 1.0 x 1.0 m around the robot
+LOCAL_CENTRE_PX = LOCAL_PX // 2  # the robot sits at local pixel (64, 64), heading up
+MAP_MARGIN_M = 0.75  # grid margin outside the room, so every rotated local crop stays inside it
+PLAN_HALF_PX = int(math.ceil(LOCAL_HALF_M * math.sqrt(2) * PIXELS_PER_M)) + 1  # planning window half-size
+DIST_CAP_M = 1.5  # shortest-path channel value for unreachable pixels
+UNKNOWN, FLOOR, OBSTACLE, TARGET = 0, 1, 2, 3  # overhead segmentation classes
+OVERHEAD_LEVELS = np.array([0.0, 0.25, 0.5, 0.75], dtype=np.float32)  # channel value per class
+OVERHEAD_ROBOT = 1.0  # overhead channel value of the robot's own footprint
+
+
+def _disk_offsets(radius_px: float) -> tuple[np.ndarray, np.ndarray]:
+    r = int(math.ceil(radius_px))
+    dr, dc = np.mgrid[-r:r + 1, -r:r + 1]
+    keep = dr ** 2 + dc ** 2 <= radius_px ** 2
+    return dr[keep], dc[keep]
+
+
+CSPACE_DISK = _disk_offsets(ROBOT_RADIUS_M * PIXELS_PER_M)
+
+# Local-frame coordinates of the local map's pixel centres: forward (up) and right, metres.
+_LOCAL_IDX = np.arange(LOCAL_PX)
+LOCAL_FWD_M = np.repeat(((LOCAL_CENTRE_PX - _LOCAL_IDX) / PIXELS_PER_M)[:, None], LOCAL_PX, axis=1)
+LOCAL_RIGHT_M = np.repeat(((_LOCAL_IDX - LOCAL_CENTRE_PX) / PIXELS_PER_M)[None, :], LOCAL_PX, axis=0)
+LOCAL_ROBOT_DISK = np.hypot(LOCAL_FWD_M, LOCAL_RIGHT_M) <= ROBOT_RADIUS_M
+LOCAL_ROBOT_BOX = (np.abs(LOCAL_FWD_M) <= ROBOT_LENGTH_M / 2) & (np.abs(LOCAL_RIGHT_M) <= ROBOT_WIDTH_M / 2)
+
+
+class Maps:
+    """The agent's global maps (overhead segmentation, configuration space, VFM) and its planner."""
+
+    def __init__(self, cfg: Config):
+        self.cfg = cfg
+        half = cfg.room_size_m / 2
+        self.extent_m = half + MAP_MARGIN_M
+        self.n = int(math.ceil(2 * self.extent_m * PIXELS_PER_M))
+        centres = -self.extent_m + (np.arange(self.n) + 0.5) / PIXELS_PER_M
+        self.col_x = centres  # x of each column's pixel centres
+        self.row_y = -centres  # y of each row's pixel centres (row 0 is the top, +y)
+        inside = np.abs(centres) < half
+        self.room = inside[:, None] & inside[None, :]  # G: the room's interior pixels
+        self.room_px = int(self.room.sum())
+        self.seg = np.zeros((self.n, self.n), np.uint8)
+        self.cspace = np.zeros((self.n, self.n), bool)
+        self.vfm = np.zeros((self.n, self.n), np.uint16)
+        self.seen_action = np.zeros((self.n, self.n), bool)
+        self._box = [self.n, 0, self.n, 0]  # bounding box of seen_action: r0, r1, c0, c1
+        self.plan_window: tuple[int, int] = (0, 0)
+        self.plan_costs = np.zeros((1, 1))
+        self.plan_blocked = np.zeros((1, 1), bool)
+        self.mcp: MCP_Geometric | None = None
+        self.scans = 0
+
+    def reset(self) -> None:
+        """Forget everything: a new episode starts with no map."""
+        self.seg.fill(UNKNOWN)
+        self.cspace.fill(False)
+        self.vfm.fill(0)
+        self.seen_action.fill(False)
+        self._box = [self.n, 0, self.n, 0]
+        self.scans = 0
+
+    def to_px(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Global (row, col) of world points (..., 2), clipped to the grid."""
+        xy = np.asarray(xy, dtype=float)
+        col = np.floor((xy[..., 0] + self.extent_m) * PIXELS_PER_M).astype(np.int64)
+        row = np.floor((self.extent_m - xy[..., 1]) * PIXELS_PER_M).astype(np.int64)
+        return np.clip(row, 0, self.n - 1), np.clip(col, 0, self.n - 1)
+
+    def to_world(self, row: np.ndarray, col: np.ndarray) -> np.ndarray:
+        """World (x, y) of pixel centres."""
+        return np.stack([self.col_x[col], self.row_y[row]], axis=-1)
+
+    def integrate_scan(self, dist: np.ndarray, kind: np.ndarray, angles: np.ndarray,
+                       origin: np.ndarray, yaw: float) -> None:
+        """Mark one scan: floor up to each ray's hit, hit pixels by class; only the touched window."""
+        cfg = self.cfg
+        self.scans += 1
+        reach = int(math.ceil(cfg.sensor_range_m * PIXELS_PER_M)) + 2
+        orow, ocol = self.to_px(origin)
+        r0, r1 = max(int(orow) - reach, 0), min(int(orow) + reach + 1, self.n)
+        c0, c1 = max(int(ocol) - reach, 0), min(int(ocol) + reach + 1, self.n)
+        dy = self.row_y[r0:r1, None] - origin[1]
+        dx = self.col_x[None, c0:c1] - origin[0]
+        rho = np.hypot(dx, dy)
+        bearing = (np.arctan2(dy, dx) - yaw + math.pi) % (2 * math.pi) - math.pi
+        half_fov = math.radians(cfg.sensor_fov_deg) / 2
+        step = 2 * half_fov / (len(dist) - 1)
+        ray = np.clip(np.rint((bearing + half_fov) / step).astype(np.int64), 0, len(dist) - 1)
+        visible = (np.abs(bearing) <= half_fov + step / 2) & (rho <= dist[ray])
+        seg = self.seg[r0:r1, c0:c1]
+        seg[visible & (seg == UNKNOWN)] = FLOOR  # free never overwrites a seen obstacle
+        self.seen_action[r0:r1, c0:c1] |= visible
+        hit = kind != KIND_NONE
+        if hit.any():
+            # A hit point, pushed half a pixel along its ray, lies inside the thing it hit.
+            d = dist[hit] + 0.5 / PIXELS_PER_M
+            pts = origin + d[:, None] * np.stack([np.cos(angles[hit]), np.sin(angles[hit])], axis=1)
+            hr, hc = self.to_px(pts)
+            cls = np.where(kind[hit] == KIND_TARGET, TARGET, OBSTACLE).astype(np.uint8)
+            fresh = (self.seg[hr, hc] != OBSTACLE) & (self.seg[hr, hc] != TARGET)
+            self.seg[hr, hc] = np.maximum(self.seg[hr, hc], cls)
+            self.seen_action[hr, hc] = True
+            if fresh.any():
+                self._stamp_cspace(hr[fresh], hc[fresh])
+            r0, r1 = min(r0, int(hr.min())), max(r1, int(hr.max()) + 1)
+            c0, c1 = min(c0, int(hc.min())), max(c1, int(hc.max()) + 1)
+        b = self._box
+        self._box = [min(b[0], r0), max(b[1], r1), min(b[2], c0), max(b[3], c1)]
+
+    def _stamp_cspace(self, rows: np.ndarray, cols: np.ndarray) -> None:
+        """Dilate only the newly seen obstacle pixels by the robot radius (no whole-map dilation)."""
+        dr, dc = CSPACE_DISK
+        rr = np.clip(rows[:, None] + dr[None, :], 0, self.n - 1)
+        cc = np.clip(cols[:, None] + dc[None, :], 0, self.n - 1)
+        self.cspace[rr, cc] = True
+
+    def end_action(self) -> tuple[int, np.ndarray]:
+        """Fold this action's seen pixels into the VFM: (new pixel count, updated counts of re-seen)."""
+        r0, r1, c0, c1 = self._box
+        if r1 <= r0 or c1 <= c0:
+            return 0, np.zeros(0, np.uint16)
+        win = (slice(r0, r1), slice(c0, c1))
+        seen = self.seen_action[win] & self.room[win]
+        vfm = self.vfm[win]
+        before = vfm[seen]
+        vfm[seen] = np.minimum(before.astype(np.int64) + 1, np.iinfo(np.uint16).max).astype(np.uint16)
+        self.seen_action[win] = False
+        self._box = [self.n, 0, self.n, 0]
+        new = int((before == 0).sum())
+        return new, before[before > 0] + 1
+
+    def plan_from(self, xy: np.ndarray) -> None:
+        """Shortest-path costs from the robot over a window that holds every reachable goal."""
+        row, col = (int(v) for v in self.to_px(xy))
+        r0 = min(max(row - PLAN_HALF_PX, 0), self.n - 2 * PLAN_HALF_PX - 1)
+        c0 = min(max(col - PLAN_HALF_PX, 0), self.n - 2 * PLAN_HALF_PX - 1)
+        size = 2 * PLAN_HALF_PX + 1
+        blocked = self.cspace[r0:r0 + size, c0:c0 + size].copy()
+        # The robot stands where it stands: clear its own disk, or a start grazing an obstacle is stuck.
+        dr, dc = CSPACE_DISK
+        blocked[np.clip(row - r0 + dr, 0, size - 1), np.clip(col - c0 + dc, 0, size - 1)] = False
+        self.plan_window = (r0, c0)
+        self.plan_blocked = blocked
+        self.mcp = MCP_Geometric(np.where(blocked, np.inf, 1.0), fully_connected=True)
+        self.plan_costs, _ = self.mcp.find_costs([(row - r0, col - c0)])
+        self.plan_start = (row - r0, col - c0)
+
+    def path_to(self, goal_xy: np.ndarray) -> tuple[list[np.ndarray], float]:
+        """Waypoints to the goal (straight if clear, else the 8-connected shortest path) and the
+        distance from the path's end to the goal (non-zero when the goal itself is unreachable)."""
+        r0, c0 = self.plan_window
+        gr, gc = (int(v) for v in self.to_px(goal_xy))
+        gr, gc = gr - r0, gc - c0
+        size = self.plan_blocked.shape[0]
+        if not (0 <= gr < size and 0 <= gc < size):
+            raise ValueError("goal outside the planning window")
+        sr, sc = self.plan_start
+        lr, lc = draw_line(sr, sc, gr, gc)
+        if not self.plan_blocked[lr, lc].any():
+            return [np.asarray(goal_xy, float)], 0.0
+        end = (gr, gc)
+        if not np.isfinite(self.plan_costs[gr, gc]):
+            finite = np.isfinite(self.plan_costs)
+            rr, cc = np.nonzero(finite)
+            k = int(np.argmin((rr - gr) ** 2 + (cc - gc) ** 2))
+            end = (int(rr[k]), int(cc[k]))
+        path = np.array(self.mcp.traceback(end))  # (K, 2), from the start to `end`
+        if len(path) > 2:
+            turn = np.any(np.diff(path[1:], axis=0) != np.diff(path[:-1], axis=0), axis=1)
+            path = np.vstack([path[1:-1][turn], path[-1:]])
+        else:
+            path = path[-1:]
+        pts = self.to_world(path[:, 0] + r0, path[:, 1] + c0)
+        end_xy = pts[-1] if end != (gr, gc) else np.asarray(goal_xy, float)
+        pts[-1] = end_xy
+        return list(pts), float(np.hypot(*(end_xy - goal_xy)))
+
+    def local_indices(self, xy: np.ndarray, yaw: float) -> tuple[np.ndarray, np.ndarray]:
+        """Global (row, col) under every local-map pixel, rotated so the heading points up."""
+        cy, sy = math.cos(yaw), math.sin(yaw)
+        x = xy[0] + LOCAL_FWD_M * cy + LOCAL_RIGHT_M * sy
+        y = xy[1] + LOCAL_FWD_M * sy - LOCAL_RIGHT_M * cy
+        return self.to_px(np.stack([x, y], axis=-1))
+
+    def local_state(self, xy: np.ndarray, yaw: float) -> dict[str, np.ndarray]:
+        """The robot-centred, heading-up 128x128 crops: overhead, robot, VFM, shortest-path distance."""
+        rows, cols = self.local_indices(xy, yaw)
+        overhead = OVERHEAD_LEVELS[self.seg[rows, cols]]
+        overhead[LOCAL_ROBOT_BOX] = OVERHEAD_ROBOT
+        r0, c0 = self.plan_window
+        size = self.plan_costs.shape[0]
+        dist = self.plan_costs[np.clip(rows - r0, 0, size - 1), np.clip(cols - c0, 0, size - 1)]
+        dist = np.where(np.isfinite(dist), dist / PIXELS_PER_M, DIST_CAP_M)
+        return {
+            "overhead": overhead,
+            "robot": LOCAL_ROBOT_DISK.astype(np.float32),
+            "vfm": self.vfm[rows, cols].astype(np.float32),
+            "distance": np.minimum(dist, DIST_CAP_M).astype(np.float32),
+            "valid": self.seg[rows, cols] < OBSTACLE,
+        }
+
+
+# =====================================================================================
+# actions and rewards
+# =====================================================================================
+
+NO_MOVE_M = 0.005  # less than this travelled ...
+NO_TURN_DEG = 1.0  # ... and less than this turned is "no movement"
+
+
+def revisit_penalty(kind: str, counts: np.ndarray, room_px: int) -> float:
+    """Penalty for re-seen pixels with updated visit counts f: paper's sigmoid, incremental or none."""
+    f = counts.astype(np.float64)
+    if kind == "sigmoid":
+        return float(np.sum(2.0 / (1.0 + np.exp(-f))))
+    if kind == "incremental":
+        return float(f.sum() / max(room_px, 1))
+    if kind == "none":
+        return 0.0
+    raise ValueError(f"unknown penalty {kind!r}")
+
+
+def step_reward(cfg: Config, new_px: int, reseen_counts: np.ndarray, room_px: int, failed_move: bool) -> float:
+    """Reward of one action: new pixels minus revisit penalty, or the collision/no-move penalty."""
+    if failed_move:
+        return -float(cfg.collision_penalty)
+    return float(new_px) - revisit_penalty(cfg.penalty, reseen_counts, room_px)
+
+
+def truncate_path(start: np.ndarray, waypoints: list[np.ndarray], shorten_m: float) -> list[np.ndarray]:
+    """The polyline start->waypoints with its last `shorten_m` metres cut off."""
+    pts = [np.asarray(start, float)] + [np.asarray(w, float) for w in waypoints]
+    seg = [float(np.hypot(*(b - a))) for a, b in zip(pts[:-1], pts[1:])]
+    keep = sum(seg) - shorten_m
+    if keep <= 0:
+        return []
+    out: list[np.ndarray] = []
+    for a, b, length in zip(pts[:-1], pts[1:], seg):
+        if keep <= length:
+            if keep > 1e-9:
+                out.append(a + (b - a) * (keep / length))
+            break
+        out.append(b)
+        keep -= length
+    return out
+
+
+def spatial_goal(xy: np.ndarray, yaw: float, action: int) -> np.ndarray:
+    """World point of a spatial action (a pixel of the heading-up local map)."""
+    i, j = divmod(int(action), LOCAL_PX)
+    fwd, right = LOCAL_FWD_M[i, j], LOCAL_RIGHT_M[i, j]
+    return np.array([xy[0] + fwd * math.cos(yaw) + right * math.sin(yaw),
+                     xy[1] + fwd * math.sin(yaw) - right * math.cos(yaw)])
+
+
+@dataclass
+class Motion:
+    """What executing one command did."""
+
+    moved_m: float = 0.0
+    turned_deg: float = 0.0
+    collided: bool = False
+    found: bool = False
+    since_scan_m: float = 0.0  # travel since the last scan (scans are spaced across waypoints)
+    since_scan_deg: float = 0.0  # turning since the last scan
+    scanned_here: bool = False  # the latest pose has been scanned (skip a duplicate final scan)
+
+
+# =====================================================================================
+# metrics
+# =====================================================================================
+
+METRICS = ("grer", "ce", "pe")
+PE_MIN_DISTANCE_M = 1.0  # PE counts only episodes that travelled more than this (Section 4.2)
+
+
+def episode_metrics(vfm_room: np.ndarray, commands: int, distance_m: float) -> dict[str, Any]:
+    """Section 4.2 on the global VFM: explored px, GRER, CE, and PE (None where distance <= 1 m)."""
+    counts = vfm_room[vfm_room > 0].astype(np.int64)
+    explored = int(counts.size)
+    grer = float((counts - 1).sum() / explored) if explored else 0.0
+    ce = float(explored / commands) if commands > 0 else None
+    pe = float(explored / distance_m) if distance_m > PE_MIN_DISTANCE_M else None
+    return {"explored_px": explored, "grer": grer, "ce": ce, "pe": pe}
+
+
+# =====================================================================================
+# environment
+# =====================================================================================
+
+
+class VfmEnv(gym.Env):
+    """Gymnasium env: reset(seed=S, options={'episode': i}) gives room i of seed S."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, cfg: Config | None = None):
+        self.cfg = validate_config(cfg or Config())
+        self.world = World(self.cfg)
+        self.maps = Maps(self.cfg)
+        self.observation_space = gym.spaces.Box(0.0, np.inf, (self.cfg.channels, LOCAL_PX, LOCAL_PX), np.float32)
+        self.action_space = gym.spaces.Discrete(self.cfg.n_actions)
+        self.base_seed = 0
+        self.episode = -1
+        self.room: Room | None = None
+        self.on_scan: Callable[["VfmEnv"], None] | None = None  # called after every scan (rendering)
+        self._reset_state()
+
+    def _reset_state(self) -> None:
+        self.commands = 0
+        self.distance_m = 0.0
+        self.found = False
+        self.done = False
+        self.state: dict[str, np.ndarray] = {}
+        self.trail: list[np.ndarray] = []
+
+    # -- gymnasium API --
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        """Start room `options['episode']` (default: the next one) of the seed."""
+        super().reset(seed=seed)
+        if seed is not None:
+            self.base_seed, self.episode = int(seed), -1
+        self.episode = int(options["episode"]) if options and "episode" in options else self.episode + 1
+        self.room = sample_room(self.cfg, self.base_seed, self.episode)
+        self.world.load(self.room)
+        self.maps.reset()
+        self._reset_state()
+        self.trail.append(self.world.xy.copy())
+        self.found = self._scan()
+        self.maps.end_action()
+        self.maps.plan_from(self.world.xy)
+        self.state = self.maps.local_state(self.world.xy, self.world.yaw)
+        return self._observation(), {"episode": self.episode, "found": self.found}
+
+    def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict]:
+        """Execute one command; reward per Section 3.3; terminated = target seen."""
+        if self.done:
+            raise RuntimeError("step() called on a finished episode; call reset()")
+        if not self.action_space.contains(int(action)):
+            raise ValueError(f"action {action!r} outside {self.action_space}")
+        motion = self._execute(int(action))
+        new_px, reseen = self.maps.end_action()
+        self.commands += 1
+        self.distance_m += motion.moved_m
+        self.found = self.found or motion.found
+        no_move = motion.moved_m < NO_MOVE_M and abs(motion.turned_deg) < NO_TURN_DEG
+        failed_move = motion.collided or no_move
+        reward = step_reward(self.cfg, new_px, reseen, self.maps.room_px, failed_move)
+        self.maps.plan_from(self.world.xy)
+        self.state = self.maps.local_state(self.world.xy, self.world.yaw)
+        terminated = self.found
+        truncated = not terminated and self.commands >= self.cfg.command_budget
+        self.done = terminated or truncated
+        info: dict[str, Any] = {
+            "new_px": new_px, "reseen_px": int(reseen.size), "collided": motion.collided,
+            "no_movement": no_move, "moved_m": motion.moved_m, "found": self.found,
+            "commands": self.commands,
+        }
+        if self.done:
+            info["episode_record"] = self.record()
+        return self._observation(), reward, terminated, truncated, info
+
+    def close(self) -> None:
+        """Release the PyBullet client."""
+        self.world.close()
+
+    # -- helpers --
+    def _observation(self) -> np.ndarray:
+        s = self.state
+        chans = [s["overhead"], s["robot"]] + ([s["vfm"]] if self.cfg.use_vfm else []) + [s["distance"]]
+        return np.stack(chans).astype(np.float32, copy=False)
+
+    def action_mask(self) -> np.ndarray:
+        """Valid actions: spatial pixels not on a known obstacle or wall; every steering command."""
+        if self.cfg.action == "steering":
+            return np.ones(self.cfg.n_actions, bool)
+        return self.state["valid"].reshape(-1)
+
+    def record(self) -> dict[str, Any]:
+        """This episode's metrics so far, as one episodes.jsonl record."""
+        m = episode_metrics(self.maps.vfm[self.maps.room], self.commands, self.distance_m)
+        return {"method": self.cfg.method, "seed": self.base_seed, "episode": self.episode,
+                "found": self.found, "failed": not self.found, "commands": self.commands,
+                "explored_px": m["explored_px"], "distance_m": self.distance_m,
+                "grer": m["grer"], "ce": m["ce"], "pe": m["pe"]}
+
+    def _scan(self) -> bool:
+        dist, kind, angles, origin = self.world.cast()
+        self.maps.integrate_scan(dist, kind, angles, origin, self.world.yaw)
+        self.trail.append(self.world.xy.copy())
+        if self.on_scan is not None:
+            self.on_scan(self)
+        return bool((kind == KIND_TARGET).any())
+
+    def _execute(self, action: int) -> Motion:
+        """Turn-then-drive along the command's waypoints, scanning on the way, stopping on contact."""
+        xy, yaw = self.world.xy, self.world.yaw
+        if self.cfg.action == "steering":
+            heading = yaw + 2 * math.pi * action / self.cfg.steering_directions
+            waypoints = [xy + self.cfg.steering_step_m * np.array([math.cos(heading), math.sin(heading)])]
+            face = None
+        else:
+            goal = spatial_goal(xy, yaw, action)
+            path, short_by = self.maps.path_to(goal)
+            waypoints = truncate_path(xy, path, max(ROBOT_RADIUS_M - short_by, 0.0))
+            face = goal if not waypoints else None
+        m = Motion()
+        for wp in waypoints:
+            delta = wp - self.world.xy
+            if np.hypot(*delta) < 1e-9:
+                continue
+            if not self._turn_to(math.atan2(delta[1], delta[0]), m) or not self._drive_to(wp, m):
+                break
+        else:
+            if face is not None and np.hypot(*(face - self.world.xy)) > 1e-9:
+                d = face - self.world.xy
+                self._turn_to(math.atan2(d[1], d[0]), m)
+        if not m.found and not m.scanned_here:
+            m.found = self._scan()  # every action ends with a scan
+        return m
+
+    def _turn_to(self, target_yaw: float, m: Motion) -> bool:
+        """Turn on the spot in checked increments; False when it collided or found the target."""
+        start = self.world.yaw
+        delta = (target_yaw - start + math.pi) % (2 * math.pi) - math.pi
+        n = int(math.ceil(abs(math.degrees(delta)) / TURN_STEP_DEG))
+        for k in range(1, n + 1):
+            prev = self.world.yaw
+            self.world.set_pose(self.world.xy, start + delta * k / n)
+            if self.world.collides():
+                self.world.set_pose(self.world.xy, prev)
+                m.collided = True
+                return False
+            m.turned_deg += math.degrees(abs(delta) / n)
+            m.scanned_here = False
+            m.since_scan_deg += math.degrees(abs(delta) / n)
+            if m.since_scan_deg >= self.cfg.scan_every_deg - 1e-9:
+                m.since_scan_deg, m.scanned_here = 0.0, True
+                if self._scan():
+                    m.found = True
+                    return False
+        return True
+
+    def _drive_to(self, goal: np.ndarray, m: Motion) -> bool:
+        """Drive straight in checked increments; False when it collided or found the target."""
+        start = self.world.xy.copy()
+        length = float(np.hypot(*(goal - start)))
+        n = max(int(math.ceil(length / MOVE_STEP_M)), 1)
+        for k in range(1, n + 1):
+            prev = self.world.xy.copy()
+            self.world.set_pose(start + (goal - start) * k / n, self.world.yaw)
+            if self.world.collides():
+                self.world.set_pose(prev, self.world.yaw)
+                m.collided = True
+                return False
+            m.moved_m += length / n
+            m.scanned_here = False
+            m.since_scan_m += length / n
+            if m.since_scan_m >= self.cfg.scan_every_m - 1e-9:
+                m.since_scan_m = m.since_scan_deg = 0.0
+                m.scanned_here = True
+                if self._scan():
+                    m.found = True
+                    return False
+        return True
+
+
+# =====================================================================================
+# evaluation
+# =====================================================================================
+
+RECORD_FIELDS = ("method", "seed", "episode", "found", "failed", "commands", "explored_px",
+                 "distance_m", "grer", "ce", "pe")
+Policy = Callable[[VfmEnv, np.random.Generator], int]
+
+
+def random_policy(env: VfmEnv, rng: np.random.Generator) -> int:
+    """RAND: a uniformly random valid (not known-obstacle) pixel of the local action map."""
+    valid = np.flatnonzero(env.action_mask())
+    return int(rng.choice(valid)) if valid.size else int(rng.integers(env.cfg.n_actions))
+
+
+def policy_for(cfg: Config) -> Policy:
+    """The acting policy of a config (learned policies need a checkpoint: a later issue)."""
+    if cfg.policy == "random":
+        return random_policy
+    raise KitError(f"method '{cfg.method}' needs a trained Q-network; "
+                   "training is not part of this kit version yet (use --method rand)")
+
+
+def run_episode(env: VfmEnv, policy: Policy, seed: int, episode: int) -> dict[str, Any]:
+    """Play room `episode` of `seed` to its end; the policy's randomness depends on (seed, episode)."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, episode, POLICY_STREAM]))
+    env.reset(seed=seed, options={"episode": episode})
+    while True:
+        _, _, terminated, truncated, info = env.step(policy(env, rng))
+        if terminated or truncated:
+            return info["episode_record"]
+
+
+def parse_records(path: Path, repair_tail: bool = False) -> list[dict[str, Any]]:
+    """Read an episodes.jsonl; a torn last line (a crash mid-write) is dropped when repair_tail."""
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise KitError(f"cannot read {path}: {exc.strerror}") from None
+    lines = raw.split(b"\n")
+    tail = lines.pop()  # the bytes after the last newline: empty for a whole file
+    if tail.strip():
+        if not repair_tail:
+            lines.append(tail)
+        else:
+            with open(path, "r+b") as fh:  # drop the torn line so appends continue cleanly
+                fh.truncate(len(raw) - len(tail))
+    records = []
+    for no, text in enumerate(lines, 1):
+        if not text.strip():
+            continue
+        try:
+            rec = json.loads(text)
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            raise KitError(f"{path}:{no}: not a JSON line") from None
+        if not isinstance(rec, dict):
+            raise KitError(f"{path}:{no}: expected a JSON object")
+        missing = [k for k in ("method", "episode", "found", "failed", "commands", "explored_px",
+                               "distance_m", "grer") if k not in rec]
+        if missing:
+            raise KitError(f"{path}:{no}: missing field(s) {', '.join(missing)}")
+        records.append(rec)
+    return records
+
+
+def _stats(values: list[float]) -> dict[str, float | int | None]:
+    arr = np.asarray(values, dtype=float)
+    if arr.size == 0:
+        return {"mean": None, "std": None, "n": 0}
+    return {"mean": float(arr.mean()), "std": float(arr.std()), "n": int(arr.size)}
+
+
+def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """Mean and (population) std of every metric; PE also as the paper's sum over valid / N."""
+    n = len(records)
+    pe_valid = [r["pe"] for r in records if r.get("pe") is not None]
+    return {
+        "method": records[0]["method"] if records else None,
+        "seed": records[0].get("seed") if records else None,
+        "episodes": n,
+        "failures": sum(bool(r["failed"]) for r in records),
+        "grer": _stats([r["grer"] for r in records]),
+        "ce": _stats([r["ce"] for r in records if r.get("ce") is not None]),
+        "pe": _stats(pe_valid),
+        "pe_sum_over_n": float(sum(pe_valid) / n) if n else None,
+        "commands": _stats([r["commands"] for r in records]),
+        "explored_px": _stats([r["explored_px"] for r in records]),
+        "distance_m": _stats([r["distance_m"] for r in records]),
+    }
+
+
+def prepare_run_dir(out: Path, cfg: Config, seed: int) -> list[dict[str, Any]]:
+    """Create or resume a run directory; refuse one that holds another method, seed or config."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise KitError(f"cannot create {out}: {exc.strerror}") from None
+    cfg_path, rec_path = out / "config.toml", out / "episodes.jsonl"
+    text = config_to_toml(cfg)
+    if cfg_path.exists() and cfg_path.read_text() != text:
+        raise KitError(f"{out} holds a run with a different config ({cfg_path}); use another --out")
+    records = parse_records(rec_path, repair_tail=True) if rec_path.exists() else []
+    for no, rec in enumerate(records, 1):
+        if rec["method"] != cfg.method or rec.get("seed") != seed or rec["episode"] != no - 1:
+            raise KitError(f"{rec_path}:{no}: holds {rec['method']} seed {rec.get('seed')} episode "
+                           f"{rec['episode']}, not {cfg.method} seed {seed} episode {no - 1}; use another --out")
+    atomic_write_text(cfg_path, text)
+    return records
+
+
+def evaluate(cfg: Config, seed: int, episodes: int, out: Path, policy: Policy,
+             on_episode: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
+    """Evaluate episodes [done, episodes) into out/episodes.jsonl (flushed per episode), resumable."""
+    records = prepare_run_dir(out, cfg, seed)
+    env = VfmEnv(cfg)
+    try:
+        with open(out / "episodes.jsonl", "a") as fh:
+            for i in range(len(records), episodes):
+                rec = run_episode(env, policy, seed, i)
+                fh.write(json.dumps(rec) + "\n")
+                fh.flush()
+                os.fsync(fh.fileno())
+                records.append(rec)
+                if on_episode is not None:
+                    on_episode(rec)
+    finally:
+        env.close()
+    records = records[:episodes]
+    atomic_write_text(out / "summary.json", json.dumps(summarize(records), indent=2) + "\n")
+    return records
+
+
+# =====================================================================================
+# rendering
+# =====================================================================================
+
+PANEL_PX = 320  # side of the top-down panels in a GIF frame
+CHANNEL_PX = 160  # side of each state-channel panel
+HEADER_PX = 16
+TRUTH_COLORS = np.array([[245, 245, 245], [70, 70, 70], [20, 20, 20], [220, 40, 40]], np.uint8)  # floor, obstacle, wall, target
+EXPLORED_TINT = np.array([150, 200, 255], np.uint8)
+SEG_COLORS = np.array([[0, 0, 0], [235, 235, 235], [110, 110, 110], [220, 40, 40]], np.uint8)
+
+
+def _colormap(values: np.ndarray, name: str, vmax: float) -> np.ndarray:
+    from matplotlib import colormaps
+    lut = (colormaps[name](np.linspace(0, 1, 256))[:, :3] * 255).astype(np.uint8)
+    idx = np.clip(values / max(vmax, 1e-9) * 255, 0, 255).astype(np.uint8)
+    return lut[idx]
+
+
+def _resize(img: np.ndarray, size: int) -> "Image.Image":
+    from PIL import Image
+    return Image.fromarray(img).resize((size, size), Image.NEAREST)
+
+
+class Renderer:
+    """Draws GIF frames of an episode: ground truth, VFM, and the state channels side by side."""
+
+    def __init__(self, env: VfmEnv):
+        self.env = env
+        maps, room, cfg = env.maps, env.room, env.cfg
+        assert room is not None
+        half = cfg.room_size_m / 2
+        pad = WALL_THICKNESS_M
+        rows = np.nonzero(np.abs(maps.row_y) < half + pad)[0]
+        cols = np.nonzero(np.abs(maps.col_x) < half + pad)[0]
+        self.win = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+        x, y = maps.col_x[self.win[1]][None, :], maps.row_y[self.win[0]][:, None]
+        truth = np.where((np.abs(x) < half) & (np.abs(y) < half), 0, 2).astype(np.uint8)
+        h = cfg.obstacle_size_m / 2
+        for ox, oy in room.obstacles:  # at most obstacles_max squares, each a vectorised mask
+            truth[(np.abs(x - ox) <= h) & (np.abs(y - oy) <= h)] = 1
+        th = cfg.target_size_m / 2
+        truth[(np.abs(x - room.target[0]) <= th) & (np.abs(y - room.target[1]) <= th)] = 3
+        self.truth = truth
+        self.extent = (cols[0], rows[0], len(cols))  # for world -> panel coordinates
+
+    def _to_panel(self, xy: np.ndarray) -> list[tuple[float, float]]:
+        c0, r0, n = self.extent
+        scale = PANEL_PX / n
+        m = self.env.maps
+        cols = (xy[:, 0] + m.extent_m) * PIXELS_PER_M - c0
+        rows = (m.extent_m - xy[:, 1]) * PIXELS_PER_M - r0
+        return list(zip((cols * scale).tolist(), (rows * scale).tolist()))
+
+    def frame(self, note: str = "", qmap: np.ndarray | None = None) -> np.ndarray:
+        """One RGB frame of the env's current state."""
+        from PIL import Image, ImageDraw
+        env, maps = self.env, self.env.maps
+        explored = maps.vfm[self.win] > 0
+        truth = TRUTH_COLORS[self.truth]
+        truth[explored & (self.truth == 0)] = EXPLORED_TINT
+        gt = _resize(truth, PANEL_PX)
+        draw = ImageDraw.Draw(gt)
+        if len(env.trail) > 1:
+            draw.line(self._to_panel(np.array(env.trail)), fill=(255, 140, 0), width=2)
+        xy, yaw = env.world.xy, env.world.yaw
+        fwd = np.array([math.cos(yaw), math.sin(yaw)])
+        left = np.array([-fwd[1], fwd[0]])
+        corners = np.array([xy + sx * ROBOT_LENGTH_M / 2 * fwd + sy * ROBOT_WIDTH_M / 2 * left
+                            for sx, sy in ((1, 1), (1, -1), (-1, -1), (-1, 1))])
+        draw.polygon(self._to_panel(corners), fill=(30, 90, 230))
+        draw.line(self._to_panel(np.array([xy, xy + 0.07 * fwd])), fill=(255, 255, 0), width=2)
+        vfm = maps.vfm[self.win].astype(float)
+        vfm_img = _colormap(vfm, "viridis", 8.0)
+        vfm_img[vfm == 0] = 0
+        vfm_img[maps.seg[self.win] >= OBSTACLE] = (200, 60, 60)
+        s = env.state
+        chans = [SEG_COLORS[np.searchsorted(OVERHEAD_LEVELS, s["overhead"]).clip(0, 3)],
+                 _colormap(s["robot"], "gray", 1.0),
+                 _colormap(s["vfm"], "viridis", 8.0),
+                 _colormap(s["distance"], "magma_r", DIST_CAP_M)]
+        chans[0][s["overhead"] == OVERHEAD_ROBOT] = (30, 90, 230)
+        names = ["overhead", "robot", "VFM", "shortest path"]
+        if not env.cfg.use_vfm:
+            del chans[2], names[2]
+        if qmap is not None:
+            chans.append(_colormap(qmap - qmap.min(), "inferno", float(np.ptp(qmap)) or 1.0))
+            names.append("Q-map")
+        width = max(2 * PANEL_PX, CHANNEL_PX * len(chans))
+        canvas = Image.new("RGB", (width, HEADER_PX * 2 + PANEL_PX + CHANNEL_PX), (255, 255, 255))
+        canvas.paste(gt, (0, HEADER_PX))
+        canvas.paste(_resize(vfm_img, PANEL_PX), (PANEL_PX, HEADER_PX))
+        for k, img in enumerate(chans):
+            canvas.paste(_resize(img, CHANNEL_PX), (k * CHANNEL_PX, HEADER_PX * 2 + PANEL_PX))
+        d = ImageDraw.Draw(canvas)
+        d.text((4, 2), note, fill=(0, 0, 0))
+        d.text((PANEL_PX + 4, 2), "visit frequency map (global)", fill=(0, 0, 0))
+        for k, name in enumerate(names):
+            d.text((k * CHANNEL_PX + 4, HEADER_PX + PANEL_PX + 2), name, fill=(0, 0, 0))
+        return np.asarray(canvas)
+
+
+def render_episode(cfg: Config, policy: Policy, seed: int, episode: int, out: Path,
+                   max_frames: int = 400, frame_ms: int = 120) -> dict[str, Any]:
+    """Play one episode and write it as a GIF: a frame per command and a few scans in between."""
+    import imageio.v3 as iio
+    env = VfmEnv(cfg)
+    frames: list[np.ndarray] = []
+    try:
+        rng = np.random.default_rng(np.random.SeedSequence([seed, episode, POLICY_STREAM]))
+        env.reset(seed=seed, options={"episode": episode})
+        renderer = Renderer(env)
+
+        def note() -> str:
+            return (f"{cfg.method}  seed {seed}  room {episode}  command {env.commands}  "
+                    f"explored {int((env.maps.vfm[env.maps.room] > 0).sum())} px"
+                    + ("  TARGET FOUND" if env.found else ""))
+
+        def on_scan(e: VfmEnv) -> None:
+            if e.maps.scans % 4 == 0 and len(frames) < max_frames:
+                frames.append(renderer.frame(note()))
+
+        frames.append(renderer.frame(note()))
+        env.on_scan = on_scan
+        while True:
+            _, _, terminated, truncated, info = env.step(policy(env, rng))
+            if len(frames) < max_frames or terminated or truncated:
+                frames.append(renderer.frame(note()))
+            if terminated or truncated:
+                break
+    finally:
+        env.close()
+    frames += [frames[-1]] * 8  # hold the last frame
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.stem}.tmp{os.getpid()}.gif")
+    iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=frame_ms, loop=0)
+    os.replace(tmp, out)
+    return {"frames": len(frames), "record": info["episode_record"], "bytes": out.stat().st_size}
+
+
+# =====================================================================================
+# benchmark
+# =====================================================================================
+
+
+def bench_env(cfg: Config, steps: int, seed: int = 0) -> dict[str, float]:
+    """Median step and reset times of the env under the random policy, in one process."""
+    env = VfmEnv(cfg)
+    step_s, reset_s = [], []
+    scans, n_steps, episode = 0, 0, 0
+    rng = np.random.default_rng(seed)
+    try:
+        while n_steps < steps:
+            t = time.perf_counter()
+            env.reset(seed=seed, options={"episode": episode})
+            reset_s.append(time.perf_counter() - t)
+            done = False
+            while not done and n_steps < steps:
+                action = random_policy(env, rng)
+                t = time.perf_counter()
+                _, _, terminated, truncated, _ = env.step(action)
+                step_s.append(time.perf_counter() - t)
+                done = terminated or truncated
+                n_steps += 1
+            scans += env.maps.scans - 1  # the reset's own scan belongs to no step
+            episode += 1
+    finally:
+        env.close()
+    return {"step_ms": 1e3 * float(np.median(step_s)), "reset_ms": 1e3 * float(np.median(reset_s)),
+            "scans_per_step": scans / max(n_steps, 1), "steps": n_steps, "episodes": episode}
+
+
+# =====================================================================================
+# CLI
+# =====================================================================================
+
+import click  # noqa: E402  (typer's own dependency; imported here, where the CLI starts)
+import typer  # noqa: E402
+from rich.console import Console  # noqa: E402
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn  # noqa: E402
+from rich.table import Table  # noqa: E402
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="VFM exploration kit: spatial action maps with visit frequency maps (PyBullet).")
+err = Console(stderr=True)
+out_console = Console()
+
+MethodOpt = typer.Option(..., "--method", "-m", help=f"one of: {', '.join(METHODS)}")
+ConfigOpt = typer.Option(None, "--config", "-c", help="TOML config (defaults: the paper)")
+BudgetOpt = typer.Option(None, "--budget", min=1, help="override command_budget (commands per episode)")
+
+
+def _config(config: Path | None, method: str, budget: int | None) -> Config:
+    return load_config(config, method, {"command_budget": budget})
+
+
+def _summary_table(summary: dict[str, Any]) -> Table:
+    table = Table(title=f"{summary['method']}  seed {summary['seed']}  {summary['episodes']} episodes")
+    for col in ("metric", "mean", "std", "n"):
+        table.add_column(col, justify="right" if col != "metric" else "left")
+    for key in ("grer", "ce", "pe", "commands", "explored_px", "distance_m"):
+        st = summary[key]
+        fmt = (lambda v: "-" if v is None else f"{v:.3f}")
+        table.add_row(key, fmt(st["mean"]), fmt(st["std"]), str(st["n"]))
+    table.add_row("pe (sum / N)", "-" if summary["pe_sum_over_n"] is None else f"{summary['pe_sum_over_n']:.3f}", "", "")
+    table.add_row("failures", str(summary["failures"]), "", str(summary["episodes"]))
+    return table
+
+
+@app.command("eval")
+def eval_cmd(
+    method: str = MethodOpt,
+    episodes: int = typer.Option(200, "--episodes", "-n", min=1, help="number of episodes (rooms 0..N-1)"),
+    seed: int = typer.Option(9, "--seed", "-s", min=0, help="room seed (the paper's evaluation: 9)"),
+    out: Path = typer.Option(..., "--out", "-o", help="run directory (rerun to resume)"),
+    config: Path | None = ConfigOpt,
+    budget: int | None = BudgetOpt,
+) -> None:
+    """Evaluate a method on seeded rooms: DIR/episodes.jsonl, DIR/summary.json, a summary table."""
+    cfg = _config(config, method, budget)
+    policy = policy_for(cfg)
+    done = len(prepare_run_dir(out, cfg, seed))
+    columns = [TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+               TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[last]}")]
+    interactive = err.is_terminal
+    with Progress(*columns, console=err, disable=not interactive) as progress:
+        task = progress.add_task(f"eval {cfg.method}", total=episodes, completed=min(done, episodes), last="")
+        t0, started = time.perf_counter(), done
+
+        def on_episode(rec: dict[str, Any]) -> None:
+            last = f"ep {rec['episode']}: {'found' if rec['found'] else 'FAILED'} in {rec['commands']} cmds"
+            progress.update(task, advance=1, last=last)
+            k = rec["episode"] + 1
+            if not interactive and (k == episodes or k % max(episodes // 10, 1) == 0):
+                rate = (k - started) / max(time.perf_counter() - t0, 1e-9)
+                err.print(f"eval {cfg.method}: {k}/{episodes} episodes, {rate:.2f} episodes/s, {last}")
+
+        if done:
+            err.print(f"resuming {out}: {done} episode(s) already done")
+        records = evaluate(cfg, seed, episodes, out, policy, on_episode)
+    out_console.print(_summary_table(summarize(records)))
+    out_console.print(f"wrote {out / 'episodes.jsonl'} and {out / 'summary.json'}")
+
+
+@app.command("render")
+def render_cmd(
+    method: str = MethodOpt,
+    seed: int = typer.Option(9, "--seed", "-s", min=0, help="room seed"),
+    episode: int = typer.Option(0, "--episode", "-e", min=0, help="room index"),
+    out: Path = typer.Option(..., "--out", "-o", help="GIF file to write"),
+    config: Path | None = ConfigOpt,
+    budget: int | None = BudgetOpt,
+    max_frames: int = typer.Option(400, "--max-frames", min=2, help="stop adding frames after this many"),
+) -> None:
+    """Render one episode off-screen as a GIF (top-down room, VFM, state channels)."""
+    if out.suffix.lower() != ".gif":
+        raise KitError(f"--out must name a .gif file, got '{out}'")
+    cfg = _config(config, method, budget)
+    with err.status(f"rendering {cfg.method} seed {seed} room {episode}"):
+        result = render_episode(cfg, policy_for(cfg), seed, episode, out, max_frames)
+    rec = result["record"]
+    out_console.print(f"wrote {out}: {result['frames']} frames, {result['bytes'] / 1e6:.2f} MB; "
+                      f"{'found' if rec['found'] else 'failed'} after {rec['commands']} commands, "
+                      f"GRER {rec['grer']:.3f}")
+
+
+@app.command("bench")
+def bench_cmd(
+    as_json: bool = typer.Option(False, "--json", help="print one JSON object only"),
+    steps: int = typer.Option(300, "--steps", min=10, help="env steps per measurement"),
+) -> None:
+    """Benchmark the environment (medians, random policy, one process)."""
+    sam = bench_env(load_config(None, "sam-vfm-sig"), steps)
+    stcom = bench_env(load_config(None, "st-com"), steps)
+    result = {
+        "env_sam_step_ms": round(sam["step_ms"], 3),
+        "env_stcom_step_ms": round(stcom["step_ms"], 3),
+        "env_reset_ms": round(sam["reset_ms"], 3),
+        "scans_per_step": round(sam["scans_per_step"], 3),
+        "scans_per_step_stcom": round(stcom["scans_per_step"], 3),
+        "steps": sam["steps"],
+        "cpu_count": os.cpu_count(),
+    }
+    if as_json:
+        print(json.dumps(result))
+        return
+    table = Table(title="vfm.py bench (medians)")
+    table.add_column("measure")
+    table.add_column("value", justify="right")
+    for k, v in result.items():
+        table.add_row(k, str(v))
+    out_console.print(table)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the CLI; user errors become one line on stderr and exit code 2, never a traceback."""
+    try:
+        rv = app(args=argv, prog_name="vfm.py", standalone_mode=False)
+        return rv if isinstance(rv, int) else 0
+    except click.exceptions.Exit as exc:
+        return exc.exit_code
+    except click.exceptions.Abort:
+        err.print("vfm.py: interrupted")
+        return 130
+    except click.ClickException as exc:
+        print(f"vfm.py: error: {exc.format_message()}", file=sys.stderr)
+        return 2
+    except KitError as exc:
+        print(f"vfm.py: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("vfm.py: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
