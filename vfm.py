@@ -698,7 +698,8 @@ class VfmEnv(gym.Env):
         self.cfg = validate_config(cfg or Config())
         self.world = World(self.cfg)
         self.maps = Maps(self.cfg)
-        self.observation_space = gym.spaces.Box(0.0, np.inf, (self.cfg.channels, LOCAL_PX, LOCAL_PX), np.float32)
+        top = float(np.iinfo(np.uint16).max)  # the largest value of any channel (a VFM count)
+        self.observation_space = gym.spaces.Box(0.0, top, (self.cfg.channels, LOCAL_PX, LOCAL_PX), np.float32)
         self.action_space = gym.spaces.Discrete(self.cfg.n_actions)
         self.base_seed = 0
         self.episode = -1
@@ -716,12 +717,14 @@ class VfmEnv(gym.Env):
 
     # -- gymnasium API --
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
-        """Start room `options['episode']` (default: the next one) of the seed."""
+        """Start room `options['episode']` (default: the next one) of the seed, or `options['room']`."""
         super().reset(seed=seed)
+        options = options or {}
         if seed is not None:
             self.base_seed, self.episode = int(seed), -1
-        self.episode = int(options["episode"]) if options and "episode" in options else self.episode + 1
-        self.room = sample_room(self.cfg, self.base_seed, self.episode)
+        self.episode = int(options["episode"]) if "episode" in options else self.episode + 1
+        room = options.get("room")
+        self.room = room if isinstance(room, Room) else sample_room(self.cfg, self.base_seed, self.episode)
         self.world.load(self.room)
         self.maps.reset()
         self._reset_state()
@@ -834,7 +837,7 @@ class VfmEnv(gym.Env):
             m.turned_deg += math.degrees(abs(delta) / n)
             m.scanned_here = False
             m.since_scan_deg += math.degrees(abs(delta) / n)
-            if m.since_scan_deg >= self.cfg.scan_every_deg - 1e-9:
+            if m.since_scan_deg + math.degrees(abs(delta) / n) > self.cfg.scan_every_deg + 1e-9:  # never exceed
                 m.since_scan_deg, m.scanned_here = 0.0, True
                 if self._scan():
                     m.found = True
@@ -856,7 +859,7 @@ class VfmEnv(gym.Env):
             m.moved_m += length / n
             m.scanned_here = False
             m.since_scan_m += length / n
-            if m.since_scan_m >= self.cfg.scan_every_m - 1e-9:
+            if m.since_scan_m + length / n > self.cfg.scan_every_m + 1e-9:  # scan before the gap exceeds it
                 m.since_scan_m = m.since_scan_deg = 0.0
                 m.scanned_here = True
                 if self._scan():

@@ -1,0 +1,33 @@
+# One venv, every version pinned in requirements.txt (torch==2.13.0: the CPU build on this machine).
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed-$(shell sha1sum requirements.txt | cut -c1-12)
+SEED   ?= 9
+EPISODES ?= 200
+
+.PHONY: install test bench eval-rand render-rand clean
+
+install: $(STAMP)
+
+$(STAMP): requirements.txt
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --disable-pip-version-check -r requirements.txt
+	rm -f $(VENV)/.installed-*
+	touch $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest -q -p no:cacheprovider -W ignore::DeprecationWarning tests
+
+bench: $(STAMP)
+	$(PY) vfm.py bench --json
+
+# The main job for now: the paper's RAND evaluation (200 rooms, seed 9).
+eval-rand: $(STAMP)
+	$(PY) vfm.py eval --method rand --episodes $(EPISODES) --seed $(SEED) --out runs/rand-seed$(SEED)
+
+render-rand: $(STAMP)
+	$(PY) vfm.py render --method rand --seed $(SEED) --episode 0 --out runs/rand-seed$(SEED)-room0.gif
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache

@@ -1,0 +1,32 @@
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import vfm  # noqa: E402
+
+
+@pytest.fixture
+def empty_cfg() -> vfm.Config:
+    """The paper's config in a room without obstacles."""
+    return vfm.load_config(None, "rand", {"obstacles_min": 0, "obstacles_max": 0})
+
+
+def make_env(cfg: vfm.Config, xy=(0.0, 0.0), yaw=0.0, obstacles=(), target=(1.3, 1.3)) -> vfm.VfmEnv:
+    """An env reset into a hand-made room."""
+    env = vfm.VfmEnv(cfg)
+    room = vfm.Room(obstacles=np.array(obstacles, float).reshape(-1, 2), target=np.array(target, float),
+                    robot_xy=np.array(xy, float), robot_yaw=float(yaw))
+    env.reset(seed=0, options={"room": room})
+    return env
+
+
+def local_action(fwd_m: float, right_m: float) -> int:
+    """The spatial action whose local pixel lies fwd/right of the robot."""
+    i = vfm.LOCAL_CENTRE_PX - int(round(fwd_m * vfm.PIXELS_PER_M))
+    j = vfm.LOCAL_CENTRE_PX + int(round(right_m * vfm.PIXELS_PER_M))
+    return i * vfm.LOCAL_PX + j

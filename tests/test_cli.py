@@ -1,0 +1,130 @@
+"""The CLI end to end on a tiny profile: eval, resume, determinism, render, bench, bad input."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import imageio.v3 as iio
+import pytest
+
+import vfm
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "vfm.py"), *args], capture_output=True, text=True,
+                          cwd=ROOT, timeout=300)
+
+
+@pytest.fixture
+def tiny(tmp_path) -> Path:
+    path = tmp_path / "tiny.toml"
+    path.write_text("command_budget = 25\nobstacles_max = 8\n")
+    return path
+
+
+def test_eval_writes_records_and_resumes(tmp_path, tiny, capsys):
+    out = tmp_path / "run"
+    assert vfm.main(["eval", "-m", "rand", "-n", "2", "-s", "9", "-o", str(out), "-c", str(tiny)]) == 0
+    lines = (out / "episodes.jsonl").read_text().splitlines()
+    assert len(lines) == 2
+    rec = json.loads(lines[0])
+    assert set(rec) == set(vfm.RECORD_FIELDS) and rec["method"] == "rand" and rec["seed"] == 9
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["episodes"] == 2 and "grer" in summary and "mean" in summary["grer"]
+    assert "command_budget = 25" in (out / "config.toml").read_text()
+    # Resume: only the missing episodes run, and the result equals a straight run.
+    assert vfm.main(["eval", "-m", "rand", "-n", "4", "-s", "9", "-o", str(out), "-c", str(tiny)]) == 0
+    straight = tmp_path / "straight"
+    assert vfm.main(["eval", "-m", "rand", "-n", "4", "-s", "9", "-o", str(straight), "-c", str(tiny)]) == 0
+    resumed = (out / "episodes.jsonl").read_bytes()
+    assert resumed.splitlines()[:2] == [l.encode() for l in lines]
+    assert resumed == (straight / "episodes.jsonl").read_bytes()
+
+
+def test_torn_last_line_is_repaired_on_resume(tmp_path, tiny):
+    out = tmp_path / "run"
+    assert vfm.main(["eval", "-m", "rand", "-n", "2", "-o", str(out), "-c", str(tiny)]) == 0
+    good = (out / "episodes.jsonl").read_bytes()
+    with open(out / "episodes.jsonl", "ab") as fh:
+        fh.write(b'{"method": "rand", "seed": 9, "epis')  # a crash mid-write
+    assert vfm.main(["eval", "-m", "rand", "-n", "3", "-o", str(out), "-c", str(tiny)]) == 0
+    text = (out / "episodes.jsonl").read_bytes()
+    assert text.startswith(good) and len(text.splitlines()) == 3
+
+
+def test_eval_is_byte_identical_across_processes(tmp_path, tiny):
+    a, b = tmp_path / "a", tmp_path / "b"
+    for d in (a, b):
+        p = run("eval", "--method", "rand", "--episodes", "2", "--seed", "5", "--out", str(d), "--config", str(tiny))
+        assert p.returncode == 0, p.stderr
+    assert (a / "episodes.jsonl").read_bytes() == (b / "episodes.jsonl").read_bytes()
+
+
+def test_bad_inputs_give_one_line_and_exit_2(tmp_path, tiny):
+    bad_cfg = tmp_path / "bad.toml"
+    bad_cfg.write_text("sensor_range_m = -1\n")
+    typo_cfg = tmp_path / "typo.toml"
+    typo_cfg.write_text("sensor_rnage_m = 0.3\n")
+    broken = tmp_path / "broken.toml"
+    broken.write_text("= = =\n")
+    cases = [
+        (["eval", "--method", "nope", "--out", str(tmp_path / "x")], "unknown method"),
+        (["eval", "--method", "rand", "--out", str(tmp_path / "x"), "--config", str(bad_cfg)], "sensor_range_m"),
+        (["eval", "--method", "rand", "--out", str(tmp_path / "x"), "--config", str(typo_cfg)], "sensor_rnage_m"),
+        (["eval", "--method", "rand", "--out", str(tmp_path / "x"), "--config", str(broken)], "not valid TOML"),
+        (["eval", "--method", "rand", "--out", str(tmp_path / "x"), "--config", str(tmp_path / "none.toml")], "not found"),
+        (["eval", "--method", "rand", "--out", str(tmp_path / "x"), "--episodes", "0"], "--episodes"),
+        (["eval", "--method", "rand", "--out", str(tmp_path / "x"), "--frobnicate"], "--frobnicate"),
+        (["render", "--method", "rand", "--out", str(tmp_path / "x.png")], ".gif"),
+    ]
+    for args, needle in cases:
+        p = run(*args)
+        assert p.returncode == 2, (args, p.stderr)
+        lines = [l for l in p.stderr.splitlines() if l.strip()]
+        assert len(lines) == 1 and needle in lines[0] and "Traceback" not in p.stderr, (args, p.stderr)
+
+
+def test_resume_refuses_another_method_or_config(tmp_path, tiny, capsys):
+    out = tmp_path / "run"
+    assert vfm.main(["eval", "-m", "rand", "-n", "1", "-o", str(out), "-c", str(tiny)]) == 0
+    before = (out / "episodes.jsonl").read_bytes()
+    assert vfm.main(["eval", "-m", "rand", "-n", "2", "-o", str(out)]) == 2  # other config
+    assert vfm.main(["eval", "-m", "rand", "-n", "2", "-s", "3", "-o", str(out), "-c", str(tiny)]) == 2  # other seed
+    assert "different config" in capsys.readouterr().err
+    assert (out / "episodes.jsonl").read_bytes() == before  # nothing written is damaged
+
+
+def test_malformed_records_file_is_named(tmp_path, tiny, capsys):
+    out = tmp_path / "run"
+    assert vfm.main(["eval", "-m", "rand", "-n", "1", "-o", str(out), "-c", str(tiny)]) == 0
+    path = out / "episodes.jsonl"
+    path.write_text(path.read_text() + "not json\n")
+    assert vfm.main(["eval", "-m", "rand", "-n", "3", "-o", str(out), "-c", str(tiny)]) == 2
+    assert f"{path}:2" in capsys.readouterr().err
+
+
+def test_render_writes_a_gif(tmp_path, tiny):
+    gif = tmp_path / "ep.gif"
+    p = run("render", "--method", "rand", "--seed", "9", "--episode", "1", "--out", str(gif),
+            "--config", str(tiny), "--max-frames", "20")
+    assert p.returncode == 0, p.stderr
+    frames = iio.imread(gif, index=None)
+    assert frames.ndim == 4 and 2 < len(frames) <= 20 + 9 and frames.shape[-1] in (3, 4)
+    assert frames[0].std() > 10  # a real picture, not a blank canvas
+    assert not (frames[0] == frames[len(frames) // 2]).all()  # and it moves
+
+
+def test_bench_json_has_the_fields():
+    p = run("bench", "--json", "--steps", "20")
+    assert p.returncode == 0, p.stderr
+    data = json.loads(p.stdout)
+    for key in ("env_sam_step_ms", "env_stcom_step_ms", "env_reset_ms", "scans_per_step"):
+        assert data[key] > 0
+
+
+def test_help_on_every_command():
+    for args in ([], ["eval"], ["render"], ["bench"]):
+        p = run(*args, "--help")
+        assert p.returncode == 0 and "Usage" in p.stdout

@@ -1,0 +1,119 @@
+"""Sensing and maps: sensor footprint, occlusion, classes, VFM counting, local crops."""
+import math
+
+import numpy as np
+
+import vfm
+from conftest import make_env
+
+
+def test_sensor_footprint_in_open_space_is_the_sector(empty_cfg):
+    env = make_env(empty_cfg)
+    seen = env.maps.vfm > 0
+    r, fov = empty_cfg.sensor_range_m, math.radians(empty_cfg.sensor_fov_deg)
+    expected = 0.5 * fov * r ** 2 * vfm.PIXELS_PER_M ** 2  # sector area in pixels (~804)
+    assert abs(seen.sum() - expected) / expected < 0.05
+    # Every seen pixel lies inside the sector from the sensor origin.
+    rows, cols = np.nonzero(seen)
+    xy = env.maps.to_world(rows, cols)
+    origin = np.array([vfm.SENSOR_OFFSET_M, 0.0])
+    d = xy - origin
+    assert np.hypot(d[:, 0], d[:, 1]).max() <= r + 1.5 / vfm.PIXELS_PER_M
+    assert np.abs(np.arctan2(d[:, 1], d[:, 0])).max() <= fov / 2 + math.radians(2)
+    assert (env.maps.seg[seen] == vfm.FLOOR).all()
+    env.close()
+
+
+def test_obstacle_occludes_and_is_classified(empty_cfg):
+    env = make_env(empty_cfg, obstacles=[(0.2, 0.0)])  # face at x = 0.15, in range
+    seg = env.maps.seg
+    row, col = env.maps.to_px(np.array([0.153, 0.0]))  # the surface pixel
+    assert seg[row, col] == vfm.OBSTACLE
+    behind_r, behind_c = env.maps.to_px(np.array([0.28, 0.0]))  # behind the cube, within range
+    assert seg[behind_r, behind_c] == vfm.UNKNOWN
+    # The configuration space grows around the obstacle pixels, by the robot radius, locally.
+    r2, c2 = env.maps.to_px(np.array([0.16 - 0.05, 0.0]))
+    assert env.maps.cspace[r2, c2]
+    far_r, far_c = env.maps.to_px(np.array([-1.0, 0.0]))
+    assert not env.maps.cspace[far_r, far_c]
+    env.close()
+
+
+def test_walls_and_target_classified(empty_cfg):
+    env = make_env(empty_cfg, xy=(1.3, 0.0), yaw=0.0, target=(-1.0, -1.0))
+    r, c = env.maps.to_px(np.array([1.505, 0.0]))  # just inside the wall
+    assert env.maps.seg[r, c] == vfm.OBSTACLE
+    env.close()
+    env = make_env(empty_cfg, xy=(0.0, 0.0), yaw=0.0, target=(0.2, 0.0))
+    assert env.found
+    r, c = env.maps.to_px(np.array([0.18, 0.0]))
+    assert env.maps.seg[r, c] == vfm.TARGET
+    env.close()
+
+
+def test_seen_pixels_are_never_erased(empty_cfg):
+    env = make_env(empty_cfg)
+    before = env.maps.seg.copy()
+    # A scan whose rays all stop at the sensor sees nothing new; it must not forget anything.
+    n = empty_cfg.sensor_rays
+    env.maps.integrate_scan(np.zeros(n), np.zeros(n, int), env.world.ray_offsets,
+                            np.array([vfm.SENSOR_OFFSET_M, 0.0]), 0.0)
+    assert (env.maps.seg[before > 0] == before[before > 0]).all()
+    env.close()
+
+
+def test_vfm_counts_action_steps_not_scans(empty_cfg):
+    env = make_env(empty_cfg)
+    assert env.maps.vfm.max() == 1
+    # Several scans within one action count once.
+    for _ in range(3):
+        env._scan()
+    new, reseen = env.maps.end_action()
+    assert new == 0 and reseen.size > 700 and (reseen == 2).all()
+    assert env.maps.vfm.max() == 2
+    env.close()
+
+
+def test_vfm_counts_per_action_when_standing_still(empty_cfg):
+    env = make_env(empty_cfg)
+    seen = env.maps.vfm > 0
+    for k in range(2, 5):
+        _, _, _, _, info = env.step(vfm.LOCAL_CENTRE_PX * vfm.LOCAL_PX + vfm.LOCAL_CENTRE_PX)
+        assert info["no_movement"]
+        assert (env.maps.vfm[seen] == k).all()
+    env.close()
+
+
+def test_local_state_is_heading_up_and_robot_centred(empty_cfg):
+    for yaw in (0.0, 1.0, -2.5, math.pi):
+        env = make_env(empty_cfg, yaw=yaw)
+        ahead = np.array([math.cos(yaw), math.sin(yaw)]) * 0.2
+        assert env.state["overhead"][vfm.LOCAL_CENTRE_PX - 26, vfm.LOCAL_CENTRE_PX] == vfm.OVERHEAD_LEVELS[vfm.FLOOR]
+        r, c = env.maps.to_px(ahead)
+        assert env.maps.seg[r, c] == vfm.FLOOR
+        # behind the robot nothing is known
+        assert env.state["overhead"][vfm.LOCAL_CENTRE_PX + 30, vfm.LOCAL_CENTRE_PX] == 0.0
+        assert env.state["overhead"][vfm.LOCAL_CENTRE_PX, vfm.LOCAL_CENTRE_PX] == vfm.OVERHEAD_ROBOT
+        assert env.state["robot"][vfm.LOCAL_CENTRE_PX, vfm.LOCAL_CENTRE_PX] == 1.0
+        env.close()
+
+
+def test_distance_channel_grows_away_and_routes_around_obstacles(empty_cfg):
+    env = make_env(empty_cfg, obstacles=[(0.2, 0.0)])
+    dist = env.state["distance"]
+    c = vfm.LOCAL_CENTRE_PX
+    assert dist[c, c] == 0.0
+    assert abs(dist[c, c + 38] - 38 / vfm.PIXELS_PER_M) < 0.02  # free straight line to the right
+    # Behind the cube the geodesic distance exceeds the straight-line one.
+    behind = dist[c - 45, c]
+    assert behind > 45 / vfm.PIXELS_PER_M + 0.05
+    env.close()
+
+
+def test_observation_channels_per_method():
+    for method, channels in (("sam-vfm-sig", 4), ("sam", 3), ("st-com", 4)):
+        cfg = vfm.load_config(None, method)
+        env = vfm.VfmEnv(cfg)
+        obs, _ = env.reset(seed=1)
+        assert obs.shape == (channels, 128, 128) and obs.dtype == np.float32
+        env.close()

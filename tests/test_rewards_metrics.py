@@ -1,0 +1,102 @@
+"""Rewards against hand-computed values; GRER / CE / PE on a tiny synthetic map."""
+import math
+
+import numpy as np
+import pytest
+
+import vfm
+from conftest import make_env
+
+
+def test_sigmoid_penalty_hand_computed():
+    got = vfm.revisit_penalty("sigmoid", np.array([2, 3], np.uint16), 147456)
+    assert got == pytest.approx(2 / (1 + math.exp(-2)) + 2 / (1 + math.exp(-3)))
+
+
+def test_incremental_and_none_penalties():
+    assert vfm.revisit_penalty("incremental", np.array([2, 3, 5]), 100) == pytest.approx(0.10)
+    assert vfm.revisit_penalty("none", np.array([2, 3, 5]), 100) == 0.0
+    assert vfm.revisit_penalty("sigmoid", np.zeros(0), 100) == 0.0
+
+
+def test_step_reward_cases():
+    sig = vfm.load_config(None, "sam-vfm-sig")
+    inc = vfm.load_config(None, "sam-vfm")
+    sam = vfm.load_config(None, "sam")
+    counts = np.array([2, 2, 4])
+    assert vfm.step_reward(sig, 10, counts, 147456, False) == pytest.approx(
+        10 - 2 * 2 / (1 + math.exp(-2)) - 2 / (1 + math.exp(-4)))
+    assert vfm.step_reward(inc, 10, counts, 147456, False) == pytest.approx(10 - 8 / 147456)
+    assert vfm.step_reward(sam, 10, counts, 147456, False) == 10.0
+    # A collision or no movement replaces the step's reward, whatever was seen.
+    assert vfm.step_reward(sig, 5000, counts, 147456, True) == -15000.0
+
+
+def test_env_reward_matches_vfm_change():
+    cfg = vfm.load_config(None, "sam-vfm-sig")
+    env = vfm.VfmEnv(cfg)
+    env.reset(seed=3)
+    rng = np.random.default_rng(0)
+    checked = 0
+    for _ in range(40):
+        before = env.maps.vfm.copy()
+        _, reward, term, trunc, info = env.step(vfm.random_policy(env, rng))
+        after = env.maps.vfm
+        new = int(((before == 0) & (after > 0)).sum())
+        reseen = after[(before > 0) & (after > before)]
+        assert info["new_px"] == new and info["reseen_px"] == reseen.size
+        if info["collided"] or info["no_movement"]:
+            assert reward == -15000.0
+        else:
+            assert reward == pytest.approx(new - np.sum(2 / (1 + np.exp(-reseen.astype(float)))))
+            checked += 1
+        assert math.isfinite(reward)
+        if term or trunc:
+            env.reset()
+    assert checked > 5
+    env.close()
+
+
+@pytest.mark.parametrize("method", ["sam-vfm", "sam", "st-com"])
+def test_rewards_always_finite(method):
+    env = vfm.VfmEnv(vfm.load_config(None, method))
+    env.reset(seed=4)
+    rng = np.random.default_rng(1)
+    for _ in range(25):
+        _, reward, term, trunc, _ = env.step(vfm.random_policy(env, rng))
+        assert math.isfinite(reward)
+        if term or trunc:
+            env.reset()
+    env.close()
+
+
+def test_metrics_on_a_tiny_map():
+    vfm_room = np.array([[0, 1, 2], [3, 0, 1]], np.uint16)
+    m = vfm.episode_metrics(vfm_room, commands=2, distance_m=0.5)
+    assert m["explored_px"] == 4
+    assert m["grer"] == pytest.approx((0 + 1 + 2 + 0) / 4)
+    assert m["ce"] == pytest.approx(2.0)
+    assert m["pe"] is None  # distance <= 1 m is excluded from PE
+    m = vfm.episode_metrics(vfm_room, commands=4, distance_m=2.0)
+    assert m["ce"] == pytest.approx(1.0) and m["pe"] == pytest.approx(2.0)
+    assert vfm.episode_metrics(np.zeros((2, 2), np.uint16), 1, 0.0)["grer"] == 0.0
+
+
+def test_summary_pe_both_ways_and_failures():
+    recs = [dict(method="rand", seed=9, episode=i, found=f, failed=not f, commands=c, explored_px=100,
+                 distance_m=d, grer=g, ce=100 / c, pe=(100 / d if d > 1 else None))
+            for i, (f, c, d, g) in enumerate([(True, 10, 2.0, 1.0), (True, 20, 0.5, 2.0), (False, 500, 4.0, 3.0)])]
+    s = vfm.summarize(recs)
+    assert s["failures"] == 1 and s["episodes"] == 3
+    assert s["grer"]["mean"] == pytest.approx(2.0) and s["grer"]["std"] == pytest.approx(np.std([1, 2, 3]))
+    assert s["pe"]["mean"] == pytest.approx((50 + 25) / 2)  # the paper's text: over valid episodes
+    assert s["pe_sum_over_n"] == pytest.approx((50 + 25) / 3)  # the paper's tables: sum / N
+
+
+def test_episode_record_is_consistent(empty_cfg):
+    env = make_env(empty_cfg, target=(1.3, 1.3))
+    _, _, _, _, info = env.step(vfm.LOCAL_CENTRE_PX * vfm.LOCAL_PX + vfm.LOCAL_CENTRE_PX - 30)
+    rec = env.record()
+    assert rec["commands"] == 1 and rec["explored_px"] == int((env.maps.vfm[env.maps.room] > 0).sum())
+    assert rec["ce"] == pytest.approx(rec["explored_px"] / rec["commands"])
+    env.close()
