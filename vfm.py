@@ -259,7 +259,7 @@ MOVE_STEP_M = 0.01  # collision check spacing while driving (less than half the 
 TURN_STEP_DEG = 5.0  # collision check spacing while turning on the spot
 ROOM_STREAM, POLICY_STREAM = 0, 1  # independent random streams per (seed, episode)
 
-KIND_NONE, KIND_OBSTACLE, KIND_TARGET = 0, 1, 2  # what a sensor ray hit (walls count as obstacles)
+KIND_NONE, KIND_WALL, KIND_OBSTACLE, KIND_TARGET = 0, 1, 2, 3  # what a sensor ray hit
 
 
 @dataclass(frozen=True)
@@ -383,7 +383,8 @@ class World:
         hits = self.client.rayTestBatch(start.tolist(), end.tolist())
         frac = np.array([h[2] for h in hits])
         ids = np.array([h[0] for h in hits])
-        kind = np.where(ids == self.target_id, KIND_TARGET, np.where(ids >= 0, KIND_OBSTACLE, KIND_NONE))
+        kind = np.select([ids == self.target_id, ids == self.static_ids[0], ids >= 0],
+                         [KIND_TARGET, KIND_WALL, KIND_OBSTACLE], KIND_NONE)
         return frac * r, kind, angles, origin
 
     def close(self) -> None:
@@ -496,7 +497,7 @@ class Maps:
             d = dist[hit] + 0.5 / PIXELS_PER_M
             pts = origin + d[:, None] * np.stack([np.cos(angles[hit]), np.sin(angles[hit])], axis=1)
             hr, hc = self.to_px(pts)
-            cls = np.where(kind[hit] == KIND_TARGET, TARGET, OBSTACLE).astype(np.uint8)
+            cls = np.where(kind[hit] == KIND_TARGET, TARGET, OBSTACLE).astype(np.uint8)  # walls: obstacles
             fresh = (self.seg[hr, hc] != OBSTACLE) & (self.seg[hr, hc] != TARGET)
             self.seg[hr, hc] = np.maximum(self.seg[hr, hc], cls)
             self.seen_action[hr, hc] = True
@@ -1089,16 +1090,17 @@ class Renderer:
             chans.append(_colormap(qmap - qmap.min(), "inferno", float(np.ptp(qmap)) or 1.0))
             names.append("Q-map")
         width = max(2 * PANEL_PX, CHANNEL_PX * len(chans))
-        canvas = Image.new("RGB", (width, HEADER_PX * 2 + PANEL_PX + CHANNEL_PX), (255, 255, 255))
-        canvas.paste(gt, (0, HEADER_PX))
-        canvas.paste(_resize(vfm_img, PANEL_PX), (PANEL_PX, HEADER_PX))
+        canvas = Image.new("RGB", (width, HEADER_PX * 3 + PANEL_PX + CHANNEL_PX), (255, 255, 255))
+        canvas.paste(gt, (0, 2 * HEADER_PX))
+        canvas.paste(_resize(vfm_img, PANEL_PX), (PANEL_PX, 2 * HEADER_PX))
         for k, img in enumerate(chans):
-            canvas.paste(_resize(img, CHANNEL_PX), (k * CHANNEL_PX, HEADER_PX * 2 + PANEL_PX))
+            canvas.paste(_resize(img, CHANNEL_PX), (k * CHANNEL_PX, HEADER_PX * 3 + PANEL_PX))
         d = ImageDraw.Draw(canvas)
         d.text((4, 2), note, fill=(0, 0, 0))
-        d.text((PANEL_PX + 4, 2), "visit frequency map (global)", fill=(0, 0, 0))
+        d.text((4, HEADER_PX + 2), "room (truth), explored, path", fill=(0, 0, 0))
+        d.text((PANEL_PX + 4, HEADER_PX + 2), "visit frequency map (global)", fill=(0, 0, 0))
         for k, name in enumerate(names):
-            d.text((k * CHANNEL_PX + 4, HEADER_PX + PANEL_PX + 2), name, fill=(0, 0, 0))
+            d.text((k * CHANNEL_PX + 4, 2 * HEADER_PX + PANEL_PX + 2), name + " (state)", fill=(0, 0, 0))
         return np.asarray(canvas)
 
 

@@ -2,6 +2,7 @@
 import math
 
 import numpy as np
+import pytest
 
 import vfm
 from conftest import make_env
@@ -39,7 +40,21 @@ def test_obstacle_occludes_and_is_classified(empty_cfg):
     env.close()
 
 
-def test_walls_and_target_classified(empty_cfg):
+def test_ray_hits_classified_wall_obstacle_target(empty_cfg):
+    env = make_env(empty_cfg, xy=(1.3, 0.0), yaw=0.0, target=(1.0, -1.0), obstacles=[(1.3, -0.25)])
+    env.world.set_pose(np.array([1.3, 0.0]), 0.0)
+    dist, kind, _, _ = env.world.cast()
+    assert kind[len(kind) // 2] == vfm.KIND_WALL and dist[len(kind) // 2] == pytest.approx(1.5 - 1.351, abs=1e-6)
+    env.world.set_pose(np.array([1.3, 0.0]), -math.pi / 2)
+    _, kind, _, _ = env.world.cast()
+    assert kind[len(kind) // 2] == vfm.KIND_OBSTACLE
+    env.world.set_pose(np.array([1.0, -0.8]), -math.pi / 2)
+    _, kind, _, _ = env.world.cast()
+    assert kind[len(kind) // 2] == vfm.KIND_TARGET
+    env.close()
+
+
+def test_walls_and_target_in_the_map(empty_cfg):
     env = make_env(empty_cfg, xy=(1.3, 0.0), yaw=0.0, target=(-1.0, -1.0))
     r, c = env.maps.to_px(np.array([1.505, 0.0]))  # just inside the wall
     assert env.maps.seg[r, c] == vfm.OBSTACLE
