@@ -53,6 +53,9 @@ with _quiet_stdout():
     from pybullet_utils import bullet_client
 
 import gymnasium as gym
+import torch
+import torch.nn.functional as F
+from torch import nn
 from skimage.draw import line as draw_line
 from skimage.graph import MCP_Geometric
 
@@ -69,6 +72,8 @@ METHODS = ("sam-vfm-sig", "sam-vfm", "sam", "st-com", "rand")
 PENALTIES = ("sigmoid", "incremental", "none")
 ACTIONS = ("spatial", "steering")
 POLICIES = ("learned", "random")
+PRECISIONS = ("fp32", "bf16")
+DEVICES = ("auto", "cpu", "cuda")
 
 # Each method is a preset over the same config fields; a config file may override any of them
 # (that is how an ablation is written: a config, not a code branch).
@@ -111,6 +116,32 @@ class Config:
     command_budget: int = 500  # commands before an episode is truncated and counted as failed
     # --- policy ---
     policy: str = "learned"  # "learned" (Q-network) or "random" (uniform over valid actions)
+    eval_epsilon: float = 0.01  # epsilon-greedy exploration of a learned policy in evaluation
+    # --- network ---
+    net_width: int = 64  # channels of the first ResNet-18 stage (64 = the paper; stages are 1x,2x,4x,8x)
+    net_input_px: int = 128  # the 128 px state is resized to this for the network (128 = the paper)
+    precision: str = "fp32"  # "fp32" or "bf16" (autocast; master weights stay fp32)
+    device: str = "auto"  # "cpu", "cuda" or "auto" (cuda when available)
+    # --- training (double DQN) ---
+    train_seed: int = 1000  # room seed of the training episodes (evaluation uses other seeds)
+    total_updates: int = 35000  # gradient updates, one per environment step after learning_starts
+    learning_starts: int = 1000  # random-policy transitions before the first update
+    replay_size: int = 6000  # transitions kept in the replay buffer
+    batch_size: int = 32  # transitions per update
+    lr: float = 0.01  # SGD learning rate
+    momentum: float = 0.9  # SGD momentum
+    weight_decay: float = 1e-4  # SGD weight decay
+    grad_clip: float = 10.0  # gradient-norm clip
+    gamma: float = 0.99  # discount per gamma_distance_m travelled ...
+    gamma_distance_m: float = 0.25  # ... so a step's discount is gamma ** (metres / this)
+    target_update: int = 1000  # environment steps between target-network copies
+    eps_start: float = 1.0  # epsilon when learning starts ...
+    eps_end: float = 0.1  # ... decays linearly to this ...
+    eps_steps: int = 3000  # ... over this many steps
+    reward_scale: float = 1.0  # rewards are multiplied by this before learning (1 = the paper)
+    checkpoint_every: int = 1000  # updates between checkpoints (one is also written at the end)
+    log_every: int = 100  # environment steps between progress lines and TensorBoard scalars
+    qmap_every: int = 1000  # environment steps between Q-map images in TensorBoard
 
     def with_method(self, method: str) -> "Config":
         """This config with a method preset applied (the preset's fields only)."""
@@ -151,6 +182,29 @@ def validate_config(cfg: Config) -> Config:
         raise bad("action", f"choose from {', '.join(ACTIONS)}")
     if cfg.policy not in POLICIES:
         raise bad("policy", f"choose from {', '.join(POLICIES)}")
+    if cfg.precision not in PRECISIONS:
+        raise bad("precision", f"choose from {', '.join(PRECISIONS)}")
+    if cfg.device not in DEVICES:
+        raise bad("device", f"choose from {', '.join(DEVICES)}")
+    for name in ("net_width", "total_updates", "replay_size", "batch_size", "target_update",
+                 "eps_steps", "checkpoint_every", "log_every", "qmap_every"):
+        if getattr(cfg, name) < 1:
+            raise bad(name, "must be >= 1")
+    if cfg.net_input_px not in (16, 32, 64, 128):
+        raise bad("net_input_px", "must be one of 16, 32, 64, 128 (128 divided by a power of two)")
+    if cfg.learning_starts < cfg.batch_size:
+        raise bad("learning_starts", f"must be >= batch_size ({cfg.batch_size})")
+    if cfg.replay_size < cfg.batch_size:
+        raise bad("replay_size", f"must be >= batch_size ({cfg.batch_size})")
+    for name in ("lr", "gamma_distance_m", "reward_scale"):
+        if not math.isfinite(getattr(cfg, name)) or getattr(cfg, name) <= 0:
+            raise bad(name, "must be a positive number")
+    for name in ("momentum", "weight_decay", "grad_clip"):
+        if not math.isfinite(getattr(cfg, name)) or getattr(cfg, name) < 0:
+            raise bad(name, "must be a finite number >= 0")
+    for name in ("gamma", "eps_start", "eps_end", "eval_epsilon"):
+        if not 0.0 <= getattr(cfg, name) <= 1.0:
+            raise bad(name, "must lie in [0, 1]")
     if cfg.obstacles_min < 0:
         raise bad("obstacles_min", "must be >= 0")
     if cfg.obstacles_max < cfg.obstacles_min:
@@ -405,8 +459,8 @@ MAP_MARGIN_M = 0.75  # grid margin outside the room, so every rotated local crop
 PLAN_HALF_PX = int(math.ceil(LOCAL_HALF_M * math.sqrt(2) * PIXELS_PER_M)) + 1  # planning window half-size
 DIST_CAP_M = 1.5  # shortest-path channel value for unreachable pixels
 UNKNOWN, FLOOR, OBSTACLE, TARGET = 0, 1, 2, 3  # overhead segmentation classes
-OVERHEAD_LEVELS = np.array([0.0, 0.25, 0.5, 0.75], dtype=np.float32)  # channel value per class
-OVERHEAD_ROBOT = 1.0  # overhead channel value of the robot's own footprint
+ROBOT_CODE = 4  # overhead code of the robot's own footprint in the local state
+OVERHEAD_LEVELS = np.array([0.0, 0.25, 0.5, 0.75, 1.0], dtype=np.float32)  # channel value per code
 
 
 def _disk_offsets(radius_px: float) -> tuple[np.ndarray, np.ndarray]:
@@ -583,22 +637,37 @@ class Maps:
         y = xy[1] + LOCAL_FWD_M * sy - LOCAL_RIGHT_M * cy
         return self.to_px(np.stack([x, y], axis=-1))
 
-    def local_state(self, xy: np.ndarray, yaw: float) -> dict[str, np.ndarray]:
-        """The robot-centred, heading-up 128x128 crops: overhead, robot, VFM, shortest-path distance."""
+    def local_state(self, xy: np.ndarray, yaw: float) -> "Frame":
+        """The robot-centred, heading-up 128x128 crops, compactly: overhead codes, VFM, distance."""
         rows, cols = self.local_indices(xy, yaw)
-        overhead = OVERHEAD_LEVELS[self.seg[rows, cols]]
-        overhead[LOCAL_ROBOT_BOX] = OVERHEAD_ROBOT
+        overhead = self.seg[rows, cols]
+        overhead[LOCAL_ROBOT_BOX] = ROBOT_CODE
         r0, c0 = self.plan_window
         size = self.plan_costs.shape[0]
         dist = self.plan_costs[np.clip(rows - r0, 0, size - 1), np.clip(cols - c0, 0, size - 1)]
-        dist = np.where(np.isfinite(dist), dist / PIXELS_PER_M, DIST_CAP_M)
-        return {
-            "overhead": overhead,
-            "robot": LOCAL_ROBOT_DISK.astype(np.float32),
-            "vfm": self.vfm[rows, cols].astype(np.float32),
-            "distance": np.minimum(dist, DIST_CAP_M).astype(np.float32),
-            "valid": self.seg[rows, cols] < OBSTACLE,
-        }
+        dist = np.where(np.isfinite(dist), np.minimum(dist / PIXELS_PER_M, DIST_CAP_M), DIST_CAP_M)
+        return Frame(overhead=overhead, vfm=self.vfm[rows, cols], distance=dist.astype(np.float16))
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One local state as stored (about 80 KB): what the network sees is decode_frames() of it."""
+
+    overhead: np.ndarray  # (..., 128, 128) uint8 codes: unknown, floor, obstacle, target, robot
+    vfm: np.ndarray  # (..., 128, 128) uint16 visit counts
+    distance: np.ndarray  # (..., 128, 128) float16 shortest-path distance from the robot, metres
+
+
+def decode_frames(overhead: np.ndarray, vfm: np.ndarray | None, distance: np.ndarray) -> np.ndarray:
+    """State channels (..., C, 128, 128) float32: overhead, robot disk, [VFM], distance."""
+    robot = np.broadcast_to(LOCAL_ROBOT_DISK.astype(np.float32), overhead.shape)
+    chans = [OVERHEAD_LEVELS[overhead], robot] + ([vfm.astype(np.float32)] if vfm is not None else [])
+    return np.stack(chans + [distance.astype(np.float32)], axis=-3)
+
+
+def valid_actions(overhead: np.ndarray) -> np.ndarray:
+    """Spatial actions allowed in a state: pixels not on a known obstacle, wall or target."""
+    return (overhead != OBSTACLE) & (overhead != TARGET)
 
 
 # =====================================================================================
@@ -713,7 +782,7 @@ class VfmEnv(gym.Env):
         self.distance_m = 0.0
         self.found = False
         self.done = False
-        self.state: dict[str, np.ndarray] = {}
+        self.state: Frame | None = None
         self.trail: list[np.ndarray] = []
 
     # -- gymnasium API --
@@ -771,14 +840,13 @@ class VfmEnv(gym.Env):
     # -- helpers --
     def _observation(self) -> np.ndarray:
         s = self.state
-        chans = [s["overhead"], s["robot"]] + ([s["vfm"]] if self.cfg.use_vfm else []) + [s["distance"]]
-        return np.stack(chans).astype(np.float32, copy=False)
+        return decode_frames(s.overhead, s.vfm if self.cfg.use_vfm else None, s.distance)
 
     def action_mask(self) -> np.ndarray:
         """Valid actions: spatial pixels not on a known obstacle or wall; every steering command."""
         if self.cfg.action == "steering":
             return np.ones(self.cfg.n_actions, bool)
-        return self.state["valid"].reshape(-1)
+        return valid_actions(self.state.overhead).reshape(-1)
 
     def record(self) -> dict[str, Any]:
         """This episode's metrics so far, as one episodes.jsonl record."""
@@ -870,12 +938,314 @@ class VfmEnv(gym.Env):
 
 
 # =====================================================================================
-# evaluation
+# network
 # =====================================================================================
 
-RECORD_FIELDS = ("method", "seed", "episode", "found", "failed", "commands", "explored_px",
-                 "distance_m", "grer", "ce", "pe")
-Policy = Callable[[VfmEnv, np.random.Generator], int]
+QNET_FORMAT = 1  # bump when the checkpoint layout changes
+
+
+class BasicBlock(nn.Module):
+    """ResNet basic block without batch norm or conv biases (stride 1 throughout)."""
+
+    def __init__(self, c_in: int, c_out: int):
+        super().__init__()
+        self.conv1 = nn.Conv2d(c_in, c_out, 3, padding=1, bias=False)
+        self.conv2 = nn.Conv2d(c_out, c_out, 3, padding=1, bias=False)
+        self.down = nn.Conv2d(c_in, c_out, 1, bias=False) if c_in != c_out else None
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """relu(conv(relu(conv(x))) + shortcut(x))."""
+        y = self.conv2(F.relu(self.conv1(x)))
+        return F.relu(y + (x if self.down is None else self.down(x)))
+
+
+class QNet(nn.Module):
+    """ResNet-18 backbone (no BN, no conv biases; stem stride 2 + max-pool, stages stride 1) with
+    a 1x1-conv head giving a 128x128 Q-map, or global pooling + linear for steering commands."""
+
+    def __init__(self, in_channels: int, n_actions: int, width: int = 64, input_px: int = 128,
+                 vfm_channel: int | None = 2):
+        super().__init__()
+        w = width
+        self.input_px, self.vfm_channel = input_px, vfm_channel
+        self.spatial = n_actions == LOCAL_PX * LOCAL_PX
+        self.stem = nn.Conv2d(in_channels, w, 7, stride=2, padding=3, bias=False)
+        self.pool = nn.MaxPool2d(3, stride=2, padding=1)
+        blocks, c = [], w
+        for mult in (1, 2, 4, 8):
+            blocks += [BasicBlock(c, w * mult), BasicBlock(w * mult, w * mult)]
+            c = w * mult
+        self.backbone = nn.Sequential(*blocks)
+        if self.spatial:
+            self.head = nn.ModuleList([nn.Conv2d(8 * w, 2 * w, 1), nn.Conv2d(2 * w, w // 2, 1),
+                                       nn.Conv2d(w // 2, 1, 1)])
+        else:
+            self.fc = nn.Linear(8 * w, n_actions)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """States (B, C, 128, 128) -> Q-values (B, n_actions)."""
+        if self.vfm_channel is not None:  # visit counts enter as log(1 + f): inputs stay O(1)
+            k = self.vfm_channel
+            x = torch.cat([x[:, :k], torch.log1p(x[:, k:k + 1]), x[:, k + 1:]], dim=1)
+        if self.input_px != LOCAL_PX:
+            x = F.interpolate(x, size=(self.input_px, self.input_px), mode="area")
+        x = self.backbone(self.pool(F.relu(self.stem(x))))
+        if not self.spatial:
+            return self.fc(x.mean(dim=(2, 3)))
+        h1, h2, h3 = self.head
+        x = F.interpolate(F.relu(h1(x)), scale_factor=2, mode="bilinear", align_corners=False)
+        x = F.interpolate(F.relu(h2(x)), scale_factor=2, mode="bilinear", align_corners=False)
+        x = h3(x)
+        if x.shape[-1] != LOCAL_PX:
+            x = F.interpolate(x, size=(LOCAL_PX, LOCAL_PX), mode="bilinear", align_corners=False)
+        return x.flatten(1)
+
+
+def build_qnet(cfg: Config) -> QNet:
+    """The Q-network a config describes."""
+    return QNet(cfg.channels, cfg.n_actions, cfg.net_width, cfg.net_input_px,
+                vfm_channel=2 if cfg.use_vfm else None)
+
+
+def net_meta(cfg: Config) -> dict[str, Any]:
+    """What a checkpoint must match to be loaded into a config's network."""
+    return {"kit": "vfm", "format": QNET_FORMAT, "method": cfg.method, "use_vfm": cfg.use_vfm,
+            "action": cfg.action, "channels": cfg.channels, "n_actions": cfg.n_actions,
+            "net_width": cfg.net_width, "net_input_px": cfg.net_input_px}
+
+
+def pick_device(name: str) -> torch.device:
+    """cpu, cuda, or auto (cuda when there is one)."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise KitError("--device cuda: no CUDA device is available here")
+    return torch.device(name)
+
+
+def autocast(cfg: Config, device: torch.device) -> contextlib.AbstractContextManager:
+    """bf16 autocast when the config asks for it (weights stay fp32)."""
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16")
+
+
+def load_checkpoint_file(path: Path) -> dict[str, Any]:
+    """torch.load with weights_only=True (never runs pickled code); KitError when unreadable."""
+    if not path.is_file():
+        raise KitError(f"checkpoint not found: {path}")
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many kinds for a damaged or foreign file
+        raise KitError(f"{path} is not a readable vfm checkpoint ({type(exc).__name__})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("meta"), dict) or data["meta"].get("kit") != "vfm":
+        raise KitError(f"{path} is not a vfm checkpoint")
+    return data
+
+
+def check_meta(path: Path, meta: dict[str, Any], cfg: Config) -> None:
+    """Refuse a checkpoint made for another method or network."""
+    want = net_meta(cfg)
+    diff = [k for k in want if k != "method" and meta.get(k) != want[k]]
+    if diff:
+        have = ", ".join(f"{k}={meta.get(k)!r}" for k in diff)
+        need = ", ".join(f"{k}={want[k]!r}" for k in diff)
+        raise KitError(f"{path} holds a {meta.get('method')} network ({have}), "
+                       f"not one for {cfg.method} with this config ({need})")
+
+
+def load_qnet(path: Path, cfg: Config, device: torch.device) -> QNet:
+    """A trained Q-network from model.pt or checkpoint.pt, checked against the config."""
+    data = load_checkpoint_file(path)
+    check_meta(path, data["meta"], cfg)
+    net = build_qnet(cfg)
+    try:
+        net.load_state_dict(data["model"])
+    except (KeyError, RuntimeError) as exc:
+        raise KitError(f"{path}: weights do not fit the network ({str(exc).splitlines()[0]})") from None
+    return net.to(device).to(memory_format=torch.channels_last).eval()
+
+
+# =====================================================================================
+# replay and training
+# =====================================================================================
+
+TRAIN_STREAM = 2  # random stream of the trainer's own choices (epsilon, replay sampling)
+
+
+class Replay:
+    """Compact replay: each state is stored once as a Frame; a transition points at two frames."""
+
+    def __init__(self, capacity: int, use_vfm: bool):
+        self.capacity = capacity
+        self.n_frames = capacity + capacity // 4 + 2  # room for each episode's extra final frame
+        shape = (self.n_frames, LOCAL_PX, LOCAL_PX)
+        self.overhead = np.zeros(shape, np.uint8)
+        self.vfm = np.zeros(shape, np.uint16) if use_vfm else None
+        self.distance = np.zeros(shape, np.float16)
+        self.s = np.zeros(capacity, np.int64)  # absolute frame numbers of state and next state
+        self.s2 = np.zeros(capacity, np.int64)
+        self.action = np.zeros(capacity, np.int64)
+        self.reward = np.zeros(capacity, np.float32)
+        self.moved = np.zeros(capacity, np.float32)  # metres travelled (the discount's exponent)
+        self.terminal = np.zeros(capacity, bool)
+        self.frames_written = 0
+        self.written = 0
+
+    def __len__(self) -> int:
+        return min(self.written, self.capacity)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the buffer's arrays."""
+        arrays = [self.overhead, self.vfm, self.distance, self.s, self.s2, self.action, self.reward,
+                  self.moved, self.terminal]
+        return sum(a.nbytes for a in arrays if a is not None)
+
+    def add_frame(self, frame: Frame) -> int:
+        """Store a state; returns its absolute frame number."""
+        k = self.frames_written % self.n_frames
+        self.overhead[k] = frame.overhead
+        if self.vfm is not None:
+            self.vfm[k] = frame.vfm
+        self.distance[k] = frame.distance
+        self.frames_written += 1
+        return self.frames_written - 1
+
+    def add(self, s: int, action: int, reward: float, moved_m: float, terminal: bool, s2: int) -> None:
+        """Store a transition between two stored frames."""
+        k = self.written % self.capacity
+        self.s[k], self.s2[k], self.action[k] = s, s2, action
+        self.reward[k], self.moved[k], self.terminal[k] = reward, moved_m, terminal
+        self.written += 1
+
+    def sample(self, rng: np.random.Generator, batch: int) -> np.ndarray:
+        """Slots of `batch` transitions whose frames are still held."""
+        oldest = self.frames_written - self.n_frames
+        idx = rng.integers(0, len(self), batch)
+        for _ in range(100):
+            stale = self.s[idx] < oldest
+            if not stale.any():
+                return idx
+            idx[stale] = rng.integers(0, len(self), int(stale.sum()))
+        raise RuntimeError("replay holds too few intact transitions")
+
+    def states(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Decoded states (B, C, 128, 128) and their overhead codes for absolute frame numbers."""
+        k = frames % self.n_frames
+        vfm = self.vfm[k] if self.vfm is not None else None
+        return decode_frames(self.overhead[k], vfm, self.distance[k]), self.overhead[k]
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything, as tensors and ints (loadable with weights_only=True)."""
+        d: dict[str, Any] = {"frames_written": self.frames_written, "written": self.written,
+                             "capacity": self.capacity}
+        for name in ("overhead", "vfm", "distance", "s", "s2", "action", "reward", "moved", "terminal"):
+            arr = getattr(self, name)
+            if arr is not None:
+                d[name] = torch.from_numpy(arr)
+        return d
+
+    def load_state_dict(self, d: dict[str, Any]) -> None:
+        """Restore from state_dict()."""
+        if d["capacity"] != self.capacity:
+            raise KitError(f"replay capacity {d['capacity']} in the checkpoint, {self.capacity} in the config")
+        self.frames_written, self.written = int(d["frames_written"]), int(d["written"])
+        for name in ("overhead", "vfm", "distance", "s", "s2", "action", "reward", "moved", "terminal"):
+            if getattr(self, name) is not None:
+                getattr(self, name)[...] = d[name].numpy()
+
+
+def _to_device(states: np.ndarray, device: torch.device) -> torch.Tensor:
+    return torch.from_numpy(states).to(device).contiguous(memory_format=torch.channels_last)
+
+
+def q_values(net: nn.Module, states: np.ndarray, cfg: Config, device: torch.device) -> torch.Tensor:
+    """Q-values (B, n_actions) in fp32 for decoded states (B, C, 128, 128), without gradients."""
+    with torch.no_grad(), autocast(cfg, device):
+        return net(_to_device(states, device)).float()
+
+
+def double_dqn_targets(q2_online: torch.Tensor, q2_target: torch.Tensor, reward: torch.Tensor,
+                       discount: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
+    """r + discount * Q_target(s', argmax over valid a' of Q_online(s', a')); discount is 0 at terminals."""
+    if valid is not None:
+        q2_online = q2_online.masked_fill(~valid, -torch.inf)
+    best = q2_online.argmax(dim=1, keepdim=True)
+    return reward + discount * q2_target.gather(1, best).squeeze(1)
+
+
+class Learner:
+    """Online and target Q-networks, SGD, and the double-DQN update."""
+
+    def __init__(self, cfg: Config, device: torch.device):
+        self.cfg, self.device = cfg, device
+        self.net = build_qnet(cfg).to(device).to(memory_format=torch.channels_last)
+        self.target = build_qnet(cfg).to(device).to(memory_format=torch.channels_last)
+        self.target.load_state_dict(self.net.state_dict())
+        self.target.requires_grad_(False)
+        self.opt = torch.optim.SGD(self.net.parameters(), lr=cfg.lr, momentum=cfg.momentum,
+                                   weight_decay=cfg.weight_decay)
+
+    def q_values(self, states: np.ndarray, net: nn.Module | None = None) -> torch.Tensor:
+        """Q-values (B, n_actions) in fp32 for decoded states, without gradients."""
+        return q_values(net or self.net, states, self.cfg, self.device)
+
+    def update(self, replay: Replay, idx: np.ndarray) -> tuple[float, float]:
+        """One double-DQN step on replay slots: returns (Huber loss, max Q(s, a))."""
+        cfg = self.cfg
+        s, _ = replay.states(replay.s[idx])
+        s2, codes2 = replay.states(replay.s2[idx])
+        action = torch.from_numpy(replay.action[idx]).to(self.device)
+        reward = torch.from_numpy(replay.reward[idx] * cfg.reward_scale).to(self.device)
+        discount = cfg.gamma ** (replay.moved[idx] / cfg.gamma_distance_m) * (~replay.terminal[idx])
+        discount_t = torch.from_numpy(discount.astype(np.float32)).to(self.device)
+        mask = None
+        if self.net.spatial:
+            mask = torch.from_numpy(valid_actions(codes2).reshape(len(idx), -1)).to(self.device)
+        y = double_dqn_targets(self.q_values(s2), self.q_values(s2, self.target), reward, discount_t, mask)
+        with autocast(cfg, self.device):
+            q = self.net(_to_device(s, self.device))
+        q_sa = q.float().gather(1, action[:, None]).squeeze(1)
+        loss = F.smooth_l1_loss(q_sa, y)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.grad_clip > 0:
+            nn.utils.clip_grad_norm_(self.net.parameters(), cfg.grad_clip)
+        self.opt.step()
+        return float(loss.detach()), float(q_sa.detach().max())
+
+    def sync_target(self) -> None:
+        """Copy the online weights into the target network."""
+        self.target.load_state_dict(self.net.state_dict())
+
+
+def epsilon_at(cfg: Config, step: int) -> float:
+    """1 during the random phase, then linear from eps_start to eps_end over eps_steps steps."""
+    if step < cfg.learning_starts:
+        return 1.0
+    frac = min((step - cfg.learning_starts) / cfg.eps_steps, 1.0)
+    return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
+
+
+class QPolicy:
+    """Epsilon-greedy over a Q-network, restricted to valid actions; keeps the last Q-map."""
+
+    def __init__(self, net: nn.Module, cfg: Config, device: torch.device, epsilon: float):
+        self.net, self.cfg, self.device, self.epsilon = net, cfg, device, epsilon
+        self.last_q: np.ndarray | None = None
+        self.last_action: int | None = None
+
+    def __call__(self, env: VfmEnv, rng: np.random.Generator) -> int:
+        """Pick an action for the env's current state."""
+        if rng.random() < self.epsilon:
+            action = random_policy(env, rng)
+            self.last_q = None
+        else:
+            q = q_values(self.net, env._observation()[None], self.cfg, self.device)[0]
+            q = q.masked_fill(~torch.from_numpy(env.action_mask()).to(q.device), -torch.inf)
+            action = int(q.argmax())
+            self.last_q = q.cpu().numpy()
+        self.last_action = action
+        return action
 
 
 def random_policy(env: VfmEnv, rng: np.random.Generator) -> int:
@@ -884,12 +1254,242 @@ def random_policy(env: VfmEnv, rng: np.random.Generator) -> int:
     return int(rng.choice(valid)) if valid.size else int(rng.integers(env.cfg.n_actions))
 
 
-def policy_for(cfg: Config) -> Policy:
-    """The acting policy of a config (learned policies need a checkpoint: a later issue)."""
+def _rng_state(rng: np.random.Generator) -> str:
+    return json.dumps(rng.bit_generator.state)
+
+
+def _set_rng_state(rng: np.random.Generator, text: str) -> None:
+    rng.bit_generator.state = json.loads(text)
+
+
+class Trainer:
+    """The training run's whole state, so a checkpoint can resume it exactly."""
+
+    def __init__(self, cfg: Config, out: Path, device: torch.device):
+        self.cfg, self.out, self.device = cfg, out, device
+        torch.manual_seed(cfg.train_seed)
+        self.learner = Learner(cfg, device)
+        self.replay = Replay(cfg.replay_size, cfg.use_vfm)
+        self.rng = np.random.default_rng(np.random.SeedSequence([cfg.train_seed, TRAIN_STREAM]))
+        self.policy = QPolicy(self.learner.net, cfg, device, 1.0)
+        self.env = VfmEnv(cfg)
+        self.step = 0  # environment steps taken
+        self.updates = 0
+        self.episode = 0
+        self.episode_actions: list[int] = []
+        self.episode_reward = 0.0
+        self.episode_losses: list[float] = []
+        self.episode_q: list[float] = []
+        self.frame = -1  # absolute replay frame of the current state
+        self.last_good = -1  # update count of the last checkpoint written
+
+    # -- episode bookkeeping --
+    def begin_episode(self) -> None:
+        """Reset the env into the next training room and store its first state."""
+        self.env.reset(seed=self.cfg.train_seed, options={"episode": self.episode})
+        self.frame = self.replay.add_frame(self.env.state)
+        self.episode_actions, self.episode_reward = [], 0.0
+        self.episode_losses, self.episode_q = [], []
+
+    def act_and_learn(self) -> dict[str, Any] | None:
+        """One environment step (+ one update once learning has started); the episode's log line
+        when it ended."""
+        cfg = self.cfg
+        self.policy.epsilon = epsilon_at(cfg, self.step)
+        action = self.policy(self.env, self.rng)
+        _, reward, terminated, truncated, info = self.env.step(action)
+        nxt = self.replay.add_frame(self.env.state)
+        self.replay.add(self.frame, action, reward, info["moved_m"], terminated, nxt)
+        self.frame = nxt
+        self.episode_actions.append(action)
+        self.episode_reward += reward
+        self.step += 1
+        if self.step > cfg.learning_starts and self.updates < cfg.total_updates:
+            loss, q_max = self.learner.update(self.replay, self.replay.sample(self.rng, cfg.batch_size))
+            if not (math.isfinite(loss) and math.isfinite(q_max)):
+                raise KitError(f"non-finite loss or Q-value at update {self.updates + 1} (loss {loss}, "
+                               f"max Q {q_max}); the last good checkpoint "
+                               f"(update {self.last_good}) is kept in {self.out}")
+            self.updates += 1
+            self.episode_losses.append(loss)
+            self.episode_q.append(q_max)
+        if self.step % cfg.target_update == 0:
+            self.learner.sync_target()
+        if not (terminated or truncated):
+            return None
+        line = {"step": self.step, "episode": self.episode, "reward": self.episode_reward,
+                "length": len(self.episode_actions), "found": bool(terminated),
+                "loss": float(np.mean(self.episode_losses)) if self.episode_losses else None,
+                "q_max": float(np.mean(self.episode_q)) if self.episode_q else None,
+                "epsilon": self.policy.epsilon, "updates": self.updates}
+        self.episode += 1
+        self.begin_episode()
+        return line
+
+    @property
+    def finished(self) -> bool:
+        """All updates done."""
+        return self.updates >= self.cfg.total_updates
+
+    # -- checkpoints --
+    def state_dict(self) -> dict[str, Any]:
+        """The whole run: networks, optimizer, counters, RNGs, replay, the episode so far."""
+        return {
+            "meta": net_meta(self.cfg), "config": config_to_toml(self.cfg),
+            "model": self.learner.net.state_dict(), "target": self.learner.target.state_dict(),
+            "optimizer": self.learner.opt.state_dict(), "replay": self.replay.state_dict(),
+            "step": self.step, "updates": self.updates, "episode": self.episode,
+            "episode_actions": list(self.episode_actions), "episode_reward": self.episode_reward,
+            "episode_losses": list(self.episode_losses), "episode_q": list(self.episode_q),
+            "frame": self.frame, "rng": _rng_state(self.rng), "torch_rng": torch.get_rng_state(),
+        }
+
+    def save(self) -> None:
+        """Write checkpoint.pt (everything) and model.pt (meta + weights), each atomically."""
+        state = self.state_dict()
+        atomic_torch_save(state, self.out / "checkpoint.pt")
+        atomic_torch_save({"meta": state["meta"], "model": state["model"], "updates": self.updates},
+                          self.out / "model.pt")
+        self.last_good = self.updates
+
+    def load(self, path: Path) -> None:
+        """Resume from checkpoint.pt: restore everything and replay the current episode's actions."""
+        data = load_checkpoint_file(path)
+        check_meta(path, data["meta"], self.cfg)
+        if data.get("config") != config_to_toml(self.cfg):
+            raise KitError(f"{path} was trained with a different config; use another --out")
+        try:
+            self.learner.net.load_state_dict(data["model"])
+            self.learner.target.load_state_dict(data["target"])
+            self.learner.opt.load_state_dict(data["optimizer"])
+            self.replay.load_state_dict(data["replay"])
+            self.step, self.updates, self.episode = int(data["step"]), int(data["updates"]), int(data["episode"])
+            _set_rng_state(self.rng, data["rng"])
+            torch.set_rng_state(data["torch_rng"])
+            self.env.reset(seed=self.cfg.train_seed, options={"episode": self.episode})
+            for a in data["episode_actions"]:  # the env is deterministic: replaying rebuilds its state
+                self.env.step(int(a))
+            self.episode_actions = [int(a) for a in data["episode_actions"]]
+            self.episode_reward = float(data["episode_reward"])
+            self.episode_losses = [float(v) for v in data["episode_losses"]]
+            self.episode_q = [float(v) for v in data["episode_q"]]
+            self.frame = int(data["frame"])
+        except (KeyError, RuntimeError, ValueError, TypeError) as exc:
+            raise KitError(f"{path} is damaged or from another kit version ({type(exc).__name__})") from None
+        self.last_good = self.updates
+
+
+def atomic_torch_save(obj: Any, path: Path) -> None:
+    """torch.save via a temp file and rename: a crash never leaves a half-written checkpoint."""
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as fh:
+        torch.save(obj, fh)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def _rewrite_log_upto(path: Path, step: int) -> None:
+    """Drop log lines written after the checkpoint a resumed run starts from."""
+    if not path.exists():
+        return
+    keep = []
+    for line in path.read_text().splitlines():
+        with contextlib.suppress(json.JSONDecodeError):
+            if json.loads(line).get("step", 0) <= step:
+                keep.append(line)
+    atomic_write_text(path, "".join(k + "\n" for k in keep))
+
+
+def train(cfg: Config, out: Path, on_log: Callable[[dict[str, Any]], None] | None = None,
+          stop: Callable[[int], bool] = lambda updates: False) -> dict[str, Any]:
+    """Train a method into a run directory, resuming it when it holds a checkpoint."""
+    if cfg.policy != "learned":
+        raise KitError(f"method '{cfg.method}' has nothing to train")
+    device = pick_device(cfg.device)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg_path = out / "config.toml"
+    if cfg_path.exists() and cfg_path.read_text() != config_to_toml(cfg):
+        raise KitError(f"{out} holds a run with a different config ({cfg_path}); use another --out")
+    trainer = Trainer(cfg, out, device)
+    resumed = (out / "checkpoint.pt").exists()
+    if resumed:
+        trainer.load(out / "checkpoint.pt")
+        _rewrite_log_upto(out / "train.jsonl", trainer.step)
+    else:
+        trainer.begin_episode()
+    atomic_write_text(cfg_path, config_to_toml(cfg))
+    from torch.utils.tensorboard import SummaryWriter
+    writer = SummaryWriter(str(out / "tb"), purge_step=trainer.step if resumed else None)
+    t0, s0, status = time.perf_counter(), trainer.step, "finished"
+    try:
+        with open(out / "train.jsonl", "a") as log:
+            while not trainer.finished:
+                if stop(trainer.updates):
+                    status = "interrupted"
+                    break
+                line = trainer.act_and_learn()
+                rate = (trainer.step - s0) / max(time.perf_counter() - t0, 1e-9)
+                if line is not None:
+                    line["steps_per_s"] = rate
+                    log.write(json.dumps(line) + "\n")
+                    log.flush()
+                    writer.add_scalar("episode/reward", line["reward"], trainer.step)
+                    writer.add_scalar("episode/length", line["length"], trainer.step)
+                if trainer.step % cfg.log_every == 0:
+                    losses = trainer.episode_losses
+                    info = {"step": trainer.step, "updates": trainer.updates, "episode": trainer.episode,
+                            "epsilon": trainer.policy.epsilon, "steps_per_s": rate,
+                            "loss": losses[-1] if losses else None,
+                            "q_max": trainer.episode_q[-1] if trainer.episode_q else None}
+                    for k in ("loss", "q_max", "epsilon", "steps_per_s"):
+                        if info[k] is not None:
+                            writer.add_scalar(f"train/{k}", info[k], trainer.step)
+                    if on_log is not None:
+                        on_log(info)
+                if trainer.step % cfg.qmap_every == 0 and trainer.learner.net.spatial:
+                    q = trainer.learner.q_values(trainer.env._observation()[None])[0].reshape(1, LOCAL_PX, LOCAL_PX)
+                    writer.add_image("qmap", (q - q.min()) / (q.max() - q.min() + 1e-9), trainer.step)
+                if trainer.updates and trainer.updates % cfg.checkpoint_every == 0 and trainer.updates != trainer.last_good:
+                    trainer.save()
+        if trainer.updates != trainer.last_good:
+            trainer.save()
+    finally:
+        writer.close()
+        trainer.env.close()
+    return {"status": status, "step": trainer.step, "updates": trainer.updates, "episodes": trainer.episode,
+            "resumed": resumed}
+
+
+# =====================================================================================
+# evaluation
+# =====================================================================================
+
+RECORD_FIELDS = ("method", "seed", "episode", "found", "failed", "commands", "explored_px",
+                 "distance_m", "grer", "ce", "pe")
+Policy = Callable[[VfmEnv, np.random.Generator], int]
+
+
+def policy_for(cfg: Config, checkpoint: Path | None = None) -> Policy:
+    """The acting policy: RAND, or epsilon-greedy (eval_epsilon) over a trained checkpoint."""
     if cfg.policy == "random":
+        if checkpoint is not None:
+            raise KitError(f"--checkpoint is for learned methods; '{cfg.method}' takes none")
         return random_policy
-    raise KitError(f"method '{cfg.method}' needs a trained Q-network; "
-                   "training is not part of this kit version yet (use --method rand)")
+    if checkpoint is None:
+        raise KitError(f"method '{cfg.method}' needs --checkpoint (a model.pt written by `vfm.py train`)")
+    device = pick_device(cfg.device)
+    return QPolicy(load_qnet(checkpoint, cfg, device), cfg, device, cfg.eval_epsilon)
+
+
+def file_digest(path: Path) -> str:
+    """sha256 of a file, hex."""
+    import hashlib
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def run_episode(env: VfmEnv, policy: Policy, seed: int, episode: int) -> dict[str, Any]:
@@ -960,8 +1560,8 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def prepare_run_dir(out: Path, cfg: Config, seed: int) -> list[dict[str, Any]]:
-    """Create or resume a run directory; refuse one that holds another method, seed or config."""
+def prepare_run_dir(out: Path, cfg: Config, seed: int, checkpoint: Path | None = None) -> list[dict[str, Any]]:
+    """Create or resume a run directory; refuse one that holds another method, seed, config or model."""
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -970,19 +1570,26 @@ def prepare_run_dir(out: Path, cfg: Config, seed: int) -> list[dict[str, Any]]:
     text = config_to_toml(cfg)
     if cfg_path.exists() and cfg_path.read_text() != text:
         raise KitError(f"{out} holds a run with a different config ({cfg_path}); use another --out")
+    source = {"checkpoint": str(checkpoint) if checkpoint else None,
+              "sha256": file_digest(checkpoint) if checkpoint else None}
+    src_path = out / "source.json"
+    if src_path.exists() and json.loads(src_path.read_text()).get("sha256") != source["sha256"]:
+        raise KitError(f"{out} holds episodes of another checkpoint ({src_path}); use another --out")
     records = parse_records(rec_path, repair_tail=True) if rec_path.exists() else []
     for no, rec in enumerate(records, 1):
         if rec["method"] != cfg.method or rec.get("seed") != seed or rec["episode"] != no - 1:
             raise KitError(f"{rec_path}:{no}: holds {rec['method']} seed {rec.get('seed')} episode "
                            f"{rec['episode']}, not {cfg.method} seed {seed} episode {no - 1}; use another --out")
     atomic_write_text(cfg_path, text)
+    atomic_write_text(src_path, json.dumps(source, indent=2) + "\n")
     return records
 
 
 def evaluate(cfg: Config, seed: int, episodes: int, out: Path, policy: Policy,
-             on_episode: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
+             on_episode: Callable[[dict[str, Any]], None] | None = None,
+             checkpoint: Path | None = None) -> list[dict[str, Any]]:
     """Evaluate episodes [done, episodes) into out/episodes.jsonl (flushed per episode), resumable."""
-    records = prepare_run_dir(out, cfg, seed)
+    records = prepare_run_dir(out, cfg, seed, checkpoint)
     env = VfmEnv(cfg)
     try:
         with open(out / "episodes.jsonl", "a") as fh:
@@ -1010,7 +1617,7 @@ CHANNEL_PX = 160  # side of each state-channel panel
 HEADER_PX = 16
 TRUTH_COLORS = np.array([[245, 245, 245], [70, 70, 70], [20, 20, 20], [220, 40, 40]], np.uint8)  # floor, obstacle, wall, target
 EXPLORED_TINT = np.array([150, 200, 255], np.uint8)
-SEG_COLORS = np.array([[0, 0, 0], [235, 235, 235], [110, 110, 110], [220, 40, 40]], np.uint8)
+SEG_COLORS = np.array([[0, 0, 0], [235, 235, 235], [110, 110, 110], [220, 40, 40], [30, 90, 230]], np.uint8)
 
 
 def _colormap(values: np.ndarray, name: str, vmax: float) -> np.ndarray:
@@ -1028,8 +1635,8 @@ def _resize(img: np.ndarray, size: int) -> "Image.Image":
 class Renderer:
     """Draws GIF frames of an episode: ground truth, VFM, and the state channels side by side."""
 
-    def __init__(self, env: VfmEnv):
-        self.env = env
+    def __init__(self, env: VfmEnv, show_q: bool = False):
+        self.env, self.show_q = env, show_q and env.cfg.action == "spatial"
         maps, room, cfg = env.maps, env.room, env.cfg
         assert room is not None
         half = cfg.room_size_m / 2
@@ -1055,8 +1662,8 @@ class Renderer:
         rows = (m.extent_m - xy[:, 1]) * PIXELS_PER_M - r0
         return list(zip((cols * scale).tolist(), (rows * scale).tolist()))
 
-    def frame(self, note: str = "", qmap: np.ndarray | None = None) -> np.ndarray:
-        """One RGB frame of the env's current state."""
+    def frame(self, note: str = "", qmap: np.ndarray | None = None, action: int | None = None) -> np.ndarray:
+        """One RGB frame of the env's current state (with the Q-map and chosen pixel, if given)."""
         from PIL import Image, ImageDraw
         env, maps = self.env, self.env.maps
         explored = maps.vfm[self.win] > 0
@@ -1078,17 +1685,28 @@ class Renderer:
         vfm_img[vfm == 0] = 0
         vfm_img[maps.seg[self.win] >= OBSTACLE] = (200, 60, 60)
         s = env.state
-        chans = [SEG_COLORS[np.searchsorted(OVERHEAD_LEVELS, s["overhead"]).clip(0, 3)],
-                 _colormap(s["robot"], "gray", 1.0),
-                 _colormap(s["vfm"], "viridis", 8.0),
-                 _colormap(s["distance"], "magma_r", DIST_CAP_M)]
-        chans[0][s["overhead"] == OVERHEAD_ROBOT] = (30, 90, 230)
+        chans = [SEG_COLORS[s.overhead],
+                 _colormap(LOCAL_ROBOT_DISK.astype(float), "gray", 1.0),
+                 _colormap(s.vfm.astype(float), "viridis", 8.0),
+                 _colormap(s.distance.astype(float), "magma_r", DIST_CAP_M)]
         names = ["overhead", "robot", "VFM", "shortest path"]
         if not env.cfg.use_vfm:
             del chans[2], names[2]
-        if qmap is not None:
-            chans.append(_colormap(qmap - qmap.min(), "inferno", float(np.ptp(qmap)) or 1.0))
-            names.append("Q-map")
+        if self.show_q and qmap is None:  # an epsilon-random action, or the reset: no Q-map to show
+            chans.append(np.full((LOCAL_PX, LOCAL_PX, 3), 200, np.uint8))
+            names.append("Q-map (random action)")
+        elif self.show_q:
+            q = qmap.reshape(LOCAL_PX, LOCAL_PX).astype(float)
+            finite = np.isfinite(q)
+            lo = q[finite].min() if finite.any() else 0.0
+            q = np.where(finite, q, lo) - lo
+            img = _colormap(q, "inferno", float(q.max()) or 1.0)
+            img[~finite] = (40, 40, 90)  # masked (invalid) actions
+            if action is not None:
+                i, j = divmod(int(action), LOCAL_PX)
+                img[max(i - 2, 0):i + 3, max(j - 2, 0):j + 3] = (0, 255, 0)
+            chans.append(img)
+            names.append("Q-map (spatial action)")
         width = max(2 * PANEL_PX, CHANNEL_PX * len(chans))
         canvas = Image.new("RGB", (width, HEADER_PX * 3 + PANEL_PX + CHANNEL_PX), (255, 255, 255))
         canvas.paste(gt, (0, 2 * HEADER_PX))
@@ -1113,23 +1731,27 @@ def render_episode(cfg: Config, policy: Policy, seed: int, episode: int, out: Pa
     try:
         rng = np.random.default_rng(np.random.SeedSequence([seed, episode, POLICY_STREAM]))
         env.reset(seed=seed, options={"episode": episode})
-        renderer = Renderer(env)
+        renderer = Renderer(env, show_q=isinstance(policy, QPolicy))
 
         def note() -> str:
             return (f"{cfg.method}  seed {seed}  room {episode}  command {env.commands}  "
                     f"explored {int((env.maps.vfm[env.maps.room] > 0).sum())} px"
                     + ("  TARGET FOUND" if env.found else ""))
 
+        def draw() -> np.ndarray:
+            q = getattr(policy, "last_q", None)
+            return renderer.frame(note(), q, getattr(policy, "last_action", None) if q is not None else None)
+
         def on_scan(e: VfmEnv) -> None:
             if e.maps.scans % 4 == 0 and len(frames) < max_frames:
-                frames.append(renderer.frame(note()))
+                frames.append(draw())
 
         frames.append(renderer.frame(note()))
         env.on_scan = on_scan
         while True:
             _, _, terminated, truncated, info = env.step(policy(env, rng))
             if len(frames) < max_frames or terminated or truncated:
-                frames.append(renderer.frame(note()))
+                frames.append(draw())
             if terminated or truncated:
                 break
     finally:
@@ -1174,28 +1796,67 @@ def bench_env(cfg: Config, steps: int, seed: int = 0) -> dict[str, float]:
             "scans_per_step": scans / max(n_steps, 1), "steps": n_steps, "episodes": episode}
 
 
+def bench_update(cfg: Config, repeats: int) -> float:
+    """Median seconds of one double-DQN update (batch from the config) after a warm-up update."""
+    device = pick_device(cfg.device)
+    learner = Learner(cfg, device)
+    replay = Replay(max(2 * cfg.batch_size, 64), cfg.use_vfm)
+    rng = np.random.default_rng(0)
+    env = VfmEnv(cfg)
+    try:
+        env.reset(seed=0)
+        for _ in range(replay.capacity):
+            a = random_policy(env, rng)
+            s = replay.add_frame(env.state)
+            _, r, term, trunc, info = env.step(a)
+            replay.add(s, a, r, info["moved_m"], term, replay.add_frame(env.state))
+            if term or trunc:
+                env.reset()
+    finally:
+        env.close()
+    times = []
+    for _ in range(repeats + 1):
+        idx = replay.sample(rng, cfg.batch_size)
+        t = time.perf_counter()
+        learner.update(replay, idx)
+        times.append(time.perf_counter() - t)
+    return float(np.median(times[1:]))
+
+
+def use_all_cores() -> int:
+    """Give torch one thread per available core; returns the count."""
+    n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    torch.set_num_threads(n)
+    return n
+
+
 # =====================================================================================
 # CLI
 # =====================================================================================
 
+import signal  # noqa: E402
 import click  # noqa: E402  (typer's own dependency; imported here, where the CLI starts)
 import typer  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn  # noqa: E402
 from rich.table import Table  # noqa: E402
 
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="VFM exploration kit: spatial action maps with visit frequency maps (PyBullet).")
-err = Console(stderr=True)
-out_console = Console()
+err = Console(stderr=True, soft_wrap=True)
+out_console = Console(soft_wrap=True)
 
 MethodOpt = typer.Option(..., "--method", "-m", help=f"one of: {', '.join(METHODS)}")
 ConfigOpt = typer.Option(None, "--config", "-c", help="TOML config (defaults: the paper)")
 BudgetOpt = typer.Option(None, "--budget", min=1, help="override command_budget (commands per episode)")
+CheckpointOpt = typer.Option(None, "--checkpoint", help="model.pt or checkpoint.pt of a learned method")
+DeviceOpt = typer.Option(None, "--device", help="cpu, cuda or auto (overrides the config)")
 
 
-def _config(config: Path | None, method: str, budget: int | None) -> Config:
-    return load_config(config, method, {"command_budget": budget})
+def _config(config: Path | None, method: str, budget: int | None = None, device: str | None = None,
+            **more: Any) -> Config:
+    return load_config(config, method, {"command_budget": budget, "device": device, **more})
 
 
 def _summary_table(summary: dict[str, Any]) -> Table:
@@ -1219,11 +1880,14 @@ def eval_cmd(
     out: Path = typer.Option(..., "--out", "-o", help="run directory (rerun to resume)"),
     config: Path | None = ConfigOpt,
     budget: int | None = BudgetOpt,
+    checkpoint: Path | None = CheckpointOpt,
+    device: str | None = DeviceOpt,
 ) -> None:
     """Evaluate a method on seeded rooms: DIR/episodes.jsonl, DIR/summary.json, a summary table."""
-    cfg = _config(config, method, budget)
-    policy = policy_for(cfg)
-    done = len(prepare_run_dir(out, cfg, seed))
+    cfg = _config(config, method, budget, device)
+    use_all_cores()
+    policy = policy_for(cfg, checkpoint)
+    done = len(prepare_run_dir(out, cfg, seed, checkpoint))
     columns = [TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[last]}")]
     interactive = err.is_terminal
@@ -1241,7 +1905,7 @@ def eval_cmd(
 
         if done:
             err.print(f"resuming {out}: {done} episode(s) already done")
-        records = evaluate(cfg, seed, episodes, out, policy, on_episode)
+        records = evaluate(cfg, seed, episodes, out, policy, on_episode, checkpoint)
     out_console.print(_summary_table(summarize(records)))
     out_console.print(f"wrote {out / 'episodes.jsonl'} and {out / 'summary.json'}")
 
@@ -1255,28 +1919,82 @@ def render_cmd(
     config: Path | None = ConfigOpt,
     budget: int | None = BudgetOpt,
     max_frames: int = typer.Option(400, "--max-frames", min=2, help="stop adding frames after this many"),
+    checkpoint: Path | None = CheckpointOpt,
+    device: str | None = DeviceOpt,
 ) -> None:
-    """Render one episode off-screen as a GIF (top-down room, VFM, state channels)."""
+    """Render one episode off-screen as a GIF (room, VFM, state channels, Q-map for learned methods)."""
     if out.suffix.lower() != ".gif":
         raise KitError(f"--out must name a .gif file, got '{out}'")
-    cfg = _config(config, method, budget)
+    cfg = _config(config, method, budget, device)
+    use_all_cores()
+    policy = policy_for(cfg, checkpoint)
     with err.status(f"rendering {cfg.method} seed {seed} room {episode}"):
-        result = render_episode(cfg, policy_for(cfg), seed, episode, out, max_frames)
+        result = render_episode(cfg, policy, seed, episode, out, max_frames)
     rec = result["record"]
     out_console.print(f"wrote {out}: {result['frames']} frames, {result['bytes'] / 1e6:.2f} MB; "
                       f"{'found' if rec['found'] else 'failed'} after {rec['commands']} commands, "
                       f"GRER {rec['grer']:.3f}")
 
 
+@app.command("train")
+def train_cmd(
+    method: str = MethodOpt,
+    out: Path = typer.Option(..., "--out", "-o", help="run directory (rerun to resume)"),
+    config: Path | None = ConfigOpt,
+    device: str | None = DeviceOpt,
+    updates: int | None = typer.Option(None, "--updates", min=1, help="override total_updates"),
+) -> None:
+    """Train a learned method (double DQN): checkpoints, train.jsonl and TensorBoard in DIR."""
+    cfg = _config(config, method, device=device, total_updates=updates)
+    threads = use_all_cores()
+    if (out / "checkpoint.pt").exists():
+        err.print(f"resuming {out} from its checkpoint")
+    stop = {"asked": False}
+
+    def on_sigint(signum: int, frame: Any) -> None:
+        stop["asked"] = True
+
+    previous = signal.signal(signal.SIGINT, on_sigint)
+    total_steps = cfg.learning_starts + cfg.total_updates
+    interactive = err.is_terminal
+    columns = [TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+               TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[info]}")]
+    try:
+        with Progress(*columns, console=err, disable=not interactive) as progress:
+            task = progress.add_task(f"train {cfg.method} ({pick_device(cfg.device).type}, {threads} threads)",
+                                     total=total_steps, info="")
+
+            def on_log(info: dict[str, Any]) -> None:
+                loss = "-" if info["loss"] is None else f"{info['loss']:.4g}"
+                text = (f"eps {info['epsilon']:.2f}  loss {loss}  episodes {info['episode']}  "
+                        f"{info['steps_per_s']:.2f} steps/s")
+                progress.update(task, completed=info["step"], info=text)
+                if not interactive:
+                    err.print(f"train {cfg.method}: step {info['step']}/{total_steps}, "
+                              f"updates {info['updates']}, {text}")
+
+            result = train(cfg, out, on_log, stop=lambda updates: stop["asked"])
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if result["status"] == "interrupted":
+        err.print(f"interrupted at update {result['updates']}: checkpoint saved in {out}; "
+                  "rerun the same command to resume")
+        raise typer.Exit(130)
+    out_console.print(f"trained {cfg.method}: {result['updates']} updates, {result['episodes']} episodes; "
+                      f"wrote {out / 'model.pt'}, {out / 'checkpoint.pt'}, {out / 'train.jsonl'}")
+
+
 @app.command("bench")
 def bench_cmd(
     as_json: bool = typer.Option(False, "--json", help="print one JSON object only"),
     steps: int = typer.Option(300, "--steps", min=10, help="env steps per measurement"),
+    updates: int = typer.Option(2, "--updates", min=0, help="timed updates per network (0: skip)"),
 ) -> None:
-    """Benchmark the environment (medians, random policy, one process)."""
+    """Benchmark the environment and the double-DQN update (medians)."""
+    threads = use_all_cores()
     sam = bench_env(load_config(None, "sam-vfm-sig"), steps)
     stcom = bench_env(load_config(None, "st-com"), steps)
-    result = {
+    result: dict[str, Any] = {
         "env_sam_step_ms": round(sam["step_ms"], 3),
         "env_stcom_step_ms": round(stcom["step_ms"], 3),
         "env_reset_ms": round(sam["reset_ms"], 3),
@@ -1284,7 +2002,15 @@ def bench_cmd(
         "scans_per_step_stcom": round(stcom["scans_per_step"], 3),
         "steps": sam["steps"],
         "cpu_count": os.cpu_count(),
+        "torch_threads": threads,
     }
+    paper = load_config(None, "sam-vfm-sig")
+    result["replay_bytes_per_transition"] = Replay(paper.replay_size, True).nbytes / paper.replay_size
+    if updates:
+        cpu_cfg = load_config(CONFIG_DIR / "cpu.toml", "sam-vfm-sig")
+        result["update_s_cpu"] = round(bench_update(cpu_cfg, updates), 4)
+        result["update_s_paper_bf16"] = round(bench_update(dataclasses.replace(paper, precision="bf16"), updates), 3)
+        result["update_s_paper_fp32"] = round(bench_update(paper, updates), 3)
     if as_json:
         print(json.dumps(result))
         return

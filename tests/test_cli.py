@@ -10,6 +10,7 @@ import pytest
 import vfm
 
 ROOT = Path(__file__).resolve().parents[1]
+SMOKE = ROOT / "configs" / "smoke.toml"
 
 
 def run(*args: str) -> subprocess.CompletedProcess:
@@ -117,14 +118,76 @@ def test_render_writes_a_gif(tmp_path, tiny):
 
 
 def test_bench_json_has_the_fields():
-    p = run("bench", "--json", "--steps", "20")
+    p = run("bench", "--json", "--steps", "20", "--updates", "0")
     assert p.returncode == 0, p.stderr
     data = json.loads(p.stdout)
     for key in ("env_sam_step_ms", "env_stcom_step_ms", "env_reset_ms", "scans_per_step"):
         assert data[key] > 0
+    assert 60_000 < data["replay_bytes_per_transition"] < 1e9 / 6000
+
+
+def test_bench_update_measures_a_real_update():
+    assert vfm.bench_update(vfm.load_config(SMOKE, "sam-vfm-sig"), 1) > 0
 
 
 def test_help_on_every_command():
     for args in ([], ["eval"], ["render"], ["bench"]):
         p = run(*args, "--help")
         assert p.returncode == 0 and "Usage" in p.stdout
+
+
+def test_train_smoke_then_eval_and_render_its_checkpoint(tmp_path):
+    out = tmp_path / "train"
+    p = run("train", "--method", "sam-vfm-sig", "--config", str(SMOKE), "--out", str(out))
+    assert p.returncode == 0, p.stderr
+    for name in ("model.pt", "checkpoint.pt", "config.toml", "train.jsonl"):
+        assert (out / name).is_file()
+    assert any((out / "tb").glob("events.out.tfevents.*"))
+    lines = [json.loads(l) for l in (out / "train.jsonl").read_text().splitlines()]
+    assert lines and {"step", "episode", "reward", "loss", "q_max", "epsilon", "steps_per_s"} <= set(lines[-1])
+    assert lines[-1]["updates"] <= 200 and lines[-1]["epsilon"] == pytest.approx(0.1)
+    ev = tmp_path / "eval"
+    p = run("eval", "--method", "sam-vfm-sig", "--config", str(SMOKE), "--checkpoint", str(out / "model.pt"),
+            "--episodes", "2", "--out", str(ev))
+    assert p.returncode == 0, p.stderr
+    assert len((ev / "episodes.jsonl").read_text().splitlines()) == 2
+    assert json.loads((ev / "source.json").read_text())["sha256"] == vfm.file_digest(out / "model.pt")
+    gif = tmp_path / "q.gif"
+    p = run("render", "--method", "sam-vfm-sig", "--config", str(SMOKE), "--checkpoint", str(out / "model.pt"),
+            "--episode", "0", "--out", str(gif), "--max-frames", "12")
+    assert p.returncode == 0, p.stderr
+    frames = iio.imread(gif, index=None)
+    assert frames.shape[2] == 5 * vfm.CHANNEL_PX  # overhead, robot, VFM, distance and the Q-map
+    # A checkpoint of another method is refused with one line.
+    p = run("eval", "--method", "st-com", "--config", str(SMOKE), "--checkpoint", str(out / "model.pt"),
+            "--episodes", "1", "--out", str(tmp_path / "x"))
+    assert p.returncode == 2 and "holds a sam-vfm-sig network" in p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1
+
+
+def test_checkpoint_option_errors(tmp_path):
+    p = run("eval", "--method", "sam", "--episodes", "1", "--out", str(tmp_path / "a"))
+    assert p.returncode == 2 and "needs --checkpoint" in p.stderr
+    p = run("eval", "--method", "rand", "--episodes", "1", "--out", str(tmp_path / "b"),
+            "--checkpoint", str(tmp_path / "m.pt"))
+    assert p.returncode == 2 and "takes none" in p.stderr
+    p = run("train", "--method", "rand", "--config", str(SMOKE), "--out", str(tmp_path / "c"))
+    assert p.returncode == 2 and "nothing to train" in p.stderr
+
+
+def test_ctrl_c_saves_a_checkpoint_and_exits_cleanly(tmp_path):
+    import signal
+    import time
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, str(ROOT / "vfm.py"), "train", "--method", "sam", "--config",
+                             str(SMOKE), "--out", str(out), "--updates", "100000"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    deadline = time.time() + 120
+    while not (out / "train.jsonl").exists() and time.time() < deadline:
+        time.sleep(0.2)
+    time.sleep(2.0)
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr
+    assert "checkpoint saved" in stderr and "Traceback" not in stderr
+    assert (out / "checkpoint.pt").is_file()

@@ -103,19 +103,21 @@ def test_local_state_is_heading_up_and_robot_centred(empty_cfg):
     for yaw in (0.0, 1.0, -2.5, math.pi):
         env = make_env(empty_cfg, yaw=yaw)
         ahead = np.array([math.cos(yaw), math.sin(yaw)]) * 0.2
-        assert env.state["overhead"][vfm.LOCAL_CENTRE_PX - 26, vfm.LOCAL_CENTRE_PX] == vfm.OVERHEAD_LEVELS[vfm.FLOOR]
+        obs = env._observation()
+        assert obs[0, vfm.LOCAL_CENTRE_PX - 26, vfm.LOCAL_CENTRE_PX] == vfm.OVERHEAD_LEVELS[vfm.FLOOR]
         r, c = env.maps.to_px(ahead)
         assert env.maps.seg[r, c] == vfm.FLOOR
         # behind the robot nothing is known
-        assert env.state["overhead"][vfm.LOCAL_CENTRE_PX + 30, vfm.LOCAL_CENTRE_PX] == 0.0
-        assert env.state["overhead"][vfm.LOCAL_CENTRE_PX, vfm.LOCAL_CENTRE_PX] == vfm.OVERHEAD_ROBOT
-        assert env.state["robot"][vfm.LOCAL_CENTRE_PX, vfm.LOCAL_CENTRE_PX] == 1.0
+        assert obs[0, vfm.LOCAL_CENTRE_PX + 30, vfm.LOCAL_CENTRE_PX] == 0.0
+        assert obs[0, vfm.LOCAL_CENTRE_PX, vfm.LOCAL_CENTRE_PX] == vfm.OVERHEAD_LEVELS[vfm.ROBOT_CODE]
+        assert env.state.overhead[vfm.LOCAL_CENTRE_PX, vfm.LOCAL_CENTRE_PX] == vfm.ROBOT_CODE
+        assert obs[1, vfm.LOCAL_CENTRE_PX, vfm.LOCAL_CENTRE_PX] == 1.0
         env.close()
 
 
 def test_distance_channel_grows_away_and_routes_around_obstacles(empty_cfg):
     env = make_env(empty_cfg, obstacles=[(0.2, 0.0)])
-    dist = env.state["distance"]
+    dist = env._observation()[-1]
     c = vfm.LOCAL_CENTRE_PX
     assert dist[c, c] == 0.0
     assert abs(dist[c, c + 38] - 38 / vfm.PIXELS_PER_M) < 0.02  # free straight line to the right

@@ -1,0 +1,202 @@
+"""Q-networks, the double-DQN update, replay, checkpoints and exact resume."""
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import vfm
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = ROOT / "configs" / "smoke.toml"
+
+
+def smoke(method: str = "sam-vfm-sig", **over) -> vfm.Config:
+    return vfm.load_config(SMOKE, method, over)
+
+
+@pytest.mark.parametrize("method,n", [("sam-vfm-sig", 16384), ("sam", 16384), ("st-com", 18)])
+@pytest.mark.parametrize("px", [32, 128])
+def test_output_shapes(method, n, px):
+    cfg = smoke(method, net_input_px=px)
+    net = vfm.build_qnet(cfg)
+    out = net(torch.rand(2, cfg.channels, 128, 128))
+    assert out.shape == (2, n) and torch.isfinite(out).all()
+
+
+def _resnet18_conv_params(c_in: int, w: int) -> int:
+    """Conv weights of ResNet-18 (no BN, no biases) with stage widths w, 2w, 4w, 8w."""
+    total = c_in * w * 49
+    c = w
+    for mult in (1, 2, 4, 8):
+        cout = w * mult
+        total += c * cout * 9 + cout * cout * 9 + (c * cout if c != cout else 0)  # first block
+        total += 2 * cout * cout * 9  # second block
+        c = cout
+    return total
+
+
+def test_paper_network_parameter_count():
+    cfg = vfm.load_config(None, "sam-vfm-sig")
+    net = vfm.build_qnet(cfg)
+    n = sum(p.numel() for p in net.parameters())
+    head = (512 * 128 + 128) + (128 * 32 + 32) + (32 + 1)  # 1x1 convs with biases
+    assert n == _resnet18_conv_params(4, 64) + head == 11_239_873
+    # torchvision's resnet18 counts 11.69 M with its batch norms and 1000-way fc, which we drop
+    stcom = vfm.build_qnet(vfm.load_config(None, "st-com"))
+    assert sum(p.numel() for p in stcom.parameters()) == _resnet18_conv_params(4, 64) + 512 * 18 + 18
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules())
+    assert all(m.bias is None for m in net.backbone.modules() if isinstance(m, torch.nn.Conv2d))
+
+
+def test_double_dqn_target_on_a_hand_made_batch():
+    q2_online = torch.tensor([[1.0, 5.0, 3.0], [2.0, 0.0, 1.0]])
+    q2_target = torch.tensor([[10.0, 20.0, 30.0], [7.0, 8.0, 9.0]])
+    reward = torch.tensor([1.0, -2.0])
+    discount = torch.tensor([0.99 ** 2, 0.0])  # 0.5 m travelled; a terminal
+    y = vfm.double_dqn_targets(q2_online, q2_target, reward, discount, None)
+    # the online net picks a' = 1 in row 0; the target net's value of it (20) is used, not its max (30)
+    assert torch.allclose(y, torch.tensor([1.0 + 0.99 ** 2 * 20.0, -2.0]))
+    valid = torch.tensor([[True, False, True], [True, True, True]])  # action 1 invalid in row 0
+    y = vfm.double_dqn_targets(q2_online, q2_target, reward, discount, valid)
+    assert torch.allclose(y, torch.tensor([1.0 + 0.99 ** 2 * 30.0, -2.0]))
+
+
+def _filled_replay(cfg: vfm.Config, n: int = 40) -> vfm.Replay:
+    replay = vfm.Replay(n, cfg.use_vfm)
+    env = vfm.VfmEnv(cfg)
+    rng = np.random.default_rng(0)
+    env.reset(seed=2)
+    s = replay.add_frame(env.state)
+    for _ in range(n):
+        a = vfm.random_policy(env, rng)
+        _, r, term, trunc, info = env.step(a)
+        s2 = replay.add_frame(env.state)
+        replay.add(s, a, r, info["moved_m"], term, s2)
+        s = s2
+        if term or trunc:
+            env.reset()
+            s = replay.add_frame(env.state)
+    env.close()
+    return replay
+
+
+def test_replay_stores_states_compactly_and_exactly():
+    cfg = smoke()
+    env = vfm.VfmEnv(cfg)
+    obs, _ = env.reset(seed=1)
+    replay = vfm.Replay(10, cfg.use_vfm)
+    k = replay.add_frame(env.state)
+    states, codes = replay.states(np.array([k]))
+    assert np.array_equal(states[0], obs)  # the env's observation is the stored frame, decoded
+    env.close()
+    paper = vfm.load_config(None, "sam-vfm-sig")
+    per = vfm.Replay(paper.replay_size, True).nbytes / paper.replay_size
+    assert per * paper.replay_size <= 1e9  # paper scale fits in 1 GB (raw float32: 3.1 GB)
+
+
+def test_a_few_updates_on_a_fixed_batch_lower_the_loss():
+    torch.manual_seed(0)
+    cfg = smoke()
+    replay = _filled_replay(cfg)
+    learner = vfm.Learner(cfg, torch.device("cpu"))
+    idx = np.arange(len(replay))[:16]
+    losses = [learner.update(replay, idx)[0] for _ in range(40)]
+    # Huber in its linear regime (rewards of -15 after scaling): a steady, not a sudden, descent
+    assert losses[-1] < 0.9 * losses[0]
+    assert sum(b < a for a, b in zip(losses, losses[1:])) >= 30
+
+
+def _strip(path: Path) -> list[dict]:
+    rows = [json.loads(l) for l in path.read_text().splitlines()]
+    for r in rows:
+        r.pop("steps_per_s")
+    return rows
+
+
+class Crash(Exception):
+    pass
+
+
+def test_resume_after_a_crash_matches_an_uninterrupted_run(tmp_path):
+    cfg = smoke(total_updates=90, checkpoint_every=40, learning_starts=40)
+    straight, crashed = tmp_path / "straight", tmp_path / "crashed"
+    vfm.train(cfg, straight)
+
+    def crash_at_70(updates: int) -> bool:
+        if updates >= 70:
+            raise Crash  # like kill -9: nothing is saved after the checkpoint at 40 updates
+        return False
+
+    with pytest.raises(Crash):
+        vfm.train(cfg, crashed, stop=crash_at_70)
+    saved = torch.load(crashed / "checkpoint.pt", weights_only=True)
+    assert saved["updates"] == 40
+    result = vfm.train(cfg, crashed)
+    assert result["resumed"] and result["updates"] == 90
+    a = torch.load(straight / "model.pt", weights_only=True)["model"]
+    b = torch.load(crashed / "model.pt", weights_only=True)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert _strip(straight / "train.jsonl") == _strip(crashed / "train.jsonl")
+
+
+def test_interrupt_saves_and_resumes(tmp_path):
+    cfg = smoke(total_updates=30, learning_starts=40)
+    out = tmp_path / "run"
+    r = vfm.train(cfg, out, stop=lambda updates: updates >= 12)
+    assert r["status"] == "interrupted" and r["updates"] == 12
+    assert torch.load(out / "checkpoint.pt", weights_only=True)["updates"] == 12
+    assert vfm.train(cfg, out)["updates"] == 30
+
+
+def test_corrupted_and_mismatched_checkpoints_are_refused(tmp_path):
+    cfg = smoke(total_updates=5, learning_starts=40)
+    out = tmp_path / "run"
+    vfm.train(cfg, out)
+    model = out / "model.pt"
+    policy = vfm.policy_for(cfg, model)
+    assert isinstance(policy, vfm.QPolicy)
+    with pytest.raises(vfm.KitError, match="holds a sam-vfm-sig network"):
+        vfm.policy_for(smoke("st-com"), model)
+    with pytest.raises(vfm.KitError, match="holds a sam-vfm-sig network"):
+        vfm.policy_for(smoke(net_width=16), model)
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(model.read_bytes()[:1000])
+    with pytest.raises(vfm.KitError, match="not a readable vfm checkpoint"):
+        vfm.policy_for(cfg, bad)
+    with pytest.raises(vfm.KitError, match="not found"):
+        vfm.policy_for(cfg, tmp_path / "none.pt")
+    # a pickle that would run code is refused by weights_only loading
+    class Evil:
+        def __reduce__(self):
+            return (shutil.rmtree, (str(tmp_path / "victim"),))
+    (tmp_path / "victim").mkdir()
+    torch.save({"meta": {"kit": "vfm"}, "model": Evil()}, tmp_path / "evil.pt")
+    with pytest.raises(vfm.KitError):
+        vfm.policy_for(cfg, tmp_path / "evil.pt")
+    assert (tmp_path / "victim").exists()
+
+
+def test_nonfinite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
+    cfg = smoke(total_updates=60, checkpoint_every=20, learning_starts=40)
+    out = tmp_path / "run"
+    real = vfm.Learner.update
+
+    def poisoned(self, replay, idx):
+        loss, q = real(self, replay, idx)
+        return (float("nan"), q) if self.opt.state and len(replay) > 40 + 30 else (loss, q)
+
+    monkeypatch.setattr(vfm.Learner, "update", poisoned)
+    with pytest.raises(vfm.KitError, match="non-finite loss"):
+        vfm.train(cfg, out)
+    assert torch.load(out / "checkpoint.pt", weights_only=True)["updates"] == 20
+
+
+def test_epsilon_schedule():
+    cfg = vfm.load_config(None, "sam-vfm-sig")
+    assert vfm.epsilon_at(cfg, 0) == 1.0 and vfm.epsilon_at(cfg, 999) == 1.0
+    assert vfm.epsilon_at(cfg, 1000) == 1.0
+    assert vfm.epsilon_at(cfg, 2500) == pytest.approx(0.55)
+    assert vfm.epsilon_at(cfg, 4000) == pytest.approx(0.1) and vfm.epsilon_at(cfg, 40000) == pytest.approx(0.1)
