@@ -955,8 +955,8 @@ class BasicBlock(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """relu(conv(relu(conv(x))) + shortcut(x))."""
-        y = self.conv2(F.relu(self.conv1(x)))
-        return F.relu(y + (x if self.down is None else self.down(x)))
+        y = self.conv2(F.relu(self.conv1(x), inplace=True))
+        return F.relu(y + (x if self.down is None else self.down(x)), inplace=True)
 
 
 class QNet(nn.Module):
@@ -989,12 +989,12 @@ class QNet(nn.Module):
             x = torch.cat([x[:, :k], torch.log1p(x[:, k:k + 1]), x[:, k + 1:]], dim=1)
         if self.input_px != LOCAL_PX:
             x = F.interpolate(x, size=(self.input_px, self.input_px), mode="area")
-        x = self.backbone(self.pool(F.relu(self.stem(x))))
+        x = self.backbone(self.pool(F.relu(self.stem(x), inplace=True)))
         if not self.spatial:
             return self.fc(x.mean(dim=(2, 3)))
         h1, h2, h3 = self.head
-        x = F.interpolate(F.relu(h1(x)), scale_factor=2, mode="bilinear", align_corners=False)
-        x = F.interpolate(F.relu(h2(x)), scale_factor=2, mode="bilinear", align_corners=False)
+        x = F.interpolate(F.relu(h1(x), inplace=True), scale_factor=2, mode="bilinear", align_corners=False)
+        x = F.interpolate(F.relu(h2(x), inplace=True), scale_factor=2, mode="bilinear", align_corners=False)
         x = h3(x)
         if x.shape[-1] != LOCAL_PX:
             x = F.interpolate(x, size=(LOCAL_PX, LOCAL_PX), mode="bilinear", align_corners=False)
@@ -1988,7 +1988,8 @@ def train_cmd(
 def bench_cmd(
     as_json: bool = typer.Option(False, "--json", help="print one JSON object only"),
     steps: int = typer.Option(300, "--steps", min=10, help="env steps per measurement"),
-    updates: int = typer.Option(2, "--updates", min=0, help="timed updates per network (0: skip)"),
+    updates: int = typer.Option(2, "--updates", min=0,
+                                help="timed updates per paper network, 5x as many for the cpu one (0: skip)"),
 ) -> None:
     """Benchmark the environment and the double-DQN update (medians)."""
     threads = use_all_cores()
@@ -2008,7 +2009,7 @@ def bench_cmd(
     result["replay_bytes_per_transition"] = Replay(paper.replay_size, True).nbytes / paper.replay_size
     if updates:
         cpu_cfg = load_config(CONFIG_DIR / "cpu.toml", "sam-vfm-sig")
-        result["update_s_cpu"] = round(bench_update(cpu_cfg, updates), 4)
+        result["update_s_cpu"] = round(bench_update(cpu_cfg, 5 * updates), 4)
         result["update_s_paper_bf16"] = round(bench_update(dataclasses.replace(paper, precision="bf16"), updates), 3)
         result["update_s_paper_fp32"] = round(bench_update(paper, updates), 3)
     if as_json:
