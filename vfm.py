@@ -937,6 +937,12 @@ class VfmEnv(gym.Env):
         return True
 
 
+def random_policy(env: VfmEnv, rng: np.random.Generator) -> int:
+    """RAND (and the random phase of training): a uniformly random valid (not known-obstacle) pixel of the local action map."""
+    valid = np.flatnonzero(env.action_mask())
+    return int(rng.choice(valid)) if valid.size else int(rng.integers(env.cfg.n_actions))
+
+
 # =====================================================================================
 # network
 # =====================================================================================
@@ -1248,12 +1254,6 @@ class QPolicy:
         return action
 
 
-def random_policy(env: VfmEnv, rng: np.random.Generator) -> int:
-    """RAND: a uniformly random valid (not known-obstacle) pixel of the local action map."""
-    valid = np.flatnonzero(env.action_mask())
-    return int(rng.choice(valid)) if valid.size else int(rng.integers(env.cfg.n_actions))
-
-
 def _rng_state(rng: np.random.Generator) -> str:
     return json.dumps(rng.bit_generator.state)
 
@@ -1421,7 +1421,8 @@ def train(cfg: Config, out: Path, on_log: Callable[[dict[str, Any]], None] | Non
     atomic_write_text(cfg_path, config_to_toml(cfg))
     from torch.utils.tensorboard import SummaryWriter
     writer = SummaryWriter(str(out / "tb"), purge_step=trainer.step if resumed else None)
-    t0, s0, status = time.perf_counter(), trainer.step, "finished"
+    status = "finished"
+    window = (time.perf_counter(), trainer.step)  # steps/s over the last log interval, not since the start
     try:
         with open(out / "train.jsonl", "a") as log:
             while not trainer.finished:
@@ -1429,7 +1430,8 @@ def train(cfg: Config, out: Path, on_log: Callable[[dict[str, Any]], None] | Non
                     status = "interrupted"
                     break
                 line = trainer.act_and_learn()
-                rate = (trainer.step - s0) / max(time.perf_counter() - t0, 1e-9)
+                now = time.perf_counter()
+                rate = (trainer.step - window[1]) / max(now - window[0], 1e-9)
                 if line is not None:
                     line["steps_per_s"] = rate
                     log.write(json.dumps(line) + "\n")
@@ -1447,6 +1449,7 @@ def train(cfg: Config, out: Path, on_log: Callable[[dict[str, Any]], None] | Non
                             writer.add_scalar(f"train/{k}", info[k], trainer.step)
                     if on_log is not None:
                         on_log(info)
+                    window = (now, trainer.step)
                 if trainer.step % cfg.qmap_every == 0 and trainer.learner.net.spatial:
                     q = trainer.learner.q_values(trainer.env._observation()[None])[0].reshape(1, LOCAL_PX, LOCAL_PX)
                     writer.add_image("qmap", (q - q.min()) / (q.max() - q.min() + 1e-9), trainer.step)
@@ -1764,6 +1767,55 @@ def render_episode(cfg: Config, policy: Policy, seed: int, episode: int, out: Pa
     return {"frames": len(frames), "record": info["episode_record"], "bytes": out.stat().st_size}
 
 
+def read_train_log(path: Path) -> list[dict[str, Any]]:
+    """The episode lines of a train.jsonl, with the file and line named on a malformed one."""
+    rows = []
+    for no, text in enumerate(path.read_text().splitlines(), 1):
+        try:
+            row = json.loads(text)
+            rows.append({"step": int(row["step"]), "reward": float(row["reward"]),
+                         "length": int(row["length"])})
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+            raise KitError(f"{path}:{no}: not a train.jsonl episode line") from None
+    return rows
+
+
+def plot_training(runs: list[Path], out: Path, window: int = 20) -> None:
+    """PNG of episode reward and length against environment steps, one line per run directory."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for run in runs:
+        log = run / "train.jsonl"
+        if not log.is_file():
+            raise KitError(f"{run} holds no train.jsonl")
+        rows = read_train_log(log)
+        if not rows:
+            continue
+        label = run.name
+        with contextlib.suppress(KitError, OSError):
+            label = tomllib.loads((run / "config.toml").read_text()).get("method", run.name)
+        steps = np.array([r["step"] for r in rows])
+        for ax, key in zip(axes, ("reward", "length")):
+            vals = np.array([r[key] for r in rows], float)
+            k = min(window, len(vals))
+            smooth = np.convolve(vals, np.ones(k) / k, mode="valid")
+            line, = ax.plot(steps[k - 1:], smooth, label=label)
+            ax.plot(steps, vals, color=line.get_color(), alpha=0.2, lw=0.8)
+    axes[0].set(title=f"episode reward (mean of {window})", xlabel="environment step", ylabel="reward")
+    axes[1].set(title=f"episode length (mean of {window})", xlabel="environment step", ylabel="commands")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.stem}.tmp{os.getpid()}.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, out)
+
+
 # =====================================================================================
 # benchmark
 # =====================================================================================
@@ -1982,6 +2034,19 @@ def train_cmd(
         raise typer.Exit(130)
     out_console.print(f"trained {cfg.method}: {result['updates']} updates, {result['episodes']} episodes; "
                       f"wrote {out / 'model.pt'}, {out / 'checkpoint.pt'}, {out / 'train.jsonl'}")
+
+
+@app.command("curves")
+def curves_cmd(
+    runs: list[Path] = typer.Option(..., "--runs", help="training run directories (repeat the option)"),
+    out: Path = typer.Option(..., "--out", "-o", help="PNG file to write"),
+    window: int = typer.Option(20, "--window", min=1, help="episodes in the moving average"),
+) -> None:
+    """Plot training curves (episode reward and length) of one or more runs to a PNG."""
+    if out.suffix.lower() != ".png":
+        raise KitError(f"--out must name a .png file, got '{out}'")
+    plot_training(runs, out, window)
+    out_console.print(f"wrote {out}")
 
 
 @app.command("bench")

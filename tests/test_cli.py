@@ -191,3 +191,17 @@ def test_ctrl_c_saves_a_checkpoint_and_exits_cleanly(tmp_path):
     assert proc.returncode == 130, stderr
     assert "checkpoint saved" in stderr and "Traceback" not in stderr
     assert (out / "checkpoint.pt").is_file()
+
+
+def test_curves_plots_training_logs_and_names_a_bad_line(tmp_path, capsys):
+    run_dir = tmp_path / "r"
+    run_dir.mkdir()
+    rows = [{"step": 10 * i, "episode": i, "reward": float(-i), "length": 5 + i} for i in range(30)]
+    (run_dir / "train.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    png = tmp_path / "c.png"
+    assert vfm.main(["curves", "--runs", str(run_dir), "--out", str(png)]) == 0
+    img = iio.imread(png)
+    assert img.shape[0] > 200 and img.shape[1] > 400 and img.std() > 5
+    (run_dir / "train.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows[:3]) + "{oops\n")
+    assert vfm.main(["curves", "--runs", str(run_dir), "--out", str(png)]) == 2
+    assert f"{run_dir / 'train.jsonl'}:4" in capsys.readouterr().err
