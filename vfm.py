@@ -68,10 +68,10 @@ class KitError(Exception):
 # config
 # =====================================================================================
 
-METHODS = ("sam-vfm-sig", "sam-vfm", "sam", "st-com", "rand")
+METHODS = ("sam-vfm-sig", "sam-vfm", "sam", "st-com", "rand", "frontier")
 PENALTIES = ("sigmoid", "incremental", "none")
 ACTIONS = ("spatial", "steering")
-POLICIES = ("learned", "random")
+POLICIES = ("learned", "random", "frontier")
 PRECISIONS = ("fp32", "bf16")
 DEVICES = ("auto", "cpu", "cuda")
 
@@ -83,6 +83,7 @@ METHOD_PRESETS: dict[str, dict[str, Any]] = {
     "sam": dict(use_vfm=False, action="spatial", penalty="none", policy="learned"),
     "st-com": dict(use_vfm=True, action="steering", penalty="incremental", policy="learned"),
     "rand": dict(use_vfm=True, action="spatial", penalty="sigmoid", policy="random"),
+    "frontier": dict(use_vfm=True, action="spatial", penalty="sigmoid", policy="frontier"),
 }
 
 
@@ -1465,7 +1466,7 @@ def train(cfg: Config, out: Path, on_log: Callable[[dict[str, Any]], None] | Non
 
 
 # =====================================================================================
-# evaluation
+# evaluation and tables
 # =====================================================================================
 
 RECORD_FIELDS = ("method", "seed", "episode", "found", "failed", "commands", "explored_px",
@@ -1473,12 +1474,111 @@ RECORD_FIELDS = ("method", "seed", "episode", "found", "failed", "commands", "ex
 Policy = Callable[[VfmEnv, np.random.Generator], int]
 
 
+FRONTIER_MIN_PX = 6  # smaller frontier clusters (sensor-gap specks) are not worth a trip
+FRONTIER_MIN_GOAL_M = ROBOT_RADIUS_M + 0.03  # a closer frontier pixel is already under the robot's nose
+FRONTIER_BLACKLIST_PX = 6  # radius around a goal that yielded nothing, dropped for the episode
+
+
+class FrontierPolicy:
+    """FRONTIER (Yamauchi 1997): go to the nearest frontier (known floor next to unknown room) by
+    path distance on the configuration space, through the same local spatial action as SAM."""
+
+    def __init__(self) -> None:
+        self._episode: tuple[int, int] | None = None
+        self.blocked: np.ndarray | None = None  # pixels dropped as goals this episode
+        self._last: tuple[int, int] | None = None
+        self._explored = -1
+        self.goal: tuple[int, int] | None = None  # the frontier pixel aimed at (global row, col)
+
+    def frontier(self, maps: Maps) -> np.ndarray:
+        """Frontier pixels worth visiting: floor with an unknown 4-neighbour inside the room."""
+        from scipy import ndimage
+        unknown = (maps.seg == UNKNOWN) & maps.room
+        near = np.zeros_like(unknown)
+        near[1:] |= unknown[:-1]
+        near[:-1] |= unknown[1:]
+        near[:, 1:] |= unknown[:, :-1]
+        near[:, :-1] |= unknown[:, 1:]
+        front = (maps.seg == FLOOR) & maps.room & near
+        labels, n = ndimage.label(front, structure=np.ones((3, 3), bool))
+        if n == 0:
+            return front
+        sizes = np.bincount(labels.ravel())
+        keep = sizes >= FRONTIER_MIN_PX
+        keep[0] = False
+        return keep[labels]
+
+    def __call__(self, env: VfmEnv, rng: np.random.Generator) -> int:
+        """The local spatial action that heads for the nearest frontier."""
+        maps = env.maps
+        key = (env.base_seed, env.episode)
+        if self._episode != key:
+            self._episode, self._last, self._explored = key, None, -1
+            self.blocked = np.zeros_like(maps.room)
+        explored = int(np.count_nonzero(maps.vfm))
+        if self._last is not None and explored <= self._explored:  # the last trip showed nothing new
+            r, c = self._last
+            dr, dc = _disk_offsets(FRONTIER_BLACKLIST_PX)
+            self.blocked[np.clip(r + dr, 0, maps.n - 1), np.clip(c + dc, 0, maps.n - 1)] = True
+        self._explored = explored
+        front = self.frontier(maps) & ~self.blocked
+        fr, fc = np.nonzero(front)
+        xy = maps.to_world(fr, fc)
+        far = np.hypot(xy[:, 0] - env.world.xy[0], xy[:, 1] - env.world.xy[1]) >= FRONTIER_MIN_GOAL_M
+        fr, fc = fr[far], fc[far]
+        found = self._nearest(env, fr, fc) if fr.size else None
+        if found is None:  # nothing left to explore that can be reached: wander
+            self._last = self.goal = None
+            return random_policy(env, rng)
+        self.goal = self._last = found[0]
+        return self._local_action(env, found[1])
+
+    @staticmethod
+    def _nearest(env: VfmEnv, fr: np.ndarray, fc: np.ndarray) -> tuple[tuple[int, int], np.ndarray] | None:
+        """The frontier pixel nearest by path on the configuration space (Dijkstra stops at the first
+        one it reaches) and the path to it in world coordinates; None if none is reachable."""
+        maps = env.maps
+        rows, cols = np.nonzero(maps.room)
+        r0, r1 = rows.min() - 2, rows.max() + 3
+        c0, c1 = cols.min() - 2, cols.max() + 3
+        blocked = maps.cspace[r0:r1, c0:c1].copy()
+        row, col = (int(v) for v in maps.to_px(env.world.xy))
+        dr, dc = CSPACE_DISK
+        blocked[np.clip(row - r0 + dr, 0, r1 - r0 - 1), np.clip(col - c0 + dc, 0, c1 - c0 - 1)] = False
+        ok = ~blocked[fr - r0, fc - c0]
+        if not ok.any():
+            return None
+        ends = np.stack([fr[ok] - r0, fc[ok] - c0], axis=1)
+        mcp = MCP_Geometric(np.where(blocked, np.inf, 1.0), fully_connected=True)
+        cost, _ = mcp.find_costs([(row - r0, col - c0)], ends=ends.tolist(), find_all_ends=False)
+        reached = cost[ends[:, 0], ends[:, 1]]
+        if not np.isfinite(reached).any():
+            return None
+        k = int(np.argmin(reached))
+        path = np.array(mcp.traceback((int(ends[k, 0]), int(ends[k, 1]))))
+        goal = (int(ends[k, 0] + r0), int(ends[k, 1] + c0))
+        return goal, maps.to_world(path[:, 0] + r0, path[:, 1] + c0)
+
+    @staticmethod
+    def _local_action(env: VfmEnv, path_xy: np.ndarray) -> int:
+        """The farthest point of the path that the local action map still holds, as an action."""
+        yaw = env.world.yaw
+        d = path_xy - env.world.xy
+        fwd = d[:, 0] * math.cos(yaw) + d[:, 1] * math.sin(yaw)
+        right = d[:, 0] * math.sin(yaw) - d[:, 1] * math.cos(yaw)
+        i = LOCAL_CENTRE_PX - np.rint(fwd * PIXELS_PER_M).astype(int)
+        j = LOCAL_CENTRE_PX + np.rint(right * PIXELS_PER_M).astype(int)
+        inside = (i >= 0) & (i < LOCAL_PX) & (j >= 0) & (j < LOCAL_PX)
+        k = len(inside) - 1 if inside.all() else max(int(np.argmin(inside)) - 1, 0)
+        return int(i[k] * LOCAL_PX + j[k])
+
+
 def policy_for(cfg: Config, checkpoint: Path | None = None) -> Policy:
     """The acting policy: RAND, or epsilon-greedy (eval_epsilon) over a trained checkpoint."""
-    if cfg.policy == "random":
+    if cfg.policy in ("random", "frontier"):
         if checkpoint is not None:
             raise KitError(f"--checkpoint is for learned methods; '{cfg.method}' takes none")
-        return random_policy
+        return random_policy if cfg.policy == "random" else FrontierPolicy()
     if checkpoint is None:
         raise KitError(f"method '{cfg.method}' needs --checkpoint (a model.pt written by `vfm.py train`)")
     device = pick_device(cfg.device)
@@ -1533,8 +1633,43 @@ def parse_records(path: Path, repair_tail: bool = False) -> list[dict[str, Any]]
                                "distance_m", "grer") if k not in rec]
         if missing:
             raise KitError(f"{path}:{no}: missing field(s) {', '.join(missing)}")
-        records.append(rec)
+        problem = _record_problem(rec)
+        if problem:
+            raise KitError(f"{path}:{no}: {problem}")
+        records.append(complete_record(rec))
     return records
+
+
+def _record_problem(rec: dict[str, Any]) -> str | None:
+    """Why a record's values cannot be used, or None."""
+    def number(v: Any) -> bool:
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    if not isinstance(rec["method"], str):
+        return "'method' must be a string"
+    for key in ("found", "failed"):
+        if not isinstance(rec[key], bool):
+            return f"'{key}' must be true or false"
+    for key in ("episode", "commands", "explored_px"):
+        if not (isinstance(rec[key], int) and not isinstance(rec[key], bool) and rec[key] >= 0):
+            return f"'{key}' must be a whole number >= 0"
+    for key in ("distance_m", "grer"):
+        if not number(rec[key]) or rec[key] < 0:
+            return f"'{key}' must be a finite number >= 0"
+    for key in ("ce", "pe"):
+        if rec.get(key) is not None and not number(rec[key]):
+            return f"'{key}' must be a finite number or null"
+    return None
+
+
+def complete_record(rec: dict[str, Any]) -> dict[str, Any]:
+    """Derive CE and PE from commands, explored_px and distance_m where a record lacks them
+    (the authors' released file has neither)."""
+    rec = dict(rec)
+    if "ce" not in rec:
+        rec["ce"] = rec["explored_px"] / rec["commands"] if rec["commands"] > 0 else None
+    if "pe" not in rec:
+        rec["pe"] = rec["explored_px"] / rec["distance_m"] if rec["distance_m"] > PE_MIN_DISTANCE_M else None
+    return rec
 
 
 def _stats(values: list[float]) -> dict[str, float | int | None]:
@@ -1588,27 +1723,207 @@ def prepare_run_dir(out: Path, cfg: Config, seed: int, checkpoint: Path | None =
     return records
 
 
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(cfg: Config, checkpoint: Path | None) -> None:
+    """Each worker process builds its own env and policy (and uses one torch thread)."""
+    torch.set_num_threads(1)
+    _WORKER["env"], _WORKER["policy"] = VfmEnv(cfg), policy_for(cfg, checkpoint)
+
+
+def _worker_episode(job: tuple[int, int]) -> dict[str, Any]:
+    return run_episode(_WORKER["env"], _WORKER["policy"], *job)
+
+
 def evaluate(cfg: Config, seed: int, episodes: int, out: Path, policy: Policy,
              on_episode: Callable[[dict[str, Any]], None] | None = None,
-             checkpoint: Path | None = None) -> list[dict[str, Any]]:
-    """Evaluate episodes [done, episodes) into out/episodes.jsonl (flushed per episode), resumable."""
+             checkpoint: Path | None = None, workers: int = 1) -> list[dict[str, Any]]:
+    """Evaluate episodes [done, episodes) into out/episodes.jsonl (flushed per episode), resumable.
+    With workers > 1 episodes run in parallel processes and are written in order: same file."""
     records = prepare_run_dir(out, cfg, seed, checkpoint)
-    env = VfmEnv(cfg)
-    try:
+    todo = [(seed, i) for i in range(len(records), episodes)]
+    with contextlib.ExitStack() as stack:
+        if workers > 1 and len(todo) > 1:
+            import multiprocessing
+            pool = stack.enter_context(multiprocessing.get_context("spawn").Pool(
+                min(workers, len(todo)), initializer=_worker_init, initargs=(cfg, checkpoint)))
+            results: Iterator[dict[str, Any]] = pool.imap(_worker_episode, todo)
+        else:
+            torch.set_num_threads(1)  # batch-1 inference: the same numbers as in a worker
+            env = VfmEnv(cfg)
+            stack.callback(env.close)
+            results = (run_episode(env, policy, s, i) for s, i in todo)
         with open(out / "episodes.jsonl", "a") as fh:
-            for i in range(len(records), episodes):
-                rec = run_episode(env, policy, seed, i)
+            for rec in results:
                 fh.write(json.dumps(rec) + "\n")
                 fh.flush()
                 os.fsync(fh.fileno())
                 records.append(rec)
                 if on_episode is not None:
                     on_episode(rec)
-    finally:
-        env.close()
     records = records[:episodes]
     atomic_write_text(out / "summary.json", json.dumps(summarize(records), indent=2) + "\n")
     return records
+
+
+# The paper's Tables 4.1-4.4 (mean, std; failures of 200), printed beside ours for comparison.
+PAPER_TABLES: dict[str, dict[str, Any]] = {
+    "sam-vfm-sig": {"grer": (0.502, 0.452), "ce": (2906.379, 890.254), "pe": (6479.335, 2380.952), "failures": 0},
+    "sam-vfm": {"grer": (0.839, 0.470), "ce": (1847.799, 377.058), "pe": (5402.662, 2076.554), "failures": 0},
+    "sam": {"grer": (1.659, 1.738), "ce": (1882.847, 995.570), "pe": (4326.754, 2914.199), "failures": 2},
+    "st-com": {"grer": (1.151, 1.421), "ce": (1437.152, 406.720), "pe": (5480.642, 2281.578), "failures": 4},
+    "rand": {"grer": (3.420, 2.603), "ce": (834.312, 576.124), "pe": (3083.404, 1763.122), "failures": 7},
+}
+TABLE_METHODS = METHODS
+BOOTSTRAP_RESAMPLES = 10000
+
+
+def bootstrap_ci(values: np.ndarray, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = 0) -> tuple[float, float]:
+    """95% percentile-bootstrap confidence interval of the mean (seeded: the same data, the same CI)."""
+    values = np.asarray(values, float)
+    if values.size == 0:
+        return (math.nan, math.nan)
+    rng = np.random.default_rng(seed)
+    means = np.empty(resamples)
+    for k in range(0, resamples, 1000):  # in blocks: bounded memory for long runs
+        idx = rng.integers(0, values.size, (min(1000, resamples - k), values.size))
+        means[k:k + len(idx)] = values[idx].mean(axis=1)
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return float(lo), float(hi)
+
+
+def method_table_row(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """One method's numbers for Tables 4.1-4.4: GRER, CE, PE both ways, failures, with 95% CIs."""
+    n = len(records)
+    grer = np.array([r["grer"] for r in records], float)
+    ce = np.array([r["ce"] for r in records if r["ce"] is not None], float)
+    pe_valid = np.array([r["pe"] for r in records if r["pe"] is not None], float)
+    pe_zero = np.array([r["pe"] if r["pe"] is not None else 0.0 for r in records], float)
+
+    def stat(v: np.ndarray) -> dict[str, Any]:
+        lo, hi = bootstrap_ci(v)
+        return {"n": int(v.size), "mean": float(v.mean()) if v.size else math.nan,
+                "std": float(v.std()) if v.size else math.nan, "ci_low": lo, "ci_high": hi}
+
+    return {"n": n, "grer": stat(grer), "ce": stat(ce),
+            "pe_tables": stat(pe_zero),  # the paper's tables: sum over episodes > 1 m, divided by all N
+            "pe_text": stat(pe_valid),  # the paper's text: mean over the episodes > 1 m
+            "failures": sum(bool(r["failed"]) for r in records)}
+
+
+def load_runs(inputs: list[Path]) -> tuple[dict[str, list[dict[str, Any]]], dict[str, Path]]:
+    """Records per method from run directories or .jsonl files; a method may come from one input."""
+    by_method: dict[str, list[dict[str, Any]]] = {}
+    source: dict[str, Path] = {}
+    for item in inputs:
+        path = item / "episodes.jsonl" if item.is_dir() else item
+        if not path.is_file():
+            raise KitError(f"no episodes file at {path}")
+        groups: dict[str, list[dict[str, Any]]] = {}
+        for rec in parse_records(path):
+            groups.setdefault(rec["method"], []).append(rec)
+        for method, recs in groups.items():
+            if method in by_method:
+                raise KitError(f"method '{method}' is in both {source[method]} and {path}")
+            by_method[method], source[method] = recs, path
+    return by_method, source
+
+
+def _fmt(v: float, digits: int) -> str:
+    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
+
+
+def tables_markdown(rows: dict[str, dict[str, Any]], source: dict[str, Path]) -> str:
+    """Tables 4.1-4.4 as Markdown, ours beside the paper's."""
+    out = ["# Tables 4.1-4.4", "",
+           "Ours: mean, population std (as the paper), and a 95% bootstrap CI of the mean "
+           f"({BOOTSTRAP_RESAMPLES} resamples, seed 0). Paper: the printed values.", ""]
+    specs = [("4.1", "GRER (lower is better)", "grer", 3),
+             ("4.2", "CE, explored px per command (higher is better)", "ce", 1),
+             ("4.3", "PE, explored px per metre (higher is better), as the paper's tables compute it: "
+                     "sum over episodes longer than 1 m / N (std counts the others as 0)", "pe_tables", 1)]
+    for no, title, key, d in specs:
+        out += [f"## Table {no}: {title}", "",
+                "| method | N | mean | std | 95% CI | paper mean | paper std |", "|---|---|---|---|---|---|---|"]
+        for m, row in rows.items():
+            s = row[key]
+            paper = PAPER_TABLES.get(m, {}).get(key.split("_")[0])
+            pm, ps = (paper if paper else (None, None))
+            out.append(f"| {m.upper()} | {s['n']} | {_fmt(s['mean'], d)} | {_fmt(s['std'], d)} | "
+                       f"[{_fmt(s['ci_low'], d)}, {_fmt(s['ci_high'], d)}] | {_fmt(pm, d)} | {_fmt(ps, d)} |")
+        out.append("")
+    out += ["## Table 4.3b: PE as the paper's text defines it: mean over episodes longer than 1 m", "",
+            "| method | episodes > 1 m | mean | std | 95% CI |", "|---|---|---|---|---|"]
+    for m, row in rows.items():
+        s = row["pe_text"]
+        out.append(f"| {m.upper()} | {s['n']} of {row['n']} | {_fmt(s['mean'], 1)} | {_fmt(s['std'], 1)} | "
+                   f"[{_fmt(s['ci_low'], 1)}, {_fmt(s['ci_high'], 1)}] |")
+    out += ["", "## Table 4.4: failures (command budget reached)", "",
+            "| method | failures | paper |", "|---|---|---|"]
+    for m, row in rows.items():
+        paper = PAPER_TABLES.get(m, {}).get("failures")
+        out.append(f"| {m.upper()} | {row['failures']} / {row['n']} | "
+                   f"{'-' if paper is None else f'{paper} / 200'} |")
+    out += ["", "Sources: " + ", ".join(f"{m}: `{p}`" for m, p in source.items()), ""]
+    return "\n".join(out)
+
+
+def tables_csv(rows: dict[str, dict[str, Any]]) -> str:
+    """One CSV row per method and metric."""
+    import csv
+    import io
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["method", "metric", "n", "mean", "std", "ci_low", "ci_high", "paper_mean", "paper_std"])
+    for m, row in rows.items():
+        for key in ("grer", "ce", "pe_tables", "pe_text"):
+            s = row[key]
+            paper = PAPER_TABLES.get(m, {}).get(key.split("_")[0]) if key != "pe_text" else None
+            w.writerow([m, key, s["n"], s["mean"], s["std"], s["ci_low"], s["ci_high"],
+                        paper[0] if paper else "", paper[1] if paper else ""])
+        paper_f = PAPER_TABLES.get(m, {}).get("failures")
+        w.writerow([m, "failures", row["n"], row["failures"], "", "", "", "" if paper_f is None else paper_f, ""])
+    return buf.getvalue()
+
+
+def plot_figure_4_1(by_method: dict[str, list[dict[str, Any]]], out: Path) -> None:
+    """Figure 4.1: each method's per-episode GRER, CE and PE sorted low to high, one line per method."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    for m, recs in by_method.items():
+        for ax, key in zip(axes, METRICS):
+            vals = np.sort([r[key] for r in recs if r[key] is not None])
+            ax.plot(np.arange(len(vals)), vals, label=m.upper(), lw=1.5)
+    titles = {"grer": "GRER (lower is better)", "ce": "CE (higher is better)",
+              "pe": "PE, episodes > 1 m (higher is better)"}
+    for ax, key in zip(axes, METRICS):
+        ax.set(title=titles[key], xlabel="episode (sorted by score)", ylabel=key.upper())
+        ax.grid(alpha=0.3)
+    axes[0].legend()
+    fig.suptitle("Figure 4.1: per-episode scores, each method sorted low to high "
+                 "(positions are not comparable across methods)")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.stem}.tmp{os.getpid()}.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, out)
+
+
+def write_tables(inputs: list[Path], out: Path) -> tuple[dict[str, dict[str, Any]], list[str]]:
+    """tables.md, tables.csv and figure-4-1.png from episode files; returns rows and missing methods."""
+    by_method, source = load_runs(inputs)
+    order = [m for m in TABLE_METHODS if m in by_method] + sorted(set(by_method) - set(TABLE_METHODS))
+    by_method = {m: by_method[m] for m in order}
+    rows = {m: method_table_row(recs) for m, recs in by_method.items()}
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "tables.md", tables_markdown(rows, {m: source[m] for m in order}))
+    atomic_write_text(out / "tables.csv", tables_csv(rows))
+    plot_figure_4_1(by_method, out / "figure-4-1.png")
+    return rows, [m for m in TABLE_METHODS if m not in by_method]
 
 
 # =====================================================================================
@@ -1924,25 +2239,15 @@ def _summary_table(summary: dict[str, Any]) -> Table:
     return table
 
 
-@app.command("eval")
-def eval_cmd(
-    method: str = MethodOpt,
-    episodes: int = typer.Option(200, "--episodes", "-n", min=1, help="number of episodes (rooms 0..N-1)"),
-    seed: int = typer.Option(9, "--seed", "-s", min=0, help="room seed (the paper's evaluation: 9)"),
-    out: Path = typer.Option(..., "--out", "-o", help="run directory (rerun to resume)"),
-    config: Path | None = ConfigOpt,
-    budget: int | None = BudgetOpt,
-    checkpoint: Path | None = CheckpointOpt,
-    device: str | None = DeviceOpt,
-) -> None:
-    """Evaluate a method on seeded rooms: DIR/episodes.jsonl, DIR/summary.json, a summary table."""
-    cfg = _config(config, method, budget, device)
-    use_all_cores()
-    policy = policy_for(cfg, checkpoint)
-    done = len(prepare_run_dir(out, cfg, seed, checkpoint))
+def _evaluate_with_progress(cfg: Config, seed: int, episodes: int, out: Path, policy: Policy,
+                            checkpoint: Path | None, workers: int) -> list[dict[str, Any]]:
+    """evaluate() with a rich progress bar, or plain lines every 10% when stderr is no terminal."""
     columns = [TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[last]}")]
     interactive = err.is_terminal
+    done = len(prepare_run_dir(out, cfg, seed, checkpoint))
+    if done:
+        err.print(f"resuming {out}: {min(done, episodes)} of {episodes} episode(s) already done")
     with Progress(*columns, console=err, disable=not interactive) as progress:
         task = progress.add_task(f"eval {cfg.method}", total=episodes, completed=min(done, episodes), last="")
         t0, started = time.perf_counter(), done
@@ -1955,9 +2260,25 @@ def eval_cmd(
                 rate = (k - started) / max(time.perf_counter() - t0, 1e-9)
                 err.print(f"eval {cfg.method}: {k}/{episodes} episodes, {rate:.2f} episodes/s, {last}")
 
-        if done:
-            err.print(f"resuming {out}: {done} episode(s) already done")
-        records = evaluate(cfg, seed, episodes, out, policy, on_episode, checkpoint)
+        return evaluate(cfg, seed, episodes, out, policy, on_episode, checkpoint, workers)
+
+
+@app.command("eval")
+def eval_cmd(
+    method: str = MethodOpt,
+    episodes: int = typer.Option(200, "--episodes", "-n", min=1, help="number of episodes (rooms 0..N-1)"),
+    seed: int = typer.Option(9, "--seed", "-s", min=0, help="room seed (the paper's evaluation: 9)"),
+    out: Path = typer.Option(..., "--out", "-o", help="run directory (rerun to resume)"),
+    config: Path | None = ConfigOpt,
+    budget: int | None = BudgetOpt,
+    checkpoint: Path | None = CheckpointOpt,
+    device: str | None = DeviceOpt,
+    workers: int = typer.Option(1, "--workers", "-w", min=1, help="episodes in parallel processes"),
+) -> None:
+    """Evaluate a method on seeded rooms: DIR/episodes.jsonl, DIR/summary.json, a summary table."""
+    cfg = _config(config, method, budget, device)
+    policy = policy_for(cfg, checkpoint)
+    records = _evaluate_with_progress(cfg, seed, episodes, out, policy, checkpoint, workers)
     out_console.print(_summary_table(summarize(records)))
     out_console.print(f"wrote {out / 'episodes.jsonl'} and {out / 'summary.json'}")
 
@@ -2034,6 +2355,54 @@ def train_cmd(
         raise typer.Exit(130)
     out_console.print(f"trained {cfg.method}: {result['updates']} updates, {result['episodes']} episodes; "
                       f"wrote {out / 'model.pt'}, {out / 'checkpoint.pt'}, {out / 'train.jsonl'}")
+
+
+@app.command("tables")
+def tables_cmd(
+    runs: list[Path] = typer.Option(..., "--runs", help="run directories or episodes .jsonl files (repeat)"),
+    out: Path = typer.Option(..., "--out", "-o", help="folder for tables.md, tables.csv, figure-4-1.png"),
+) -> None:
+    """The paper's Tables 4.1-4.4 and Figure 4.1 from episode records, ours beside the paper's."""
+    rows, missing = write_tables(runs, out)
+    if not rows:
+        raise KitError("no episodes in the given runs")
+    if missing:
+        err.print(f"no runs for: {', '.join(missing)} (left out)")
+    out_console.print((out / "tables.md").read_text(), markup=False, highlight=False)
+    out_console.print(f"wrote {out / 'tables.md'}, {out / 'tables.csv'}, {out / 'figure-4-1.png'}")
+
+
+LEARNED_CONFIG = CONFIG_DIR / "cpu.toml"
+
+
+@app.command("paper-tables")
+def paper_tables_cmd(
+    out: Path = typer.Option(Path("artifacts"), "--out", "-o", help="artifacts folder (models/ inside)"),
+    seed: int = typer.Option(9, "--seed", "-s", min=0, help="room seed (the paper's: 9)"),
+    episodes: int = typer.Option(200, "--episodes", "-n", min=1, help="episodes per method"),
+    workers: int = typer.Option(2, "--workers", "-w", min=1, help="episodes in parallel processes"),
+    learned_config: Path = typer.Option(LEARNED_CONFIG, "--learned-config", help="config of the shipped models"),
+    budget: int | None = BudgetOpt,
+) -> None:
+    """Evaluate every method available (RAND, FRONTIER, and learned ones from OUT/models/METHOD.pt),
+    then write OUT/tables.md, OUT/tables.csv and OUT/figure-4-1.png."""
+    runs, missing = [], []
+    for method in METHODS:
+        learned = METHOD_PRESETS[method]["policy"] == "learned"
+        cfg = _config(learned_config if learned else None, method, budget)
+        checkpoint = out / "models" / f"{method}.pt" if learned else None
+        if checkpoint is not None and not checkpoint.is_file():
+            missing.append(f"{method}: no {checkpoint}; make it with `python vfm.py train --method {method} "
+                           f"--config {learned_config} --out runs/{method}` and copy runs/{method}/model.pt there")
+            continue
+        run_dir = out / f"{method}-seed{seed}"
+        _evaluate_with_progress(cfg, seed, episodes, run_dir, policy_for(cfg, checkpoint), checkpoint, workers)
+        runs.append(run_dir)
+    for line in missing:
+        err.print(f"left out {line}")
+    write_tables(runs, out)
+    out_console.print((out / "tables.md").read_text(), markup=False, highlight=False)
+    out_console.print(f"wrote {out / 'tables.md'}, {out / 'tables.csv'}, {out / 'figure-4-1.png'}")
 
 
 @app.command("curves")

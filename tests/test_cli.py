@@ -152,6 +152,11 @@ def test_train_smoke_then_eval_and_render_its_checkpoint(tmp_path):
     assert p.returncode == 0, p.stderr
     assert len((ev / "episodes.jsonl").read_text().splitlines()) == 2
     assert json.loads((ev / "source.json").read_text())["sha256"] == vfm.file_digest(out / "model.pt")
+    ev2 = tmp_path / "eval2"
+    p = run("eval", "--method", "sam-vfm-sig", "--config", str(SMOKE), "--checkpoint", str(out / "model.pt"),
+            "--episodes", "2", "--out", str(ev2), "--workers", "2")
+    assert p.returncode == 0, p.stderr
+    assert (ev / "episodes.jsonl").read_bytes() == (ev2 / "episodes.jsonl").read_bytes()
     gif = tmp_path / "q.gif"
     p = run("render", "--method", "sam-vfm-sig", "--config", str(SMOKE), "--checkpoint", str(out / "model.pt"),
             "--episode", "0", "--out", str(gif), "--max-frames", "12")

@@ -1,0 +1,72 @@
+"""Tables 4.1-4.4 and Figure 4.1: the authors' released evaluation must give the paper's numbers."""
+import csv
+import json
+from pathlib import Path
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+
+import vfm
+
+AUTHORS = Path(__file__).parent / "data" / "authors-eval-seed9.jsonl"
+
+# The paper's Tables 4.1-4.4 at their printed precision (REFERENCE.md): GRER mean (std), CE mean,
+# PE as the tables computed it (sum over episodes > 1 m / 200), failures of 200.
+PAPER = {
+    "sam-vfm-sig": ("0.502", "0.452", "2906.4", "6479.3", 0),
+    "sam-vfm": ("0.839", "0.470", "1847.8", "5402.7", 0),
+    "sam": ("1.659", "1.738", "1882.8", "4326.8", 2),
+    "st-com": ("1.151", "1.421", "1437.2", "5480.6", 4),
+    "rand": ("3.420", "2.603", "834.3", "3083.4", 7),
+}
+
+
+def test_authors_file_gives_the_papers_tables(tmp_path, capsys):
+    assert vfm.main(["tables", "--runs", str(AUTHORS), "--out", str(tmp_path)]) == 0
+    md = (tmp_path / "tables.md").read_text()
+    rows = {(r["method"], r["metric"]): r for r in csv.DictReader(open(tmp_path / "tables.csv"))}
+    for method, (g, gs, ce, pe, fails) in PAPER.items():
+        assert f"{float(rows[(method, 'grer')]['mean']):.3f}" == g
+        assert f"{float(rows[(method, 'grer')]['std']):.3f}" == gs
+        assert f"{float(rows[(method, 'ce')]['mean']):.1f}" == ce
+        assert f"{float(rows[(method, 'pe_tables')]['mean']):.1f}" == pe
+        assert int(rows[(method, "failures")]["mean"]) == fails
+        assert f"| {method.upper()} | 200 | {g} | {gs} |" in md
+    # the text's PE (mean over episodes > 1 m) is about 6% higher than the tables' (sum / 200)
+    sig_text = float(rows[("sam-vfm-sig", "pe_text")]["mean"])
+    assert 1.03 < sig_text / 6479.335 < 1.10
+    assert "no runs for: frontier" in capsys.readouterr().err
+    img = iio.imread(tmp_path / "figure-4-1.png")
+    assert img.shape[1] > 1000 and img.std() > 5
+
+
+def test_bootstrap_ci_is_seeded_and_brackets_the_mean():
+    v = np.random.default_rng(3).normal(10, 2, 200)
+    lo, hi = vfm.bootstrap_ci(v)
+    assert lo < v.mean() < hi and (lo, hi) == vfm.bootstrap_ci(v)
+    assert hi - lo == pytest.approx(2 * 1.96 * v.std() / np.sqrt(200), rel=0.15)
+
+
+def test_ce_and_pe_are_derived_when_absent():
+    rec = vfm.complete_record({"method": "x", "episode": 0, "found": True, "failed": False, "commands": 4,
+                               "explored_px": 1000, "distance_m": 0.8, "grer": 0.1})
+    assert rec["ce"] == 250 and rec["pe"] is None
+    rec = vfm.complete_record({**rec, "distance_m": 2.0, "pe": 12.0})
+    assert rec["pe"] == 12.0  # a present value is kept
+
+
+def test_malformed_line_names_file_and_line(tmp_path, capsys):
+    bad = tmp_path / "bad.jsonl"
+    lines = AUTHORS.read_text().splitlines()[:3]
+    rec = json.loads(lines[1])
+    rec["commands"] = "many"
+    bad.write_text("\n".join([lines[0], json.dumps(rec), lines[2]]) + "\n")
+    assert vfm.main(["tables", "--runs", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert f"{bad}:2: 'commands'" in capsys.readouterr().err
+    assert not (tmp_path / "o" / "tables.md").exists()
+
+
+def test_a_method_in_two_inputs_is_refused(tmp_path, capsys):
+    assert vfm.main(["tables", "--runs", str(AUTHORS), "--runs", str(AUTHORS), "--out", str(tmp_path)]) == 2
+    assert "is in both" in capsys.readouterr().err
