@@ -1887,6 +1887,17 @@ def tables_csv(rows: dict[str, dict[str, Any]]) -> str:
     return buf.getvalue()
 
 
+def save_figure(fig: Any, out: Path) -> None:
+    """Save a matplotlib figure as PNG via a temp file and rename, then close it."""
+    import matplotlib.pyplot as plt
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.stem}.tmp{os.getpid()}.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, out)
+
+
 def plot_figure_4_1(by_method: dict[str, list[dict[str, Any]]], out: Path) -> None:
     """Figure 4.1: each method's per-episode GRER, CE and PE sorted low to high, one line per method."""
     import matplotlib
@@ -1905,12 +1916,7 @@ def plot_figure_4_1(by_method: dict[str, list[dict[str, Any]]], out: Path) -> No
     axes[0].legend()
     fig.suptitle("Figure 4.1: per-episode scores, each method sorted low to high "
                  "(positions are not comparable across methods)")
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.stem}.tmp{os.getpid()}.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, out)
+    save_figure(fig, out)
 
 
 def write_tables(inputs: list[Path], out: Path) -> tuple[dict[str, dict[str, Any]], list[str]]:
@@ -2040,12 +2046,29 @@ class Renderer:
         return np.asarray(canvas)
 
 
+class FrameSink:
+    """At most `limit` frames spread over a whole episode: when full, every other frame goes and
+    the capture stride doubles (so a 500-command episode still fits a small GIF)."""
+
+    def __init__(self, limit: int):
+        self.limit, self.stride, self.offered = limit, 1, 0
+        self.frames: list[np.ndarray] = []
+
+    def offer(self, draw: Callable[[], np.ndarray], force: bool = False) -> None:
+        """Draw and keep a frame if it falls on the stride (or is forced)."""
+        self.offered += 1
+        if force or self.offered % self.stride == 0:
+            self.frames.append(draw())
+            if len(self.frames) > self.limit:
+                self.frames, self.stride = self.frames[::2], self.stride * 2
+
+
 def render_episode(cfg: Config, policy: Policy, seed: int, episode: int, out: Path,
-                   max_frames: int = 400, frame_ms: int = 120) -> dict[str, Any]:
+                   max_frames: int = 200, frame_ms: int = 120) -> dict[str, Any]:
     """Play one episode and write it as a GIF: a frame per command and a few scans in between."""
     import imageio.v3 as iio
     env = VfmEnv(cfg)
-    frames: list[np.ndarray] = []
+    sink = FrameSink(max_frames)
     try:
         rng = np.random.default_rng(np.random.SeedSequence([seed, episode, POLICY_STREAM]))
         env.reset(seed=seed, options={"episode": episode})
@@ -2061,20 +2084,19 @@ def render_episode(cfg: Config, policy: Policy, seed: int, episode: int, out: Pa
             return renderer.frame(note(), q, getattr(policy, "last_action", None) if q is not None else None)
 
         def on_scan(e: VfmEnv) -> None:
-            if e.maps.scans % 4 == 0 and len(frames) < max_frames:
-                frames.append(draw())
+            if e.maps.scans % 4 == 0:
+                sink.offer(draw)
 
-        frames.append(renderer.frame(note()))
+        sink.offer(lambda: renderer.frame(note()), force=True)
         env.on_scan = on_scan
         while True:
             _, _, terminated, truncated, info = env.step(policy(env, rng))
-            if len(frames) < max_frames or terminated or truncated:
-                frames.append(draw())
+            sink.offer(draw, force=terminated or truncated)
             if terminated or truncated:
                 break
     finally:
         env.close()
-    frames += [frames[-1]] * 8  # hold the last frame
+    frames = sink.frames + [sink.frames[-1]] * 8  # hold the last frame
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.stem}.tmp{os.getpid()}.gif")
     iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=frame_ms, loop=0)
@@ -2123,12 +2145,7 @@ def plot_training(runs: list[Path], out: Path, window: int = 20) -> None:
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.legend()
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.stem}.tmp{os.getpid()}.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, out)
+    save_figure(fig, out)
 
 
 # =====================================================================================
@@ -2195,6 +2212,69 @@ def use_all_cores() -> int:
     n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     torch.set_num_threads(n)
     return n
+
+
+def copy_atomic(src: Path, dst: Path) -> None:
+    """Copy a file via a temp file and rename."""
+    import shutil
+    tmp = dst.with_name(f".{dst.name}.tmp{os.getpid()}")
+    shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)
+
+
+class Reproduction:
+    """The reproduce pipeline's ledger: which stages are done and how long each took, in
+    OUT/report.json, so a rerun skips finished stages and resumes an interrupted one."""
+
+    def __init__(self, out: Path, config: Path):
+        self.out, self.path = out, out / "report.json"
+        out.mkdir(parents=True, exist_ok=True)
+        self.report: dict[str, Any] = {"stages": {}}
+        if self.path.exists():
+            try:
+                self.report = json.loads(self.path.read_text())
+            except json.JSONDecodeError:
+                raise KitError(f"{self.path} is damaged; remove it to start the pipeline over") from None
+        self.report["profile"] = str(config)
+
+    def stage(self, name: str, fn: Callable[[], Any]) -> None:
+        """Run a stage unless done; its time is added up across resumes."""
+        entry = self.report["stages"].setdefault(name, {"done": False, "seconds": 0.0})
+        if entry["done"]:
+            err.print(f"[done] {name}", markup=False)
+            return
+        err.rule(name)
+        t = time.perf_counter()
+        try:
+            fn()
+            entry["done"] = True
+        finally:
+            entry["seconds"] = round(entry["seconds"] + time.perf_counter() - t, 2)
+            self._save()
+
+    @property
+    def total_s(self) -> float:
+        """Seconds spent in all stages so far."""
+        return float(sum(e["seconds"] for e in self.report["stages"].values()))
+
+    def finish(self, cfgs: dict[str, Config]) -> None:
+        """Record package versions, config hashes and the machine."""
+        import hashlib
+        import importlib.metadata as md
+        import platform
+        self.report["total_seconds"] = round(self.total_s, 2)
+        self.report["packages"] = {p: md.version(p) for p in ("torch", "numpy", "pybullet", "scikit-image",
+                                                              "gymnasium", "typer", "rich", "imageio", "matplotlib")}
+        self.report["python"] = platform.python_version()
+        self.report["config_sha256"] = {m: hashlib.sha256(config_to_toml(c).encode()).hexdigest()
+                                        for m, c in cfgs.items()}
+        self.report["machine"] = {"platform": platform.platform(), "processor": platform.machine(),
+                                  "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+                                  "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}
+        self._save()
+
+    def _save(self) -> None:
+        atomic_write_text(self.path, json.dumps(self.report, indent=2) + "\n")
 
 
 # =====================================================================================
@@ -2291,7 +2371,7 @@ def render_cmd(
     out: Path = typer.Option(..., "--out", "-o", help="GIF file to write"),
     config: Path | None = ConfigOpt,
     budget: int | None = BudgetOpt,
-    max_frames: int = typer.Option(400, "--max-frames", min=2, help="stop adding frames after this many"),
+    max_frames: int = typer.Option(200, "--max-frames", min=2, help="at most this many frames, spread over the episode"),
     checkpoint: Path | None = CheckpointOpt,
     device: str | None = DeviceOpt,
 ) -> None:
@@ -2309,16 +2389,9 @@ def render_cmd(
                       f"GRER {rec['grer']:.3f}")
 
 
-@app.command("train")
-def train_cmd(
-    method: str = MethodOpt,
-    out: Path = typer.Option(..., "--out", "-o", help="run directory (rerun to resume)"),
-    config: Path | None = ConfigOpt,
-    device: str | None = DeviceOpt,
-    updates: int | None = typer.Option(None, "--updates", min=1, help="override total_updates"),
-) -> None:
-    """Train a learned method (double DQN): checkpoints, train.jsonl and TensorBoard in DIR."""
-    cfg = _config(config, method, device=device, total_updates=updates)
+def _train_with_progress(cfg: Config, out: Path) -> dict[str, Any]:
+    """train() with a rich progress bar (plain lines when stderr is no terminal); Ctrl-C saves a
+    checkpoint and raises typer.Exit(130)."""
     threads = use_all_cores()
     if (out / "checkpoint.pt").exists():
         err.print(f"resuming {out} from its checkpoint")
@@ -2353,6 +2426,20 @@ def train_cmd(
         err.print(f"interrupted at update {result['updates']}: checkpoint saved in {out}; "
                   "rerun the same command to resume")
         raise typer.Exit(130)
+    return result
+
+
+@app.command("train")
+def train_cmd(
+    method: str = MethodOpt,
+    out: Path = typer.Option(..., "--out", "-o", help="run directory (rerun to resume)"),
+    config: Path | None = ConfigOpt,
+    device: str | None = DeviceOpt,
+    updates: int | None = typer.Option(None, "--updates", min=1, help="override total_updates"),
+) -> None:
+    """Train a learned method (double DQN): checkpoints, train.jsonl and TensorBoard in DIR."""
+    cfg = _config(config, method, device=device, total_updates=updates)
+    result = _train_with_progress(cfg, out)
     out_console.print(f"trained {cfg.method}: {result['updates']} updates, {result['episodes']} episodes; "
                       f"wrote {out / 'model.pt'}, {out / 'checkpoint.pt'}, {out / 'train.jsonl'}")
 
@@ -2372,37 +2459,85 @@ def tables_cmd(
     out_console.print(f"wrote {out / 'tables.md'}, {out / 'tables.csv'}, {out / 'figure-4-1.png'}")
 
 
-LEARNED_CONFIG = CONFIG_DIR / "cpu.toml"
+PROFILE_CONFIG = CONFIG_DIR / "cpu.toml"
+LEARNED_METHODS = tuple(m for m in METHODS if METHOD_PRESETS[m]["policy"] == "learned")
+
+
+def _eval_all(config: Path | None, out: Path, seed: int, episodes: int, workers: int,
+              overrides: dict[str, Any], stage: Callable[[str, Callable[[], None]], None]) -> list[Path]:
+    """Evaluate every method that can be (learned ones need OUT/models/METHOD.pt) into
+    OUT/METHOD-seedS, each method with the same profile config; returns the run directories."""
+    runs = []
+    for method in METHODS:
+        cfg = load_config(config, method, overrides)
+        checkpoint = out / "models" / f"{method}.pt" if method in LEARNED_METHODS else None
+        if checkpoint is not None and not checkpoint.is_file():
+            err.print(f"left out {method}: no {checkpoint}; make it with `python vfm.py train --method {method} "
+                      f"--config {config} --out runs/{method}` and copy runs/{method}/model.pt there")
+            continue
+        run_dir = out / f"{method}-seed{seed}"
+        stage(f"eval {method}", lambda cfg=cfg, checkpoint=checkpoint, run_dir=run_dir: _evaluate_with_progress(
+            cfg, seed, episodes, run_dir, policy_for(cfg, checkpoint), checkpoint, workers))
+        runs.append(run_dir)
+    return runs
 
 
 @app.command("paper-tables")
 def paper_tables_cmd(
     out: Path = typer.Option(Path("artifacts"), "--out", "-o", help="artifacts folder (models/ inside)"),
+    config: Path = typer.Option(PROFILE_CONFIG, "--config", "-c", help="the profile the models were trained with"),
     seed: int = typer.Option(9, "--seed", "-s", min=0, help="room seed (the paper's: 9)"),
     episodes: int = typer.Option(200, "--episodes", "-n", min=1, help="episodes per method"),
     workers: int = typer.Option(2, "--workers", "-w", min=1, help="episodes in parallel processes"),
-    learned_config: Path = typer.Option(LEARNED_CONFIG, "--learned-config", help="config of the shipped models"),
     budget: int | None = BudgetOpt,
 ) -> None:
     """Evaluate every method available (RAND, FRONTIER, and learned ones from OUT/models/METHOD.pt),
     then write OUT/tables.md, OUT/tables.csv and OUT/figure-4-1.png."""
-    runs, missing = [], []
-    for method in METHODS:
-        learned = METHOD_PRESETS[method]["policy"] == "learned"
-        cfg = _config(learned_config if learned else None, method, budget)
-        checkpoint = out / "models" / f"{method}.pt" if learned else None
-        if checkpoint is not None and not checkpoint.is_file():
-            missing.append(f"{method}: no {checkpoint}; make it with `python vfm.py train --method {method} "
-                           f"--config {learned_config} --out runs/{method}` and copy runs/{method}/model.pt there")
-            continue
-        run_dir = out / f"{method}-seed{seed}"
-        _evaluate_with_progress(cfg, seed, episodes, run_dir, policy_for(cfg, checkpoint), checkpoint, workers)
-        runs.append(run_dir)
-    for line in missing:
-        err.print(f"left out {line}")
+    runs = _eval_all(config, out, seed, episodes, workers, {"command_budget": budget}, lambda name, fn: fn())
     write_tables(runs, out)
     out_console.print((out / "tables.md").read_text(), markup=False, highlight=False)
     out_console.print(f"wrote {out / 'tables.md'}, {out / 'tables.csv'}, {out / 'figure-4-1.png'}")
+
+
+@app.command("reproduce")
+def reproduce_cmd(
+    config: Path = typer.Option(PROFILE_CONFIG, "--config", "-c", help="profile: configs/cpu.toml or paper.toml"),
+    out: Path = typer.Option(Path("artifacts"), "--out", "-o", help="artifacts folder"),
+    work: Path = typer.Option(Path("runs/reproduce"), "--work", help="training runs (large checkpoints)"),
+    seed: int = typer.Option(9, "--seed", "-s", min=0, help="evaluation room seed (the paper's: 9)"),
+    episodes: int = typer.Option(200, "--episodes", "-n", min=1, help="evaluation episodes per method"),
+    workers: int = typer.Option(2, "--workers", "-w", min=1, help="evaluation processes"),
+    device: str | None = DeviceOpt,
+    updates: int | None = typer.Option(None, "--updates", min=1, help="override total_updates"),
+    budget: int | None = BudgetOpt,
+) -> None:
+    """From nothing to the paper's tables: train the four learned methods, evaluate all six, write
+    tables, figure, GIFs, training curves and report.json. A rerun skips finished stages."""
+    overrides = {"device": device, "total_updates": updates, "command_budget": budget}
+    for m in LEARNED_METHODS:  # validate every config before hours of work
+        load_config(config, m, overrides)
+    report = Reproduction(out, config)
+
+    for method in LEARNED_METHODS:
+        cfg = load_config(config, method, overrides)
+
+        def train_stage(cfg: Config = cfg, method: str = method) -> None:
+            _train_with_progress(cfg, work / method)
+            (out / "models").mkdir(parents=True, exist_ok=True)
+            copy_atomic(work / method / "model.pt", out / "models" / f"{method}.pt")
+
+        report.stage(f"train {method}", train_stage)
+    runs = _eval_all(config, out, seed, episodes, workers, overrides, report.stage)
+    report.stage("tables", lambda: write_tables(runs, out))
+    for method in METHODS:
+        cfg = load_config(config, method, overrides)
+        checkpoint = out / "models" / f"{method}.pt" if method in LEARNED_METHODS else None
+        report.stage(f"gif {method}", lambda cfg=cfg, checkpoint=checkpoint, method=method: render_episode(
+            cfg, policy_for(cfg, checkpoint), seed, 0, out / "gifs" / f"{method}.gif"))
+    report.stage("curves", lambda: plot_training([work / m for m in LEARNED_METHODS], out / "training-curves.png"))
+    report.finish({m: load_config(config, m, overrides) for m in METHODS})
+    out_console.print((out / "tables.md").read_text(), markup=False, highlight=False)
+    out_console.print(f"reproduced in {report.total_s / 60:.1f} min of stage time; wrote {out}/")
 
 
 @app.command("curves")

@@ -112,7 +112,7 @@ def test_render_writes_a_gif(tmp_path, tiny):
             "--config", str(tiny), "--max-frames", "20")
     assert p.returncode == 0, p.stderr
     frames = iio.imread(gif, index=None)
-    assert frames.ndim == 4 and 2 < len(frames) <= 20 + 9 and frames.shape[-1] in (3, 4)
+    assert frames.ndim == 4 and 10 <= len(frames) <= 20 + 9 and frames.shape[-1] in (3, 4)
     assert frames[0].std() > 10  # a real picture, not a blank canvas
     assert not (frames[0] == frames[len(frames) // 2]).all()  # and it moves
 
@@ -210,3 +210,11 @@ def test_curves_plots_training_logs_and_names_a_bad_line(tmp_path, capsys):
     (run_dir / "train.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows[:3]) + "{oops\n")
     assert vfm.main(["curves", "--runs", str(run_dir), "--out", str(png)]) == 2
     assert f"{run_dir / 'train.jsonl'}:4" in capsys.readouterr().err
+
+
+def test_frame_sink_spreads_frames_over_the_whole_episode():
+    sink = vfm.FrameSink(10)
+    for k in range(1000):
+        sink.offer(lambda k=k: k, force=k == 999)
+    assert 5 <= len(sink.frames) <= 11 and sink.frames[0] == 0 and sink.frames[-1] == 999
+    assert sink.frames[len(sink.frames) // 2] > 300  # the middle of the episode is in, not only its start
