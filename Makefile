@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed-$(shell sha1sum requirements.txt | cut -c1-12)
 SEED   ?= 9
 EPISODES ?= 200
 
-.PHONY: install test bench eval-rand render-rand paper-tables clean
+.PHONY: install test bench paper-tables clean
 
 install: $(STAMP)
 
@@ -22,16 +22,9 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PY) vfm.py bench --json
 
-# The main job for now: the paper's RAND evaluation (200 rooms, seed 9).
-eval-rand: $(STAMP)
-	$(PY) vfm.py eval --method rand --episodes $(EPISODES) --seed $(SEED) --out runs/rand-seed$(SEED)
-
 # Tables 4.1-4.4 and Figure 4.1: RAND and FRONTIER always, learned methods from artifacts/models/.
 paper-tables: $(STAMP)
 	$(PY) vfm.py paper-tables --out artifacts --seed $(SEED) --episodes $(EPISODES) --workers 2
-
-render-rand: $(STAMP)
-	$(PY) vfm.py render --method rand --seed $(SEED) --episode 0 --out runs/rand-seed$(SEED)-room0.gif
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

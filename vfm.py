@@ -1416,12 +1416,14 @@ def train(cfg: Config, out: Path, on_log: Callable[[dict[str, Any]], None] | Non
     resumed = (out / "checkpoint.pt").exists()
     if resumed:
         trainer.load(out / "checkpoint.pt")
-        _rewrite_log_upto(out / "train.jsonl", trainer.step)
     else:
         trainer.begin_episode()
+    # Lines and events written after the checkpoint (or by a run that died before its first one)
+    # would be repeated: drop them.
+    _rewrite_log_upto(out / "train.jsonl", trainer.step)
     atomic_write_text(cfg_path, config_to_toml(cfg))
     from torch.utils.tensorboard import SummaryWriter
-    writer = SummaryWriter(str(out / "tb"), purge_step=trainer.step if resumed else None)
+    writer = SummaryWriter(str(out / "tb"), purge_step=trainer.step)
     status = "finished"
     window = (time.perf_counter(), trainer.step)  # steps/s over the last log interval, not since the start
     try:
@@ -2013,7 +2015,7 @@ class Renderer:
                  _colormap(LOCAL_ROBOT_DISK.astype(float), "gray", 1.0),
                  _colormap(s.vfm.astype(float), "viridis", 8.0),
                  _colormap(s.distance.astype(float), "magma_r", DIST_CAP_M)]
-        names = ["overhead", "robot", "VFM", "shortest path"]
+        names = ["overhead (state)", "robot (state)", "VFM (state)", "shortest path (state)"]
         if not env.cfg.use_vfm:
             del chans[2], names[2]
         if self.show_q and qmap is None:  # an epsilon-random action, or the reset: no Q-map to show
@@ -2042,7 +2044,7 @@ class Renderer:
         d.text((4, HEADER_PX + 2), "room (truth), explored, path", fill=(0, 0, 0))
         d.text((PANEL_PX + 4, HEADER_PX + 2), "visit frequency map (global)", fill=(0, 0, 0))
         for k, name in enumerate(names):
-            d.text((k * CHANNEL_PX + 4, 2 * HEADER_PX + PANEL_PX + 2), name + " (state)", fill=(0, 0, 0))
+            d.text((k * CHANNEL_PX + 4, 2 * HEADER_PX + PANEL_PX + 2), name, fill=(0, 0, 0))
         return np.asarray(canvas)
 
 

@@ -62,7 +62,7 @@ def test_paper_tables_evaluates_what_it_can_and_names_the_rest(tmp_path):
     (art / "models").mkdir(parents=True)
     (art / "models" / "sam-vfm-sig.pt").write_bytes((train_dir / "model.pt").read_bytes())
     p = subprocess.run([sys.executable, str(ROOT / "vfm.py"), "paper-tables", "--out", str(art), "--episodes", "2",
-                        "--budget", "15", "--workers", "2", "--learned-config", str(SMOKE)],
+                        "--budget", "15", "--workers", "2", "--config", str(SMOKE)],
                        capture_output=True, text=True, cwd=ROOT)
     assert p.returncode == 0, p.stderr
     for method in ("sam-vfm", "sam", "st-com"):

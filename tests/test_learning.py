@@ -142,6 +142,23 @@ def test_resume_after_a_crash_matches_an_uninterrupted_run(tmp_path):
     assert _strip(straight / "train.jsonl") == _strip(crashed / "train.jsonl")
 
 
+def test_a_crash_before_the_first_checkpoint_starts_clean(tmp_path):
+    cfg = smoke(total_updates=30, learning_starts=40, checkpoint_every=1000)
+    straight, crashed = tmp_path / "straight", tmp_path / "crashed"
+    vfm.train(cfg, straight)
+
+    def crash(updates: int) -> bool:
+        if updates >= 20:
+            raise Crash
+        return False
+
+    with pytest.raises(Crash):
+        vfm.train(cfg, crashed, stop=crash)
+    assert not (crashed / "checkpoint.pt").exists() and (crashed / "train.jsonl").read_text()
+    vfm.train(cfg, crashed)
+    assert _strip(straight / "train.jsonl") == _strip(crashed / "train.jsonl")
+
+
 def test_interrupt_saves_and_resumes(tmp_path):
     cfg = smoke(total_updates=30, learning_starts=40)
     out = tmp_path / "run"
