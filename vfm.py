@@ -495,6 +495,8 @@ class Maps:
         inside = np.abs(centres) < half
         self.room = inside[:, None] & inside[None, :]  # G: the room's interior pixels
         self.room_px = int(self.room.sum())
+        first, last = int(np.argmax(inside)), int(len(inside) - 1 - np.argmax(inside[::-1]))
+        self.room_span = (first, last + 1)  # rows (and cols) of G: the room is a centred square
         self.seg = np.zeros((self.n, self.n), np.uint8)
         self.cspace = np.zeros((self.n, self.n), bool)
         self.vfm = np.zeros((self.n, self.n), np.uint16)
@@ -585,21 +587,26 @@ class Maps:
         new = int((before == 0).sum())
         return new, before[before > 0] + 1
 
+    def passable(self, xy: np.ndarray, r0: int, r1: int, c0: int, c1: int) -> tuple[np.ndarray, tuple[int, int]]:
+        """The configuration space over rows r0:r1, cols c0:c1 as `blocked`, with the robot's own disk
+        cleared (it stands where it stands: a start grazing an obstacle would be stuck), and the
+        robot's pixel in that window."""
+        row, col = (int(v) for v in self.to_px(xy))
+        blocked = self.cspace[r0:r1, c0:c1].copy()
+        dr, dc = CSPACE_DISK
+        blocked[np.clip(row - r0 + dr, 0, r1 - r0 - 1), np.clip(col - c0 + dc, 0, c1 - c0 - 1)] = False
+        return blocked, (row - r0, col - c0)
+
     def plan_from(self, xy: np.ndarray) -> None:
         """Shortest-path costs from the robot over a window that holds every reachable goal."""
         row, col = (int(v) for v in self.to_px(xy))
-        r0 = min(max(row - PLAN_HALF_PX, 0), self.n - 2 * PLAN_HALF_PX - 1)
-        c0 = min(max(col - PLAN_HALF_PX, 0), self.n - 2 * PLAN_HALF_PX - 1)
         size = 2 * PLAN_HALF_PX + 1
-        blocked = self.cspace[r0:r0 + size, c0:c0 + size].copy()
-        # The robot stands where it stands: clear its own disk, or a start grazing an obstacle is stuck.
-        dr, dc = CSPACE_DISK
-        blocked[np.clip(row - r0 + dr, 0, size - 1), np.clip(col - c0 + dc, 0, size - 1)] = False
-        self.plan_window = (r0, c0)
-        self.plan_blocked = blocked
+        r0 = min(max(row - PLAN_HALF_PX, 0), self.n - size)
+        c0 = min(max(col - PLAN_HALF_PX, 0), self.n - size)
+        blocked, start = self.passable(xy, r0, r0 + size, c0, c0 + size)
+        self.plan_window, self.plan_blocked, self.plan_start = (r0, c0), blocked, start
         self.mcp = MCP_Geometric(np.where(blocked, np.inf, 1.0), fully_connected=True)
-        self.plan_costs, _ = self.mcp.find_costs([(row - r0, col - c0)])
-        self.plan_start = (row - r0, col - c0)
+        self.plan_costs, _ = self.mcp.find_costs([start])
 
     def path_to(self, goal_xy: np.ndarray) -> tuple[list[np.ndarray], float]:
         """Waypoints to the goal (straight if clear, else the 8-connected shortest path) and the
@@ -1540,19 +1547,15 @@ class FrontierPolicy:
         """The frontier pixel nearest by path on the configuration space (Dijkstra stops at the first
         one it reaches) and the path to it in world coordinates; None if none is reachable."""
         maps = env.maps
-        rows, cols = np.nonzero(maps.room)
-        r0, r1 = rows.min() - 2, rows.max() + 3
-        c0, c1 = cols.min() - 2, cols.max() + 3
-        blocked = maps.cspace[r0:r1, c0:c1].copy()
-        row, col = (int(v) for v in maps.to_px(env.world.xy))
-        dr, dc = CSPACE_DISK
-        blocked[np.clip(row - r0 + dr, 0, r1 - r0 - 1), np.clip(col - c0 + dc, 0, c1 - c0 - 1)] = False
+        lo, hi = maps.room_span
+        r0 = c0 = lo - 2
+        blocked, start = maps.passable(env.world.xy, r0, hi + 2, c0, hi + 2)
         ok = ~blocked[fr - r0, fc - c0]
         if not ok.any():
             return None
         ends = np.stack([fr[ok] - r0, fc[ok] - c0], axis=1)
         mcp = MCP_Geometric(np.where(blocked, np.inf, 1.0), fully_connected=True)
-        cost, _ = mcp.find_costs([(row - r0, col - c0)], ends=ends.tolist(), find_all_ends=False)
+        cost, _ = mcp.find_costs([start], ends=ends.tolist(), find_all_ends=False)
         reached = cost[ends[:, 0], ends[:, 1]]
         if not np.isfinite(reached).any():
             return None
