@@ -283,14 +283,29 @@ def config_to_toml(cfg: Config) -> str:
     return "\n".join(lines) + "\n"
 
 
+@contextlib.contextmanager
+def atomic_output(path: Path) -> Iterator[Path]:
+    """A temp path beside `path` to write; on success it is fsynced and renamed onto `path`, on
+    failure removed, so a crash never leaves half a file (the suffix is kept for format guessing)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
+    try:
+        yield tmp
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+
+
 def atomic_write_text(path: Path, text: str) -> None:
-    """Write a file via a temp file and rename, so a crash never leaves half a file."""
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "w") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    """Write a text file atomically."""
+    with atomic_output(path) as tmp:
+        tmp.write_text(text)
 
 
 # =====================================================================================
@@ -1388,13 +1403,9 @@ class Trainer:
 
 
 def atomic_torch_save(obj: Any, path: Path) -> None:
-    """torch.save via a temp file and rename: a crash never leaves a half-written checkpoint."""
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        torch.save(obj, fh)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    """torch.save atomically: a crash never leaves a half-written checkpoint."""
+    with atomic_output(path) as tmp:
+        torch.save(obj, tmp)
 
 
 def _rewrite_log_upto(path: Path, step: int) -> None:
@@ -1896,11 +1907,11 @@ def save_figure(fig: Any, out: Path) -> None:
     """Save a matplotlib figure as PNG via a temp file and rename, then close it."""
     import matplotlib.pyplot as plt
     fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.stem}.tmp{os.getpid()}.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, out)
+    try:
+        with atomic_output(out) as tmp:
+            fig.savefig(tmp, dpi=110)
+    finally:
+        plt.close(fig)
 
 
 def plot_figure_4_1(by_method: dict[str, list[dict[str, Any]]], out: Path) -> None:
@@ -2102,10 +2113,8 @@ def render_episode(cfg: Config, policy: Policy, seed: int, episode: int, out: Pa
     finally:
         env.close()
     frames = sink.frames + [sink.frames[-1]] * 8  # hold the last frame
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.stem}.tmp{os.getpid()}.gif")
-    iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=frame_ms, loop=0)
-    os.replace(tmp, out)
+    with atomic_output(out) as tmp:
+        iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=frame_ms, loop=0)
     return {"frames": len(frames), "record": info["episode_record"], "bytes": out.stat().st_size}
 
 
@@ -2220,11 +2229,10 @@ def use_all_cores() -> int:
 
 
 def copy_atomic(src: Path, dst: Path) -> None:
-    """Copy a file via a temp file and rename."""
+    """Copy a file atomically."""
     import shutil
-    tmp = dst.with_name(f".{dst.name}.tmp{os.getpid()}")
-    shutil.copyfile(src, tmp)
-    os.replace(tmp, dst)
+    with atomic_output(dst) as tmp:
+        shutil.copyfile(src, tmp)
 
 
 class Reproduction:

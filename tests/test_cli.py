@@ -218,3 +218,15 @@ def test_frame_sink_spreads_frames_over_the_whole_episode():
         sink.offer(lambda k=k: k, force=k == 999)
     assert 5 <= len(sink.frames) <= 11 and sink.frames[0] == 0 and sink.frames[-1] == 999
     assert sink.frames[len(sink.frames) // 2] > 300  # the middle of the episode is in, not only its start
+
+
+def test_atomic_output_keeps_the_old_file_when_a_write_fails(tmp_path):
+    target = tmp_path / "tables.md"
+    vfm.atomic_write_text(target, "old\n")
+    with pytest.raises(RuntimeError):
+        with vfm.atomic_output(target) as tmp:
+            tmp.write_text("half")
+            raise RuntimeError("crash mid-write")
+    assert target.read_text() == "old\n" and sorted(p.name for p in tmp_path.iterdir()) == ["tables.md"]
+    vfm.atomic_write_text(target, "new\n")
+    assert target.read_text() == "new\n"
