@@ -1754,10 +1754,12 @@ def _worker_episode(job: tuple[int, int]) -> dict[str, Any]:
 
 def evaluate(cfg: Config, seed: int, episodes: int, out: Path, policy: Policy,
              on_episode: Callable[[dict[str, Any]], None] | None = None,
-             checkpoint: Path | None = None, workers: int = 1) -> list[dict[str, Any]]:
+             checkpoint: Path | None = None, workers: int = 1,
+             done: list[dict[str, Any]] | None = None) -> list[dict[str, Any]]:
     """Evaluate episodes [done, episodes) into out/episodes.jsonl (flushed per episode), resumable.
-    With workers > 1 episodes run in parallel processes and are written in order: same file."""
-    records = prepare_run_dir(out, cfg, seed, checkpoint)
+    With workers > 1 episodes run in parallel processes and are written in order: same file.
+    `done`: the records prepare_run_dir() already returned for `out`, if the caller has them."""
+    records = list(done) if done is not None else prepare_run_dir(out, cfg, seed, checkpoint)
     todo = [(seed, i) for i in range(len(records), episodes)]
     with contextlib.ExitStack() as stack:
         if workers > 1 and len(todo) > 1:
@@ -2338,7 +2340,8 @@ def _evaluate_with_progress(cfg: Config, seed: int, episodes: int, out: Path, po
     columns = [TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[last]}")]
     interactive = err.is_terminal
-    done = len(prepare_run_dir(out, cfg, seed, checkpoint))
+    prior = prepare_run_dir(out, cfg, seed, checkpoint)
+    done = len(prior)
     if done:
         err.print(f"resuming {out}: {min(done, episodes)} of {episodes} episode(s) already done")
     with Progress(*columns, console=err, disable=not interactive) as progress:
@@ -2353,7 +2356,7 @@ def _evaluate_with_progress(cfg: Config, seed: int, episodes: int, out: Path, po
                 rate = (k - started) / max(time.perf_counter() - t0, 1e-9)
                 err.print(f"eval {cfg.method}: {k}/{episodes} episodes, {rate:.2f} episodes/s, {last}")
 
-        return evaluate(cfg, seed, episodes, out, policy, on_episode, checkpoint, workers)
+        return evaluate(cfg, seed, episodes, out, policy, on_episode, checkpoint, workers, prior)
 
 
 @app.command("eval")
