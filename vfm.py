@@ -1202,6 +1202,28 @@ def double_dqn_targets(q2_online: torch.Tensor, q2_target: torch.Tensor, reward:
     return reward + discount * q2_target.gather(1, best).squeeze(1)
 
 
+def fill_replay(cfg: Config, n: int, room_seed: int, policy_seed: int = 0) -> Replay:
+    """A replay of n random-policy transitions (each state stored once), for benchmarks and tests."""
+    replay = Replay(n, cfg.use_vfm)
+    env = VfmEnv(cfg)
+    rng = np.random.default_rng(policy_seed)
+    try:
+        env.reset(seed=room_seed)
+        s = replay.add_frame(env.state)
+        for _ in range(n):
+            a = random_policy(env, rng)
+            _, r, term, trunc, info = env.step(a)
+            s2 = replay.add_frame(env.state)
+            replay.add(s, a, r, info["moved_m"], term, s2)
+            s = s2
+            if term or trunc:
+                env.reset()
+                s = replay.add_frame(env.state)
+    finally:
+        env.close()
+    return replay
+
+
 class Learner:
     """Online and target Q-networks, SGD, and the double-DQN update."""
 
@@ -2200,20 +2222,8 @@ def bench_update(cfg: Config, repeats: int) -> float:
     """Median seconds of one double-DQN update (batch from the config) after a warm-up update."""
     device = pick_device(cfg.device)
     learner = Learner(cfg, device)
-    replay = Replay(max(2 * cfg.batch_size, 64), cfg.use_vfm)
+    replay = fill_replay(cfg, max(2 * cfg.batch_size, 64), room_seed=0)
     rng = np.random.default_rng(0)
-    env = VfmEnv(cfg)
-    try:
-        env.reset(seed=0)
-        for _ in range(replay.capacity):
-            a = random_policy(env, rng)
-            s = replay.add_frame(env.state)
-            _, r, term, trunc, info = env.step(a)
-            replay.add(s, a, r, info["moved_m"], term, replay.add_frame(env.state))
-            if term or trunc:
-                env.reset()
-    finally:
-        env.close()
     times = []
     for _ in range(repeats + 1):
         idx = replay.sample(rng, cfg.batch_size)

@@ -64,25 +64,6 @@ def test_double_dqn_target_on_a_hand_made_batch():
     assert torch.allclose(y, torch.tensor([1.0 + 0.99 ** 2 * 30.0, -2.0]))
 
 
-def _filled_replay(cfg: vfm.Config, n: int = 40) -> vfm.Replay:
-    replay = vfm.Replay(n, cfg.use_vfm)
-    env = vfm.VfmEnv(cfg)
-    rng = np.random.default_rng(0)
-    env.reset(seed=2)
-    s = replay.add_frame(env.state)
-    for _ in range(n):
-        a = vfm.random_policy(env, rng)
-        _, r, term, trunc, info = env.step(a)
-        s2 = replay.add_frame(env.state)
-        replay.add(s, a, r, info["moved_m"], term, s2)
-        s = s2
-        if term or trunc:
-            env.reset()
-            s = replay.add_frame(env.state)
-    env.close()
-    return replay
-
-
 def test_replay_stores_states_compactly_and_exactly():
     cfg = smoke()
     env = vfm.VfmEnv(cfg)
@@ -100,7 +81,7 @@ def test_replay_stores_states_compactly_and_exactly():
 def test_a_few_updates_on_a_fixed_batch_lower_the_loss():
     torch.manual_seed(0)
     cfg = smoke()
-    replay = _filled_replay(cfg)
+    replay = vfm.fill_replay(cfg, 40, room_seed=2)
     learner = vfm.Learner(cfg, torch.device("cpu"))
     idx = np.arange(len(replay))[:16]
     losses = [learner.update(replay, idx)[0] for _ in range(40)]
@@ -120,18 +101,22 @@ class Crash(Exception):
     pass
 
 
+def crash_at(n: int):
+    """A stop callback that dies like kill -9 once n updates are done: nothing more is saved."""
+    def stop(updates: int) -> bool:
+        if updates >= n:
+            raise Crash
+        return False
+    return stop
+
+
 def test_resume_after_a_crash_matches_an_uninterrupted_run(tmp_path):
     cfg = smoke(total_updates=90, checkpoint_every=40, learning_starts=40)
     straight, crashed = tmp_path / "straight", tmp_path / "crashed"
     vfm.train(cfg, straight)
 
-    def crash_at_70(updates: int) -> bool:
-        if updates >= 70:
-            raise Crash  # like kill -9: nothing is saved after the checkpoint at 40 updates
-        return False
-
-    with pytest.raises(Crash):
-        vfm.train(cfg, crashed, stop=crash_at_70)
+    with pytest.raises(Crash):  # nothing is saved after the checkpoint at 40 updates
+        vfm.train(cfg, crashed, stop=crash_at(70))
     saved = torch.load(crashed / "checkpoint.pt", weights_only=True)
     assert saved["updates"] == 40
     result = vfm.train(cfg, crashed)
@@ -147,13 +132,8 @@ def test_a_crash_before_the_first_checkpoint_starts_clean(tmp_path):
     straight, crashed = tmp_path / "straight", tmp_path / "crashed"
     vfm.train(cfg, straight)
 
-    def crash(updates: int) -> bool:
-        if updates >= 20:
-            raise Crash
-        return False
-
     with pytest.raises(Crash):
-        vfm.train(cfg, crashed, stop=crash)
+        vfm.train(cfg, crashed, stop=crash_at(20))
     assert not (crashed / "checkpoint.pt").exists() and (crashed / "train.jsonl").read_text()
     vfm.train(cfg, crashed)
     assert _strip(straight / "train.jsonl") == _strip(crashed / "train.jsonl")
