@@ -60,7 +60,7 @@ def test_an_interrupted_stage_resumes(tmp_path, monkeypatch):
 def test_dockerfile_installs_what_the_makefile_installs_and_runs_the_kit():
     docker = (ROOT / "Dockerfile").read_text()
     make = (ROOT / "Makefile").read_text()
-    assert re.search(r"^FROM python:3\.11-slim", docker, re.M)
+    assert re.search(r"^FROM python:3\.11-slim@sha256:[0-9a-f]{64}$", docker, re.M)  # pinned by digest
     assert re.search(r"pip install .*-r requirements\.txt", docker)
     assert re.search(r"pip install .*-r requirements\.txt", make)
     assert "COPY requirements.txt" in docker and "COPY vfm.py" in docker and "COPY configs configs" in docker
