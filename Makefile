@@ -5,6 +5,8 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell sha1sum requirements.txt | cut -c1-12)
 SEED   ?= 9
 EPISODES ?= 200
+OUT    ?= artifacts
+MODELS ?= $(OUT)/models
 
 .PHONY: install test bench paper-tables clean
 
@@ -22,9 +24,10 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PY) vfm.py bench --json
 
-# Tables 4.1-4.4 and Figure 4.1: RAND and FRONTIER always, learned methods from artifacts/models/.
+# Tables 4.1-4.4 and Figure 4.1: RAND and FRONTIER always, learned methods from $(MODELS).
+# `make paper-tables OUT=runs/fresh MODELS=artifacts/models` re-evaluates the shipped models from scratch.
 paper-tables: $(STAMP)
-	$(PY) vfm.py paper-tables --out artifacts --seed $(SEED) --episodes $(EPISODES) --workers 2
+	$(PY) vfm.py paper-tables --out $(OUT) --models $(MODELS) --seed $(SEED) --episodes $(EPISODES) --workers 2
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

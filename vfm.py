@@ -2490,13 +2490,15 @@ LEARNED_METHODS = tuple(m for m in METHODS if METHOD_PRESETS[m]["policy"] == "le
 
 
 def _eval_all(config: Path | None, out: Path, seed: int, episodes: int, workers: int,
-              overrides: dict[str, Any], stage: Callable[[str, Callable[[], None]], None]) -> list[Path]:
-    """Evaluate every method that can be (learned ones need OUT/models/METHOD.pt) into
-    OUT/METHOD-seedS, each method with the same profile config; returns the run directories."""
+              overrides: dict[str, Any], stage: Callable[[str, Callable[[], None]], None],
+              models: Path | None = None) -> list[Path]:
+    """Evaluate every method that can be (learned ones need MODELS/METHOD.pt, MODELS = OUT/models
+    by default) into OUT/METHOD-seedS, each with the same profile config; returns the run directories."""
+    models = out / "models" if models is None else models
     runs = []
     for method in METHODS:
         cfg = load_config(config, method, overrides)
-        checkpoint = out / "models" / f"{method}.pt" if method in LEARNED_METHODS else None
+        checkpoint = models / f"{method}.pt" if method in LEARNED_METHODS else None
         if checkpoint is not None and not checkpoint.is_file():
             err.print(f"left out {method}: no {checkpoint}; make it with `python vfm.py train --method {method} "
                       f"--config {config} --out runs/{method}` and copy runs/{method}/model.pt there")
@@ -2516,10 +2518,13 @@ def paper_tables_cmd(
     episodes: int = typer.Option(200, "--episodes", "-n", min=1, help="episodes per method"),
     workers: int = typer.Option(2, "--workers", "-w", min=1, help="episodes in parallel processes"),
     budget: int | None = BudgetOpt,
+    models: Path | None = typer.Option(None, "--models", help="folder of METHOD.pt models (default: OUT/models)"),
 ) -> None:
-    """Evaluate every method available (RAND, FRONTIER, and learned ones from OUT/models/METHOD.pt),
+    """Evaluate every method available (RAND, FRONTIER, and learned ones from MODELS/METHOD.pt),
     then write OUT/tables.md, OUT/tables.csv and OUT/figure-4-1.png."""
-    runs = _eval_all(config, out, seed, episodes, workers, {"command_budget": budget}, lambda name, fn: fn())
+    if models is not None and not models.is_dir():
+        raise KitError(f"--models: no folder '{models}'")
+    runs = _eval_all(config, out, seed, episodes, workers, {"command_budget": budget}, lambda name, fn: fn(), models)
     write_tables(runs, out)
     out_console.print((out / "tables.md").read_text(), markup=False, highlight=False)
     out_console.print(f"wrote {out / 'tables.md'}, {out / 'tables.csv'}, {out / 'figure-4-1.png'}")

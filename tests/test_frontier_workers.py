@@ -74,3 +74,15 @@ def test_paper_tables_evaluates_what_it_can_and_names_the_rest(tmp_path):
     assert (art / "figure-4-1.png").stat().st_size > 10_000
     recs = [json.loads(l) for l in (art / "frontier-seed9" / "episodes.jsonl").read_text().splitlines()]
     assert [r["episode"] for r in recs] == [0, 1] and all(r["seed"] == 9 for r in recs)
+    # A fresh evaluation of the same models into another folder gives the same episodes, byte for byte.
+    fresh = tmp_path / "fresh"
+    p = subprocess.run([sys.executable, str(ROOT / "vfm.py"), "paper-tables", "--out", str(fresh), "--episodes", "2",
+                        "--budget", "15", "--workers", "1", "--config", str(SMOKE), "--models", str(art / "models")],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert p.returncode == 0, p.stderr
+    for method in ("sam-vfm-sig", "rand"):
+        run = f"{method}-seed9/episodes.jsonl"
+        assert (fresh / run).read_bytes() == (art / run).read_bytes()
+    p = subprocess.run([sys.executable, str(ROOT / "vfm.py"), "paper-tables", "--out", str(fresh),
+                        "--models", str(tmp_path / "nowhere")], capture_output=True, text=True, cwd=ROOT)
+    assert p.returncode == 2 and "--models: no folder" in p.stderr and "Traceback" not in p.stderr
