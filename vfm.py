@@ -2565,7 +2565,16 @@ def reproduce_cmd(
         checkpoint = out / "models" / f"{method}.pt" if method in LEARNED_METHODS else None
         report.stage(f"gif {method}", lambda cfg=cfg, checkpoint=checkpoint, method=method: render_episode(
             cfg, policy_for(cfg, checkpoint), seed, 0, out / "gifs" / f"{method}.gif"))
-    report.stage("curves", lambda: plot_training([work / m for m in LEARNED_METHODS], out / "training-curves.png"))
+
+    def curves_stage() -> None:
+        # The logs travel with the artifacts (the checkpoints in WORK are too big to ship), so the
+        # curves can be replotted from a clone: `vfm.py curves --runs artifacts/training/METHOD ...`.
+        for m in LEARNED_METHODS:
+            for name in ("train.jsonl", "config.toml"):
+                copy_atomic(work / m / name, out / "training" / m / name)
+        plot_training([out / "training" / m for m in LEARNED_METHODS], out / "training-curves.png")
+
+    report.stage("curves", curves_stage)
     report.finish({m: load_config(config, m, overrides) for m in METHODS})
     out_console.print((out / "tables.md").read_text(), markup=False, highlight=False)
     out_console.print(f"reproduced in {report.total_s / 60:.1f} min of stage time; wrote {out}/")

@@ -22,6 +22,8 @@ def test_reproduce_writes_everything_and_a_rerun_skips_finished_stages(tmp_path,
         assert (out / "gifs" / f"{m}.gif").stat().st_size > 1000
     for name in ("tables.md", "tables.csv", "figure-4-1.png", "training-curves.png"):
         assert (out / name).stat().st_size > 100
+    for m in vfm.LEARNED_METHODS:  # the training logs ship with the artifacts, identical to the run's
+        assert (out / "training" / m / "train.jsonl").read_bytes() == (work / m / "train.jsonl").read_bytes()
     report = json.loads((out / "report.json").read_text())
     assert all(s["done"] for s in report["stages"].values()) and len(report["stages"]) == 4 + 6 + 1 + 6 + 1
     assert report["packages"]["torch"].startswith("2.13.0") and set(report["config_sha256"]) == set(vfm.METHODS)
