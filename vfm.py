@@ -1874,6 +1874,50 @@ def _fmt(v: float, digits: int) -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
 
 
+def paper_claims(rows: dict[str, dict[str, Any]]) -> list[tuple[str, bool | None, str]]:
+    """The paper's four claims checked on the means of these rows: (claim, holds, the numbers
+    behind the verdict); holds is None when a method the claim needs has no runs."""
+    learned = ("sam-vfm-sig", "sam-vfm", "sam", "st-com")
+    keys = {"grer": ("GRER", 3), "ce": ("CE", 1), "pe_tables": ("PE", 1)}
+
+    def m_(m: str, k: str) -> float:
+        return rows[m][k]["mean"]
+
+    def f_(m: str, k: str) -> str:
+        return f"{m.upper()} {m_(m, k):.{keys[k][1]}f}"
+
+    def claim1() -> tuple[bool, str]:
+        best = {k: (min if k == "grer" else max)(learned[1:], key=lambda m, k=k: m_(m, k)) for k in keys}
+        ok = all((m_("sam-vfm-sig", k) < m_(b, k)) if k == "grer" else (m_("sam-vfm-sig", k) > m_(b, k))
+                 for k, b in best.items())
+        return ok, "; ".join(f"{keys[k][0]} {f_('sam-vfm-sig', k)} vs {f_(b, k)}" for k, b in best.items())
+
+    def claim2() -> tuple[bool, str]:
+        ok = max(m_("sam-vfm-sig", "grer"), m_("sam-vfm", "grer")) < m_("sam", "grer")
+        return ok, "GRER " + ", ".join(f_(m, "grer") for m in ("sam-vfm-sig", "sam-vfm", "sam"))
+
+    def claim3() -> tuple[bool, str]:
+        losers = [m.upper() for m in learned
+                  if not (m_(m, "grer") < m_("rand", "grer") and m_(m, "ce") > m_("rand", "ce"))]
+        return not losers, (f"RAND GRER {m_('rand', 'grer'):.3f}, CE {m_('rand', 'ce'):.1f}; "
+                            + (f"not beaten on both by {', '.join(losers)}" if losers else "all four beat both"))
+
+    def claim4() -> tuple[bool, str]:
+        r = rows["sam-vfm-sig"]
+        return r["failures"] == 0, f"{r['failures']} of {r['n']}"
+
+    specs = [("SAM-VFM-SIG has the lowest GRER and the highest CE and PE of the four learned methods",
+              learned, claim1),
+             ("SAM-VFM and SAM-VFM-SIG have lower GRER than SAM", ("sam-vfm-sig", "sam-vfm", "sam"), claim2),
+             ("every learned method beats RAND on GRER and CE", (*learned, "rand"), claim3),
+             ("SAM-VFM-SIG fails 0 of its episodes", ("sam-vfm-sig",), claim4)]
+    out: list[tuple[str, bool | None, str]] = []
+    for text, needs, check in specs:
+        missing = [m.upper() for m in needs if m not in rows]
+        out.append((text, None, f"not checked: no runs for {', '.join(missing)}") if missing else (text, *check()))
+    return out
+
+
 def tables_markdown(rows: dict[str, dict[str, Any]], source: dict[str, Path]) -> str:
     """Tables 4.1-4.4 as Markdown, ours beside the paper's."""
     out = ["# Tables 4.1-4.4", "",
@@ -1905,6 +1949,10 @@ def tables_markdown(rows: dict[str, dict[str, Any]], source: dict[str, Path]) ->
         paper = PAPER_TABLES.get(m, {}).get("failures")
         out.append(f"| {m.upper()} | {row['failures']} / {row['n']} | "
                    f"{'-' if paper is None else f'{paper} / 200'} |")
+    out += ["", "## The paper's claims, on these means", ""]
+    for i, (claim, ok, why) in enumerate(paper_claims(rows), 1):
+        verdict = "not checked" if ok is None else ("holds" if ok else "does NOT hold")
+        out.append(f"{i}. {claim}: **{verdict}** ({why})." if ok is not None else f"{i}. {claim}: {why}.")
     out += ["", "Sources: " + ", ".join(f"{m}: `{p}`" for m, p in source.items()), ""]
     return "\n".join(out)
 

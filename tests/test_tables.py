@@ -70,3 +70,33 @@ def test_malformed_line_names_file_and_line(tmp_path, capsys):
 def test_a_method_in_two_inputs_is_refused(tmp_path, capsys):
     assert vfm.main(["tables", "--runs", str(AUTHORS), "--runs", str(AUTHORS), "--out", str(tmp_path)]) == 2
     assert "is in both" in capsys.readouterr().err
+
+
+def _rows() -> dict:
+    by_method, _ = vfm.load_runs([AUTHORS])
+    return {m: vfm.method_table_row(recs) for m, recs in by_method.items()}
+
+
+def test_the_authors_evaluation_shows_all_four_claims_and_tables_md_says_so(tmp_path):
+    claims = vfm.paper_claims(_rows())
+    assert [ok for _, ok, _ in claims] == [True, True, True, True]
+    assert "GRER SAM-VFM-SIG 0.502 vs SAM-VFM 0.839" in claims[0][2] and claims[3][2] == "0 of 200"
+    assert vfm.main(["tables", "--runs", str(AUTHORS), "--out", str(tmp_path)]) == 0
+    md = (tmp_path / "tables.md").read_text()
+    assert md.count("**holds**") == 4 and "does NOT hold" not in md
+
+
+def test_a_claim_that_fails_is_reported_with_its_numbers():
+    rows = _rows()
+    rows["sam"]["grer"]["mean"] = 0.7  # now SAM-VFM (0.839) is no better than SAM
+    rows["st-com"]["ce"]["mean"] = 800.0  # below RAND's 834.3
+    rows["sam-vfm-sig"]["failures"] = 2
+    c1, c2, c3, c4 = vfm.paper_claims(rows)
+    assert c1[1] is True and "GRER SAM-VFM-SIG 0.502 vs SAM 0.700" in c1[2]
+    assert c2[1] is False and "SAM 0.700" in c2[2]
+    assert c3[1] is False and "not beaten on both by ST-COM" in c3[2]
+    assert c4 == ("SAM-VFM-SIG fails 0 of its episodes", False, "2 of 200")
+    del rows["st-com"]
+    c1, c2, c3, c4 = vfm.paper_claims(rows)
+    assert c1[1] is None and c1[2] == "not checked: no runs for ST-COM" and c3[1] is None
+    assert c2[1] is False and c4[1] is False  # these need no ST-COM
