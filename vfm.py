@@ -2222,9 +2222,12 @@ def plot_training(runs: list[Path], out: Path, window: int = 20) -> None:
         steps = np.array([r["step"] for r in rows])
         for ax, key in zip(axes, ("reward", "length")):
             vals = np.array([r[key] for r in rows], float)
-            k = min(window, len(vals))
-            smooth = np.convolve(vals, np.ones(k) / k, mode="valid")
-            line, = ax.plot(steps[k - 1:], smooth, label=label)
+            # A trailing mean that starts at the first episode (a short run, like ST-COM's few long
+            # episodes, would otherwise have no smoothed line at all).
+            c = np.concatenate([[0.0], np.cumsum(vals)])
+            i = np.arange(1, len(vals) + 1)
+            lo = np.maximum(i - window, 0)
+            line, = ax.plot(steps, (c[i] - c[lo]) / (i - lo), label=label)
             ax.plot(steps, vals, color=line.get_color(), alpha=0.2, lw=0.8)
     axes[0].set(title=f"episode reward (mean of {window})", xlabel="environment step", ylabel="reward")
     axes[1].set(title=f"episode length (mean of {window})", xlabel="environment step", ylabel="commands")
