@@ -1880,26 +1880,26 @@ def paper_claims(rows: dict[str, dict[str, Any]]) -> list[tuple[str, bool | None
     learned = ("sam-vfm-sig", "sam-vfm", "sam", "st-com")
     keys = {"grer": ("GRER", 3), "ce": ("CE", 1), "pe_tables": ("PE", 1)}
 
-    def m_(m: str, k: str) -> float:
+    def mean(m: str, k: str) -> float:
         return rows[m][k]["mean"]
 
-    def f_(m: str, k: str) -> str:
-        return f"{m.upper()} {m_(m, k):.{keys[k][1]}f}"
+    def show(m: str, k: str) -> str:
+        return f"{m.upper()} {mean(m, k):.{keys[k][1]}f}"
 
     def claim1() -> tuple[bool, str]:
-        best = {k: (min if k == "grer" else max)(learned[1:], key=lambda m, k=k: m_(m, k)) for k in keys}
-        ok = all((m_("sam-vfm-sig", k) < m_(b, k)) if k == "grer" else (m_("sam-vfm-sig", k) > m_(b, k))
+        best = {k: (min if k == "grer" else max)(learned[1:], key=lambda m, k=k: mean(m, k)) for k in keys}
+        ok = all((mean("sam-vfm-sig", k) < mean(b, k)) if k == "grer" else (mean("sam-vfm-sig", k) > mean(b, k))
                  for k, b in best.items())
-        return ok, "; ".join(f"{keys[k][0]} {f_('sam-vfm-sig', k)} vs {f_(b, k)}" for k, b in best.items())
+        return ok, "; ".join(f"{keys[k][0]} {show('sam-vfm-sig', k)} vs {show(b, k)}" for k, b in best.items())
 
     def claim2() -> tuple[bool, str]:
-        ok = max(m_("sam-vfm-sig", "grer"), m_("sam-vfm", "grer")) < m_("sam", "grer")
-        return ok, "GRER " + ", ".join(f_(m, "grer") for m in ("sam-vfm-sig", "sam-vfm", "sam"))
+        ok = max(mean("sam-vfm-sig", "grer"), mean("sam-vfm", "grer")) < mean("sam", "grer")
+        return ok, "GRER " + ", ".join(show(m, "grer") for m in ("sam-vfm-sig", "sam-vfm", "sam"))
 
     def claim3() -> tuple[bool, str]:
         losers = [m.upper() for m in learned
-                  if not (m_(m, "grer") < m_("rand", "grer") and m_(m, "ce") > m_("rand", "ce"))]
-        return not losers, (f"RAND GRER {m_('rand', 'grer'):.3f}, CE {m_('rand', 'ce'):.1f}; "
+                  if not (mean(m, "grer") < mean("rand", "grer") and mean(m, "ce") > mean("rand", "ce"))]
+        return not losers, (f"RAND GRER {mean('rand', 'grer'):.3f}, CE {mean('rand', 'ce'):.1f}; "
                             + (f"not beaten on both by {', '.join(losers)}" if losers else "all four beat both"))
 
     def claim4() -> tuple[bool, str]:
