@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed-$(shell sha1sum requirements.txt | cut -c1-12)
 SEED   ?= 9
 EPISODES ?= 200
 OUT    ?= artifacts
-MODELS ?= $(OUT)/models
+MODELS ?=
 
 .PHONY: install test bench paper-tables clean
 
@@ -24,10 +24,11 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PY) vfm.py bench --json
 
-# Tables 4.1-4.4 and Figure 4.1: RAND and FRONTIER always, learned methods from $(MODELS).
+# Tables 4.1-4.4 and Figure 4.1: RAND and FRONTIER always, learned methods from $(OUT)/models/
+# (or MODELS); a missing model is named and left out.
 # `make paper-tables OUT=runs/fresh MODELS=artifacts/models` re-evaluates the shipped models from scratch.
 paper-tables: $(STAMP)
-	$(PY) vfm.py paper-tables --out $(OUT) --models $(MODELS) --seed $(SEED) --episodes $(EPISODES) --workers 2
+	$(PY) vfm.py paper-tables --out $(OUT) $(if $(MODELS),--models $(MODELS)) --seed $(SEED) --episodes $(EPISODES) --workers 2
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

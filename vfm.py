@@ -85,6 +85,7 @@ METHOD_PRESETS: dict[str, dict[str, Any]] = {
     "rand": dict(use_vfm=True, action="spatial", penalty="sigmoid", policy="random"),
     "frontier": dict(use_vfm=True, action="spatial", penalty="sigmoid", policy="frontier"),
 }
+LEARNED_METHODS = tuple(m for m in METHODS if METHOD_PRESETS[m]["policy"] == "learned")
 
 
 @dataclass(frozen=True)
@@ -1877,7 +1878,7 @@ def _fmt(v: float, digits: int) -> str:
 def paper_claims(rows: dict[str, dict[str, Any]]) -> list[tuple[str, bool | None, str]]:
     """The paper's four claims checked on the means of these rows: (claim, holds, the numbers
     behind the verdict); holds is None when a method the claim needs has no runs."""
-    learned = ("sam-vfm-sig", "sam-vfm", "sam", "st-com")
+    learned = LEARNED_METHODS  # SAM-VFM-SIG first
     keys = {"grer": ("GRER", 3), "ce": ("CE", 1), "pe_tables": ("PE", 1)}
 
     def mean(m: str, k: str) -> float:
@@ -2537,7 +2538,11 @@ def tables_cmd(
 
 
 PROFILE_CONFIG = CONFIG_DIR / "cpu.toml"
-LEARNED_METHODS = tuple(m for m in METHODS if METHOD_PRESETS[m]["policy"] == "learned")
+
+
+def model_path(models: Path, method: str) -> Path | None:
+    """The shipped model of a learned method in a models folder; None for RAND and FRONTIER."""
+    return models / f"{method}.pt" if method in LEARNED_METHODS else None
 
 
 def _eval_all(config: Path | None, out: Path, seed: int, episodes: int, workers: int,
@@ -2549,7 +2554,7 @@ def _eval_all(config: Path | None, out: Path, seed: int, episodes: int, workers:
     runs = []
     for method in METHODS:
         cfg = load_config(config, method, overrides)
-        checkpoint = models / f"{method}.pt" if method in LEARNED_METHODS else None
+        checkpoint = model_path(models, method)
         if checkpoint is not None and not checkpoint.is_file():
             err.print(f"left out {method}: no {checkpoint}; make it with `python vfm.py train --method {method} "
                       f"--config {config} --out runs/{method}` and copy runs/{method}/model.pt there")
@@ -2613,7 +2618,7 @@ def reproduce_cmd(
     report.stage("tables", lambda: write_tables(runs, out))
     for method in METHODS:
         cfg = load_config(config, method, overrides)
-        checkpoint = out / "models" / f"{method}.pt" if method in LEARNED_METHODS else None
+        checkpoint = model_path(out / "models", method)
         report.stage(f"gif {method}", lambda cfg=cfg, checkpoint=checkpoint, method=method: render_episode(
             cfg, policy_for(cfg, checkpoint), seed, 0, out / "gifs" / f"{method}.gif"))
 
