@@ -69,19 +69,21 @@ class KitError(Exception):
 # =====================================================================================
 
 METHODS = ("sam-vfm-sig", "sam-vfm", "sam", "st-com", "rand", "frontier")
-PENALTIES = ("sigmoid", "incremental", "none")
+PENALTIES = ("sigmoid", "incremental-sum", "incremental", "incremental-mean", "none")
 ACTIONS = ("spatial", "steering")
 POLICIES = ("learned", "random", "frontier")
 PRECISIONS = ("fp32", "bf16")
 DEVICES = ("auto", "cpu", "cuda")
+SELECT_CRITERIA = ("grer-no-failures", "last")
+TEST_SEED = 9  # the paper's evaluation rooms: the test set, never used to choose anything
 
 # Each method is a preset over the same config fields; a config file may override any of them
 # (that is how an ablation is written: a config, not a code branch).
 METHOD_PRESETS: dict[str, dict[str, Any]] = {
     "sam-vfm-sig": dict(use_vfm=True, action="spatial", penalty="sigmoid", policy="learned"),
-    "sam-vfm": dict(use_vfm=True, action="spatial", penalty="incremental", policy="learned"),
+    "sam-vfm": dict(use_vfm=True, action="spatial", penalty="incremental-sum", policy="learned"),
     "sam": dict(use_vfm=False, action="spatial", penalty="none", policy="learned"),
-    "st-com": dict(use_vfm=True, action="steering", penalty="incremental", policy="learned"),
+    "st-com": dict(use_vfm=True, action="steering", penalty="incremental-sum", policy="learned"),
     "rand": dict(use_vfm=True, action="spatial", penalty="sigmoid", policy="random"),
     "frontier": dict(use_vfm=True, action="spatial", penalty="sigmoid", policy="frontier"),
 }
@@ -113,9 +115,10 @@ class Config:
     action: str = "spatial"  # "spatial" (128x128 pixel map) or "steering" (fixed headings)
     steering_directions: int = 18  # number of steering headings, evenly spaced, straight ahead first
     steering_step_m: float = 0.25  # length of one steering command
-    penalty: str = "sigmoid"  # revisit penalty: "sigmoid", "incremental" or "none"
+    penalty: str = "sigmoid"  # revisit penalty: one of PENALTIES (see revisit_penalty)
     collision_penalty: float = 15000.0  # reward for a collision or no movement (replaces the step's)
-    command_budget: int = 500  # commands before an episode is truncated and counted as failed
+    command_budget: int = 500  # commands before an evaluation episode is truncated and counted as failed
+    train_command_budget: int = 500  # commands before a training episode is cut (bootstrapped, not terminal)
     # --- policy ---
     policy: str = "learned"  # "learned" (Q-network) or "random" (uniform over valid actions)
     eval_epsilon: float = 0.01  # epsilon-greedy exploration of a learned policy in evaluation
@@ -144,6 +147,12 @@ class Config:
     checkpoint_every: int = 1000  # updates between checkpoints (one is also written at the end)
     log_every: int = 100  # environment steps between progress lines and TensorBoard scalars
     qmap_every: int = 1000  # environment steps between Q-map images in TensorBoard
+    # --- health and model selection (not in the paper, which ships its last network) ---
+    select_every: int = 7000  # the saved models at multiples of this many updates are validated, and the last
+    select_seed: int = 1  # room seed of the validation episodes (seed 1: the validation set)
+    select_episodes: int = 20  # validation rooms per validated model
+    select_criterion: str = "grer-no-failures"  # among healthy validated models: lowest GRER of those with
+    # no failure (else fewest failures, then lowest GRER; ties go to the later model); "last": the last healthy
 
     def with_method(self, method: str) -> "Config":
         """This config with a method preset applied (the preset's fields only)."""
@@ -188,8 +197,15 @@ def validate_config(cfg: Config) -> Config:
         raise bad("precision", f"choose from {', '.join(PRECISIONS)}")
     if cfg.device not in DEVICES:
         raise bad("device", f"choose from {', '.join(DEVICES)}")
+    if cfg.select_criterion not in SELECT_CRITERIA:
+        raise bad("select_criterion", f"choose from {', '.join(SELECT_CRITERIA)}")
+    if cfg.select_seed == TEST_SEED:
+        raise bad("select_seed", f"seed {TEST_SEED} is the test set; choose models on another seed (1)")
+    if cfg.select_seed < 0:
+        raise bad("select_seed", "must be >= 0")
     for name in ("net_width", "total_updates", "replay_size", "batch_size", "target_update",
-                 "eps_steps", "checkpoint_every", "log_every", "qmap_every"):
+                 "eps_steps", "checkpoint_every", "log_every", "qmap_every", "select_every",
+                 "select_episodes", "train_command_budget"):
         if getattr(cfg, name) < 1:
             raise bad(name, "must be >= 1")
     if cfg.net_input_px not in (16, 32, 64, 128):
@@ -442,6 +458,12 @@ class World:
         c = self.client
         return any(c.getClosestPoints(self.robot_id, b, 0.0) for b in (*self.static_ids, self.target_id))
 
+    def contact_points(self) -> np.ndarray:
+        """World (x, y) of every point where the robot touches something (on the touched body), (K, 2)."""
+        c = self.client
+        pts = [p[6][:2] for b in (*self.static_ids, self.target_id) for p in c.getClosestPoints(self.robot_id, b, 0.0)]
+        return np.array(pts, float).reshape(-1, 2)
+
     def cast(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         """One depth scan: (hit distance per ray, what each ray hit, ray angles, origin) from the pose."""
         r = self.cfg.sensor_range_m
@@ -603,14 +625,49 @@ class Maps:
         new = int((before == 0).sum())
         return new, before[before > 0] + 1
 
+    def mark_contact(self, points: np.ndarray) -> None:
+        """A bump is perceived: the touched points become known obstacle in the overhead map and the
+        configuration space (they may lie outside the sensor's view, e.g. beside the robot)."""
+        if len(points) == 0:
+            return
+        rows, cols = self.to_px(points)
+        fresh = (self.seg[rows, cols] != OBSTACLE) & (self.seg[rows, cols] != TARGET)
+        self.seg[rows[fresh], cols[fresh]] = OBSTACLE
+        self._stamp_cspace(rows, cols)
+
+    def blocked_at(self, xy: np.ndarray) -> bool:
+        """True when a point lies in the configuration space (the robot there would be too close)."""
+        row, col = self.to_px(xy)
+        return bool(self.cspace[row, col])
+
+    def escape_disk(self, row: int, col: int) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels of the robot's disk around (row, col) that are no closer to a known obstacle than
+        (row, col) itself: the moves out of the configuration space that do not graze it further."""
+        dr, dc = CSPACE_DISK
+        reach = 2 * int(math.ceil(ROBOT_RADIUS_M * PIXELS_PER_M)) + 1
+        r0, c0 = max(row - reach, 0), max(col - reach, 0)
+        win = self.seg[r0:row + reach + 1, c0:col + reach + 1]
+        orow, ocol = np.nonzero((win == OBSTACLE) | (win == TARGET))
+        rr = np.clip(row + dr, 0, self.n - 1)
+        cc = np.clip(col + dc, 0, self.n - 1)
+        if orow.size == 0:
+            return rr, cc
+        d2 = (rr[:, None] - orow[None, :] - r0) ** 2 + (cc[:, None] - ocol[None, :] - c0) ** 2
+        clearance = d2.min(axis=1)
+        own = ((row - orow - r0) ** 2 + (col - ocol - c0) ** 2).min()
+        keep = clearance >= own
+        return rr[keep], cc[keep]
+
     def passable(self, xy: np.ndarray, r0: int, r1: int, c0: int, c1: int) -> tuple[np.ndarray, tuple[int, int]]:
-        """The configuration space over rows r0:r1, cols c0:c1 as `blocked`, with the robot's own disk
-        cleared (it stands where it stands: a start grazing an obstacle would be stuck), and the
-        robot's pixel in that window."""
+        """The configuration space over rows r0:r1, cols c0:c1 as `blocked`, and the robot's pixel in
+        that window. A robot standing in it (after a bump) may only leave by pixels that get no closer
+        to the obstacle: clearing its whole disk would let the next path graze the same face."""
         row, col = (int(v) for v in self.to_px(xy))
         blocked = self.cspace[r0:r1, c0:c1].copy()
-        dr, dc = CSPACE_DISK
-        blocked[np.clip(row - r0 + dr, 0, r1 - r0 - 1), np.clip(col - c0 + dc, 0, c1 - c0 - 1)] = False
+        if self.cspace[row, col]:
+            rr, cc = self.escape_disk(row, col)
+            inside = (rr >= r0) & (rr < r1) & (cc >= c0) & (cc < c1)
+            blocked[rr[inside] - r0, cc[inside] - c0] = False
         return blocked, (row - r0, col - c0)
 
     def plan_from(self, xy: np.ndarray) -> None:
@@ -700,15 +757,30 @@ def valid_actions(overhead: np.ndarray) -> np.ndarray:
 
 NO_MOVE_M = 0.005  # less than this travelled ...
 NO_TURN_DEG = 1.0  # ... and less than this turned is "no movement"
+STUCK_MOVE_M = 0.01  # a command that ends less than this from where it began went nowhere (stuck_streak)
+BACKOFF_MAX_M = 0.05  # after a bump the robot reverses at most this far ...
+BACKOFF_STEP_M = 0.005  # ... in checked steps of this, until it stands outside the configuration space
 
 
-def revisit_penalty(kind: str, counts: np.ndarray, room_px: int) -> float:
-    """Penalty for re-seen pixels with updated visit counts f: paper's sigmoid, incremental or none."""
+def revisit_penalty(kind: str, counts: np.ndarray, room_px: int, new_px: int = 0) -> float:
+    """Penalty of one action from the updated visit counts f of its re-seen pixels (and its new ones).
+
+    sigmoid: sum 2 / (1 + e^-f) (the paper's SAM-VFM-SIG). The incremental penalty in three readings:
+    incremental-sum: sum f, the "pixel size of revisited areas" the text describes (it can "explode"
+    past a collision's 15000); incremental: sum f / size(G), the printed formula (~1e-5 per pixel,
+    zero in effect); incremental-mean: sum of f over all pixels seen in the action / their number
+    (the authors' code; 0 when nothing was seen, where theirs was 0/0). none: 0.
+    """
     f = counts.astype(np.float64)
     if kind == "sigmoid":
         return float(np.sum(2.0 / (1.0 + np.exp(-f))))
+    if kind == "incremental-sum":
+        return float(f.sum())
     if kind == "incremental":
         return float(f.sum() / max(room_px, 1))
+    if kind == "incremental-mean":
+        seen = f.size + new_px
+        return float((f.sum() + new_px) / seen) if seen else 0.0  # new pixels have f = 1
     if kind == "none":
         return 0.0
     raise ValueError(f"unknown penalty {kind!r}")
@@ -718,7 +790,7 @@ def step_reward(cfg: Config, new_px: int, reseen_counts: np.ndarray, room_px: in
     """Reward of one action: new pixels minus revisit penalty, or the collision/no-move penalty."""
     if failed_move:
         return -float(cfg.collision_penalty)
-    return float(new_px) - revisit_penalty(cfg.penalty, reseen_counts, room_px)
+    return float(new_px) - revisit_penalty(cfg.penalty, reseen_counts, room_px, new_px)
 
 
 def truncate_path(start: np.ndarray, waypoints: list[np.ndarray], shorten_m: float) -> list[np.ndarray]:
@@ -804,6 +876,8 @@ class VfmEnv(gym.Env):
     def _reset_state(self) -> None:
         self.commands = 0
         self.distance_m = 0.0
+        self.stuck_now = 0  # consecutive commands so far that went nowhere
+        self.stuck_streak = 0  # the longest such run this episode
         self.found = False
         self.done = False
         self.state: Frame | None = None
@@ -835,9 +909,13 @@ class VfmEnv(gym.Env):
             raise RuntimeError("step() called on a finished episode; call reset()")
         if not self.action_space.contains(int(action)):
             raise ValueError(f"action {action!r} outside {self.action_space}")
+        start_xy = self.world.xy.copy()
         motion = self._execute(int(action))
         new_px, reseen = self.maps.end_action()
         self.commands += 1
+        went_nowhere = float(np.hypot(*(self.world.xy - start_xy))) < STUCK_MOVE_M
+        self.stuck_now = self.stuck_now + 1 if went_nowhere else 0
+        self.stuck_streak = max(self.stuck_streak, self.stuck_now)
         self.distance_m += motion.moved_m
         self.found = self.found or motion.found
         no_move = motion.moved_m < NO_MOVE_M and abs(motion.turned_deg) < NO_TURN_DEG
@@ -878,7 +956,7 @@ class VfmEnv(gym.Env):
         return {"method": self.cfg.method, "seed": self.base_seed, "episode": self.episode,
                 "found": self.found, "failed": not self.found, "commands": self.commands,
                 "explored_px": m["explored_px"], "distance_m": self.distance_m,
-                "grer": m["grer"], "ce": m["ce"], "pe": m["pe"]}
+                "grer": m["grer"], "ce": m["ce"], "pe": m["pe"], "stuck_streak": self.stuck_streak}
 
     def _scan(self) -> bool:
         dist, kind, angles, origin = self.world.cast()
@@ -946,7 +1024,10 @@ class VfmEnv(gym.Env):
             prev = self.world.xy.copy()
             self.world.set_pose(start + (goal - start) * k / n, self.world.yaw)
             if self.world.collides():
+                touched = self.world.contact_points()
                 self.world.set_pose(prev, self.world.yaw)
+                self.maps.mark_contact(touched)
+                self._back_off(start - goal, m)
                 m.collided = True
                 return False
             m.moved_m += length / n
@@ -959,6 +1040,22 @@ class VfmEnv(gym.Env):
                     m.found = True
                     return False
         return True
+
+
+    def _back_off(self, away: np.ndarray, m: Motion) -> None:
+        """After a bump, reverse (no turning) in checked steps until the robot stands outside the
+        configuration space, so the next plan starts from a pose the planner accepts."""
+        u = away / max(float(np.hypot(*away)), 1e-12)
+        backed = 0.0
+        while self.maps.blocked_at(self.world.xy) and backed < BACKOFF_MAX_M - 1e-9:
+            prev = self.world.xy.copy()
+            self.world.set_pose(prev + BACKOFF_STEP_M * u, self.world.yaw)
+            if self.world.collides():
+                self.world.set_pose(prev, self.world.yaw)
+                return
+            backed += BACKOFF_STEP_M
+            m.moved_m += BACKOFF_STEP_M
+            m.scanned_here = False
 
 
 def random_policy(env: VfmEnv, rng: np.random.Generator) -> int:
@@ -1020,15 +1117,25 @@ class QNet(nn.Module):
         if self.input_px != LOCAL_PX:
             x = F.interpolate(x, size=(self.input_px, self.input_px), mode="area")
         x = self.backbone(self.pool(F.relu(self.stem(x), inplace=True)))
-        if not self.spatial:
-            return self.fc(x.mean(dim=(2, 3)))
-        h1, h2, h3 = self.head
-        x = F.interpolate(F.relu(h1(x), inplace=True), scale_factor=2, mode="bilinear", align_corners=False)
-        x = F.interpolate(F.relu(h2(x), inplace=True), scale_factor=2, mode="bilinear", align_corners=False)
-        x = h3(x)
-        if x.shape[-1] != LOCAL_PX:
-            x = F.interpolate(x, size=(LOCAL_PX, LOCAL_PX), mode="bilinear", align_corners=False)
-        return x.flatten(1)
+        # The head runs in fp32 even under bf16 autocast: bf16 Q-maps tie on hundreds of pixels.
+        with torch.autocast(x.device.type, enabled=False):
+            x = x.float()
+            if not self.spatial:
+                return self.fc(x.mean(dim=(2, 3)))
+            h1, h2, h3 = self.head
+            x = F.interpolate(F.relu(h1(x), inplace=True), scale_factor=2, mode="bilinear", align_corners=False)
+            x = F.interpolate(F.relu(h2(x), inplace=True), scale_factor=2, mode="bilinear", align_corners=False)
+            x = h3(x)
+            if x.shape[-1] != LOCAL_PX:
+                x = F.interpolate(x, size=(LOCAL_PX, LOCAL_PX), mode="bilinear", align_corners=False)
+            return x.flatten(1)
+
+    def watched_layers(self) -> dict[str, nn.Module]:
+        """Layers whose ReLU units the health check watches: a layer with none ever active makes the
+        Q-map constant (the head's hidden 1x1 convs; the pooled features for steering)."""
+        if self.spatial:
+            return {"head1": self.head[0], "head2": self.head[1]}
+        return {"features": self.backbone}
 
 
 def build_qnet(cfg: Config) -> QNet:
@@ -1099,6 +1206,10 @@ def load_qnet(path: Path, cfg: Config, device: torch.device) -> QNet:
 # =====================================================================================
 
 TRAIN_STREAM = 2  # random stream of the trainer's own choices (epsilon, replay sampling)
+PROBE_STREAM = 3  # random stream of the health check's fixed probe states
+HEALTH_PROBE_ROOMS, HEALTH_PROBE_STEPS = 8, 8  # probe states: 8 random-policy states in each of 8 training rooms
+HEALTH_DEAD_MAX = 0.95  # a watched layer with at least this share of units never active is dead ...
+HEALTH_SPREAD_MIN = 1e-4  # ... and so is a Q-map flatter than this (median over probes of max - min)
 
 
 class Replay:
@@ -1194,12 +1305,27 @@ def q_values(net: nn.Module, states: np.ndarray, cfg: Config, device: torch.devi
         return net(_to_device(states, device)).float()
 
 
+def greedy_action(q: np.ndarray, rng: np.random.Generator) -> int:
+    """argmax of Q-values, exact ties broken uniformly from the episode's policy stream (a plain
+    argmax sends a constant Q-map to pixel 0, 0.5 m forward-left, every time)."""
+    best = np.flatnonzero(q == q.max())
+    return int(best[0]) if best.size == 1 else int(rng.choice(best))
+
+
+def argmax_random_ties(q: torch.Tensor) -> torch.Tensor:
+    """Row-wise argmax (B, 1), exact ties broken uniformly from torch's RNG (checkpointed)."""
+    tied = q == q.max(dim=1, keepdim=True).values
+    if int(tied.sum(dim=1).max()) == 1:
+        return q.argmax(dim=1, keepdim=True)
+    return torch.where(tied, torch.rand(q.shape, device=q.device), -1.0).argmax(dim=1, keepdim=True)
+
+
 def double_dqn_targets(q2_online: torch.Tensor, q2_target: torch.Tensor, reward: torch.Tensor,
                        discount: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
     """r + discount * Q_target(s', argmax over valid a' of Q_online(s', a')); discount is 0 at terminals."""
     if valid is not None:
         q2_online = q2_online.masked_fill(~valid, -torch.inf)
-    best = q2_online.argmax(dim=1, keepdim=True)
+    best = argmax_random_ties(q2_online)
     return reward + discount * q2_target.gather(1, best).squeeze(1)
 
 
@@ -1223,6 +1349,49 @@ def fill_replay(cfg: Config, n: int, room_seed: int, policy_seed: int = 0) -> Re
     finally:
         env.close()
     return replay
+
+
+def health_probes(cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+    """Fixed states the health check reads (decoded, with their action masks): random-policy states
+    of the first training rooms, the same for every run of a config."""
+    env = VfmEnv(dataclasses.replace(cfg, command_budget=cfg.train_command_budget))
+    rng = np.random.default_rng(np.random.SeedSequence([cfg.train_seed, PROBE_STREAM]))
+    states, masks = [], []
+    try:
+        for room in range(HEALTH_PROBE_ROOMS):
+            env.reset(seed=cfg.train_seed, options={"episode": room})
+            for _ in range(HEALTH_PROBE_STEPS):
+                states.append(env._observation())
+                masks.append(env.action_mask())
+                _, _, terminated, truncated, _ = env.step(random_policy(env, rng))
+                if terminated or truncated:
+                    break
+    finally:
+        env.close()
+    return np.stack(states), np.stack(masks)
+
+
+def network_health(net: "QNet", cfg: Config, device: torch.device, probes: tuple[np.ndarray, np.ndarray]) -> dict[str, Any]:
+    """Is the network alive? Spread of its Q-values over valid actions (median over the probe
+    states) and the share of never-active ReLU units in each watched layer; `healthy` sums it up."""
+    active: dict[str, torch.Tensor] = {}
+
+    def watch(name: str) -> Callable[..., None]:
+        def hook(module: nn.Module, inputs: Any, output: torch.Tensor) -> None:
+            active[name] = (output > 0).flatten(2).any(dim=2).any(dim=0)  # per channel, over batch and pixels
+        return hook
+
+    hooks = [m.register_forward_hook(watch(name)) for name, m in net.watched_layers().items()]
+    try:
+        q = q_values(net, probes[0], cfg, device).cpu().numpy().astype(np.float64)
+    finally:
+        for h in hooks:
+            h.remove()
+    q = np.where(probes[1], q, np.nan)
+    spread = float(np.median(np.nanmax(q, axis=1) - np.nanmin(q, axis=1)))
+    dead = {f"dead_{name}": float(1.0 - a.float().mean()) for name, a in active.items()}
+    healthy = math.isfinite(spread) and spread >= HEALTH_SPREAD_MIN and max(dead.values()) < HEALTH_DEAD_MAX
+    return {"q_spread": spread, "q_mean": float(np.nanmean(q)), **dead, "healthy": bool(healthy)}
 
 
 class Learner:
@@ -1294,8 +1463,8 @@ class QPolicy:
         else:
             q = q_values(self.net, env._observation()[None], self.cfg, self.device)[0]
             q = q.masked_fill(~torch.from_numpy(env.action_mask()).to(q.device), -torch.inf)
-            action = int(q.argmax())
             self.last_q = q.cpu().numpy()
+            action = greedy_action(self.last_q, rng)
         self.last_action = action
         return action
 
@@ -1318,7 +1487,8 @@ class Trainer:
         self.replay = Replay(cfg.replay_size, cfg.use_vfm)
         self.rng = np.random.default_rng(np.random.SeedSequence([cfg.train_seed, TRAIN_STREAM]))
         self.policy = QPolicy(self.learner.net, cfg, device, 1.0)
-        self.env = VfmEnv(cfg)
+        self.env = VfmEnv(dataclasses.replace(cfg, command_budget=cfg.train_command_budget))
+        self.probes = health_probes(cfg)
         self.step = 0  # environment steps taken
         self.updates = 0
         self.episode = 0
@@ -1390,12 +1560,17 @@ class Trainer:
             "frame": self.frame, "rng": _rng_state(self.rng), "torch_rng": torch.get_rng_state(),
         }
 
+    def health(self) -> dict[str, Any]:
+        """network_health() of the online network on the run's probe states."""
+        return network_health(self.learner.net, self.cfg, self.device, self.probes)
+
     def save(self) -> None:
-        """Write checkpoint.pt (everything) and model.pt (meta + weights), each atomically."""
+        """Write models/uNNNNNN.pt (meta, weights, health: a candidate to ship) and checkpoint.pt
+        (everything, to resume), each atomically."""
         state = self.state_dict()
+        atomic_torch_save({"meta": state["meta"], "model": state["model"], "updates": self.updates,
+                           "health": self.health()}, saved_model_path(self.out, self.updates))
         atomic_torch_save(state, self.out / "checkpoint.pt")
-        atomic_torch_save({"meta": state["meta"], "model": state["model"], "updates": self.updates},
-                          self.out / "model.pt")
         self.last_good = self.updates
 
     def load(self, path: Path) -> None:
@@ -1425,6 +1600,11 @@ class Trainer:
         self.last_good = self.updates
 
 
+def saved_model_path(out: Path, updates: int) -> Path:
+    """Where a run keeps the weights it had after `updates` updates."""
+    return out / "models" / f"u{updates:06d}.pt"
+
+
 def atomic_torch_save(obj: Any, path: Path) -> None:
     """torch.save atomically: a crash never leaves a half-written checkpoint."""
     with atomic_output(path) as tmp:
@@ -1443,9 +1623,8 @@ def _rewrite_log_upto(path: Path, step: int) -> None:
     atomic_write_text(path, "".join(k + "\n" for k in keep))
 
 
-def train(cfg: Config, out: Path, on_log: Callable[[dict[str, Any]], None] | None = None,
-          stop: Callable[[int], bool] = lambda updates: False) -> dict[str, Any]:
-    """Train a method into a run directory, resuming it when it holds a checkpoint."""
+def _open_run(cfg: Config, out: Path) -> tuple["Trainer", bool]:
+    """A Trainer for a run directory: resumed from its checkpoint when there is one."""
     if cfg.policy != "learned":
         raise KitError(f"method '{cfg.method}' has nothing to train")
     device = pick_device(cfg.device)
@@ -1463,49 +1642,125 @@ def train(cfg: Config, out: Path, on_log: Callable[[dict[str, Any]], None] | Non
     # would be repeated: drop them.
     _rewrite_log_upto(out / "train.jsonl", trainer.step)
     atomic_write_text(cfg_path, config_to_toml(cfg))
-    from torch.utils.tensorboard import SummaryWriter
-    writer = SummaryWriter(str(out / "tb"), purge_step=trainer.step)
+    return trainer, resumed
+
+
+class TrainLog:
+    """Where a training run reports: train.jsonl (episode and health lines), TensorBoard, a callback."""
+
+    def __init__(self, trainer: "Trainer", on_log: Callable[[dict[str, Any]], None] | None):
+        from torch.utils.tensorboard import SummaryWriter
+        self.trainer, self.on_log = trainer, on_log
+        self.file = open(trainer.out / "train.jsonl", "a")
+        self.tb = SummaryWriter(str(trainer.out / "tb"), purge_step=trainer.step)
+        self.window = (time.perf_counter(), trainer.step)  # steps/s over the last log interval
+
+    def write(self, line: dict[str, Any]) -> None:
+        self.file.write(json.dumps(line) + "\n")
+        self.file.flush()
+
+    def after_step(self, episode_line: dict[str, Any] | None) -> None:
+        """Log what this step finished: an episode, a health check, a Q-map image."""
+        t, cfg = self.trainer, self.trainer.cfg
+        now = time.perf_counter()
+        rate = (t.step - self.window[1]) / max(now - self.window[0], 1e-9)
+        if episode_line is not None:
+            self.write({**episode_line, "steps_per_s": rate})
+            self.tb.add_scalar("episode/reward", episode_line["reward"], t.step)
+            self.tb.add_scalar("episode/length", episode_line["length"], t.step)
+        if t.step % cfg.log_every == 0:
+            info = {"step": t.step, "updates": t.updates, "episode": t.episode, "epsilon": t.policy.epsilon,
+                    "steps_per_s": rate, "loss": t.episode_losses[-1] if t.episode_losses else None,
+                    "q_max": t.episode_q[-1] if t.episode_q else None}
+            if t.updates:
+                health = t.health()
+                self.write({"kind": "health", "step": t.step, "updates": t.updates, **health})
+                info["health"] = health
+                for k, v in health.items():
+                    self.tb.add_scalar(f"health/{k}", float(v), t.step)
+            for k in ("loss", "q_max", "epsilon", "steps_per_s"):
+                if info[k] is not None:
+                    self.tb.add_scalar(f"train/{k}", info[k], t.step)
+            if self.on_log is not None:
+                self.on_log(info)
+            self.window = (now, t.step)
+        if t.step % cfg.qmap_every == 0 and t.learner.net.spatial:
+            q = t.learner.q_values(t.env._observation()[None])[0].reshape(1, LOCAL_PX, LOCAL_PX)
+            self.tb.add_image("qmap", (q - q.min()) / (q.max() - q.min() + 1e-9), t.step)
+
+    def close(self) -> None:
+        self.file.close()
+        self.tb.close()
+
+
+def train(cfg: Config, out: Path, on_log: Callable[[dict[str, Any]], None] | None = None,
+          stop: Callable[[int], bool] = lambda updates: False, workers: int = 1) -> dict[str, Any]:
+    """Train a method into a run directory (resuming it when it holds a checkpoint), then choose the
+    model to ship on the validation rooms (select_model)."""
+    trainer, resumed = _open_run(cfg, out)
+    log = TrainLog(trainer, on_log)
     status = "finished"
-    window = (time.perf_counter(), trainer.step)  # steps/s over the last log interval, not since the start
     try:
-        with open(out / "train.jsonl", "a") as log:
-            while not trainer.finished:
-                if stop(trainer.updates):
-                    status = "interrupted"
-                    break
-                line = trainer.act_and_learn()
-                now = time.perf_counter()
-                rate = (trainer.step - window[1]) / max(now - window[0], 1e-9)
-                if line is not None:
-                    line["steps_per_s"] = rate
-                    log.write(json.dumps(line) + "\n")
-                    log.flush()
-                    writer.add_scalar("episode/reward", line["reward"], trainer.step)
-                    writer.add_scalar("episode/length", line["length"], trainer.step)
-                if trainer.step % cfg.log_every == 0:
-                    losses = trainer.episode_losses
-                    info = {"step": trainer.step, "updates": trainer.updates, "episode": trainer.episode,
-                            "epsilon": trainer.policy.epsilon, "steps_per_s": rate,
-                            "loss": losses[-1] if losses else None,
-                            "q_max": trainer.episode_q[-1] if trainer.episode_q else None}
-                    for k in ("loss", "q_max", "epsilon", "steps_per_s"):
-                        if info[k] is not None:
-                            writer.add_scalar(f"train/{k}", info[k], trainer.step)
-                    if on_log is not None:
-                        on_log(info)
-                    window = (now, trainer.step)
-                if trainer.step % cfg.qmap_every == 0 and trainer.learner.net.spatial:
-                    q = trainer.learner.q_values(trainer.env._observation()[None])[0].reshape(1, LOCAL_PX, LOCAL_PX)
-                    writer.add_image("qmap", (q - q.min()) / (q.max() - q.min() + 1e-9), trainer.step)
-                if trainer.updates and trainer.updates % cfg.checkpoint_every == 0 and trainer.updates != trainer.last_good:
-                    trainer.save()
+        while not trainer.finished:
+            if stop(trainer.updates):
+                status = "interrupted"
+                break
+            log.after_step(trainer.act_and_learn())
+            if trainer.updates % cfg.checkpoint_every == 0 and trainer.updates not in (0, trainer.last_good):
+                trainer.save()
         if trainer.updates != trainer.last_good:
             trainer.save()
     finally:
-        writer.close()
+        log.close()
         trainer.env.close()
-    return {"status": status, "step": trainer.step, "updates": trainer.updates, "episodes": trainer.episode,
-            "resumed": resumed}
+    result = {"status": status, "step": trainer.step, "updates": trainer.updates,
+              "episodes": trainer.episode, "resumed": resumed}
+    if status == "finished":
+        result["selected"] = select_model(cfg, out, workers)
+    return result
+
+
+def choose_model(entries: list[dict[str, Any]], criterion: str) -> dict[str, Any] | None:
+    """The validated model to ship: healthy ones only; None when there is none."""
+    ok = [e for e in entries if e["healthy"]]
+    if not ok:
+        return None
+    if criterion == "last":
+        return max(ok, key=lambda e: e["updates"])
+    return min(ok, key=lambda e: (e["failures"], e["grer"], -e["updates"]))
+
+
+def validate_saved_model(cfg: Config, out: Path, path: Path, workers: int) -> dict[str, Any]:
+    """Health (from training) and seed-1 validation scores of one saved model of a run."""
+    data = load_checkpoint_file(path)
+    entry = {"updates": int(data["updates"]), "model": f"models/{path.name}", **data["health"]}
+    if entry["healthy"]:  # a dead network is not worth validating: it is never shipped
+        records = evaluate(cfg, cfg.select_seed, cfg.select_episodes, out / "validation" / path.stem,
+                           policy_for(cfg, path), checkpoint=path, workers=workers)
+        summary = summarize(records)
+        entry.update(seed=cfg.select_seed, episodes=len(records), grer=summary["grer"]["mean"],
+                     ce=summary["ce"]["mean"], pe_sum_over_n=summary["pe_sum_over_n"],
+                     failures=summary["failures"], max_stuck_streak=summary["max_stuck_streak"])
+    return entry
+
+
+def select_model(cfg: Config, out: Path, workers: int = 1) -> dict[str, Any]:
+    """Validate the run's saved models at every select_every updates and the last; copy the one
+    select_criterion picks to out/model.pt. No healthy model: nothing is shipped (KitError)."""
+    paths = sorted((out / "models").glob("u*.pt"))
+    due = [p for p in paths if int(p.stem[1:]) % cfg.select_every == 0 or int(p.stem[1:]) == cfg.total_updates]
+    entries = [validate_saved_model(cfg, out, p, workers) for p in due]
+    atomic_write_text(out / "validation.jsonl", "".join(json.dumps(e) + "\n" for e in entries))
+    chosen = choose_model(entries, cfg.select_criterion)
+    if chosen is None:
+        with contextlib.suppress(FileNotFoundError):
+            (out / "model.pt").unlink()
+        raise KitError(f"{out}: no healthy network among the validated models "
+                       f"({', '.join(e['model'] for e in entries)}); nothing shipped (see validation.jsonl)")
+    copy_atomic(out / chosen["model"], out / "model.pt")
+    selected = {"criterion": cfg.select_criterion, **chosen}
+    atomic_write_text(out / "selected.json", json.dumps(selected, indent=2) + "\n")
+    return selected
 
 
 # =====================================================================================
@@ -1513,7 +1768,7 @@ def train(cfg: Config, out: Path, on_log: Callable[[dict[str, Any]], None] | Non
 # =====================================================================================
 
 RECORD_FIELDS = ("method", "seed", "episode", "found", "failed", "commands", "explored_px",
-                 "distance_m", "grer", "ce", "pe")
+                 "distance_m", "grer", "ce", "pe", "stuck_streak")
 Policy = Callable[[VfmEnv, np.random.Generator], int]
 
 
@@ -1697,6 +1952,9 @@ def _record_problem(rec: dict[str, Any]) -> str | None:
     for key in ("ce", "pe"):
         if rec.get(key) is not None and not number(rec[key]):
             return f"'{key}' must be a finite number or null"
+    streak = rec.get("stuck_streak")  # absent in the authors' file and in runs before it existed
+    if streak is not None and not (isinstance(streak, int) and not isinstance(streak, bool) and streak >= 0):
+        return "'stuck_streak' must be a whole number >= 0 or absent"
     return None
 
 
@@ -1722,6 +1980,7 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
     """Mean and (population) std of every metric; PE also as the paper's sum over valid / N."""
     n = len(records)
     pe_valid = [r["pe"] for r in records if r.get("pe") is not None]
+    streaks = [r["stuck_streak"] for r in records if r.get("stuck_streak") is not None]
     return {
         "method": records[0]["method"] if records else None,
         "seed": records[0].get("seed") if records else None,
@@ -1734,6 +1993,7 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
         "commands": _stats([r["commands"] for r in records]),
         "explored_px": _stats([r["explored_px"] for r in records]),
         "distance_m": _stats([r["distance_m"] for r in records]),
+        "max_stuck_streak": max(streaks) if streaks else None,  # longest run of commands that went nowhere
     }
 
 
@@ -1791,6 +2051,7 @@ def evaluate(cfg: Config, seed: int, episodes: int, out: Path, policy: Policy,
                 min(workers, len(todo)), initializer=_worker_init, initargs=(cfg, checkpoint)))
             results: Iterator[dict[str, Any]] = pool.imap(_worker_episode, todo)
         else:
+            stack.callback(torch.set_num_threads, torch.get_num_threads())  # a trainer's threads stay
             torch.set_num_threads(1)  # batch-1 inference: the same numbers as in a worker
             env = VfmEnv(cfg)
             stack.callback(env.close)
@@ -2197,6 +2458,8 @@ def read_train_log(path: Path) -> list[dict[str, Any]]:
     for no, text in enumerate(path.read_text().splitlines(), 1):
         try:
             row = json.loads(text)
+            if isinstance(row, dict) and row.get("kind") == "health":
+                continue
             rows.append({"step": int(row["step"]), "reward": float(row["reward"]),
                          "length": int(row["length"])})
         except (json.JSONDecodeError, KeyError, TypeError, ValueError):
@@ -2467,7 +2730,7 @@ def render_cmd(
                       f"GRER {rec['grer']:.3f}")
 
 
-def _train_with_progress(cfg: Config, out: Path) -> dict[str, Any]:
+def _train_with_progress(cfg: Config, out: Path, workers: int = 2) -> dict[str, Any]:
     """train() with a rich progress bar (plain lines when stderr is no terminal); Ctrl-C saves a
     checkpoint and raises typer.Exit(130)."""
     threads = use_all_cores()
@@ -2490,20 +2753,27 @@ def _train_with_progress(cfg: Config, out: Path) -> dict[str, Any]:
 
             def on_log(info: dict[str, Any]) -> None:
                 loss = "-" if info["loss"] is None else f"{info['loss']:.4g}"
-                text = (f"eps {info['epsilon']:.2f}  loss {loss}  episodes {info['episode']}  "
+                health = info.get("health")
+                alive = "" if health is None else (f"  Q spread {health['q_spread']:.3g}"
+                                                   + ("" if health["healthy"] else " [bold red]UNHEALTHY[/]"))
+                text = (f"eps {info['epsilon']:.2f}  loss {loss}{alive}  episodes {info['episode']}  "
                         f"{info['steps_per_s']:.2f} steps/s")
                 progress.update(task, completed=info["step"], info=text)
                 if not interactive:
                     err.print(f"train {cfg.method}: step {info['step']}/{total_steps}, "
                               f"updates {info['updates']}, {text}")
 
-            result = train(cfg, out, on_log, stop=lambda updates: stop["asked"])
+            result = train(cfg, out, on_log, stop=lambda updates: stop["asked"], workers=workers)
     finally:
         signal.signal(signal.SIGINT, previous)
     if result["status"] == "interrupted":
         err.print(f"interrupted at update {result['updates']}: checkpoint saved in {out}; "
                   "rerun the same command to resume")
         raise typer.Exit(130)
+    sel = result["selected"]
+    err.print(f"shipped the model at {sel['updates']} updates ({cfg.select_criterion} on {sel['episodes']} rooms "
+              f"of seed {sel['seed']}): GRER {sel['grer']:.3f}, {sel['failures']} failed, "
+              f"Q spread {sel['q_spread']:.3g}; see {out / 'validation.jsonl'}")
     return result
 
 
@@ -2514,12 +2784,15 @@ def train_cmd(
     config: Path | None = ConfigOpt,
     device: str | None = DeviceOpt,
     updates: int | None = typer.Option(None, "--updates", min=1, help="override total_updates"),
+    workers: int = typer.Option(2, "--workers", "-w", min=1, help="processes for the validation episodes"),
 ) -> None:
-    """Train a learned method (double DQN): checkpoints, train.jsonl and TensorBoard in DIR."""
+    """Train a learned method (double DQN) into DIR: checkpoints, a model per checkpoint, train.jsonl
+    (episodes and health), TensorBoard; then validate on seed 1 and ship the chosen DIR/model.pt."""
     cfg = _config(config, method, device=device, total_updates=updates)
-    result = _train_with_progress(cfg, out)
+    result = _train_with_progress(cfg, out, workers)
     out_console.print(f"trained {cfg.method}: {result['updates']} updates, {result['episodes']} episodes; "
-                      f"wrote {out / 'model.pt'}, {out / 'checkpoint.pt'}, {out / 'train.jsonl'}")
+                      f"wrote {out / 'model.pt'} (chosen: {out / 'selected.json'}), {out / 'checkpoint.pt'}, "
+                      f"{out / 'train.jsonl'}")
 
 
 @app.command("tables")
@@ -2609,7 +2882,7 @@ def reproduce_cmd(
         cfg = load_config(config, method, overrides)
 
         def train_stage(cfg: Config = cfg, method: str = method) -> None:
-            _train_with_progress(cfg, work / method)
+            _train_with_progress(cfg, work / method, workers)
             (out / "models").mkdir(parents=True, exist_ok=True)
             copy_atomic(work / method / "model.pt", out / "models" / f"{method}.pt")
 
@@ -2626,7 +2899,7 @@ def reproduce_cmd(
         # The logs travel with the artifacts (the checkpoints in WORK are too big to ship), so the
         # curves can be replotted from a clone: `vfm.py curves --runs artifacts/training/METHOD ...`.
         for m in LEARNED_METHODS:
-            for name in ("train.jsonl", "config.toml"):
+            for name in ("train.jsonl", "config.toml", "validation.jsonl", "selected.json"):
                 copy_atomic(work / m / name, out / "training" / m / name)
         plot_training([out / "training" / m for m in LEARNED_METHODS], out / "training-curves.png")
 

@@ -41,20 +41,60 @@ def test_path_around_a_wall_of_obstacles_reaches_goal_without_collision(empty_cf
     env.close()
 
 
-def test_drive_into_wall_stops_with_collision_penalty(empty_cfg):
+def test_drive_into_wall_stops_with_collision_penalty_and_backs_off(empty_cfg):
     cfg = vfm.load_config(None, "st-com", {"obstacles_min": 0, "obstacles_max": 0})
     env = make_env(cfg, xy=(1.25, 0.0), yaw=0.0)
     _, reward, _, _, info = env.step(0)  # straight ahead, 0.25 m, but the wall is 0.19 m away
     assert info["collided"] and reward == -15000.0
+    # It stopped at the wall, then reversed (a bump, not a stop at the face) until it stands outside
+    # the configuration space, so the next plan starts from a pose the planner accepts.
     limit = cfg.room_size_m / 2 - vfm.ROBOT_HULL_RADIUS_M
-    assert limit - vfm.MOVE_STEP_M <= env.world.xy[0] <= limit
-    assert info["moved_m"] == pytest.approx(env.world.xy[0] - 1.25, abs=1e-9)  # the partial segment counts
+    x = env.world.xy[0]
+    assert limit - vfm.MOVE_STEP_M - vfm.BACKOFF_MAX_M <= x <= cfg.room_size_m / 2 - vfm.ROBOT_RADIUS_M
+    assert not env.maps.blocked_at(env.world.xy) and not env.world.collides()
+    assert env.world.yaw == 0.0  # reversing does not turn
+    there_and_back = (limit - 1.25) + (limit - x)
+    assert info["moved_m"] == pytest.approx(there_and_back, abs=vfm.MOVE_STEP_M)
     assert env.distance_m == pytest.approx(info["moved_m"])
-    assert not env.world.collides()
     # It can still turn away and drive off.
     _, reward, _, _, info = env.step(9)
     assert not info["collided"] and env.world.xy[0] < 1.25
     env.close()
+
+
+def test_a_bump_beside_the_robot_becomes_a_known_obstacle(empty_cfg):
+    # An obstacle's corner beside the robot, behind its sensor's 90 deg view: only the bump reveals it.
+    env = make_env(empty_cfg, xy=(0.0, 0.0), yaw=0.0, obstacles=[(-0.03, 0.109)])
+    corner_row, corner_col = env.maps.to_px(np.array([0.02, 0.059]))
+    assert not (env.maps.seg == vfm.OBSTACLE).any()  # unseen so far
+    _, _, _, _, info = env.step(local_action(0.26, -0.15))  # 30 deg to the left, past the corner
+    assert info["collided"]
+    near = env.maps.seg[corner_row - 2:corner_row + 3, corner_col - 2:corner_col + 3]
+    assert (near == vfm.OBSTACLE).any() and env.maps.cspace[corner_row, corner_col]
+    assert not env.maps.blocked_at(env.world.xy)  # it backed off out of the new configuration space
+    env.close()
+
+
+def test_pressed_against_an_obstacle_the_robot_gets_past_it(empty_cfg):
+    """The stuck-after-contact trap: pressed against an obstacle with the goal beyond it, repeating
+    the command to that goal gets the robot past in a few commands."""
+    gap = 0.0005  # half a millimetre between the robot's hull and the obstacle's face
+    centre = vfm.ROBOT_HULL_RADIUS_M + empty_cfg.obstacle_size_m / 2 + gap
+    diagonal = (vfm.ROBOT_HULL_RADIUS_M + empty_cfg.obstacle_size_m / math.sqrt(2) + gap) / math.sqrt(2)
+    for obstacle in ([(centre, 0.0)], [(centre, 0.03)], [(diagonal, -diagonal)]):  # ahead, off-centre, corner
+        env = make_env(empty_cfg, xy=(0.0, 0.0), yaw=0.0, obstacles=obstacle)
+        goal = np.array([0.45, 0.0])
+        for _ in range(4):
+            d = goal - env.world.xy
+            yaw = env.world.yaw
+            fwd = d[0] * math.cos(yaw) + d[1] * math.sin(yaw)
+            right = d[0] * math.sin(yaw) - d[1] * math.cos(yaw)
+            env.step(local_action(float(np.clip(fwd, -0.45, 0.45)), float(np.clip(right, -0.45, 0.45))))
+            if np.hypot(*(env.world.xy - goal)) < vfm.ROBOT_RADIUS_M + 0.03:
+                break
+        assert np.hypot(*(env.world.xy - goal)) < vfm.ROBOT_RADIUS_M + 0.03, obstacle
+        assert env.stuck_streak <= 1
+        env.close()
 
 
 def test_no_movement_is_penalised(empty_cfg):

@@ -93,7 +93,7 @@ def test_a_few_updates_on_a_fixed_batch_lower_the_loss():
 def _strip(path: Path) -> list[dict]:
     rows = [json.loads(l) for l in path.read_text().splitlines()]
     for r in rows:
-        r.pop("steps_per_s")
+        r.pop("steps_per_s", None)
     return rows
 
 

@@ -1,4 +1,5 @@
 """Rewards against hand-computed values; GRER / CE / PE on a tiny synthetic map."""
+import dataclasses
 import math
 
 import numpy as np
@@ -13,8 +14,13 @@ def test_sigmoid_penalty_hand_computed():
     assert got == pytest.approx(2 / (1 + math.exp(-2)) + 2 / (1 + math.exp(-3)))
 
 
-def test_incremental_and_none_penalties():
-    assert vfm.revisit_penalty("incremental", np.array([2, 3, 5]), 100) == pytest.approx(0.10)
+def test_incremental_penalty_in_its_three_readings_and_none():
+    f = np.array([2, 3, 5])
+    assert vfm.revisit_penalty("incremental-sum", f, 100) == pytest.approx(10.0)  # the text: no divisor
+    assert vfm.revisit_penalty("incremental", f, 100) == pytest.approx(0.10)  # the formula: / size(G)
+    # The authors' code: mean of f over every pixel seen in the action (new pixels count f = 1).
+    assert vfm.revisit_penalty("incremental-mean", f, 100, new_px=5) == pytest.approx((10 + 5) / 8)
+    assert vfm.revisit_penalty("incremental-mean", np.zeros(0), 100, new_px=0) == 0.0  # theirs was 0/0
     assert vfm.revisit_penalty("none", np.array([2, 3, 5]), 100) == 0.0
     assert vfm.revisit_penalty("sigmoid", np.zeros(0), 100) == 0.0
 
@@ -26,7 +32,10 @@ def test_step_reward_cases():
     counts = np.array([2, 2, 4])
     assert vfm.step_reward(sig, 10, counts, 147456, False) == pytest.approx(
         10 - 2 * 2 / (1 + math.exp(-2)) - 2 / (1 + math.exp(-4)))
-    assert vfm.step_reward(inc, 10, counts, 147456, False) == pytest.approx(10 - 8 / 147456)
+    # The sam-vfm preset reads the incremental penalty as the text does: sum of f, unscaled.
+    assert vfm.step_reward(inc, 10, counts, 147456, False) == pytest.approx(10 - 8)
+    literal = dataclasses.replace(inc, penalty="incremental")
+    assert vfm.step_reward(literal, 10, counts, 147456, False) == pytest.approx(10 - 8 / 147456)
     assert vfm.step_reward(sam, 10, counts, 147456, False) == 10.0
     # A collision or no movement replaces the step's reward, whatever was seen.
     assert vfm.step_reward(sig, 5000, counts, 147456, True) == -15000.0
