@@ -197,3 +197,117 @@ def test_epsilon_schedule():
     assert vfm.epsilon_at(cfg, 1000) == 1.0
     assert vfm.epsilon_at(cfg, 2500) == pytest.approx(0.55)
     assert vfm.epsilon_at(cfg, 4000) == pytest.approx(0.1) and vfm.epsilon_at(cfg, 40000) == pytest.approx(0.1)
+
+
+class ConstantQ(torch.nn.Module):
+    """A dead network: the same Q-value for every action of every state."""
+
+    spatial = True
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.zeros(x.shape[0], vfm.LOCAL_PX * vfm.LOCAL_PX)
+
+
+def test_a_constant_q_map_does_not_always_choose_pixel_0_and_replays_the_same():
+    cfg = smoke()
+    env = vfm.VfmEnv(cfg)
+    policy = vfm.QPolicy(ConstantQ(), cfg, torch.device("cpu"), epsilon=0.0)
+
+    def first_choice(seed: int, episode: int) -> int:
+        env.reset(seed=seed, options={"episode": episode})
+        return policy(env, np.random.default_rng(np.random.SeedSequence([seed, episode, vfm.POLICY_STREAM])))
+
+    picks = [first_choice(1, e) for e in range(6)]
+    assert 0 not in picks and len(set(picks)) > 1  # ties are broken at random, not to pixel 0
+    assert all(env.action_mask()[a] for a in picks[-1:])  # and only among valid actions
+    assert [first_choice(1, e) for e in range(6)] == picks  # the same (seed, episode), the same pixel
+    env.close()
+
+
+def test_double_dqn_target_breaks_ties_at_random_among_valid_actions():
+    torch.manual_seed(0)
+    q_online = torch.zeros(200, 4)  # every action tied
+    q_target = torch.tensor([[0.0, 1.0, 2.0, 3.0]]).repeat(200, 1)
+    valid = torch.tensor([[True, True, True, False]]).repeat(200, 1)
+    y = vfm.double_dqn_targets(q_online, q_target, torch.zeros(200), torch.ones(200), valid)
+    assert set(y.tolist()) == {0.0, 1.0, 2.0}  # each valid tied action is chosen, never the masked one
+
+
+def _kill_head(net: vfm.QNet) -> None:
+    """Make the head's first ReLU layer never active: the Q-map becomes the last bias everywhere."""
+    with torch.no_grad():
+        net.head[0].weight.zero_()
+        net.head[0].bias.fill_(-1.0)
+
+
+def test_the_health_check_tells_a_dead_head_from_a_live_one():
+    cfg = smoke()
+    probes = vfm.health_probes(cfg)
+    net = vfm.build_qnet(cfg)
+    alive = vfm.network_health(net, cfg, torch.device("cpu"), probes)
+    assert alive["healthy"] and alive["q_spread"] > vfm.HEALTH_SPREAD_MIN
+    _kill_head(net)
+    dead = vfm.network_health(net, cfg, torch.device("cpu"), probes)
+    assert not dead["healthy"] and dead["q_spread"] == 0.0 and dead["dead_head1"] == 1.0
+    steer = vfm.build_qnet(smoke("st-com"))
+    assert vfm.network_health(steer, smoke("st-com"), torch.device("cpu"), vfm.health_probes(smoke("st-com")))["healthy"]
+
+
+def _dies_after(n: int):
+    real = vfm.Learner.update
+
+    def update(self, replay, idx):
+        out = real(self, replay, idx)
+        if self.opt.state and getattr(self, "_updates", 0) >= n:
+            _kill_head(self.net)
+        self._updates = getattr(self, "_updates", 0) + 1
+        return out
+    return update
+
+
+def test_a_run_whose_network_dies_ships_its_last_healthy_model(tmp_path, monkeypatch):
+    cfg = smoke(total_updates=60, checkpoint_every=20, select_every=20, learning_starts=40, log_every=10)
+    monkeypatch.setattr(vfm.Learner, "update", _dies_after(30))
+    result = vfm.train(cfg, tmp_path / "run")
+    rows = [json.loads(l) for l in (tmp_path / "run" / "validation.jsonl").read_text().splitlines()]
+    assert [(r["updates"], r["healthy"]) for r in rows] == [(20, True), (40, False), (60, False)]
+    assert "grer" in rows[0] and "grer" not in rows[1]  # a dead network is not even validated
+    assert result["selected"]["updates"] == 20
+    shipped = torch.load(tmp_path / "run" / "model.pt", weights_only=True)
+    assert shipped["updates"] == 20 and shipped["health"]["healthy"]
+    health = [json.loads(l) for l in (tmp_path / "run" / "train.jsonl").read_text().splitlines()
+              if json.loads(l).get("kind") == "health"]
+    assert health[0]["healthy"] and not health[-1]["healthy"]  # train.jsonl watched it die
+
+
+def test_a_run_that_is_never_healthy_ships_nothing(tmp_path, monkeypatch):
+    cfg = smoke(total_updates=40, checkpoint_every=20, select_every=20, learning_starts=40)
+    monkeypatch.setattr(vfm.Learner, "update", _dies_after(0))
+    with pytest.raises(vfm.KitError, match="no healthy network"):
+        vfm.train(cfg, tmp_path / "run")
+    assert not (tmp_path / "run" / "model.pt").exists()
+    assert (tmp_path / "run" / "models" / "u000040.pt").exists()  # kept, for a post-mortem
+
+
+def test_selection_prefers_no_failures_then_lowest_grer():
+    rows = [dict(updates=1000, healthy=True, failures=0, grer=0.9),
+            dict(updates=2000, healthy=True, failures=1, grer=0.3),
+            dict(updates=3000, healthy=True, failures=0, grer=0.6),
+            dict(updates=4000, healthy=False)]
+    assert vfm.choose_model(rows, "grer-no-failures")["updates"] == 3000
+    assert vfm.choose_model(rows, "last")["updates"] == 3000  # the last *healthy* one
+    assert vfm.choose_model(rows[1:2], "grer-no-failures")["updates"] == 2000
+    assert vfm.choose_model(rows[3:], "grer-no-failures") is None
+
+
+def test_training_episodes_have_their_own_command_cap(tmp_path):
+    cfg = smoke(total_updates=10, learning_starts=40, train_command_budget=7)
+    vfm.train(cfg, tmp_path / "run")
+    lengths = [json.loads(l)["length"] for l in (tmp_path / "run" / "train.jsonl").read_text().splitlines()
+               if "length" in json.loads(l)]
+    assert lengths and max(lengths) <= 7 and cfg.command_budget == 40  # evaluation keeps its own
+
+
+def test_the_test_seed_cannot_choose_models():
+    with pytest.raises(vfm.KitError, match="select_seed.*test set"):
+        smoke(select_seed=9)

@@ -1,5 +1,6 @@
 """Rewards against hand-computed values; GRER / CE / PE on a tiny synthetic map."""
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -109,3 +110,26 @@ def test_episode_record_is_consistent(empty_cfg):
     assert rec["commands"] == 1 and rec["explored_px"] == int((env.maps.vfm[env.maps.room] > 0).sum())
     assert rec["ce"] == pytest.approx(rec["explored_px"] / rec["commands"])
     env.close()
+
+
+def test_stuck_streak_is_the_longest_run_of_commands_that_went_nowhere(empty_cfg):
+    env = make_env(empty_cfg)
+    here = vfm.LOCAL_CENTRE_PX * vfm.LOCAL_PX + vfm.LOCAL_CENTRE_PX  # the robot's own pixel: no motion
+    for a in [here, here, here, here - 30, here, here]:  # three in place, a move, two in place
+        env.step(a)
+    assert env.record()["stuck_streak"] == 3
+    recs = [env.record(), {**env.record(), "episode": 1, "stuck_streak": 5}]
+    assert vfm.summarize(recs)["max_stuck_streak"] == 5
+    env.close()
+
+
+def test_records_without_stuck_streak_still_read(tmp_path):
+    # The authors' file and runs made before the field existed lack it: summaries say None.
+    path = tmp_path / "old.jsonl"
+    path.write_text(json.dumps(dict(method="rand", seed=9, episode=0, found=True, failed=False, commands=3,
+                                    explored_px=100, distance_m=2.0, grer=0.5)) + "\n")
+    recs = vfm.parse_records(path)
+    assert vfm.summarize(recs)["max_stuck_streak"] is None
+    path.write_text(path.read_text().replace('"grer": 0.5', '"grer": 0.5, "stuck_streak": -1'))
+    with pytest.raises(vfm.KitError, match="stuck_streak"):
+        vfm.parse_records(path)
