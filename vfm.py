@@ -347,6 +347,7 @@ TURN_STEP_DEG = 5.0  # collision check spacing while turning on the spot
 ROOM_STREAM, POLICY_STREAM = 0, 1  # independent random streams per (seed, episode)
 
 KIND_NONE, KIND_WALL, KIND_OBSTACLE, KIND_TARGET = 0, 1, 2, 3  # what a sensor ray hit
+SCENE_GROUP, ROBOT_GROUP = 1, 2  # PyBullet collision filter groups: sensor rays test SCENE_GROUP only
 
 
 @dataclass(frozen=True)
@@ -444,6 +445,12 @@ class World:
             basePosition=[room.target[0], room.target[1], th])
         self.robot_id = c.createMultiBody(
             0, c.createCollisionShape(pb.GEOM_CYLINDER, radius=ROBOT_HULL_RADIUS_M, height=ROBOT_HEIGHT_M))
+        # The sensor sits inside the robot's hull (0.051 m < 0.058 m): in some poses Bullet reports
+        # rays leaving the hull as hits at distance 0, i.e. phantom obstacles under the robot. Rays
+        # test the scene only; contacts (getClosestPoints between two bodies) ignore the filter.
+        for body in (*self.static_ids, self.target_id):
+            c.setCollisionFilterGroupMask(body, -1, SCENE_GROUP, SCENE_GROUP | ROBOT_GROUP)
+        c.setCollisionFilterGroupMask(self.robot_id, -1, ROBOT_GROUP, SCENE_GROUP)
         self.set_pose(room.robot_xy, room.robot_yaw)
 
     def set_pose(self, xy: np.ndarray, yaw: float) -> None:
@@ -473,7 +480,7 @@ class World:
         start = np.column_stack([np.broadcast_to(origin, dirs.shape), np.full(len(dirs), RAY_HEIGHT_M)])
         end = start.copy()
         end[:, :2] += r * dirs
-        hits = self.client.rayTestBatch(start.tolist(), end.tolist())
+        hits = self.client.rayTestBatch(start.tolist(), end.tolist(), collisionFilterMask=SCENE_GROUP)
         frac = np.array([h[2] for h in hits])
         ids = np.array([h[0] for h in hits])
         kind = np.select([ids == self.target_id, ids == self.static_ids[0], ids >= 0],

@@ -134,3 +134,16 @@ def test_observation_channels_per_method():
         obs, _ = env.reset(seed=1)
         assert obs.shape == (channels, 128, 128) and obs.dtype == np.float32
         env.close()
+
+
+def test_sensor_rays_never_hit_the_robot_itself(empty_cfg):
+    # The sensor sits inside the robot's hull; in this pose (met in seed-1 room 8) Bullet reported 45
+    # of 91 rays as hits at distance 0 on the robot's own body: phantom obstacles under the robot,
+    # which trapped it inside its own configuration space for 270 commands.
+    env = make_env(empty_cfg)
+    env.world.set_pose(np.array([1.433590610265596, -0.504665460192397]), -1.5707557438135806)
+    dist, kind, _, _ = env.world.cast()
+    assert not (kind == vfm.KIND_OBSTACLE).any()  # an empty room: only walls can be hit
+    env.world.set_pose(np.array([1.45, -0.5]), 0.0)  # the hull inside the wall
+    assert env.world.collides()  # contacts still see the robot
+    env.close()
