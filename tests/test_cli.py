@@ -140,12 +140,17 @@ def test_train_smoke_then_eval_and_render_its_checkpoint(tmp_path):
     out = tmp_path / "train"
     p = run("train", "--method", "sam-vfm-sig", "--config", str(SMOKE), "--out", str(out))
     assert p.returncode == 0, p.stderr
-    for name in ("model.pt", "checkpoint.pt", "config.toml", "train.jsonl"):
+    for name in ("model.pt", "checkpoint.pt", "config.toml", "train.jsonl", "validation.jsonl", "selected.json"):
         assert (out / name).is_file()
     assert any((out / "tb").glob("events.out.tfevents.*"))
     lines = [json.loads(l) for l in (out / "train.jsonl").read_text().splitlines()]
-    assert lines and {"step", "episode", "reward", "loss", "q_max", "epsilon", "steps_per_s"} <= set(lines[-1])
-    assert lines[-1]["updates"] <= 200 and lines[-1]["epsilon"] == pytest.approx(0.1)
+    episodes = [l for l in lines if l.get("kind") != "health"]
+    health = [l for l in lines if l.get("kind") == "health"]
+    assert episodes and {"step", "episode", "reward", "loss", "q_max", "epsilon", "steps_per_s"} <= set(episodes[-1])
+    assert episodes[-1]["updates"] <= 200 and episodes[-1]["epsilon"] == pytest.approx(0.1)
+    assert health and {"q_spread", "dead_head1", "dead_head2", "healthy"} <= set(health[-1])
+    assert sorted(p.name for p in (out / "models").glob("u*.pt")) == ["u000100.pt", "u000200.pt"]
+    assert "shipped the model at" in p.stderr  # the choice is said, with its seed-1 scores
     ev = tmp_path / "eval"
     p = run("eval", "--method", "sam-vfm-sig", "--config", str(SMOKE), "--checkpoint", str(out / "model.pt"),
             "--episodes", "2", "--out", str(ev))
