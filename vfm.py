@@ -75,6 +75,8 @@ POLICIES = ("learned", "random", "frontier")
 PRECISIONS = ("fp32", "bf16")
 DEVICES = ("auto", "cpu", "cuda")
 SELECT_CRITERIA = ("grer-no-failures", "last")
+CHOICES = {"method": METHODS, "penalty": PENALTIES, "action": ACTIONS, "policy": POLICIES,
+           "precision": PRECISIONS, "device": DEVICES, "select_criterion": SELECT_CRITERIA}  # str fields
 TEST_SEED = 9  # the paper's evaluation rooms: the test set, never used to choose anything
 
 # Each method is a preset over the same config fields; a config file may override any of them
@@ -185,20 +187,9 @@ def validate_config(cfg: Config) -> Config:
         value = getattr(cfg, name)
         if not math.isfinite(value) or value < 0:
             raise bad(name, "must be a finite number >= 0")
-    if cfg.method not in METHODS:
-        raise bad("method", f"choose from {', '.join(METHODS)}")
-    if cfg.penalty not in PENALTIES:
-        raise bad("penalty", f"choose from {', '.join(PENALTIES)}")
-    if cfg.action not in ACTIONS:
-        raise bad("action", f"choose from {', '.join(ACTIONS)}")
-    if cfg.policy not in POLICIES:
-        raise bad("policy", f"choose from {', '.join(POLICIES)}")
-    if cfg.precision not in PRECISIONS:
-        raise bad("precision", f"choose from {', '.join(PRECISIONS)}")
-    if cfg.device not in DEVICES:
-        raise bad("device", f"choose from {', '.join(DEVICES)}")
-    if cfg.select_criterion not in SELECT_CRITERIA:
-        raise bad("select_criterion", f"choose from {', '.join(SELECT_CRITERIA)}")
+    for name, allowed in CHOICES.items():
+        if getattr(cfg, name) not in allowed:
+            raise bad(name, f"choose from {', '.join(allowed)}")
     if cfg.select_seed == TEST_SEED:
         raise bad("select_seed", f"seed {TEST_SEED} is the test set; choose models on another seed (1)")
     if cfg.select_seed < 0:
