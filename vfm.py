@@ -662,7 +662,7 @@ class Maps:
         to the obstacle: clearing its whole disk would let the next path graze the same face."""
         row, col = (int(v) for v in self.to_px(xy))
         blocked = self.cspace[r0:r1, c0:c1].copy()
-        if self.cspace[row, col]:
+        if self.blocked_at(xy):
             rr, cc = self.escape_disk(row, col)
             inside = (rr >= r0) & (rr < r1) & (cc >= c0) & (cc < c1)
             blocked[rr[inside] - r0, cc[inside] - c0] = False
@@ -1349,10 +1349,15 @@ def fill_replay(cfg: Config, n: int, room_seed: int, policy_seed: int = 0) -> Re
     return replay
 
 
+def training_env(cfg: Config) -> VfmEnv:
+    """An env for training rooms: episodes cut at train_command_budget, not the evaluation budget."""
+    return VfmEnv(dataclasses.replace(cfg, command_budget=cfg.train_command_budget))
+
+
 def health_probes(cfg: Config) -> tuple[np.ndarray, np.ndarray]:
     """Fixed states the health check reads (decoded, with their action masks): random-policy states
     of the first training rooms, the same for every run of a config."""
-    env = VfmEnv(dataclasses.replace(cfg, command_budget=cfg.train_command_budget))
+    env = training_env(cfg)
     rng = np.random.default_rng(np.random.SeedSequence([cfg.train_seed, PROBE_STREAM]))
     states, masks = [], []
     try:
@@ -1485,7 +1490,7 @@ class Trainer:
         self.replay = Replay(cfg.replay_size, cfg.use_vfm)
         self.rng = np.random.default_rng(np.random.SeedSequence([cfg.train_seed, TRAIN_STREAM]))
         self.policy = QPolicy(self.learner.net, cfg, device, 1.0)
-        self.env = VfmEnv(dataclasses.replace(cfg, command_budget=cfg.train_command_budget))
+        self.env = training_env(cfg)
         self.probes = health_probes(cfg)
         self.step = 0  # environment steps taken
         self.updates = 0
