@@ -75,8 +75,10 @@ POLICIES = ("learned", "random", "frontier")
 PRECISIONS = ("fp32", "bf16")
 DEVICES = ("auto", "cpu", "cuda")
 SELECT_CRITERIA = ("grer-no-failures", "last")
+DISCOUNTS = ("command", "distance")
 CHOICES = {"method": METHODS, "penalty": PENALTIES, "action": ACTIONS, "policy": POLICIES,
-           "precision": PRECISIONS, "device": DEVICES, "select_criterion": SELECT_CRITERIA}  # str fields
+           "precision": PRECISIONS, "device": DEVICES, "select_criterion": SELECT_CRITERIA,
+           "discount_by": DISCOUNTS}  # str fields
 TEST_SEED = 9  # the paper's evaluation rooms: the test set, never used to choose anything
 
 # Each method is a preset over the same config fields; a config file may override any of them
@@ -139,8 +141,9 @@ class Config:
     momentum: float = 0.9  # SGD momentum
     weight_decay: float = 1e-4  # SGD weight decay
     grad_clip: float = 10.0  # gradient-norm clip
-    gamma: float = 0.99  # discount per gamma_distance_m travelled ...
-    gamma_distance_m: float = 0.25  # ... so a step's discount is gamma ** (metres / this)
+    gamma: float = 0.99  # discount per command (the paper's equations) ...
+    discount_by: str = "command"  # ... or "distance": gamma ** (metres / gamma_distance_m), the authors' code
+    gamma_distance_m: float = 0.25  # metres per factor gamma when discount_by = "distance"
     target_update: int = 1000  # environment steps between target-network copies
     eps_start: float = 1.0  # epsilon when learning starts ...
     eps_end: float = 0.1  # ... decays linearly to this ...
@@ -1318,6 +1321,13 @@ def argmax_random_ties(q: torch.Tensor) -> torch.Tensor:
     return torch.where(tied, torch.rand(q.shape, device=q.device), -1.0).argmax(dim=1, keepdim=True)
 
 
+def step_discount(cfg: Config, moved_m: np.ndarray, terminal: np.ndarray) -> np.ndarray:
+    """Each transition's discount (float32), 0 at terminals. Per distance (the authors' code) a turn
+    on the spot travels 0 m and is not discounted at all, so a loop of turns has no finite value."""
+    exponent = moved_m / cfg.gamma_distance_m if cfg.discount_by == "distance" else np.ones_like(moved_m)
+    return (cfg.gamma ** exponent * ~np.asarray(terminal, bool)).astype(np.float32)
+
+
 def double_dqn_targets(q2_online: torch.Tensor, q2_target: torch.Tensor, reward: torch.Tensor,
                        discount: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
     """r + discount * Q_target(s', argmax over valid a' of Q_online(s', a')); discount is 0 at terminals."""
@@ -1420,8 +1430,8 @@ class Learner:
         s2, codes2 = replay.states(replay.s2[idx])
         action = torch.from_numpy(replay.action[idx]).to(self.device)
         reward = torch.from_numpy(replay.reward[idx] * cfg.reward_scale).to(self.device)
-        discount = cfg.gamma ** (replay.moved[idx] / cfg.gamma_distance_m) * (~replay.terminal[idx])
-        discount_t = torch.from_numpy(discount.astype(np.float32)).to(self.device)
+        discount = step_discount(cfg, replay.moved[idx], replay.terminal[idx])
+        discount_t = torch.from_numpy(discount).to(self.device)
         mask = None
         if self.net.spatial:
             mask = torch.from_numpy(valid_actions(codes2).reshape(len(idx), -1)).to(self.device)

@@ -64,6 +64,21 @@ def test_double_dqn_target_on_a_hand_made_batch():
     assert torch.allclose(y, torch.tensor([1.0 + 0.99 ** 2 * 30.0, -2.0]))
 
 
+def test_every_command_is_discounted_even_a_turn_on_the_spot():
+    moved = np.array([0.0, 0.25, 0.5, 0.3], np.float32)  # a turn on the spot, 0.25 m, 0.5 m, a terminal
+    terminal = np.array([False, False, False, True])
+    per_command = vfm.step_discount(smoke(), moved, terminal)
+    assert np.allclose(per_command, [0.99, 0.99, 0.99, 0.0])  # the paper's equations: gamma per command
+    per_metre = vfm.step_discount(smoke(discount_by="distance"), moved, terminal)
+    assert np.allclose(per_metre, [1.0, 0.99, 0.99 ** 2, 0.0])  # the authors' code: a turn is free
+    # why the paper's reading is the default: with discount 1, a loop of turns that each cost p has
+    # Q = -p + Q, which no finite value satisfies; with 0.99 it settles at -p / (1 - 0.99)
+    q, p = 0.0, 1.0
+    for _ in range(3000):
+        q = -p + per_command[0] * q
+    assert abs(q - (-p / (1 - 0.99))) < 1e-3
+
+
 def test_replay_stores_states_compactly_and_exactly():
     cfg = smoke()
     env = vfm.VfmEnv(cfg)
