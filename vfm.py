@@ -1,10 +1,23 @@
 #!/usr/bin/env python3
 """VFM exploration kit: spatial action maps + visit frequency maps, in one file.
 
-Reproduces "Spatial Action Maps Augmented with Visit Frequency Maps for Exploration Tasks":
-a robot in a PyBullet room explores until it sees a target cube. Sections, in data-flow order:
-config, world, sensing and maps, actions and rewards, metrics, environment, evaluation,
-rendering, benchmark, CLI. `python vfm.py --help` lists the commands.
+Reproduces "Spatial Action Maps Augmented with Visit Frequency Maps for Exploration Tasks": a robot
+in a PyBullet room explores until it sees a target cube. Sections, in data-flow order:
+
+  config                        Config (defaults: the paper), TOML and --set loading, validation, files
+  world                         seeded rooms; the PyBullet scene, contacts and sensor rays
+  sensing and maps              scans -> overhead map, configuration space, VFM; planner; local state
+  actions, rewards and metrics  spatial goals, revisit penalties, GRER / CE / PE, the record schema
+  environment                   VfmEnv (gymnasium): one command per step
+  policies                      RAND, epsilon-greedy over a Q-network, FRONTIER
+  network                       the ResNet-18 Q-network and its checkpoints
+  replay and training           compact replay, double DQN, health checks, the training loop, selection
+  evaluation and tables         seeded evaluation, records, Tables 4.1-4.4 and Figure 4.1
+  rendering                     GIFs of episodes, training curves
+  benchmark                     env step and update timings
+  CLI                           train, eval, render, tables, paper-tables, reproduce, curves, bench
+
+`python vfm.py --help` lists the commands.
 """
 from __future__ import annotations
 
@@ -13,6 +26,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import sys
 import time
 import tomllib
@@ -21,37 +35,6 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 import numpy as np
-
-
-@contextlib.contextmanager
-def _quiet_stdout() -> Iterator[None]:
-    """Silence C-level prints on fds 1 and 2 (pybullet's banner and 'argv[0]=' clutter every command)."""
-    try:
-        sys.stdout.flush()
-        sys.stderr.flush()
-        saved = [os.dup(1), os.dup(2)]
-    except (OSError, ValueError):  # no real fds (e.g. captured by a test runner)
-        yield
-        return
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, 1)
-        os.dup2(devnull, 2)
-        yield
-    finally:
-        with contextlib.suppress(Exception):  # C stdio buffers what it printed: flush it here, not at exit
-            import ctypes
-            ctypes.CDLL(None).fflush(None)
-        for fd, copy in ((1, saved[0]), (2, saved[1])):
-            os.dup2(copy, fd)
-            os.close(copy)
-        os.close(devnull)
-
-
-with _quiet_stdout():
-    import pybullet as pb
-    from pybullet_utils import bullet_client
-
 import gymnasium as gym
 import torch
 import torch.nn.functional as F
@@ -68,6 +51,11 @@ class KitError(Exception):
 # config
 # =====================================================================================
 
+# The map geometry every section shares (the config's limits and the action space depend on it).
+PIXELS_PER_M = 128  # all maps: 1 px = 7.8 mm
+LOCAL_PX = 128  # local state and action maps are 128 x 128 px ...
+LOCAL_HALF_M = LOCAL_PX / PIXELS_PER_M / 2  # ... covering 1.0 x 1.0 m around the robot
+
 METHODS = ("sam-vfm-sig", "sam-vfm", "sam", "st-com", "rand", "frontier")
 PENALTIES = ("sigmoid", "incremental-sum", "incremental", "incremental-mean", "none")
 ACTIONS = ("spatial", "steering")
@@ -80,6 +68,7 @@ CHOICES = {"method": METHODS, "penalty": PENALTIES, "action": ACTIONS, "policy":
            "precision": PRECISIONS, "device": DEVICES, "select_criterion": SELECT_CRITERIA,
            "discount_by": DISCOUNTS}  # str fields
 TEST_SEED = 9  # the paper's evaluation rooms: the test set, never used to choose anything
+LABEL_CHARS = re.compile(r"[a-z0-9._-]{1,40}")  # a label names files and table rows
 
 # Each method is a preset over the same config fields; a config file may override any of them
 # (that is how an ablation is written: a config, not a code branch).
@@ -96,9 +85,11 @@ LEARNED_METHODS = tuple(m for m in METHODS if METHOD_PRESETS[m]["policy"] == "le
 
 @dataclass(frozen=True)
 class Config:
-    """Every knob of the kit; defaults are the paper's (REFERENCE.md where the paper is vague)."""
+    """Every knob of the kit; defaults are the paper's, and where the paper is vague the authors' code
+    (README, "Deviations", says where and why we differ from either)."""
 
     method: str = "sam-vfm-sig"  # name of the method preset these settings came from
+    label: str = "sam-vfm-sig"  # the name records and tables use: the method's, unless an ablation sets its own
     # --- world ---
     room_size_m: float = 3.0  # side of the square room's interior
     obstacles_min: int = 1  # fewest obstacle cubes per room
@@ -163,7 +154,7 @@ class Config:
         """This config with a method preset applied (the preset's fields only)."""
         if method not in METHOD_PRESETS:
             raise KitError(f"unknown method '{method}' (choose from: {', '.join(METHODS)})")
-        return dataclasses.replace(self, method=method, **METHOD_PRESETS[method])
+        return dataclasses.replace(self, method=method, label=method, **METHOD_PRESETS[method])
 
     @property
     def channels(self) -> int:
@@ -176,65 +167,58 @@ class Config:
         return LOCAL_PX * LOCAL_PX if self.action == "spatial" else self.steering_directions
 
 
+def _finite_number(v: Any) -> bool:
+    """A real number (not a bool), finite."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+# What each field's value must be: (fields, test of one value, what the error says). Checked in order.
+FIELD_RULES: list[tuple[tuple[str, ...], Callable[[Any], bool], str]] = [
+    (("room_size_m", "obstacle_size_m", "target_size_m", "sensor_range_m", "scan_every_m",
+      "scan_every_deg", "steering_step_m", "lr", "gamma_distance_m", "reward_scale"),
+     lambda v: _finite_number(v) and v > 0, "must be a positive number"),
+    (("obstacle_gap_m", "min_target_distance_m", "collision_penalty", "momentum", "weight_decay",
+      "grad_clip"), lambda v: _finite_number(v) and v >= 0, "must be a finite number >= 0"),
+    (("gamma", "eps_start", "eps_end", "eval_epsilon"), lambda v: 0.0 <= v <= 1.0, "must lie in [0, 1]"),
+    (("net_width", "total_updates", "replay_size", "batch_size", "target_update", "eps_steps",
+      "checkpoint_every", "log_every", "qmap_every", "select_every", "select_episodes",
+      "train_command_budget", "command_budget", "steering_directions"), lambda v: v >= 1, "must be >= 1"),
+    (("obstacles_min", "train_seed", "select_seed"), lambda v: v >= 0, "must be >= 0"),
+    (("sensor_rays",), lambda v: v >= 2, "must be >= 2"),
+    (("net_input_px",), lambda v: v in (16, 32, 64, 128), "must be one of 16, 32, 64, 128 (128 divided by a power of two)"),
+    (("room_size_m",), lambda v: 1.0 <= v <= 20.0, "must lie in [1, 20] m"),
+    (("sensor_fov_deg",), lambda v: 0 < v <= 180, "must lie in (0, 180]"),
+    (("sensor_range_m", "steering_step_m"), lambda v: v <= LOCAL_HALF_M, f"must be <= {LOCAL_HALF_M} m (half the local map)"),
+    (("label",), lambda v: bool(LABEL_CHARS.fullmatch(v)), "must be 1-40 of a-z, 0-9, '.', '_', '-'"),
+]
+# Rules between fields: (field, test of the config, what the error says).
+CROSS_RULES: list[tuple[str, Callable[[Any], bool], Callable[[Any], str]]] = [
+    ("select_seed", lambda c: c.select_seed != TEST_SEED,
+     lambda c: f"seed {TEST_SEED} is the test set; choose models on another seed (1)"),
+    ("learning_starts", lambda c: c.learning_starts >= c.batch_size, lambda c: f"must be >= batch_size ({c.batch_size})"),
+    ("replay_size", lambda c: c.replay_size >= c.batch_size, lambda c: f"must be >= batch_size ({c.batch_size})"),
+    ("obstacles_max", lambda c: c.obstacles_max >= c.obstacles_min,
+     lambda c: f"must be >= obstacles_min ({c.obstacles_min})"),
+    ("label", lambda c: c.label == c.method or c.label not in METHODS,
+     lambda c: f"names another method; an ablation of {c.method} needs a label of its own"),
+]
+
+
 def validate_config(cfg: Config) -> Config:
-    """Raise KitError naming the first field whose value makes no sense."""
+    """Raise KitError naming the first field whose value makes no sense (FIELD_RULES, CHOICES, CROSS_RULES)."""
     def bad(name: str, why: str) -> KitError:
         return KitError(f"config field '{name}' = {getattr(cfg, name)!r}: {why}")
 
-    for name in ("room_size_m", "obstacle_size_m", "target_size_m", "sensor_range_m",
-                 "scan_every_m", "scan_every_deg", "steering_step_m"):
-        value = getattr(cfg, name)
-        if not math.isfinite(value) or value <= 0:
-            raise bad(name, "must be a positive number")
-    for name in ("obstacle_gap_m", "min_target_distance_m", "collision_penalty"):
-        value = getattr(cfg, name)
-        if not math.isfinite(value) or value < 0:
-            raise bad(name, "must be a finite number >= 0")
     for name, allowed in CHOICES.items():
         if getattr(cfg, name) not in allowed:
             raise bad(name, f"choose from {', '.join(allowed)}")
-    if cfg.select_seed == TEST_SEED:
-        raise bad("select_seed", f"seed {TEST_SEED} is the test set; choose models on another seed (1)")
-    if cfg.select_seed < 0:
-        raise bad("select_seed", "must be >= 0")
-    for name in ("net_width", "total_updates", "replay_size", "batch_size", "target_update",
-                 "eps_steps", "checkpoint_every", "log_every", "qmap_every", "select_every",
-                 "select_episodes", "train_command_budget"):
-        if getattr(cfg, name) < 1:
-            raise bad(name, "must be >= 1")
-    if cfg.net_input_px not in (16, 32, 64, 128):
-        raise bad("net_input_px", "must be one of 16, 32, 64, 128 (128 divided by a power of two)")
-    if cfg.learning_starts < cfg.batch_size:
-        raise bad("learning_starts", f"must be >= batch_size ({cfg.batch_size})")
-    if cfg.replay_size < cfg.batch_size:
-        raise bad("replay_size", f"must be >= batch_size ({cfg.batch_size})")
-    for name in ("lr", "gamma_distance_m", "reward_scale"):
-        if not math.isfinite(getattr(cfg, name)) or getattr(cfg, name) <= 0:
-            raise bad(name, "must be a positive number")
-    for name in ("momentum", "weight_decay", "grad_clip"):
-        if not math.isfinite(getattr(cfg, name)) or getattr(cfg, name) < 0:
-            raise bad(name, "must be a finite number >= 0")
-    for name in ("gamma", "eps_start", "eps_end", "eval_epsilon"):
-        if not 0.0 <= getattr(cfg, name) <= 1.0:
-            raise bad(name, "must lie in [0, 1]")
-    if cfg.obstacles_min < 0:
-        raise bad("obstacles_min", "must be >= 0")
-    if cfg.obstacles_max < cfg.obstacles_min:
-        raise bad("obstacles_max", f"must be >= obstacles_min ({cfg.obstacles_min})")
-    if not 1.0 <= cfg.room_size_m <= 20.0:
-        raise bad("room_size_m", "must lie in [1, 20] m")
-    if not 0 < cfg.sensor_fov_deg <= 180:
-        raise bad("sensor_fov_deg", "must lie in (0, 180]")
-    if cfg.sensor_range_m > LOCAL_HALF_M:
-        raise bad("sensor_range_m", f"must be <= {LOCAL_HALF_M} m (half the local map)")
-    if cfg.sensor_rays < 2:
-        raise bad("sensor_rays", "must be >= 2")
-    if cfg.steering_directions < 1:
-        raise bad("steering_directions", "must be >= 1")
-    if cfg.steering_step_m > LOCAL_HALF_M:
-        raise bad("steering_step_m", f"must be <= {LOCAL_HALF_M} m")
-    if cfg.command_budget < 1:
-        raise bad("command_budget", "must be >= 1")
+    for names, test, why in FIELD_RULES:
+        for name in names:
+            if not test(getattr(cfg, name)):
+                raise bad(name, why)
+    for name, test, why_of in CROSS_RULES:
+        if not test(cfg):
+            raise bad(name, why_of(cfg))
     return cfg
 
 
@@ -243,16 +227,16 @@ _FIELD_TYPES = {f.name: f.type for f in dataclasses.fields(Config)}
 
 def _coerce(name: str, value: Any) -> Any:
     """Check one TOML value against the field's type (ints are accepted for floats)."""
-    kind = _FIELD_TYPES[name]
+    type_name = _FIELD_TYPES[name]
     ok = {
         "float": isinstance(value, (int, float)) and not isinstance(value, bool),
         "int": isinstance(value, int) and not isinstance(value, bool),
         "bool": isinstance(value, bool),
         "str": isinstance(value, str),
-    }[kind]
+    }[type_name]
     if not ok:
-        raise KitError(f"config field '{name}' = {value!r}: expected {kind}")
-    return float(value) if kind == "float" else value
+        raise KitError(f"config field '{name}' = {value!r}: expected {type_name}")
+    return float(value) if type_name == "float" else value
 
 
 def load_config(path: Path | None, method: str, overrides: dict[str, Any] | None = None) -> Config:
@@ -267,16 +251,36 @@ def load_config(path: Path | None, method: str, overrides: dict[str, Any] | None
             raise KitError(f"config file not found: {path}") from None
         except tomllib.TOMLDecodeError as exc:
             raise KitError(f"config file {path} is not valid TOML: {exc}") from None
-        for key, value in data.items():
-            if key not in _FIELD_TYPES:
-                raise KitError(f"config file {path}: unknown field '{key}'")
-            if key == "method":
-                raise KitError(f"config file {path}: 'method' is chosen with --method, not in a config")
-            values[key] = _coerce(key, value)
+        values = {key: _field_value(key, value, f"config file {path}") for key, value in data.items()}
     for key, value in (overrides or {}).items():
         if value is not None:
-            values[key] = _coerce(key, value)
+            values[key] = _field_value(key, value, "override")
     return validate_config(dataclasses.replace(cfg, **values))
+
+
+def _field_value(key: str, value: Any, where: str) -> Any:
+    """A value for a named config field from a file, an option or --set, type-checked."""
+    if key not in _FIELD_TYPES:
+        raise KitError(f"{where}: unknown field '{key}'")
+    if key == "method":
+        raise KitError(f"{where}: 'method' is chosen with --method, not in a config")
+    return _coerce(key, value)
+
+
+def parse_sets(items: list[str]) -> dict[str, Any]:
+    """`--set KEY=VALUE` options as config overrides: VALUE is read as a TOML value (3, 0.5, true,
+    "text"); a bare word is text. A one-field ablation needs no file."""
+    values: dict[str, Any] = {}
+    for item in items:
+        key, eq, text = (part.strip() for part in item.partition("="))
+        if not eq or not key:
+            raise KitError(f"--set '{item}': expected KEY=VALUE, e.g. --set penalty=none")
+        try:
+            value = tomllib.loads(f"v = {text}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = text
+        values[key] = _field_value(key, value, f"--set {key}")
+    return values
 
 
 def config_to_toml(cfg: Config) -> str:
@@ -319,9 +323,59 @@ def atomic_write_text(path: Path, text: str) -> None:
         tmp.write_text(text)
 
 
+def copy_atomic(src: Path, dst: Path) -> None:
+    """Copy a file atomically."""
+    import shutil
+    with atomic_output(dst) as tmp:
+        shutil.copyfile(src, tmp)
+
+
+def claim_run_dir(out: Path, cfg: Config) -> Path:
+    """Create a run directory, or accept one made with this very config; returns the path of its
+    config.toml (the caller writes it once the rest of the directory checks out)."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise KitError(f"cannot create {out}: {exc.strerror}") from None
+    cfg_path = out / "config.toml"
+    if cfg_path.exists() and cfg_path.read_text() != config_to_toml(cfg):
+        raise KitError(f"{out} holds a run with a different config ({cfg_path}); use another --out")
+    return cfg_path
+
+
 # =====================================================================================
 # world
 # =====================================================================================
+
+@contextlib.contextmanager
+def _quiet_stdout() -> Iterator[None]:
+    """Silence C-level prints on fds 1 and 2 (pybullet's banner and 'argv[0]=' clutter every command)."""
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        saved = [os.dup(1), os.dup(2)]
+    except (OSError, ValueError):  # no real fds (e.g. captured by a test runner)
+        yield
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        os.dup2(devnull, 2)
+        yield
+    finally:
+        with contextlib.suppress(Exception):  # C stdio buffers what it printed: flush it here, not at exit
+            import ctypes
+            ctypes.CDLL(None).fflush(None)
+        for fd, copy in ((1, saved[0]), (2, saved[1])):
+            os.dup2(copy, fd)
+            os.close(copy)
+        os.close(devnull)
+
+
+with _quiet_stdout():
+    import pybullet as pb
+    from pybullet_utils import bullet_client
+
 
 ROBOT_LENGTH_M = 0.10  # upstream robot footprint, along its heading
 ROBOT_WIDTH_M = 0.06
@@ -340,7 +394,7 @@ MOVE_STEP_M = 0.01  # collision check spacing while driving (less than half the 
 TURN_STEP_DEG = 5.0  # collision check spacing while turning on the spot
 ROOM_STREAM, POLICY_STREAM = 0, 1  # independent random streams per (seed, episode)
 
-KIND_NONE, KIND_WALL, KIND_OBSTACLE, KIND_TARGET = 0, 1, 2, 3  # what a sensor ray hit
+HIT_NONE, HIT_WALL, HIT_OBSTACLE, HIT_TARGET = 0, 1, 2, 3  # what a sensor ray hit (not map codes)
 SCENE_GROUP, ROBOT_GROUP = 1, 2  # PyBullet collision filter groups: sensor rays test SCENE_GROUP only
 
 
@@ -477,9 +531,9 @@ class World:
         hits = self.client.rayTestBatch(start.tolist(), end.tolist(), collisionFilterMask=SCENE_GROUP)
         frac = np.array([h[2] for h in hits])
         ids = np.array([h[0] for h in hits])
-        kind = np.select([ids == self.target_id, ids == self.static_ids[0], ids >= 0],
-                         [KIND_TARGET, KIND_WALL, KIND_OBSTACLE], KIND_NONE)
-        return frac * r, kind, angles, origin
+        what = np.select([ids == self.target_id, ids == self.static_ids[0], ids >= 0],
+                         [HIT_TARGET, HIT_WALL, HIT_OBSTACLE], HIT_NONE)
+        return frac * r, what, angles, origin
 
     def close(self) -> None:
         """Disconnect this environment's PyBullet client."""
@@ -491,9 +545,6 @@ class World:
 # sensing and maps
 # =====================================================================================
 
-PIXELS_PER_M = 128  # all maps: 1 px = 7.8 mm
-LOCAL_PX = 128  # local state and action maps are 128 x 128 px ...
-LOCAL_HALF_M = LOCAL_PX / PIXELS_PER_M / 2  # ... covering 1.0 x 1.0 m around the robot
 LOCAL_CENTRE_PX = LOCAL_PX // 2  # the robot sits at local pixel (64, 64), heading up
 MAP_MARGIN_M = 0.75  # grid margin outside the room, so every rotated local crop stays inside it
 PLAN_HALF_PX = int(math.ceil(LOCAL_HALF_M * math.sqrt(2) * PIXELS_PER_M)) + 1  # planning window half-size
@@ -518,6 +569,19 @@ LOCAL_FWD_M = np.repeat(((LOCAL_CENTRE_PX - _LOCAL_IDX) / PIXELS_PER_M)[:, None]
 LOCAL_RIGHT_M = np.repeat(((_LOCAL_IDX - LOCAL_CENTRE_PX) / PIXELS_PER_M)[None, :], LOCAL_PX, axis=0)
 LOCAL_ROBOT_DISK = np.hypot(LOCAL_FWD_M, LOCAL_RIGHT_M) <= ROBOT_RADIUS_M
 LOCAL_ROBOT_BOX = (np.abs(LOCAL_FWD_M) <= ROBOT_LENGTH_M / 2) & (np.abs(LOCAL_RIGHT_M) <= ROBOT_WIDTH_M / 2)
+
+
+def local_to_world(xy: np.ndarray, yaw: float, fwd: Any, right: Any) -> np.ndarray:
+    """World (x, y) (..., 2) of points `fwd` metres ahead of and `right` metres right of a pose."""
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    return np.stack([xy[0] + fwd * cy + right * sy, xy[1] + fwd * sy - right * cy], axis=-1)
+
+
+def world_to_local(xy: np.ndarray, yaw: float, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(forward, right) metres of world points (..., 2) seen from a pose: local_to_world's inverse."""
+    d = pts - xy
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    return d[..., 0] * cy + d[..., 1] * sy, d[..., 0] * sy - d[..., 1] * cy
 
 
 class Maps:
@@ -556,20 +620,23 @@ class Maps:
         self._box = [self.n, 0, self.n, 0]
         self.scans = 0
 
+    def to_grid(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Continuous global (row, col) of world points (..., 2): pixel (r, c) spans [r, r + 1)."""
+        xy = np.asarray(xy, dtype=float)
+        return (self.extent_m - xy[..., 1]) * PIXELS_PER_M, (xy[..., 0] + self.extent_m) * PIXELS_PER_M
+
     def to_px(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Global (row, col) of world points (..., 2), clipped to the grid."""
-        xy = np.asarray(xy, dtype=float)
-        col = np.floor((xy[..., 0] + self.extent_m) * PIXELS_PER_M).astype(np.int64)
-        row = np.floor((self.extent_m - xy[..., 1]) * PIXELS_PER_M).astype(np.int64)
+        row, col = (np.floor(v).astype(np.int64) for v in self.to_grid(xy))
         return np.clip(row, 0, self.n - 1), np.clip(col, 0, self.n - 1)
 
     def to_world(self, row: np.ndarray, col: np.ndarray) -> np.ndarray:
         """World (x, y) of pixel centres."""
         return np.stack([self.col_x[col], self.row_y[row]], axis=-1)
 
-    def integrate_scan(self, dist: np.ndarray, kind: np.ndarray, angles: np.ndarray,
+    def integrate_scan(self, dist: np.ndarray, what: np.ndarray, angles: np.ndarray,
                        origin: np.ndarray, yaw: float) -> None:
-        """Mark one scan: floor up to each ray's hit, hit pixels by class; only the touched window."""
+        """Mark one scan: floor up to each ray's hit, hit pixels by class (`what`: HIT_*); only the touched window."""
         cfg = self.cfg
         self.scans += 1
         reach = int(math.ceil(cfg.sensor_range_m * PIXELS_PER_M)) + 2
@@ -587,13 +654,13 @@ class Maps:
         seg = self.seg[r0:r1, c0:c1]
         seg[visible & (seg == UNKNOWN)] = FLOOR  # free never overwrites a seen obstacle
         self.seen_action[r0:r1, c0:c1] |= visible
-        hit = kind != KIND_NONE
-        if hit.any():
+        struck = what != HIT_NONE
+        if struck.any():
             # A hit point, pushed half a pixel along its ray, lies inside the thing it hit.
-            d = dist[hit] + 0.5 / PIXELS_PER_M
-            pts = origin + d[:, None] * np.stack([np.cos(angles[hit]), np.sin(angles[hit])], axis=1)
+            d = dist[struck] + 0.5 / PIXELS_PER_M
+            pts = origin + d[:, None] * np.stack([np.cos(angles[struck]), np.sin(angles[struck])], axis=1)
             hr, hc = self.to_px(pts)
-            cls = np.where(kind[hit] == KIND_TARGET, TARGET, OBSTACLE).astype(np.uint8)  # walls: obstacles
+            cls = np.where(what[struck] == HIT_TARGET, TARGET, OBSTACLE).astype(np.uint8)  # walls: obstacles
             fresh = (self.seg[hr, hc] != OBSTACLE) & (self.seg[hr, hc] != TARGET)
             self.seg[hr, hc] = np.maximum(self.seg[hr, hc], cls)
             self.seen_action[hr, hc] = True
@@ -714,12 +781,9 @@ class Maps:
 
     def local_indices(self, xy: np.ndarray, yaw: float) -> tuple[np.ndarray, np.ndarray]:
         """Global (row, col) under every local-map pixel, rotated so the heading points up."""
-        cy, sy = math.cos(yaw), math.sin(yaw)
-        x = xy[0] + LOCAL_FWD_M * cy + LOCAL_RIGHT_M * sy
-        y = xy[1] + LOCAL_FWD_M * sy - LOCAL_RIGHT_M * cy
-        return self.to_px(np.stack([x, y], axis=-1))
+        return self.to_px(local_to_world(xy, yaw, LOCAL_FWD_M, LOCAL_RIGHT_M))
 
-    def local_state(self, xy: np.ndarray, yaw: float) -> "Frame":
+    def local_state(self, xy: np.ndarray, yaw: float) -> "LocalState":
         """The robot-centred, heading-up 128x128 crops, compactly: overhead codes, VFM, distance."""
         rows, cols = self.local_indices(xy, yaw)
         overhead = self.seg[rows, cols]
@@ -728,19 +792,19 @@ class Maps:
         size = self.plan_costs.shape[0]
         dist = self.plan_costs[np.clip(rows - r0, 0, size - 1), np.clip(cols - c0, 0, size - 1)]
         dist = np.where(np.isfinite(dist), np.minimum(dist / PIXELS_PER_M, DIST_CAP_M), DIST_CAP_M)
-        return Frame(overhead=overhead, vfm=self.vfm[rows, cols], distance=dist.astype(np.float16))
+        return LocalState(overhead=overhead, vfm=self.vfm[rows, cols], distance=dist.astype(np.float16))
 
 
 @dataclass(frozen=True)
-class Frame:
-    """One local state as stored (about 80 KB): what the network sees is decode_frames() of it."""
+class LocalState:
+    """One local state as stored (about 80 KB): what the network sees is decode_states() of it."""
 
     overhead: np.ndarray  # (..., 128, 128) uint8 codes: unknown, floor, obstacle, target, robot
     vfm: np.ndarray  # (..., 128, 128) uint16 visit counts
     distance: np.ndarray  # (..., 128, 128) float16 shortest-path distance from the robot, metres
 
 
-def decode_frames(overhead: np.ndarray, vfm: np.ndarray | None, distance: np.ndarray) -> np.ndarray:
+def decode_states(overhead: np.ndarray, vfm: np.ndarray | None, distance: np.ndarray) -> np.ndarray:
     """State channels (..., C, 128, 128) float32: overhead, robot disk, [VFM], distance."""
     robot = np.broadcast_to(LOCAL_ROBOT_DISK.astype(np.float32), overhead.shape)
     chans = [OVERHEAD_LEVELS[overhead], robot] + ([vfm.astype(np.float32)] if vfm is not None else [])
@@ -753,7 +817,7 @@ def valid_actions(overhead: np.ndarray) -> np.ndarray:
 
 
 # =====================================================================================
-# actions and rewards
+# actions, rewards and metrics
 # =====================================================================================
 
 NO_MOVE_M = 0.005  # less than this travelled ...
@@ -763,7 +827,7 @@ BACKOFF_MAX_M = 0.05  # after a bump the robot reverses at most this far ...
 BACKOFF_STEP_M = 0.005  # ... in checked steps of this, until it stands outside the configuration space
 
 
-def revisit_penalty(kind: str, counts: np.ndarray, room_px: int, new_px: int = 0) -> float:
+def revisit_penalty(penalty: str, counts: np.ndarray, room_px: int, new_px: int = 0) -> float:
     """Penalty of one action from the updated visit counts f of its re-seen pixels (and its new ones).
 
     sigmoid: sum 2 / (1 + e^-f) (the paper's SAM-VFM-SIG). The incremental penalty in three readings:
@@ -773,18 +837,18 @@ def revisit_penalty(kind: str, counts: np.ndarray, room_px: int, new_px: int = 0
     (the authors' code; 0 when nothing was seen, where theirs was 0/0). none: 0.
     """
     f = counts.astype(np.float64)
-    if kind == "sigmoid":
+    if penalty == "sigmoid":
         return float(np.sum(2.0 / (1.0 + np.exp(-f))))
-    if kind == "incremental-sum":
+    if penalty == "incremental-sum":
         return float(f.sum())
-    if kind == "incremental":
+    if penalty == "incremental":
         return float(f.sum() / max(room_px, 1))
-    if kind == "incremental-mean":
+    if penalty == "incremental-mean":
         seen = f.size + new_px
         return float((f.sum() + new_px) / seen) if seen else 0.0  # new pixels have f = 1
-    if kind == "none":
+    if penalty == "none":
         return 0.0
-    raise ValueError(f"unknown penalty {kind!r}")
+    raise ValueError(f"unknown penalty {penalty!r}")
 
 
 def step_reward(cfg: Config, new_px: int, reseen_counts: np.ndarray, room_px: int, failed_move: bool) -> float:
@@ -815,9 +879,7 @@ def truncate_path(start: np.ndarray, waypoints: list[np.ndarray], shorten_m: flo
 def spatial_goal(xy: np.ndarray, yaw: float, action: int) -> np.ndarray:
     """World point of a spatial action (a pixel of the heading-up local map)."""
     i, j = divmod(int(action), LOCAL_PX)
-    fwd, right = LOCAL_FWD_M[i, j], LOCAL_RIGHT_M[i, j]
-    return np.array([xy[0] + fwd * math.cos(yaw) + right * math.sin(yaw),
-                     xy[1] + fwd * math.sin(yaw) - right * math.cos(yaw)])
+    return local_to_world(xy, yaw, LOCAL_FWD_M[i, j], LOCAL_RIGHT_M[i, j])
 
 
 @dataclass
@@ -833,12 +895,26 @@ class Motion:
     scanned_here: bool = False  # the latest pose has been scanned (skip a duplicate final scan)
 
 
-# =====================================================================================
-# metrics
-# =====================================================================================
-
 METRICS = ("grer", "ce", "pe")
 PE_MIN_DISTANCE_M = 1.0  # PE counts only episodes that travelled more than this (Section 4.2)
+
+# One line of episodes.jsonl per episode, fields in file order: field -> (what its value must be,
+# required when read). "method" holds the config's label (the method's name unless an ablation
+# sets one). The authors' released file has no seed, ce, pe or stuck_streak.
+RECORD_SCHEMA: dict[str, tuple[str, bool]] = {
+    "method": ("label", True), "seed": ("count", False), "episode": ("count", True),
+    "found": ("flag", True), "failed": ("flag", True), "commands": ("count", True),
+    "explored_px": ("count", True), "distance_m": ("amount", True), "grer": ("amount", True),
+    "ce": ("number", False), "pe": ("number", False), "stuck_streak": ("count", False),
+}
+RECORD_FIELDS = tuple(RECORD_SCHEMA)
+
+
+def efficiency(explored_px: int, commands: int, distance_m: float) -> tuple[float | None, float | None]:
+    """CE (explored px per command) and PE (per metre; None unless the robot went over 1 m)."""
+    ce = float(explored_px / commands) if commands > 0 else None
+    pe = float(explored_px / distance_m) if distance_m > PE_MIN_DISTANCE_M else None
+    return ce, pe
 
 
 def episode_metrics(vfm_room: np.ndarray, commands: int, distance_m: float) -> dict[str, Any]:
@@ -846,8 +922,7 @@ def episode_metrics(vfm_room: np.ndarray, commands: int, distance_m: float) -> d
     counts = vfm_room[vfm_room > 0].astype(np.int64)
     explored = int(counts.size)
     grer = float((counts - 1).sum() / explored) if explored else 0.0
-    ce = float(explored / commands) if commands > 0 else None
-    pe = float(explored / distance_m) if distance_m > PE_MIN_DISTANCE_M else None
+    ce, pe = efficiency(explored, commands, distance_m)
     return {"explored_px": explored, "grer": grer, "ce": ce, "pe": pe}
 
 
@@ -881,7 +956,7 @@ class VfmEnv(gym.Env):
         self.stuck_streak = 0  # the longest such run this episode
         self.found = False
         self.done = False
-        self.state: Frame | None = None
+        self.state: LocalState | None = None
         self.trail: list[np.ndarray] = []
 
     # -- gymnasium API --
@@ -902,7 +977,7 @@ class VfmEnv(gym.Env):
         self.maps.end_action()
         self.maps.plan_from(self.world.xy)
         self.state = self.maps.local_state(self.world.xy, self.world.yaw)
-        return self._observation(), {"episode": self.episode, "found": self.found}
+        return self.observation(), {"episode": self.episode, "found": self.found}
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict]:
         """Execute one command; reward per Section 3.3; terminated = target seen."""
@@ -934,16 +1009,17 @@ class VfmEnv(gym.Env):
         }
         if self.done:
             info["episode_record"] = self.record()
-        return self._observation(), reward, terminated, truncated, info
+        return self.observation(), reward, terminated, truncated, info
 
     def close(self) -> None:
         """Release the PyBullet client."""
         self.world.close()
 
     # -- helpers --
-    def _observation(self) -> np.ndarray:
+    def observation(self) -> np.ndarray:
+        """The current state as the network sees it (C, 128, 128), decoded from the stored one."""
         s = self.state
-        return decode_frames(s.overhead, s.vfm if self.cfg.use_vfm else None, s.distance)
+        return decode_states(s.overhead, s.vfm if self.cfg.use_vfm else None, s.distance)
 
     def action_mask(self) -> np.ndarray:
         """Valid actions: spatial pixels not on a known obstacle or wall; every steering command."""
@@ -954,18 +1030,18 @@ class VfmEnv(gym.Env):
     def record(self) -> dict[str, Any]:
         """This episode's metrics so far, as one episodes.jsonl record."""
         m = episode_metrics(self.maps.vfm[self.maps.room], self.commands, self.distance_m)
-        return {"method": self.cfg.method, "seed": self.base_seed, "episode": self.episode,
-                "found": self.found, "failed": not self.found, "commands": self.commands,
-                "explored_px": m["explored_px"], "distance_m": self.distance_m,
-                "grer": m["grer"], "ce": m["ce"], "pe": m["pe"], "stuck_streak": self.stuck_streak}
+        values = {"method": self.cfg.label, "seed": self.base_seed, "episode": self.episode,
+                  "found": self.found, "failed": not self.found, "commands": self.commands,
+                  "distance_m": self.distance_m, "stuck_streak": self.stuck_streak, **m}
+        return {k: values[k] for k in RECORD_FIELDS}
 
     def _scan(self) -> bool:
-        dist, kind, angles, origin = self.world.cast()
-        self.maps.integrate_scan(dist, kind, angles, origin, self.world.yaw)
+        dist, what, angles, origin = self.world.cast()
+        self.maps.integrate_scan(dist, what, angles, origin, self.world.yaw)
         self.trail.append(self.world.xy.copy())
         if self.on_scan is not None:
             self.on_scan(self)
-        return bool((kind == KIND_TARGET).any())
+        return bool((what == HIT_TARGET).any())
 
     def _execute(self, action: int) -> Motion:
         """Turn-then-drive along the command's waypoints, scanning on the way, stopping on contact."""
@@ -996,52 +1072,56 @@ class VfmEnv(gym.Env):
 
     def _turn_to(self, target_yaw: float, m: Motion) -> bool:
         """Turn on the spot in checked increments; False when it collided or found the target."""
-        start = self.world.yaw
+        xy, start = self.world.xy, self.world.yaw
         delta = (target_yaw - start + math.pi) % (2 * math.pi) - math.pi
         n = int(math.ceil(abs(math.degrees(delta)) / TURN_STEP_DEG))
-        for k in range(1, n + 1):
-            prev = self.world.yaw
-            self.world.set_pose(self.world.xy, start + delta * k / n)
-            if self.world.collides():
-                self.world.set_pose(self.world.xy, prev)
-                m.collided = True
-                return False
-            m.turned_deg += math.degrees(abs(delta) / n)
-            m.scanned_here = False
-            m.since_scan_deg += math.degrees(abs(delta) / n)
-            if m.since_scan_deg + math.degrees(abs(delta) / n) > self.cfg.scan_every_deg + 1e-9:  # never exceed
-                m.since_scan_deg, m.scanned_here = 0.0, True
-                if self._scan():
-                    m.found = True
-                    return False
-        return True
+        poses = [(xy, start + delta * k / n) for k in range(1, n + 1)]
+        return self._advance(poses, math.degrees(abs(delta) / n) if n else 0.0, m, away=None)
 
     def _drive_to(self, goal: np.ndarray, m: Motion) -> bool:
         """Drive straight in checked increments; False when it collided or found the target."""
-        start = self.world.xy.copy()
+        start, yaw = self.world.xy.copy(), self.world.yaw
         length = float(np.hypot(*(goal - start)))
         n = max(int(math.ceil(length / MOVE_STEP_M)), 1)
-        for k in range(1, n + 1):
-            prev = self.world.xy.copy()
-            self.world.set_pose(start + (goal - start) * k / n, self.world.yaw)
+        poses = [(start + (goal - start) * k / n, yaw) for k in range(1, n + 1)]
+        return self._advance(poses, length / n, m, away=start - goal)
+
+    def _advance(self, poses: list[tuple[np.ndarray, float]], step: float, m: Motion,
+                 away: np.ndarray | None) -> bool:
+        """Move through poses, each `step` (degrees when turning, `away` None; metres when driving)
+        past the last, checking every one for contact and scanning before the travel since the last
+        scan exceeds its spacing. A bump while driving is perceived and backed off from (`away`).
+        False when it collided or found the target."""
+        turning = away is None
+        for xy, yaw in poses:
+            prev_xy, prev_yaw = self.world.xy.copy(), self.world.yaw
+            self.world.set_pose(xy, yaw)
             if self.world.collides():
-                touched = self.world.contact_points()
-                self.world.set_pose(prev, self.world.yaw)
-                self.maps.mark_contact(touched)
-                self._back_off(start - goal, m)
+                touched = None if turning else self.world.contact_points()
+                self.world.set_pose(prev_xy, prev_yaw)
+                if touched is not None:
+                    self.maps.mark_contact(touched)
+                    self._back_off(away, m)
                 m.collided = True
                 return False
-            m.moved_m += length / n
             m.scanned_here = False
-            m.since_scan_m += length / n
-            if m.since_scan_m + length / n > self.cfg.scan_every_m + 1e-9:  # scan before the gap exceeds it
-                m.since_scan_m = m.since_scan_deg = 0.0
+            if turning:
+                m.turned_deg += step
+                m.since_scan_deg += step
+                due = m.since_scan_deg + step > self.cfg.scan_every_deg + 1e-9  # never exceed the spacing
+            else:
+                m.moved_m += step
+                m.since_scan_m += step
+                due = m.since_scan_m + step > self.cfg.scan_every_m + 1e-9
+            if due:
+                m.since_scan_deg = 0.0
+                if not turning:
+                    m.since_scan_m = 0.0
                 m.scanned_here = True
                 if self._scan():
                     m.found = True
                     return False
         return True
-
 
     def _back_off(self, away: np.ndarray, m: Motion) -> None:
         """After a bump, reverse (no turning) in checked steps until the robot stands outside the
@@ -1059,10 +1139,166 @@ class VfmEnv(gym.Env):
             m.scanned_here = False
 
 
+# =====================================================================================
+# policies
+# =====================================================================================
+
+Policy = Callable[[VfmEnv, np.random.Generator], int]  # (env, the episode's policy stream) -> action
+
+
 def random_policy(env: VfmEnv, rng: np.random.Generator) -> int:
     """RAND (and the random phase of training): a uniformly random valid (not known-obstacle) pixel of the local action map."""
     valid = np.flatnonzero(env.action_mask())
     return int(rng.choice(valid)) if valid.size else int(rng.integers(env.cfg.n_actions))
+
+
+def greedy_action(q: np.ndarray, rng: np.random.Generator) -> int:
+    """argmax of Q-values, exact ties broken uniformly from the episode's policy stream (a plain
+    argmax sends a constant Q-map to pixel 0, 0.5 m forward-left, every time)."""
+    best = np.flatnonzero(q == q.max())
+    return int(best[0]) if best.size == 1 else int(rng.choice(best))
+
+
+class QPolicy:
+    """Epsilon-greedy over a Q-network, restricted to valid actions; keeps the last Q-map."""
+
+    def __init__(self, net: nn.Module, cfg: Config, device: torch.device, epsilon: float):
+        self.net, self.cfg, self.device, self.epsilon = net, cfg, device, epsilon
+        self.last_q: np.ndarray | None = None
+        self.last_action: int | None = None
+
+    def __call__(self, env: VfmEnv, rng: np.random.Generator) -> int:
+        """Pick an action for the env's current state."""
+        if rng.random() < self.epsilon:
+            action = random_policy(env, rng)
+            self.last_q = None
+        else:
+            q = q_values(self.net, env.observation()[None], self.cfg, self.device)[0]
+            q = q.masked_fill(~torch.from_numpy(env.action_mask()).to(q.device), -torch.inf)
+            self.last_q = q.cpu().numpy()
+            action = greedy_action(self.last_q, rng)
+        self.last_action = action
+        return action
+
+
+FRONTIER_MIN_PX = 6  # smaller frontier clusters (sensor-gap specks) are not worth a trip
+FRONTIER_MIN_GOAL_M = ROBOT_RADIUS_M + 0.03  # a closer frontier pixel is already under the robot's nose
+FRONTIER_BLACKLIST_PX = 6  # radius around a goal that yielded nothing, dropped for the episode
+
+
+class FrontierPolicy:
+    """FRONTIER (Yamauchi 1997): go to the nearest frontier (known floor next to unknown room) by
+    path distance on the configuration space, through the same local spatial action as SAM."""
+
+    def __init__(self) -> None:
+        self._episode: tuple[int, int] | None = None
+        self.blocked: np.ndarray | None = None  # pixels dropped as goals this episode
+        self._last: tuple[int, int] | None = None
+        self._explored = -1
+        self.goal: tuple[int, int] | None = None  # the frontier pixel aimed at (global row, col)
+
+    def frontier(self, maps: Maps) -> np.ndarray:
+        """Frontier pixels worth visiting: floor with an unknown 4-neighbour inside the room."""
+        from scipy import ndimage
+        unknown = (maps.seg == UNKNOWN) & maps.room
+        near = np.zeros_like(unknown)
+        near[1:] |= unknown[:-1]
+        near[:-1] |= unknown[1:]
+        near[:, 1:] |= unknown[:, :-1]
+        near[:, :-1] |= unknown[:, 1:]
+        front = (maps.seg == FLOOR) & maps.room & near
+        labels, n = ndimage.label(front, structure=np.ones((3, 3), bool))
+        if n == 0:
+            return front
+        sizes = np.bincount(labels.ravel())
+        keep = sizes >= FRONTIER_MIN_PX
+        keep[0] = False
+        return keep[labels]
+
+    def __call__(self, env: VfmEnv, rng: np.random.Generator) -> int:
+        """The local spatial action that heads for the nearest frontier."""
+        maps = env.maps
+        key = (env.base_seed, env.episode)
+        if self._episode != key:
+            self._episode, self._last, self._explored = key, None, -1
+            self.blocked = np.zeros_like(maps.room)
+        explored = int(np.count_nonzero(maps.vfm))
+        if self._last is not None and explored <= self._explored:  # the last trip showed nothing new
+            r, c = self._last
+            dr, dc = _disk_offsets(FRONTIER_BLACKLIST_PX)
+            self.blocked[np.clip(r + dr, 0, maps.n - 1), np.clip(c + dc, 0, maps.n - 1)] = True
+        self._explored = explored
+        front = self.frontier(maps) & ~self.blocked
+        fr, fc = np.nonzero(front)
+        xy = maps.to_world(fr, fc)
+        far = np.hypot(xy[:, 0] - env.world.xy[0], xy[:, 1] - env.world.xy[1]) >= FRONTIER_MIN_GOAL_M
+        fr, fc = fr[far], fc[far]
+        found = self._nearest(env, fr, fc) if fr.size else None
+        if found is None:  # nothing left to explore that can be reached: wander
+            self._last = self.goal = None
+            return random_policy(env, rng)
+        self.goal = self._last = found[0]
+        return self._local_action(env, found[1])
+
+    @staticmethod
+    def _nearest(env: VfmEnv, fr: np.ndarray, fc: np.ndarray) -> tuple[tuple[int, int], np.ndarray] | None:
+        """The frontier pixel nearest by path on the configuration space (Dijkstra stops at the first
+        one it reaches) and the path to it in world coordinates; None if none is reachable."""
+        maps = env.maps
+        lo, hi = maps.room_span
+        r0 = c0 = lo - 2
+        blocked, start = maps.passable(env.world.xy, r0, hi + 2, c0, hi + 2)
+        ok = ~blocked[fr - r0, fc - c0]
+        if not ok.any():
+            return None
+        ends = np.stack([fr[ok] - r0, fc[ok] - c0], axis=1)
+        mcp = MCP_Geometric(np.where(blocked, np.inf, 1.0), fully_connected=True)
+        cost, _ = mcp.find_costs([start], ends=ends.tolist(), find_all_ends=False)
+        reached = cost[ends[:, 0], ends[:, 1]]
+        if not np.isfinite(reached).any():
+            return None
+        k = int(np.argmin(reached))
+        path = np.array(mcp.traceback((int(ends[k, 0]), int(ends[k, 1]))))
+        goal = (int(ends[k, 0] + r0), int(ends[k, 1] + c0))
+        return goal, maps.to_world(path[:, 0] + r0, path[:, 1] + c0)
+
+    @staticmethod
+    def _local_action(env: VfmEnv, path_xy: np.ndarray) -> int:
+        """The farthest point of the path that the local action map still holds, as an action."""
+        fwd, right = world_to_local(env.world.xy, env.world.yaw, path_xy)
+        i = LOCAL_CENTRE_PX - np.rint(fwd * PIXELS_PER_M).astype(int)
+        j = LOCAL_CENTRE_PX + np.rint(right * PIXELS_PER_M).astype(int)
+        inside = (i >= 0) & (i < LOCAL_PX) & (j >= 0) & (j < LOCAL_PX)
+        k = len(inside) - 1 if inside.all() else max(int(np.argmin(inside)) - 1, 0)
+        return int(i[k] * LOCAL_PX + j[k])
+
+
+def policy_for(cfg: Config, checkpoint: Path | None = None) -> Policy:
+    """The acting policy: RAND, or epsilon-greedy (eval_epsilon) over a trained checkpoint."""
+    if cfg.policy in ("random", "frontier"):
+        if checkpoint is not None:
+            raise KitError(f"--checkpoint is for learned methods; '{cfg.method}' takes none")
+        return random_policy if cfg.policy == "random" else FrontierPolicy()
+    if checkpoint is None:
+        raise KitError(f"method '{cfg.method}' needs --checkpoint (a model.pt written by `vfm.py train`)")
+    device = pick_device(cfg.device)
+    return QPolicy(load_qnet(checkpoint, cfg, device), cfg, device, cfg.eval_epsilon)
+
+
+@dataclass(frozen=True)
+class PolicyFactory:
+    """Builds a method's acting policy, in this process or in a worker: evaluation is handed this one
+    object, so every process plays the policy of the model file that source.json names. Checked
+    when made (a missing or mismatched model fails before anything is written)."""
+
+    cfg: Config
+    checkpoint: Path | None = None
+
+    def __post_init__(self) -> None:
+        self()
+
+    def __call__(self) -> Policy:
+        return policy_for(self.cfg, self.checkpoint)
 
 
 # =====================================================================================
@@ -1166,6 +1402,13 @@ def autocast(cfg: Config, device: torch.device) -> contextlib.AbstractContextMan
     return torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16")
 
 
+def use_all_cores() -> int:
+    """Give torch one thread per available core; returns the count."""
+    n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    torch.set_num_threads(n)
+    return n
+
+
 def load_checkpoint_file(path: Path) -> dict[str, Any]:
     """torch.load with weights_only=True (never runs pickled code); KitError when unreadable."""
     if not path.is_file():
@@ -1213,23 +1456,26 @@ HEALTH_DEAD_MAX = 0.95  # a watched layer with at least this share of units neve
 HEALTH_SPREAD_MIN = 1e-4  # ... and so is a Q-map flatter than this (median over probes of max - min)
 
 
+REPLAY_ARRAYS = ("overhead", "vfm", "distance", "s", "s2", "action", "reward", "moved", "terminal")
+
+
 class Replay:
-    """Compact replay: each state is stored once as a Frame; a transition points at two frames."""
+    """Compact replay: each state is stored once (a LocalState); a transition points at two stored states."""
 
     def __init__(self, capacity: int, use_vfm: bool):
         self.capacity = capacity
-        self.n_frames = capacity + capacity // 4 + 2  # room for each episode's extra final frame
-        shape = (self.n_frames, LOCAL_PX, LOCAL_PX)
+        self.n_states = capacity + capacity // 4 + 2  # room for each episode's extra final state
+        shape = (self.n_states, LOCAL_PX, LOCAL_PX)
         self.overhead = np.zeros(shape, np.uint8)
         self.vfm = np.zeros(shape, np.uint16) if use_vfm else None
         self.distance = np.zeros(shape, np.float16)
-        self.s = np.zeros(capacity, np.int64)  # absolute frame numbers of state and next state
+        self.s = np.zeros(capacity, np.int64)  # absolute state numbers of state and next state
         self.s2 = np.zeros(capacity, np.int64)
         self.action = np.zeros(capacity, np.int64)
         self.reward = np.zeros(capacity, np.float32)
         self.moved = np.zeros(capacity, np.float32)  # metres travelled (the discount's exponent)
         self.terminal = np.zeros(capacity, bool)
-        self.frames_written = 0
+        self.states_written = 0
         self.written = 0
 
     def __len__(self) -> int:
@@ -1238,30 +1484,28 @@ class Replay:
     @property
     def nbytes(self) -> int:
         """Bytes held by the buffer's arrays."""
-        arrays = [self.overhead, self.vfm, self.distance, self.s, self.s2, self.action, self.reward,
-                  self.moved, self.terminal]
-        return sum(a.nbytes for a in arrays if a is not None)
+        return sum(getattr(self, name).nbytes for name in REPLAY_ARRAYS if getattr(self, name) is not None)
 
-    def add_frame(self, frame: Frame) -> int:
-        """Store a state; returns its absolute frame number."""
-        k = self.frames_written % self.n_frames
-        self.overhead[k] = frame.overhead
+    def add_state(self, state: LocalState) -> int:
+        """Store a state; returns its absolute state number."""
+        k = self.states_written % self.n_states
+        self.overhead[k] = state.overhead
         if self.vfm is not None:
-            self.vfm[k] = frame.vfm
-        self.distance[k] = frame.distance
-        self.frames_written += 1
-        return self.frames_written - 1
+            self.vfm[k] = state.vfm
+        self.distance[k] = state.distance
+        self.states_written += 1
+        return self.states_written - 1
 
     def add(self, s: int, action: int, reward: float, moved_m: float, terminal: bool, s2: int) -> None:
-        """Store a transition between two stored frames."""
+        """Store a transition between two stored states."""
         k = self.written % self.capacity
         self.s[k], self.s2[k], self.action[k] = s, s2, action
         self.reward[k], self.moved[k], self.terminal[k] = reward, moved_m, terminal
         self.written += 1
 
     def sample(self, rng: np.random.Generator, batch: int) -> np.ndarray:
-        """Slots of `batch` transitions whose frames are still held."""
-        oldest = self.frames_written - self.n_frames
+        """Slots of `batch` transitions whose states are still held."""
+        oldest = self.states_written - self.n_states
         idx = rng.integers(0, len(self), batch)
         for _ in range(100):
             stale = self.s[idx] < oldest
@@ -1270,17 +1514,17 @@ class Replay:
             idx[stale] = rng.integers(0, len(self), int(stale.sum()))
         raise RuntimeError("replay holds too few intact transitions")
 
-    def states(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Decoded states (B, C, 128, 128) and their overhead codes for absolute frame numbers."""
-        k = frames % self.n_frames
+    def states(self, numbers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Decoded states (B, C, 128, 128) and their overhead codes for absolute state numbers."""
+        k = numbers % self.n_states
         vfm = self.vfm[k] if self.vfm is not None else None
-        return decode_frames(self.overhead[k], vfm, self.distance[k]), self.overhead[k]
+        return decode_states(self.overhead[k], vfm, self.distance[k]), self.overhead[k]
 
     def state_dict(self) -> dict[str, Any]:
         """Everything, as tensors and ints (loadable with weights_only=True)."""
-        d: dict[str, Any] = {"frames_written": self.frames_written, "written": self.written,
+        d: dict[str, Any] = {"states_written": self.states_written, "written": self.written,
                              "capacity": self.capacity}
-        for name in ("overhead", "vfm", "distance", "s", "s2", "action", "reward", "moved", "terminal"):
+        for name in REPLAY_ARRAYS:
             arr = getattr(self, name)
             if arr is not None:
                 d[name] = torch.from_numpy(arr)
@@ -1290,8 +1534,8 @@ class Replay:
         """Restore from state_dict()."""
         if d["capacity"] != self.capacity:
             raise KitError(f"replay capacity {d['capacity']} in the checkpoint, {self.capacity} in the config")
-        self.frames_written, self.written = int(d["frames_written"]), int(d["written"])
-        for name in ("overhead", "vfm", "distance", "s", "s2", "action", "reward", "moved", "terminal"):
+        self.states_written, self.written = int(d["states_written"]), int(d["written"])
+        for name in REPLAY_ARRAYS:
             if getattr(self, name) is not None:
                 getattr(self, name)[...] = d[name].numpy()
 
@@ -1304,13 +1548,6 @@ def q_values(net: nn.Module, states: np.ndarray, cfg: Config, device: torch.devi
     """Q-values (B, n_actions) in fp32 for decoded states (B, C, 128, 128), without gradients."""
     with torch.no_grad(), autocast(cfg, device):
         return net(_to_device(states, device)).float()
-
-
-def greedy_action(q: np.ndarray, rng: np.random.Generator) -> int:
-    """argmax of Q-values, exact ties broken uniformly from the episode's policy stream (a plain
-    argmax sends a constant Q-map to pixel 0, 0.5 m forward-left, every time)."""
-    best = np.flatnonzero(q == q.max())
-    return int(best[0]) if best.size == 1 else int(rng.choice(best))
 
 
 def argmax_random_ties(q: torch.Tensor) -> torch.Tensor:
@@ -1344,16 +1581,16 @@ def fill_replay(cfg: Config, n: int, room_seed: int, policy_seed: int = 0) -> Re
     rng = np.random.default_rng(policy_seed)
     try:
         env.reset(seed=room_seed)
-        s = replay.add_frame(env.state)
+        s = replay.add_state(env.state)
         for _ in range(n):
             a = random_policy(env, rng)
             _, r, term, trunc, info = env.step(a)
-            s2 = replay.add_frame(env.state)
+            s2 = replay.add_state(env.state)
             replay.add(s, a, r, info["moved_m"], term, s2)
             s = s2
             if term or trunc:
                 env.reset()
-                s = replay.add_frame(env.state)
+                s = replay.add_state(env.state)
     finally:
         env.close()
     return replay
@@ -1374,7 +1611,7 @@ def health_probes(cfg: Config) -> tuple[np.ndarray, np.ndarray]:
         for room in range(HEALTH_PROBE_ROOMS):
             env.reset(seed=cfg.train_seed, options={"episode": room})
             for _ in range(HEALTH_PROBE_STEPS):
-                states.append(env._observation())
+                states.append(env.observation())
                 masks.append(env.action_mask())
                 _, _, terminated, truncated, _ = env.step(random_policy(env, rng))
                 if terminated or truncated:
@@ -1460,28 +1697,6 @@ def epsilon_at(cfg: Config, step: int) -> float:
     return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
 
 
-class QPolicy:
-    """Epsilon-greedy over a Q-network, restricted to valid actions; keeps the last Q-map."""
-
-    def __init__(self, net: nn.Module, cfg: Config, device: torch.device, epsilon: float):
-        self.net, self.cfg, self.device, self.epsilon = net, cfg, device, epsilon
-        self.last_q: np.ndarray | None = None
-        self.last_action: int | None = None
-
-    def __call__(self, env: VfmEnv, rng: np.random.Generator) -> int:
-        """Pick an action for the env's current state."""
-        if rng.random() < self.epsilon:
-            action = random_policy(env, rng)
-            self.last_q = None
-        else:
-            q = q_values(self.net, env._observation()[None], self.cfg, self.device)[0]
-            q = q.masked_fill(~torch.from_numpy(env.action_mask()).to(q.device), -torch.inf)
-            self.last_q = q.cpu().numpy()
-            action = greedy_action(self.last_q, rng)
-        self.last_action = action
-        return action
-
-
 def _rng_state(rng: np.random.Generator) -> str:
     return json.dumps(rng.bit_generator.state)
 
@@ -1509,45 +1724,41 @@ class Trainer:
         self.episode_reward = 0.0
         self.episode_losses: list[float] = []
         self.episode_q: list[float] = []
-        self.frame = -1  # absolute replay frame of the current state
+        self.slot = -1  # absolute replay number of the current state
         self.last_good = -1  # update count of the last checkpoint written
 
     # -- episode bookkeeping --
     def begin_episode(self) -> None:
         """Reset the env into the next training room and store its first state."""
         self.env.reset(seed=self.cfg.train_seed, options={"episode": self.episode})
-        self.frame = self.replay.add_frame(self.env.state)
+        self.slot = self.replay.add_state(self.env.state)
         self.episode_actions, self.episode_reward = [], 0.0
         self.episode_losses, self.episode_q = [], []
 
-    def act_and_learn(self) -> dict[str, Any] | None:
-        """One environment step (+ one update once learning has started); the episode's log line
-        when it ended."""
-        cfg = self.cfg
-        self.policy.epsilon = epsilon_at(cfg, self.step)
-        action = self.policy(self.env, self.rng)
-        _, reward, terminated, truncated, info = self.env.step(action)
-        nxt = self.replay.add_frame(self.env.state)
-        self.replay.add(self.frame, action, reward, info["moved_m"], terminated, nxt)
-        self.frame = nxt
+    def remember(self, action: int, reward: float, moved_m: float, terminated: bool) -> None:
+        """Store the transition from the current state to the env's new one (one environment step)."""
+        nxt = self.replay.add_state(self.env.state)
+        self.replay.add(self.slot, action, reward, moved_m, terminated, nxt)
+        self.slot = nxt
         self.episode_actions.append(action)
         self.episode_reward += reward
         self.step += 1
-        if self.step > cfg.learning_starts and self.updates < cfg.total_updates:
-            loss, q_max = self.learner.update(self.replay, self.replay.sample(self.rng, cfg.batch_size))
-            if not (math.isfinite(loss) and math.isfinite(q_max)):
-                raise KitError(f"non-finite loss or Q-value at update {self.updates + 1} (loss {loss}, "
-                               f"max Q {q_max}); the last good checkpoint "
-                               f"(update {self.last_good}) is kept in {self.out}")
-            self.updates += 1
-            self.episode_losses.append(loss)
-            self.episode_q.append(q_max)
-        if self.step % cfg.target_update == 0:
-            self.learner.sync_target()
-        if not (terminated or truncated):
-            return None
+
+    def learn(self) -> None:
+        """One double-DQN update on a replay batch; a non-finite loss stops the run (KitError)."""
+        loss, q_max = self.learner.update(self.replay, self.replay.sample(self.rng, self.cfg.batch_size))
+        if not (math.isfinite(loss) and math.isfinite(q_max)):
+            raise KitError(f"non-finite loss or Q-value at update {self.updates + 1} (loss {loss}, "
+                           f"max Q {q_max}); the last good checkpoint "
+                           f"(update {self.last_good}) is kept in {self.out}")
+        self.updates += 1
+        self.episode_losses.append(loss)
+        self.episode_q.append(q_max)
+
+    def end_episode(self, found: bool) -> dict[str, Any]:
+        """The finished episode's log line; the next training room begins."""
         line = {"step": self.step, "episode": self.episode, "reward": self.episode_reward,
-                "length": len(self.episode_actions), "found": bool(terminated),
+                "length": len(self.episode_actions), "found": bool(found),
                 "loss": float(np.mean(self.episode_losses)) if self.episode_losses else None,
                 "q_max": float(np.mean(self.episode_q)) if self.episode_q else None,
                 "epsilon": self.policy.epsilon, "updates": self.updates}
@@ -1570,7 +1781,7 @@ class Trainer:
             "step": self.step, "updates": self.updates, "episode": self.episode,
             "episode_actions": list(self.episode_actions), "episode_reward": self.episode_reward,
             "episode_losses": list(self.episode_losses), "episode_q": list(self.episode_q),
-            "frame": self.frame, "rng": _rng_state(self.rng), "torch_rng": torch.get_rng_state(),
+            "slot": self.slot, "rng": _rng_state(self.rng), "torch_rng": torch.get_rng_state(),
         }
 
     def health(self) -> dict[str, Any]:
@@ -1607,7 +1818,7 @@ class Trainer:
             self.episode_reward = float(data["episode_reward"])
             self.episode_losses = [float(v) for v in data["episode_losses"]]
             self.episode_q = [float(v) for v in data["episode_q"]]
-            self.frame = int(data["frame"])
+            self.slot = int(data["slot"])
         except (KeyError, RuntimeError, ValueError, TypeError) as exc:
             raise KitError(f"{path} is damaged or from another kit version ({type(exc).__name__})") from None
         self.last_good = self.updates
@@ -1641,10 +1852,7 @@ def _open_run(cfg: Config, out: Path) -> tuple["Trainer", bool]:
     if cfg.policy != "learned":
         raise KitError(f"method '{cfg.method}' has nothing to train")
     device = pick_device(cfg.device)
-    out.mkdir(parents=True, exist_ok=True)
-    cfg_path = out / "config.toml"
-    if cfg_path.exists() and cfg_path.read_text() != config_to_toml(cfg):
-        raise KitError(f"{out} holds a run with a different config ({cfg_path}); use another --out")
+    cfg_path = claim_run_dir(out, cfg)
     trainer = Trainer(cfg, out, device)
     resumed = (out / "checkpoint.pt").exists()
     if resumed:
@@ -1698,7 +1906,7 @@ class TrainLog:
                 self.on_log(info)
             self.window = (now, t.step)
         if t.step % cfg.qmap_every == 0 and t.learner.net.spatial:
-            q = t.learner.q_values(t.env._observation()[None])[0].reshape(1, LOCAL_PX, LOCAL_PX)
+            q = t.learner.q_values(t.env.observation()[None])[0].reshape(1, LOCAL_PX, LOCAL_PX)
             self.tb.add_image("qmap", (q - q.min()) / (q.max() - q.min() + 1e-9), t.step)
 
     def close(self) -> None:
@@ -1709,25 +1917,34 @@ class TrainLog:
 def train(cfg: Config, out: Path, on_log: Callable[[dict[str, Any]], None] | None = None,
           stop: Callable[[int], bool] = lambda updates: False, workers: int = 1) -> dict[str, Any]:
     """Train a method into a run directory (resuming it when it holds a checkpoint), then choose the
-    model to ship on the validation rooms (select_model)."""
-    trainer, resumed = _open_run(cfg, out)
-    log = TrainLog(trainer, on_log)
+    model to ship on the validation rooms (select_model). The loop is the algorithm (act, store,
+    learn, sync the target); the Trainer holds the run's state, TrainLog reports it."""
+    t, resumed = _open_run(cfg, out)
+    log = TrainLog(t, on_log)
     status = "finished"
     try:
-        while not trainer.finished:
-            if stop(trainer.updates):
+        while not t.finished:
+            if stop(t.updates):
                 status = "interrupted"
                 break
-            log.after_step(trainer.act_and_learn())
-            if trainer.updates % cfg.checkpoint_every == 0 and trainer.updates not in (0, trainer.last_good):
-                trainer.save()
-        if trainer.updates != trainer.last_good:
-            trainer.save()
+            t.policy.epsilon = epsilon_at(cfg, t.step)
+            action = t.policy(t.env, t.rng)  # act: epsilon-greedy over the online network
+            _, reward, terminated, truncated, info = t.env.step(action)
+            t.remember(action, reward, info["moved_m"], terminated)  # store (s, a, r, moved, done, s')
+            if t.step > cfg.learning_starts:
+                t.learn()  # one double-DQN update per step once the random phase is over
+            if t.step % cfg.target_update == 0:
+                t.learner.sync_target()
+            log.after_step(t.end_episode(terminated) if terminated or truncated else None)
+            if t.updates % cfg.checkpoint_every == 0 and t.updates not in (0, t.last_good):
+                t.save()
+        if t.updates != t.last_good:
+            t.save()
     finally:
         log.close()
-        trainer.env.close()
-    result = {"status": status, "step": trainer.step, "updates": trainer.updates,
-              "episodes": trainer.episode, "resumed": resumed}
+        t.env.close()
+    result = {"status": status, "step": t.step, "updates": t.updates, "episodes": t.episode,
+              "resumed": resumed}
     if status == "finished":
         result["selected"] = select_model(cfg, out, workers)
     return result
@@ -1748,8 +1965,8 @@ def validate_saved_model(cfg: Config, out: Path, path: Path, workers: int) -> di
     data = load_checkpoint_file(path)
     entry = {"updates": int(data["updates"]), "model": f"models/{path.name}", **data["health"]}
     if entry["healthy"]:  # a dead network is not worth validating: it is never shipped
-        records = evaluate(cfg, cfg.select_seed, cfg.select_episodes, out / "validation" / path.stem,
-                           policy_for(cfg, path), checkpoint=path, workers=workers)
+        records = evaluate(PolicyFactory(cfg, path), cfg.select_seed, cfg.select_episodes,
+                           out / "validation" / path.stem, workers=workers)
         summary = summarize(records)
         entry.update(seed=cfg.select_seed, episodes=len(records), grer=summary["grer"]["mean"],
                      ce=summary["ce"]["mean"], pe_sum_over_n=summary["pe_sum_over_n"],
@@ -1779,118 +1996,6 @@ def select_model(cfg: Config, out: Path, workers: int = 1) -> dict[str, Any]:
 # =====================================================================================
 # evaluation and tables
 # =====================================================================================
-
-RECORD_FIELDS = ("method", "seed", "episode", "found", "failed", "commands", "explored_px",
-                 "distance_m", "grer", "ce", "pe", "stuck_streak")
-Policy = Callable[[VfmEnv, np.random.Generator], int]
-
-
-FRONTIER_MIN_PX = 6  # smaller frontier clusters (sensor-gap specks) are not worth a trip
-FRONTIER_MIN_GOAL_M = ROBOT_RADIUS_M + 0.03  # a closer frontier pixel is already under the robot's nose
-FRONTIER_BLACKLIST_PX = 6  # radius around a goal that yielded nothing, dropped for the episode
-
-
-class FrontierPolicy:
-    """FRONTIER (Yamauchi 1997): go to the nearest frontier (known floor next to unknown room) by
-    path distance on the configuration space, through the same local spatial action as SAM."""
-
-    def __init__(self) -> None:
-        self._episode: tuple[int, int] | None = None
-        self.blocked: np.ndarray | None = None  # pixels dropped as goals this episode
-        self._last: tuple[int, int] | None = None
-        self._explored = -1
-        self.goal: tuple[int, int] | None = None  # the frontier pixel aimed at (global row, col)
-
-    def frontier(self, maps: Maps) -> np.ndarray:
-        """Frontier pixels worth visiting: floor with an unknown 4-neighbour inside the room."""
-        from scipy import ndimage
-        unknown = (maps.seg == UNKNOWN) & maps.room
-        near = np.zeros_like(unknown)
-        near[1:] |= unknown[:-1]
-        near[:-1] |= unknown[1:]
-        near[:, 1:] |= unknown[:, :-1]
-        near[:, :-1] |= unknown[:, 1:]
-        front = (maps.seg == FLOOR) & maps.room & near
-        labels, n = ndimage.label(front, structure=np.ones((3, 3), bool))
-        if n == 0:
-            return front
-        sizes = np.bincount(labels.ravel())
-        keep = sizes >= FRONTIER_MIN_PX
-        keep[0] = False
-        return keep[labels]
-
-    def __call__(self, env: VfmEnv, rng: np.random.Generator) -> int:
-        """The local spatial action that heads for the nearest frontier."""
-        maps = env.maps
-        key = (env.base_seed, env.episode)
-        if self._episode != key:
-            self._episode, self._last, self._explored = key, None, -1
-            self.blocked = np.zeros_like(maps.room)
-        explored = int(np.count_nonzero(maps.vfm))
-        if self._last is not None and explored <= self._explored:  # the last trip showed nothing new
-            r, c = self._last
-            dr, dc = _disk_offsets(FRONTIER_BLACKLIST_PX)
-            self.blocked[np.clip(r + dr, 0, maps.n - 1), np.clip(c + dc, 0, maps.n - 1)] = True
-        self._explored = explored
-        front = self.frontier(maps) & ~self.blocked
-        fr, fc = np.nonzero(front)
-        xy = maps.to_world(fr, fc)
-        far = np.hypot(xy[:, 0] - env.world.xy[0], xy[:, 1] - env.world.xy[1]) >= FRONTIER_MIN_GOAL_M
-        fr, fc = fr[far], fc[far]
-        found = self._nearest(env, fr, fc) if fr.size else None
-        if found is None:  # nothing left to explore that can be reached: wander
-            self._last = self.goal = None
-            return random_policy(env, rng)
-        self.goal = self._last = found[0]
-        return self._local_action(env, found[1])
-
-    @staticmethod
-    def _nearest(env: VfmEnv, fr: np.ndarray, fc: np.ndarray) -> tuple[tuple[int, int], np.ndarray] | None:
-        """The frontier pixel nearest by path on the configuration space (Dijkstra stops at the first
-        one it reaches) and the path to it in world coordinates; None if none is reachable."""
-        maps = env.maps
-        lo, hi = maps.room_span
-        r0 = c0 = lo - 2
-        blocked, start = maps.passable(env.world.xy, r0, hi + 2, c0, hi + 2)
-        ok = ~blocked[fr - r0, fc - c0]
-        if not ok.any():
-            return None
-        ends = np.stack([fr[ok] - r0, fc[ok] - c0], axis=1)
-        mcp = MCP_Geometric(np.where(blocked, np.inf, 1.0), fully_connected=True)
-        cost, _ = mcp.find_costs([start], ends=ends.tolist(), find_all_ends=False)
-        reached = cost[ends[:, 0], ends[:, 1]]
-        if not np.isfinite(reached).any():
-            return None
-        k = int(np.argmin(reached))
-        path = np.array(mcp.traceback((int(ends[k, 0]), int(ends[k, 1]))))
-        goal = (int(ends[k, 0] + r0), int(ends[k, 1] + c0))
-        return goal, maps.to_world(path[:, 0] + r0, path[:, 1] + c0)
-
-    @staticmethod
-    def _local_action(env: VfmEnv, path_xy: np.ndarray) -> int:
-        """The farthest point of the path that the local action map still holds, as an action."""
-        yaw = env.world.yaw
-        d = path_xy - env.world.xy
-        fwd = d[:, 0] * math.cos(yaw) + d[:, 1] * math.sin(yaw)
-        right = d[:, 0] * math.sin(yaw) - d[:, 1] * math.cos(yaw)
-        i = LOCAL_CENTRE_PX - np.rint(fwd * PIXELS_PER_M).astype(int)
-        j = LOCAL_CENTRE_PX + np.rint(right * PIXELS_PER_M).astype(int)
-        inside = (i >= 0) & (i < LOCAL_PX) & (j >= 0) & (j < LOCAL_PX)
-        k = len(inside) - 1 if inside.all() else max(int(np.argmin(inside)) - 1, 0)
-        return int(i[k] * LOCAL_PX + j[k])
-
-
-def policy_for(cfg: Config, checkpoint: Path | None = None) -> Policy:
-    """The acting policy: RAND, or epsilon-greedy (eval_epsilon) over a trained checkpoint."""
-    if cfg.policy in ("random", "frontier"):
-        if checkpoint is not None:
-            raise KitError(f"--checkpoint is for learned methods; '{cfg.method}' takes none")
-        return random_policy if cfg.policy == "random" else FrontierPolicy()
-    if checkpoint is None:
-        raise KitError(f"method '{cfg.method}' needs --checkpoint (a model.pt written by `vfm.py train`)")
-    device = pick_device(cfg.device)
-    return QPolicy(load_qnet(checkpoint, cfg, device), cfg, device, cfg.eval_epsilon)
-
 
 def file_digest(path: Path) -> str:
     """sha256 of a file, hex."""
@@ -1936,8 +2041,7 @@ def parse_records(path: Path, repair_tail: bool = False) -> list[dict[str, Any]]
             raise KitError(f"{path}:{no}: not a JSON line") from None
         if not isinstance(rec, dict):
             raise KitError(f"{path}:{no}: expected a JSON object")
-        missing = [k for k in ("method", "episode", "found", "failed", "commands", "explored_px",
-                               "distance_m", "grer") if k not in rec]
+        missing = [k for k, (_, required) in RECORD_SCHEMA.items() if required and k not in rec]
         if missing:
             raise KitError(f"{path}:{no}: missing field(s) {', '.join(missing)}")
         problem = _record_problem(rec)
@@ -1947,27 +2051,23 @@ def parse_records(path: Path, repair_tail: bool = False) -> list[dict[str, Any]]
     return records
 
 
+RECORD_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {  # what a value must be: test, words
+    "label": (lambda v: isinstance(v, str), "a string"),
+    "flag": (lambda v: isinstance(v, bool), "true or false"),
+    "count": (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0, "a whole number >= 0"),
+    "amount": (lambda v: _finite_number(v) and v >= 0, "a finite number >= 0"),
+    "number": (lambda v: _finite_number(v), "a finite number"),
+}
+
+
 def _record_problem(rec: dict[str, Any]) -> str | None:
-    """Why a record's values cannot be used, or None."""
-    def number(v: Any) -> bool:
-        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-    if not isinstance(rec["method"], str):
-        return "'method' must be a string"
-    for key in ("found", "failed"):
-        if not isinstance(rec[key], bool):
-            return f"'{key}' must be true or false"
-    for key in ("episode", "commands", "explored_px"):
-        if not (isinstance(rec[key], int) and not isinstance(rec[key], bool) and rec[key] >= 0):
-            return f"'{key}' must be a whole number >= 0"
-    for key in ("distance_m", "grer"):
-        if not number(rec[key]) or rec[key] < 0:
-            return f"'{key}' must be a finite number >= 0"
-    for key in ("ce", "pe"):
-        if rec.get(key) is not None and not number(rec[key]):
-            return f"'{key}' must be a finite number or null"
-    streak = rec.get("stuck_streak")  # absent in the authors' file and in runs before it existed
-    if streak is not None and not (isinstance(streak, int) and not isinstance(streak, bool) and streak >= 0):
-        return "'stuck_streak' must be a whole number >= 0 or absent"
+    """Why a record's values cannot be used (RECORD_SCHEMA), or None. An optional field may be null."""
+    for key, (rule, required) in RECORD_SCHEMA.items():
+        if key not in rec or (rec[key] is None and not required):
+            continue
+        test, words = RECORD_RULES[rule]
+        if not test(rec[key]):
+            return f"'{key}' must be {words}" + ("" if required else " or null")
     return None
 
 
@@ -1975,17 +2075,17 @@ def complete_record(rec: dict[str, Any]) -> dict[str, Any]:
     """Derive CE and PE from commands, explored_px and distance_m where a record lacks them
     (the authors' released file has neither)."""
     rec = dict(rec)
-    if "ce" not in rec:
-        rec["ce"] = rec["explored_px"] / rec["commands"] if rec["commands"] > 0 else None
-    if "pe" not in rec:
-        rec["pe"] = rec["explored_px"] / rec["distance_m"] if rec["distance_m"] > PE_MIN_DISTANCE_M else None
+    ce, pe = efficiency(rec["explored_px"], rec["commands"], rec["distance_m"])
+    rec.setdefault("ce", ce)
+    rec.setdefault("pe", pe)
     return rec
 
 
-def _stats(values: list[float]) -> dict[str, float | int | None]:
+def _stats(values: Any, missing: float | None = None) -> dict[str, float | int | None]:
+    """Mean, population std (as the paper) and count; `missing` for both when there are no values."""
     arr = np.asarray(values, dtype=float)
     if arr.size == 0:
-        return {"mean": None, "std": None, "n": 0}
+        return {"mean": missing, "std": missing, "n": 0}
     return {"mean": float(arr.mean()), "std": float(arr.std()), "n": int(arr.size)}
 
 
@@ -2012,14 +2112,7 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
 
 def prepare_run_dir(out: Path, cfg: Config, seed: int, checkpoint: Path | None = None) -> list[dict[str, Any]]:
     """Create or resume a run directory; refuse one that holds another method, seed, config or model."""
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise KitError(f"cannot create {out}: {exc.strerror}") from None
-    cfg_path, rec_path = out / "config.toml", out / "episodes.jsonl"
-    text = config_to_toml(cfg)
-    if cfg_path.exists() and cfg_path.read_text() != text:
-        raise KitError(f"{out} holds a run with a different config ({cfg_path}); use another --out")
+    cfg_path, rec_path = claim_run_dir(out, cfg), out / "episodes.jsonl"
     source = {"checkpoint": str(checkpoint) if checkpoint else None,
               "sha256": file_digest(checkpoint) if checkpoint else None}
     src_path = out / "source.json"
@@ -2027,10 +2120,10 @@ def prepare_run_dir(out: Path, cfg: Config, seed: int, checkpoint: Path | None =
         raise KitError(f"{out} holds episodes of another checkpoint ({src_path}); use another --out")
     records = parse_records(rec_path, repair_tail=True) if rec_path.exists() else []
     for no, rec in enumerate(records, 1):
-        if rec["method"] != cfg.method or rec.get("seed") != seed or rec["episode"] != no - 1:
+        if rec["method"] != cfg.label or rec.get("seed") != seed or rec["episode"] != no - 1:
             raise KitError(f"{rec_path}:{no}: holds {rec['method']} seed {rec.get('seed')} episode "
-                           f"{rec['episode']}, not {cfg.method} seed {seed} episode {no - 1}; use another --out")
-    atomic_write_text(cfg_path, text)
+                           f"{rec['episode']}, not {cfg.label} seed {seed} episode {no - 1}; use another --out")
+    atomic_write_text(cfg_path, config_to_toml(cfg))
     atomic_write_text(src_path, json.dumps(source, indent=2) + "\n")
     return records
 
@@ -2038,35 +2131,35 @@ def prepare_run_dir(out: Path, cfg: Config, seed: int, checkpoint: Path | None =
 _WORKER: dict[str, Any] = {}
 
 
-def _worker_init(cfg: Config, checkpoint: Path | None) -> None:
+def _worker_init(make_policy: "PolicyFactory") -> None:
     """Each worker process builds its own env and policy (and uses one torch thread)."""
     torch.set_num_threads(1)
-    _WORKER["env"], _WORKER["policy"] = VfmEnv(cfg), policy_for(cfg, checkpoint)
+    _WORKER["env"], _WORKER["policy"] = VfmEnv(make_policy.cfg), make_policy()
 
 
 def _worker_episode(job: tuple[int, int]) -> dict[str, Any]:
     return run_episode(_WORKER["env"], _WORKER["policy"], *job)
 
 
-def evaluate(cfg: Config, seed: int, episodes: int, out: Path, policy: Policy,
-             on_episode: Callable[[dict[str, Any]], None] | None = None,
-             checkpoint: Path | None = None, workers: int = 1,
+def evaluate(make_policy: "PolicyFactory", seed: int, episodes: int, out: Path,
+             on_episode: Callable[[dict[str, Any]], None] | None = None, workers: int = 1,
              done: list[dict[str, Any]] | None = None) -> list[dict[str, Any]]:
     """Evaluate episodes [done, episodes) into out/episodes.jsonl (flushed per episode), resumable.
     With workers > 1 episodes run in parallel processes and are written in order: same file.
     `done`: the records prepare_run_dir() already returned for `out`, if the caller has them."""
+    cfg, checkpoint = make_policy.cfg, make_policy.checkpoint
     records = list(done) if done is not None else prepare_run_dir(out, cfg, seed, checkpoint)
     todo = [(seed, i) for i in range(len(records), episodes)]
     with contextlib.ExitStack() as stack:
         if workers > 1 and len(todo) > 1:
             import multiprocessing
             pool = stack.enter_context(multiprocessing.get_context("spawn").Pool(
-                min(workers, len(todo)), initializer=_worker_init, initargs=(cfg, checkpoint)))
+                min(workers, len(todo)), initializer=_worker_init, initargs=(make_policy,)))
             results: Iterator[dict[str, Any]] = pool.imap(_worker_episode, todo)
         else:
             stack.callback(torch.set_num_threads, torch.get_num_threads())  # a trainer's threads stay
             torch.set_num_threads(1)  # batch-1 inference: the same numbers as in a worker
-            env = VfmEnv(cfg)
+            env, policy = VfmEnv(cfg), make_policy()
             stack.callback(env.close)
             results = (run_episode(env, policy, s, i) for s, i in todo)
         with open(out / "episodes.jsonl", "a") as fh:
@@ -2118,8 +2211,7 @@ def method_table_row(records: list[dict[str, Any]]) -> dict[str, Any]:
 
     def stat(v: np.ndarray) -> dict[str, Any]:
         lo, hi = bootstrap_ci(v)
-        return {"n": int(v.size), "mean": float(v.mean()) if v.size else math.nan,
-                "std": float(v.std()) if v.size else math.nan, "ci_low": lo, "ci_high": hi}
+        return {**_stats(v, math.nan), "ci_low": lo, "ci_high": hi}
 
     return {"n": n, "grer": stat(grer), "ce": stat(ce),
             "pe_tables": stat(pe_zero),  # the paper's tables: sum over episodes > 1 m, divided by all N
@@ -2344,18 +2436,33 @@ class Renderer:
     def _to_panel(self, xy: np.ndarray) -> list[tuple[float, float]]:
         c0, r0, n = self.extent
         scale = PANEL_PX / n
-        m = self.env.maps
-        cols = (xy[:, 0] + m.extent_m) * PIXELS_PER_M - c0
-        rows = (m.extent_m - xy[:, 1]) * PIXELS_PER_M - r0
-        return list(zip((cols * scale).tolist(), (rows * scale).tolist()))
+        rows, cols = self.env.maps.to_grid(xy)
+        return list(zip(((cols - c0) * scale).tolist(), ((rows - r0) * scale).tolist()))
 
-    def frame(self, note: str = "", qmap: np.ndarray | None = None, action: int | None = None) -> np.ndarray:
+    def image(self, note: str = "", qmap: np.ndarray | None = None, action: int | None = None) -> np.ndarray:
         """One RGB frame of the env's current state (with the Q-map and chosen pixel, if given)."""
         from PIL import Image, ImageDraw
-        env, maps = self.env, self.env.maps
-        explored = maps.vfm[self.win] > 0
+        chans, names = self._state_panels(qmap, action)
+        width = max(2 * PANEL_PX, CHANNEL_PX * len(chans))
+        canvas = Image.new("RGB", (width, HEADER_PX * 3 + PANEL_PX + CHANNEL_PX), (255, 255, 255))
+        canvas.paste(self._room_panel(), (0, 2 * HEADER_PX))
+        canvas.paste(_resize(self._vfm_panel(), PANEL_PX), (PANEL_PX, 2 * HEADER_PX))
+        for k, img in enumerate(chans):
+            canvas.paste(_resize(img, CHANNEL_PX), (k * CHANNEL_PX, HEADER_PX * 3 + PANEL_PX))
+        d = ImageDraw.Draw(canvas)
+        d.text((4, 2), note, fill=(0, 0, 0))
+        d.text((4, HEADER_PX + 2), "room (truth), explored, path", fill=(0, 0, 0))
+        d.text((PANEL_PX + 4, HEADER_PX + 2), "visit frequency map (global)", fill=(0, 0, 0))
+        for k, name in enumerate(names):
+            d.text((k * CHANNEL_PX + 4, 2 * HEADER_PX + PANEL_PX + 2), name, fill=(0, 0, 0))
+        return np.asarray(canvas)
+
+    def _room_panel(self) -> "Image.Image":
+        """The room as it is, the explored floor tinted, the robot's path and pose on top."""
+        from PIL import ImageDraw
+        env = self.env
         truth = TRUTH_COLORS[self.truth]
-        truth[explored & (self.truth == 0)] = EXPLORED_TINT
+        truth[(env.maps.vfm[self.win] > 0) & (self.truth == 0)] = EXPLORED_TINT
         gt = _resize(truth, PANEL_PX)
         draw = ImageDraw.Draw(gt)
         if len(env.trail) > 1:
@@ -2367,17 +2474,25 @@ class Renderer:
                             for sx, sy in ((1, 1), (1, -1), (-1, -1), (-1, 1))])
         draw.polygon(self._to_panel(corners), fill=(30, 90, 230))
         draw.line(self._to_panel(np.array([xy, xy + 0.07 * fwd])), fill=(255, 255, 0), width=2)
+        return gt
+
+    def _vfm_panel(self) -> np.ndarray:
+        """The global VFM, known obstacles in red."""
+        maps = self.env.maps
         vfm = maps.vfm[self.win].astype(float)
-        vfm_img = _colormap(vfm, "viridis", 8.0)
-        vfm_img[vfm == 0] = 0
-        vfm_img[maps.seg[self.win] >= OBSTACLE] = (200, 60, 60)
-        s = env.state
-        chans = [SEG_COLORS[s.overhead],
-                 _colormap(LOCAL_ROBOT_DISK.astype(float), "gray", 1.0),
+        img = _colormap(vfm, "viridis", 8.0)
+        img[vfm == 0] = 0
+        img[maps.seg[self.win] >= OBSTACLE] = (200, 60, 60)
+        return img
+
+    def _state_panels(self, qmap: np.ndarray | None, action: int | None) -> tuple[list[np.ndarray], list[str]]:
+        """The state channels the network sees, and the Q-map with the chosen pixel (learned methods)."""
+        s = self.env.state
+        chans = [SEG_COLORS[s.overhead], _colormap(LOCAL_ROBOT_DISK.astype(float), "gray", 1.0),
                  _colormap(s.vfm.astype(float), "viridis", 8.0),
                  _colormap(s.distance.astype(float), "magma_r", DIST_CAP_M)]
         names = ["overhead (state)", "robot (state)", "VFM (state)", "shortest path (state)"]
-        if not env.cfg.use_vfm:
+        if not self.env.cfg.use_vfm:
             del chans[2], names[2]
         if self.show_q and qmap is None:  # an epsilon-random action, or the reset: no Q-map to show
             chans.append(np.full((LOCAL_PX, LOCAL_PX, 3), 200, np.uint8))
@@ -2394,19 +2509,7 @@ class Renderer:
                 img[max(i - 2, 0):i + 3, max(j - 2, 0):j + 3] = (0, 255, 0)
             chans.append(img)
             names.append("Q-map (spatial action)")
-        width = max(2 * PANEL_PX, CHANNEL_PX * len(chans))
-        canvas = Image.new("RGB", (width, HEADER_PX * 3 + PANEL_PX + CHANNEL_PX), (255, 255, 255))
-        canvas.paste(gt, (0, 2 * HEADER_PX))
-        canvas.paste(_resize(vfm_img, PANEL_PX), (PANEL_PX, 2 * HEADER_PX))
-        for k, img in enumerate(chans):
-            canvas.paste(_resize(img, CHANNEL_PX), (k * CHANNEL_PX, HEADER_PX * 3 + PANEL_PX))
-        d = ImageDraw.Draw(canvas)
-        d.text((4, 2), note, fill=(0, 0, 0))
-        d.text((4, HEADER_PX + 2), "room (truth), explored, path", fill=(0, 0, 0))
-        d.text((PANEL_PX + 4, HEADER_PX + 2), "visit frequency map (global)", fill=(0, 0, 0))
-        for k, name in enumerate(names):
-            d.text((k * CHANNEL_PX + 4, 2 * HEADER_PX + PANEL_PX + 2), name, fill=(0, 0, 0))
-        return np.asarray(canvas)
+        return chans, names
 
 
 class FrameSink:
@@ -2438,19 +2541,19 @@ def render_episode(cfg: Config, policy: Policy, seed: int, episode: int, out: Pa
         renderer = Renderer(env, show_q=isinstance(policy, QPolicy))
 
         def note() -> str:
-            return (f"{cfg.method}  seed {seed}  room {episode}  command {env.commands}  "
+            return (f"{cfg.label}  seed {seed}  room {episode}  command {env.commands}  "
                     f"explored {int((env.maps.vfm[env.maps.room] > 0).sum())} px"
                     + ("  TARGET FOUND" if env.found else ""))
 
         def draw() -> np.ndarray:
             q = getattr(policy, "last_q", None)
-            return renderer.frame(note(), q, getattr(policy, "last_action", None) if q is not None else None)
+            return renderer.image(note(), q, getattr(policy, "last_action", None) if q is not None else None)
 
         def on_scan(e: VfmEnv) -> None:
             if e.maps.scans % 4 == 0:
                 sink.offer(draw)
 
-        sink.offer(lambda: renderer.frame(note()), force=True)
+        sink.offer(lambda: renderer.image(note()), force=True)
         env.on_scan = on_scan
         while True:
             _, _, terminated, truncated, info = env.step(policy(env, rng))
@@ -2495,7 +2598,8 @@ def plot_training(runs: list[Path], out: Path, window: int = 20) -> None:
             continue
         label = run.name
         with contextlib.suppress(KitError, OSError):
-            label = tomllib.loads((run / "config.toml").read_text()).get("method", run.name)
+            saved = tomllib.loads((run / "config.toml").read_text())
+            label = saved.get("label", saved.get("method", run.name))
         steps = np.array([r["step"] for r in rows])
         for ax, key in zip(axes, ("reward", "length")):
             vals = np.array([r[key] for r in rows], float)
@@ -2561,18 +2665,257 @@ def bench_update(cfg: Config, repeats: int) -> float:
     return float(np.median(times[1:]))
 
 
-def use_all_cores() -> int:
-    """Give torch one thread per available core; returns the count."""
-    n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    torch.set_num_threads(n)
-    return n
+# =====================================================================================
+# CLI
+# =====================================================================================
+
+import signal  # noqa: E402
+import click  # noqa: E402  (typer's own dependency; imported here, where the CLI starts)
+import typer  # noqa: E402
+from rich.console import Console  # noqa: E402
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn  # noqa: E402
+from rich.table import Table  # noqa: E402
+
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="VFM exploration kit: spatial action maps with visit frequency maps (PyBullet).")
+err = Console(stderr=True, soft_wrap=True)
+out_console = Console(soft_wrap=True)
+
+MethodOpt = typer.Option(..., "--method", "-m", help=f"one of: {', '.join(METHODS)}")
+ConfigOpt = typer.Option(None, "--config", "-c", help="TOML config (defaults: the paper)")
+BudgetOpt = typer.Option(None, "--budget", min=1, help="override command_budget (commands per episode)")
+CheckpointOpt = typer.Option(None, "--checkpoint", help="model.pt or checkpoint.pt of a learned method")
+DeviceOpt = typer.Option(None, "--device", help="cpu, cuda or auto (overrides the config)")
 
 
-def copy_atomic(src: Path, dst: Path) -> None:
-    """Copy a file atomically."""
-    import shutil
-    with atomic_output(dst) as tmp:
-        shutil.copyfile(src, tmp)
+SetOpt = typer.Option([], "--set", help="override a config field, KEY=VALUE (repeat), e.g. --set penalty=none "
+                                        "--set label=sig-no-penalty")
+
+
+def _config(config: Path | None, method: str, budget: int | None = None, device: str | None = None,
+            sets: list[str] = (), **more: Any) -> Config:
+    return load_config(config, method, {"command_budget": budget, "device": device, **more, **parse_sets(list(sets))})
+
+
+def _summary_table(summary: dict[str, Any]) -> Table:
+    table = Table(title=f"{summary['method']}  seed {summary['seed']}  {summary['episodes']} episodes")
+    for col in ("metric", "mean", "std", "n"):
+        table.add_column(col, justify="right" if col != "metric" else "left")
+    for key in ("grer", "ce", "pe", "commands", "explored_px", "distance_m"):
+        st = summary[key]
+        fmt = (lambda v: "-" if v is None else f"{v:.3f}")
+        table.add_row(key, fmt(st["mean"]), fmt(st["std"]), str(st["n"]))
+    table.add_row("pe (sum / N)", "-" if summary["pe_sum_over_n"] is None else f"{summary['pe_sum_over_n']:.3f}", "", "")
+    table.add_row("failures", str(summary["failures"]), "", str(summary["episodes"]))
+    return table
+
+
+def _progress_bar() -> Progress:
+    """A rich progress bar on stderr; off when stderr is no terminal (the callers print plain lines)."""
+    columns = [TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+               TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[note]}")]
+    return Progress(*columns, console=err, disable=not err.is_terminal)
+
+
+def _evaluate_with_progress(make_policy: PolicyFactory, seed: int, episodes: int, out: Path,
+                            workers: int) -> list[dict[str, Any]]:
+    """evaluate() with a rich progress bar, or plain lines every 10% when stderr is no terminal."""
+    interactive, cfg = err.is_terminal, make_policy.cfg
+    prior = prepare_run_dir(out, cfg, seed, make_policy.checkpoint)
+    done = len(prior)
+    if done:
+        err.print(f"resuming {out}: {min(done, episodes)} of {episodes} episode(s) already done")
+    with _progress_bar() as progress:
+        task = progress.add_task(f"eval {cfg.label}", total=episodes, completed=min(done, episodes), note="")
+        t0, started = time.perf_counter(), done
+
+        def on_episode(rec: dict[str, Any]) -> None:
+            last = f"ep {rec['episode']}: {'found' if rec['found'] else 'FAILED'} in {rec['commands']} cmds"
+            progress.update(task, advance=1, note=last)
+            k = rec["episode"] + 1
+            if not interactive and (k == episodes or k % max(episodes // 10, 1) == 0):
+                rate = (k - started) / max(time.perf_counter() - t0, 1e-9)
+                err.print(f"eval {cfg.label}: {k}/{episodes} episodes, {rate:.2f} episodes/s, {last}")
+
+        return evaluate(make_policy, seed, episodes, out, on_episode, workers, prior)
+
+
+@app.command("eval")
+def eval_cmd(
+    method: str = MethodOpt,
+    episodes: int = typer.Option(200, "--episodes", "-n", min=1, help="number of episodes (rooms 0..N-1)"),
+    seed: int = typer.Option(9, "--seed", "-s", min=0, help="room seed (the paper's evaluation: 9)"),
+    out: Path = typer.Option(..., "--out", "-o", help="run directory (rerun to resume)"),
+    config: Path | None = ConfigOpt,
+    budget: int | None = BudgetOpt,
+    checkpoint: Path | None = CheckpointOpt,
+    device: str | None = DeviceOpt,
+    workers: int = typer.Option(1, "--workers", "-w", min=1, help="episodes in parallel processes"),
+    sets: list[str] = SetOpt,
+) -> None:
+    """Evaluate a method on seeded rooms: DIR/episodes.jsonl, DIR/summary.json, a summary table."""
+    cfg = _config(config, method, budget, device, sets)
+    records = _evaluate_with_progress(PolicyFactory(cfg, checkpoint), seed, episodes, out, workers)
+    out_console.print(_summary_table(summarize(records)))
+    out_console.print(f"wrote {out / 'episodes.jsonl'} and {out / 'summary.json'}")
+
+
+@app.command("render")
+def render_cmd(
+    method: str = MethodOpt,
+    seed: int = typer.Option(9, "--seed", "-s", min=0, help="room seed"),
+    episode: int = typer.Option(0, "--episode", "-e", min=0, help="room index"),
+    out: Path = typer.Option(..., "--out", "-o", help="GIF file to write"),
+    config: Path | None = ConfigOpt,
+    budget: int | None = BudgetOpt,
+    max_frames: int = typer.Option(200, "--max-frames", min=2, help="at most this many frames, spread over the episode"),
+    checkpoint: Path | None = CheckpointOpt,
+    device: str | None = DeviceOpt,
+    sets: list[str] = SetOpt,
+) -> None:
+    """Render one episode off-screen as a GIF (room, VFM, state channels, Q-map for learned methods)."""
+    if out.suffix.lower() != ".gif":
+        raise KitError(f"--out must name a .gif file, got '{out}'")
+    cfg = _config(config, method, budget, device, sets)
+    use_all_cores()
+    policy = policy_for(cfg, checkpoint)
+    with err.status(f"rendering {cfg.label} seed {seed} room {episode}"):
+        result = render_episode(cfg, policy, seed, episode, out, max_frames)
+    rec = result["record"]
+    out_console.print(f"wrote {out}: {result['frames']} frames, {result['bytes'] / 1e6:.2f} MB; "
+                      f"{'found' if rec['found'] else 'failed'} after {rec['commands']} commands, "
+                      f"GRER {rec['grer']:.3f}")
+
+
+def _train_with_progress(cfg: Config, out: Path, workers: int = 2) -> dict[str, Any]:
+    """train() with a rich progress bar (plain lines when stderr is no terminal); Ctrl-C saves a
+    checkpoint and raises typer.Exit(130)."""
+    threads = use_all_cores()
+    if (out / "checkpoint.pt").exists():
+        err.print(f"resuming {out} from its checkpoint")
+    stop = {"asked": False}
+
+    def on_sigint(signum: int, frame: Any) -> None:
+        stop["asked"] = True
+
+    previous = signal.signal(signal.SIGINT, on_sigint)
+    total_steps = cfg.learning_starts + cfg.total_updates
+    interactive = err.is_terminal
+    try:
+        with _progress_bar() as progress:
+            task = progress.add_task(f"train {cfg.label} ({pick_device(cfg.device).type}, {threads} threads)",
+                                     total=total_steps, note="")
+
+            def on_log(info: dict[str, Any]) -> None:
+                loss = "-" if info["loss"] is None else f"{info['loss']:.4g}"
+                health = info.get("health")
+                alive = "" if health is None else (f"  Q spread {health['q_spread']:.3g}"
+                                                   + ("" if health["healthy"] else " [bold red]UNHEALTHY[/]"))
+                text = (f"eps {info['epsilon']:.2f}  loss {loss}{alive}  episodes {info['episode']}  "
+                        f"{info['steps_per_s']:.2f} steps/s")
+                progress.update(task, completed=info["step"], note=text)
+                if not interactive:
+                    err.print(f"train {cfg.label}: step {info['step']}/{total_steps}, "
+                              f"updates {info['updates']}, {text}")
+
+            result = train(cfg, out, on_log, stop=lambda updates: stop["asked"], workers=workers)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if result["status"] == "interrupted":
+        err.print(f"interrupted at update {result['updates']}: checkpoint saved in {out}; "
+                  "rerun the same command to resume")
+        raise typer.Exit(130)
+    sel = result["selected"]
+    err.print(f"shipped the model at {sel['updates']} updates ({cfg.select_criterion} on {sel['episodes']} rooms "
+              f"of seed {sel['seed']}): GRER {sel['grer']:.3f}, {sel['failures']} failed, "
+              f"Q spread {sel['q_spread']:.3g}; see {out / 'validation.jsonl'}")
+    return result
+
+
+@app.command("train")
+def train_cmd(
+    method: str = MethodOpt,
+    out: Path = typer.Option(..., "--out", "-o", help="run directory (rerun to resume)"),
+    config: Path | None = ConfigOpt,
+    device: str | None = DeviceOpt,
+    updates: int | None = typer.Option(None, "--updates", min=1, help="override total_updates"),
+    workers: int = typer.Option(2, "--workers", "-w", min=1, help="processes for the validation episodes"),
+    sets: list[str] = SetOpt,
+) -> None:
+    """Train a learned method (double DQN) into DIR: checkpoints, a model per checkpoint, train.jsonl
+    (episodes and health), TensorBoard; then validate on seed 1 and ship the chosen DIR/model.pt."""
+    cfg = _config(config, method, device=device, sets=sets, total_updates=updates)
+    result = _train_with_progress(cfg, out, workers)
+    out_console.print(f"trained {cfg.label}: {result['updates']} updates, {result['episodes']} episodes; "
+                      f"wrote {out / 'model.pt'} (chosen: {out / 'selected.json'}), {out / 'checkpoint.pt'}, "
+                      f"{out / 'train.jsonl'}")
+
+
+@app.command("tables")
+def tables_cmd(
+    runs: list[Path] = typer.Option(..., "--runs", help="run directories or episodes .jsonl files (repeat)"),
+    out: Path = typer.Option(..., "--out", "-o", help="folder for tables.md, tables.csv, figure-4-1.png"),
+) -> None:
+    """The paper's Tables 4.1-4.4 and Figure 4.1 from episode records, ours beside the paper's."""
+    rows, missing = write_tables(runs, out)
+    if not rows:
+        raise KitError("no episodes in the given runs")
+    if missing:
+        err.print(f"no runs for: {', '.join(missing)} (left out)")
+    out_console.print((out / "tables.md").read_text(), markup=False, highlight=False)
+    out_console.print(f"wrote {out / 'tables.md'}, {out / 'tables.csv'}, {out / 'figure-4-1.png'}")
+
+
+PROFILE_CONFIG = CONFIG_DIR / "cpu.toml"
+
+
+def model_path(models: Path, method: str) -> Path | None:
+    """The shipped model of a learned method in a models folder; None for RAND and FRONTIER."""
+    return models / f"{method}.pt" if method in LEARNED_METHODS else None
+
+
+def _eval_all(config: Path | None, out: Path, seed: int, episodes: int, workers: int,
+              overrides: dict[str, Any], stage: Callable[[str, Callable[[], None]], None],
+              models: Path | None = None) -> list[Path]:
+    """Evaluate every method that can be (learned ones need MODELS/METHOD.pt, MODELS = OUT/models
+    by default) into OUT/METHOD-seedS, each with the same profile config; returns the run directories."""
+    models = out / "models" if models is None else models
+    runs = []
+    for method in METHODS:
+        cfg = load_config(config, method, overrides)
+        checkpoint = model_path(models, method)
+        if checkpoint is not None and not checkpoint.is_file():
+            err.print(f"left out {method}: no {checkpoint}; make it with `python vfm.py train --method {method} "
+                      f"--config {config} --out runs/{method}` and copy runs/{method}/model.pt there")
+            continue
+        run_dir = out / f"{method}-seed{seed}"
+        stage(f"eval {method}", lambda cfg=cfg, checkpoint=checkpoint, run_dir=run_dir: _evaluate_with_progress(
+            PolicyFactory(cfg, checkpoint), seed, episodes, run_dir, workers))
+        runs.append(run_dir)
+    return runs
+
+
+@app.command("paper-tables")
+def paper_tables_cmd(
+    out: Path = typer.Option(Path("artifacts"), "--out", "-o", help="artifacts folder (models/ inside)"),
+    config: Path = typer.Option(PROFILE_CONFIG, "--config", "-c", help="the profile the models were trained with"),
+    seed: int = typer.Option(9, "--seed", "-s", min=0, help="room seed (the paper's: 9)"),
+    episodes: int = typer.Option(200, "--episodes", "-n", min=1, help="episodes per method"),
+    workers: int = typer.Option(2, "--workers", "-w", min=1, help="episodes in parallel processes"),
+    budget: int | None = BudgetOpt,
+    models: Path | None = typer.Option(None, "--models", help="folder of METHOD.pt models (default: OUT/models)"),
+    sets: list[str] = SetOpt,
+) -> None:
+    """Evaluate every method available (RAND, FRONTIER, and learned ones from MODELS/METHOD.pt),
+    then write OUT/tables.md, OUT/tables.csv and OUT/figure-4-1.png."""
+    if models is not None and not models.is_dir():
+        raise KitError(f"--models: no folder '{models}'")
+    overrides = {"command_budget": budget, **parse_sets(sets)}
+    runs = _eval_all(config, out, seed, episodes, workers, overrides, lambda name, fn: fn(), models)
+    write_tables(runs, out)
+    out_console.print((out / "tables.md").read_text(), markup=False, highlight=False)
+    out_console.print(f"wrote {out / 'tables.md'}, {out / 'tables.csv'}, {out / 'figure-4-1.png'}")
 
 
 class Reproduction:
@@ -2630,248 +2973,6 @@ class Reproduction:
         atomic_write_text(self.path, json.dumps(self.report, indent=2) + "\n")
 
 
-# =====================================================================================
-# CLI
-# =====================================================================================
-
-import signal  # noqa: E402
-import click  # noqa: E402  (typer's own dependency; imported here, where the CLI starts)
-import typer  # noqa: E402
-from rich.console import Console  # noqa: E402
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn  # noqa: E402
-from rich.table import Table  # noqa: E402
-
-CONFIG_DIR = Path(__file__).resolve().parent / "configs"
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  help="VFM exploration kit: spatial action maps with visit frequency maps (PyBullet).")
-err = Console(stderr=True, soft_wrap=True)
-out_console = Console(soft_wrap=True)
-
-MethodOpt = typer.Option(..., "--method", "-m", help=f"one of: {', '.join(METHODS)}")
-ConfigOpt = typer.Option(None, "--config", "-c", help="TOML config (defaults: the paper)")
-BudgetOpt = typer.Option(None, "--budget", min=1, help="override command_budget (commands per episode)")
-CheckpointOpt = typer.Option(None, "--checkpoint", help="model.pt or checkpoint.pt of a learned method")
-DeviceOpt = typer.Option(None, "--device", help="cpu, cuda or auto (overrides the config)")
-
-
-def _config(config: Path | None, method: str, budget: int | None = None, device: str | None = None,
-            **more: Any) -> Config:
-    return load_config(config, method, {"command_budget": budget, "device": device, **more})
-
-
-def _summary_table(summary: dict[str, Any]) -> Table:
-    table = Table(title=f"{summary['method']}  seed {summary['seed']}  {summary['episodes']} episodes")
-    for col in ("metric", "mean", "std", "n"):
-        table.add_column(col, justify="right" if col != "metric" else "left")
-    for key in ("grer", "ce", "pe", "commands", "explored_px", "distance_m"):
-        st = summary[key]
-        fmt = (lambda v: "-" if v is None else f"{v:.3f}")
-        table.add_row(key, fmt(st["mean"]), fmt(st["std"]), str(st["n"]))
-    table.add_row("pe (sum / N)", "-" if summary["pe_sum_over_n"] is None else f"{summary['pe_sum_over_n']:.3f}", "", "")
-    table.add_row("failures", str(summary["failures"]), "", str(summary["episodes"]))
-    return table
-
-
-def _evaluate_with_progress(cfg: Config, seed: int, episodes: int, out: Path, policy: Policy,
-                            checkpoint: Path | None, workers: int) -> list[dict[str, Any]]:
-    """evaluate() with a rich progress bar, or plain lines every 10% when stderr is no terminal."""
-    columns = [TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-               TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[last]}")]
-    interactive = err.is_terminal
-    prior = prepare_run_dir(out, cfg, seed, checkpoint)
-    done = len(prior)
-    if done:
-        err.print(f"resuming {out}: {min(done, episodes)} of {episodes} episode(s) already done")
-    with Progress(*columns, console=err, disable=not interactive) as progress:
-        task = progress.add_task(f"eval {cfg.method}", total=episodes, completed=min(done, episodes), last="")
-        t0, started = time.perf_counter(), done
-
-        def on_episode(rec: dict[str, Any]) -> None:
-            last = f"ep {rec['episode']}: {'found' if rec['found'] else 'FAILED'} in {rec['commands']} cmds"
-            progress.update(task, advance=1, last=last)
-            k = rec["episode"] + 1
-            if not interactive and (k == episodes or k % max(episodes // 10, 1) == 0):
-                rate = (k - started) / max(time.perf_counter() - t0, 1e-9)
-                err.print(f"eval {cfg.method}: {k}/{episodes} episodes, {rate:.2f} episodes/s, {last}")
-
-        return evaluate(cfg, seed, episodes, out, policy, on_episode, checkpoint, workers, prior)
-
-
-@app.command("eval")
-def eval_cmd(
-    method: str = MethodOpt,
-    episodes: int = typer.Option(200, "--episodes", "-n", min=1, help="number of episodes (rooms 0..N-1)"),
-    seed: int = typer.Option(9, "--seed", "-s", min=0, help="room seed (the paper's evaluation: 9)"),
-    out: Path = typer.Option(..., "--out", "-o", help="run directory (rerun to resume)"),
-    config: Path | None = ConfigOpt,
-    budget: int | None = BudgetOpt,
-    checkpoint: Path | None = CheckpointOpt,
-    device: str | None = DeviceOpt,
-    workers: int = typer.Option(1, "--workers", "-w", min=1, help="episodes in parallel processes"),
-) -> None:
-    """Evaluate a method on seeded rooms: DIR/episodes.jsonl, DIR/summary.json, a summary table."""
-    cfg = _config(config, method, budget, device)
-    policy = policy_for(cfg, checkpoint)
-    records = _evaluate_with_progress(cfg, seed, episodes, out, policy, checkpoint, workers)
-    out_console.print(_summary_table(summarize(records)))
-    out_console.print(f"wrote {out / 'episodes.jsonl'} and {out / 'summary.json'}")
-
-
-@app.command("render")
-def render_cmd(
-    method: str = MethodOpt,
-    seed: int = typer.Option(9, "--seed", "-s", min=0, help="room seed"),
-    episode: int = typer.Option(0, "--episode", "-e", min=0, help="room index"),
-    out: Path = typer.Option(..., "--out", "-o", help="GIF file to write"),
-    config: Path | None = ConfigOpt,
-    budget: int | None = BudgetOpt,
-    max_frames: int = typer.Option(200, "--max-frames", min=2, help="at most this many frames, spread over the episode"),
-    checkpoint: Path | None = CheckpointOpt,
-    device: str | None = DeviceOpt,
-) -> None:
-    """Render one episode off-screen as a GIF (room, VFM, state channels, Q-map for learned methods)."""
-    if out.suffix.lower() != ".gif":
-        raise KitError(f"--out must name a .gif file, got '{out}'")
-    cfg = _config(config, method, budget, device)
-    use_all_cores()
-    policy = policy_for(cfg, checkpoint)
-    with err.status(f"rendering {cfg.method} seed {seed} room {episode}"):
-        result = render_episode(cfg, policy, seed, episode, out, max_frames)
-    rec = result["record"]
-    out_console.print(f"wrote {out}: {result['frames']} frames, {result['bytes'] / 1e6:.2f} MB; "
-                      f"{'found' if rec['found'] else 'failed'} after {rec['commands']} commands, "
-                      f"GRER {rec['grer']:.3f}")
-
-
-def _train_with_progress(cfg: Config, out: Path, workers: int = 2) -> dict[str, Any]:
-    """train() with a rich progress bar (plain lines when stderr is no terminal); Ctrl-C saves a
-    checkpoint and raises typer.Exit(130)."""
-    threads = use_all_cores()
-    if (out / "checkpoint.pt").exists():
-        err.print(f"resuming {out} from its checkpoint")
-    stop = {"asked": False}
-
-    def on_sigint(signum: int, frame: Any) -> None:
-        stop["asked"] = True
-
-    previous = signal.signal(signal.SIGINT, on_sigint)
-    total_steps = cfg.learning_starts + cfg.total_updates
-    interactive = err.is_terminal
-    columns = [TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-               TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[info]}")]
-    try:
-        with Progress(*columns, console=err, disable=not interactive) as progress:
-            task = progress.add_task(f"train {cfg.method} ({pick_device(cfg.device).type}, {threads} threads)",
-                                     total=total_steps, info="")
-
-            def on_log(info: dict[str, Any]) -> None:
-                loss = "-" if info["loss"] is None else f"{info['loss']:.4g}"
-                health = info.get("health")
-                alive = "" if health is None else (f"  Q spread {health['q_spread']:.3g}"
-                                                   + ("" if health["healthy"] else " [bold red]UNHEALTHY[/]"))
-                text = (f"eps {info['epsilon']:.2f}  loss {loss}{alive}  episodes {info['episode']}  "
-                        f"{info['steps_per_s']:.2f} steps/s")
-                progress.update(task, completed=info["step"], info=text)
-                if not interactive:
-                    err.print(f"train {cfg.method}: step {info['step']}/{total_steps}, "
-                              f"updates {info['updates']}, {text}")
-
-            result = train(cfg, out, on_log, stop=lambda updates: stop["asked"], workers=workers)
-    finally:
-        signal.signal(signal.SIGINT, previous)
-    if result["status"] == "interrupted":
-        err.print(f"interrupted at update {result['updates']}: checkpoint saved in {out}; "
-                  "rerun the same command to resume")
-        raise typer.Exit(130)
-    sel = result["selected"]
-    err.print(f"shipped the model at {sel['updates']} updates ({cfg.select_criterion} on {sel['episodes']} rooms "
-              f"of seed {sel['seed']}): GRER {sel['grer']:.3f}, {sel['failures']} failed, "
-              f"Q spread {sel['q_spread']:.3g}; see {out / 'validation.jsonl'}")
-    return result
-
-
-@app.command("train")
-def train_cmd(
-    method: str = MethodOpt,
-    out: Path = typer.Option(..., "--out", "-o", help="run directory (rerun to resume)"),
-    config: Path | None = ConfigOpt,
-    device: str | None = DeviceOpt,
-    updates: int | None = typer.Option(None, "--updates", min=1, help="override total_updates"),
-    workers: int = typer.Option(2, "--workers", "-w", min=1, help="processes for the validation episodes"),
-) -> None:
-    """Train a learned method (double DQN) into DIR: checkpoints, a model per checkpoint, train.jsonl
-    (episodes and health), TensorBoard; then validate on seed 1 and ship the chosen DIR/model.pt."""
-    cfg = _config(config, method, device=device, total_updates=updates)
-    result = _train_with_progress(cfg, out, workers)
-    out_console.print(f"trained {cfg.method}: {result['updates']} updates, {result['episodes']} episodes; "
-                      f"wrote {out / 'model.pt'} (chosen: {out / 'selected.json'}), {out / 'checkpoint.pt'}, "
-                      f"{out / 'train.jsonl'}")
-
-
-@app.command("tables")
-def tables_cmd(
-    runs: list[Path] = typer.Option(..., "--runs", help="run directories or episodes .jsonl files (repeat)"),
-    out: Path = typer.Option(..., "--out", "-o", help="folder for tables.md, tables.csv, figure-4-1.png"),
-) -> None:
-    """The paper's Tables 4.1-4.4 and Figure 4.1 from episode records, ours beside the paper's."""
-    rows, missing = write_tables(runs, out)
-    if not rows:
-        raise KitError("no episodes in the given runs")
-    if missing:
-        err.print(f"no runs for: {', '.join(missing)} (left out)")
-    out_console.print((out / "tables.md").read_text(), markup=False, highlight=False)
-    out_console.print(f"wrote {out / 'tables.md'}, {out / 'tables.csv'}, {out / 'figure-4-1.png'}")
-
-
-PROFILE_CONFIG = CONFIG_DIR / "cpu.toml"
-
-
-def model_path(models: Path, method: str) -> Path | None:
-    """The shipped model of a learned method in a models folder; None for RAND and FRONTIER."""
-    return models / f"{method}.pt" if method in LEARNED_METHODS else None
-
-
-def _eval_all(config: Path | None, out: Path, seed: int, episodes: int, workers: int,
-              overrides: dict[str, Any], stage: Callable[[str, Callable[[], None]], None],
-              models: Path | None = None) -> list[Path]:
-    """Evaluate every method that can be (learned ones need MODELS/METHOD.pt, MODELS = OUT/models
-    by default) into OUT/METHOD-seedS, each with the same profile config; returns the run directories."""
-    models = out / "models" if models is None else models
-    runs = []
-    for method in METHODS:
-        cfg = load_config(config, method, overrides)
-        checkpoint = model_path(models, method)
-        if checkpoint is not None and not checkpoint.is_file():
-            err.print(f"left out {method}: no {checkpoint}; make it with `python vfm.py train --method {method} "
-                      f"--config {config} --out runs/{method}` and copy runs/{method}/model.pt there")
-            continue
-        run_dir = out / f"{method}-seed{seed}"
-        stage(f"eval {method}", lambda cfg=cfg, checkpoint=checkpoint, run_dir=run_dir: _evaluate_with_progress(
-            cfg, seed, episodes, run_dir, policy_for(cfg, checkpoint), checkpoint, workers))
-        runs.append(run_dir)
-    return runs
-
-
-@app.command("paper-tables")
-def paper_tables_cmd(
-    out: Path = typer.Option(Path("artifacts"), "--out", "-o", help="artifacts folder (models/ inside)"),
-    config: Path = typer.Option(PROFILE_CONFIG, "--config", "-c", help="the profile the models were trained with"),
-    seed: int = typer.Option(9, "--seed", "-s", min=0, help="room seed (the paper's: 9)"),
-    episodes: int = typer.Option(200, "--episodes", "-n", min=1, help="episodes per method"),
-    workers: int = typer.Option(2, "--workers", "-w", min=1, help="episodes in parallel processes"),
-    budget: int | None = BudgetOpt,
-    models: Path | None = typer.Option(None, "--models", help="folder of METHOD.pt models (default: OUT/models)"),
-) -> None:
-    """Evaluate every method available (RAND, FRONTIER, and learned ones from MODELS/METHOD.pt),
-    then write OUT/tables.md, OUT/tables.csv and OUT/figure-4-1.png."""
-    if models is not None and not models.is_dir():
-        raise KitError(f"--models: no folder '{models}'")
-    runs = _eval_all(config, out, seed, episodes, workers, {"command_budget": budget}, lambda name, fn: fn(), models)
-    write_tables(runs, out)
-    out_console.print((out / "tables.md").read_text(), markup=False, highlight=False)
-    out_console.print(f"wrote {out / 'tables.md'}, {out / 'tables.csv'}, {out / 'figure-4-1.png'}")
-
-
 @app.command("reproduce")
 def reproduce_cmd(
     config: Path = typer.Option(PROFILE_CONFIG, "--config", "-c", help="profile: configs/cpu.toml or paper.toml"),
@@ -2883,10 +2984,11 @@ def reproduce_cmd(
     device: str | None = DeviceOpt,
     updates: int | None = typer.Option(None, "--updates", min=1, help="override total_updates"),
     budget: int | None = BudgetOpt,
+    sets: list[str] = SetOpt,
 ) -> None:
     """From nothing to the paper's tables: train the four learned methods, evaluate all six, write
     tables, figure, GIFs, training curves and report.json. A rerun skips finished stages."""
-    overrides = {"device": device, "total_updates": updates, "command_budget": budget}
+    overrides = {"device": device, "total_updates": updates, "command_budget": budget, **parse_sets(sets)}
     for m in LEARNED_METHODS:  # validate every config before hours of work
         load_config(config, m, overrides)
     report = Reproduction(out, config)

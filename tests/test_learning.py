@@ -84,7 +84,7 @@ def test_replay_stores_states_compactly_and_exactly():
     env = vfm.VfmEnv(cfg)
     obs, _ = env.reset(seed=1)
     replay = vfm.Replay(10, cfg.use_vfm)
-    k = replay.add_frame(env.state)
+    k = replay.add_state(env.state)
     states, codes = replay.states(np.array([k]))
     assert np.array_equal(states[0], obs)  # the env's observation is the stored frame, decoded
     env.close()

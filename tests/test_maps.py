@@ -44,13 +44,13 @@ def test_ray_hits_classified_wall_obstacle_target(empty_cfg):
     env = make_env(empty_cfg, xy=(1.3, 0.0), yaw=0.0, target=(1.0, -1.0), obstacles=[(1.3, -0.25)])
     env.world.set_pose(np.array([1.3, 0.0]), 0.0)
     dist, kind, _, _ = env.world.cast()
-    assert kind[len(kind) // 2] == vfm.KIND_WALL and dist[len(kind) // 2] == pytest.approx(1.5 - 1.351, abs=1e-6)
+    assert kind[len(kind) // 2] == vfm.HIT_WALL and dist[len(kind) // 2] == pytest.approx(1.5 - 1.351, abs=1e-6)
     env.world.set_pose(np.array([1.3, 0.0]), -math.pi / 2)
     _, kind, _, _ = env.world.cast()
-    assert kind[len(kind) // 2] == vfm.KIND_OBSTACLE
+    assert kind[len(kind) // 2] == vfm.HIT_OBSTACLE
     env.world.set_pose(np.array([1.0, -0.8]), -math.pi / 2)
     _, kind, _, _ = env.world.cast()
-    assert kind[len(kind) // 2] == vfm.KIND_TARGET
+    assert kind[len(kind) // 2] == vfm.HIT_TARGET
     env.close()
 
 
@@ -103,7 +103,7 @@ def test_local_state_is_heading_up_and_robot_centred(empty_cfg):
     for yaw in (0.0, 1.0, -2.5, math.pi):
         env = make_env(empty_cfg, yaw=yaw)
         ahead = np.array([math.cos(yaw), math.sin(yaw)]) * 0.2
-        obs = env._observation()
+        obs = env.observation()
         assert obs[0, vfm.LOCAL_CENTRE_PX - 26, vfm.LOCAL_CENTRE_PX] == vfm.OVERHEAD_LEVELS[vfm.FLOOR]
         r, c = env.maps.to_px(ahead)
         assert env.maps.seg[r, c] == vfm.FLOOR
@@ -117,7 +117,7 @@ def test_local_state_is_heading_up_and_robot_centred(empty_cfg):
 
 def test_distance_channel_grows_away_and_routes_around_obstacles(empty_cfg):
     env = make_env(empty_cfg, obstacles=[(0.2, 0.0)])
-    dist = env._observation()[-1]
+    dist = env.observation()[-1]
     c = vfm.LOCAL_CENTRE_PX
     assert dist[c, c] == 0.0
     assert abs(dist[c, c + 38] - 38 / vfm.PIXELS_PER_M) < 0.02  # free straight line to the right
@@ -143,7 +143,7 @@ def test_sensor_rays_never_hit_the_robot_itself(empty_cfg):
     env = make_env(empty_cfg)
     env.world.set_pose(np.array([1.433590610265596, -0.504665460192397]), -1.5707557438135806)
     dist, kind, _, _ = env.world.cast()
-    assert not (kind == vfm.KIND_OBSTACLE).any()  # an empty room: only walls can be hit
+    assert not (kind == vfm.HIT_OBSTACLE).any()  # an empty room: only walls can be hit
     env.world.set_pose(np.array([1.45, -0.5]), 0.0)  # the hull inside the wall
     assert env.world.collides()  # contacts still see the robot
     env.close()

@@ -11,7 +11,7 @@ import vfm
 
 AUTHORS = Path(__file__).parent / "data" / "authors-eval-seed9.jsonl"
 
-# The paper's Tables 4.1-4.4 at their printed precision (REFERENCE.md): GRER mean (std), CE mean,
+# The paper's Tables 4.1-4.4 at their printed precision (the paper, Section 4): GRER mean (std), CE mean,
 # PE as the tables computed it (sum over episodes > 1 m / 200), failures of 200.
 PAPER = {
     "sam-vfm-sig": ("0.502", "0.452", "2906.4", "6479.3", 0),
@@ -100,3 +100,48 @@ def test_a_claim_that_fails_is_reported_with_its_numbers():
     c1, c2, c3, c4 = vfm.paper_claims(rows)
     assert c1[1] is None and c1[2] == "not checked: no runs for ST-COM" and c3[1] is None
     assert c2[1] is False and c4[1] is False  # these need no ST-COM
+
+
+def _untrained_model(path: Path, cfg: "vfm.Config") -> Path:
+    """A weights-only model file of an untrained network (enough to play a few commands)."""
+    import torch
+    torch.manual_seed(0)
+    torch.save({"meta": vfm.net_meta(cfg), "model": vfm.build_qnet(cfg).state_dict()}, path)
+    return path
+
+
+def test_an_ablation_is_a_set_option_with_its_own_label_beside_the_real_method(tmp_path, capsys):
+    smoke = Path(__file__).resolve().parents[1] / "configs" / "smoke.toml"
+    model = _untrained_model(tmp_path / "m.pt", vfm.load_config(smoke, "sam-vfm-sig"))
+    run = tmp_path / "ablation"
+    base = ["eval", "-m", "sam-vfm-sig", "-c", str(smoke), "--checkpoint", str(model), "-n", "2",
+            "--budget", "5", "--set", "penalty=none"]
+    assert vfm.main(base + ["--set", "label=sig-no-penalty", "-o", str(run)]) == 0
+    cfg = (run / "config.toml").read_text()
+    assert 'penalty = "none"' in cfg and 'label = "sig-no-penalty"' in cfg and 'method = "sam-vfm-sig"' in cfg
+    assert {json.loads(l)["method"] for l in (run / "episodes.jsonl").read_text().splitlines()} == {"sig-no-penalty"}
+    assert vfm.main(["tables", "--runs", str(AUTHORS), "--runs", str(run), "--out", str(tmp_path / "t")]) == 0
+    md = (tmp_path / "t" / "tables.md").read_text()
+    row = next(l for l in md.splitlines() if l.startswith("| SIG-NO-PENALTY | 2 |"))
+    assert row.endswith("| - | - |")  # no paper value beside an ablation
+    assert any(l.startswith("| SAM-VFM-SIG | 200 |") and l.endswith("| 0.502 | 0.452 |") for l in md.splitlines())
+    # without a label of its own the ablation would pose as the method, and sit beside it refused
+    same = tmp_path / "unlabelled"
+    assert vfm.main(base + ["-o", str(same)]) == 0
+    assert vfm.main(["tables", "--runs", str(AUTHORS), "--runs", str(same), "--out", str(tmp_path / "u")]) == 2
+    assert "is in both" in capsys.readouterr().err
+
+
+def test_set_options_are_read_as_toml_values_and_checked_like_a_config():
+    got = vfm.parse_sets(["lr=0.001", "use_vfm=false", "penalty=none", 'label="x-1"', "net_width = 16"])
+    assert got == {"lr": 0.001, "use_vfm": False, "penalty": "none", "label": "x-1", "net_width": 16}
+    assert vfm.parse_sets(["lr=1"]) == {"lr": 1.0}  # an int for a float field, as in a TOML file
+    for bad, needle in [(["lr"], "KEY=VALUE"), (["nope=1"], "unknown field 'nope'"),
+                        (["method=sam"], "--method"), (["net_width=wide"], "expected int")]:
+        with pytest.raises(vfm.KitError, match=needle):
+            vfm.parse_sets(bad)
+    with pytest.raises(vfm.KitError, match="names another method"):
+        vfm.load_config(None, "sam-vfm-sig", vfm.parse_sets(["label=sam"]))
+    with pytest.raises(vfm.KitError, match="label"):
+        vfm.load_config(None, "sam-vfm-sig", vfm.parse_sets(["label=Has Spaces"]))
+    assert vfm.load_config(None, "sam").label == "sam"  # the default label is the method's name
