@@ -2041,9 +2041,6 @@ def parse_records(path: Path, repair_tail: bool = False) -> list[dict[str, Any]]
             raise KitError(f"{path}:{no}: not a JSON line") from None
         if not isinstance(rec, dict):
             raise KitError(f"{path}:{no}: expected a JSON object")
-        missing = [k for k, (_, required) in RECORD_SCHEMA.items() if required and k not in rec]
-        if missing:
-            raise KitError(f"{path}:{no}: missing field(s) {', '.join(missing)}")
         problem = _record_problem(rec)
         if problem:
             raise KitError(f"{path}:{no}: {problem}")
@@ -2061,7 +2058,11 @@ RECORD_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {  # what a value m
 
 
 def _record_problem(rec: dict[str, Any]) -> str | None:
-    """Why a record's values cannot be used (RECORD_SCHEMA), or None. An optional field may be null."""
+    """Why a record cannot be used (RECORD_SCHEMA: a required field absent, a value of the wrong
+    kind), or None. An optional field may be absent or null."""
+    missing = [k for k, (_, required) in RECORD_SCHEMA.items() if required and k not in rec]
+    if missing:
+        return f"missing field(s) {', '.join(missing)}"
     for key, (rule, required) in RECORD_SCHEMA.items():
         if key not in rec or (rec[key] is None and not required):
             continue
