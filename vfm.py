@@ -552,6 +552,7 @@ DIST_CAP_M = 1.5  # shortest-path channel value for unreachable pixels
 UNKNOWN, FLOOR, OBSTACLE, TARGET = 0, 1, 2, 3  # overhead segmentation classes
 ROBOT_CODE = 4  # overhead code of the robot's own footprint in the local state
 OVERHEAD_LEVELS = np.array([0.0, 0.25, 0.5, 0.75, 1.0], dtype=np.float32)  # channel value per code
+VFM_CHANNEL = 2  # decoded state channels: overhead, robot disk, [VFM], distance
 
 
 def _disk_offsets(radius_px: float) -> tuple[np.ndarray, np.ndarray]:
@@ -1327,11 +1328,9 @@ class QNet(nn.Module):
     """ResNet-18 backbone (no BN, no conv biases; stem stride 2 + max-pool, stages stride 1) with
     a 1x1-conv head giving a 128x128 Q-map, or global pooling + linear for steering commands."""
 
-    def __init__(self, in_channels: int, n_actions: int, width: int = 64, input_px: int = 128,
-                 vfm_channel: int | None = 2):
+    def __init__(self, in_channels: int, n_actions: int, width: int = 64):
         super().__init__()
         w = width
-        self.input_px, self.vfm_channel = input_px, vfm_channel
         self.spatial = n_actions == LOCAL_PX * LOCAL_PX
         self.stem = nn.Conv2d(in_channels, w, 7, stride=2, padding=3, bias=False)
         self.pool = nn.MaxPool2d(3, stride=2, padding=1)
@@ -1347,12 +1346,7 @@ class QNet(nn.Module):
             self.fc = nn.Linear(8 * w, n_actions)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """States (B, C, 128, 128) -> Q-values (B, n_actions)."""
-        if self.vfm_channel is not None:  # visit counts enter as log(1 + f): inputs stay O(1)
-            k = self.vfm_channel
-            x = torch.cat([x[:, :k], torch.log1p(x[:, k:k + 1]), x[:, k + 1:]], dim=1)
-        if self.input_px != LOCAL_PX:
-            x = F.interpolate(x, size=(self.input_px, self.input_px), mode="area")
+        """Encoded states (B, C, P, P) from encode_states() -> Q-values (B, n_actions)."""
         x = self.backbone(self.pool(F.relu(self.stem(x), inplace=True)))
         # The head runs in fp32 even under bf16 autocast: bf16 Q-maps tie on hundreds of pixels.
         with torch.autocast(x.device.type, enabled=False):
@@ -1377,8 +1371,7 @@ class QNet(nn.Module):
 
 def build_qnet(cfg: Config) -> QNet:
     """The Q-network a config describes."""
-    return QNet(cfg.channels, cfg.n_actions, cfg.net_width, cfg.net_input_px,
-                vfm_channel=2 if cfg.use_vfm else None)
+    return QNet(cfg.channels, cfg.n_actions, cfg.net_width)
 
 
 def net_meta(cfg: Config) -> dict[str, Any]:
@@ -1400,6 +1393,24 @@ def pick_device(name: str) -> torch.device:
 def autocast(cfg: Config, device: torch.device) -> contextlib.AbstractContextManager:
     """bf16 autocast when the config asks for it (weights stay fp32)."""
     return torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16")
+
+
+def input_dtype(cfg: Config) -> torch.dtype:
+    """The dtype the first convolution computes in: what autocast would cast its input to."""
+    return torch.bfloat16 if cfg.precision == "bf16" else torch.float32
+
+
+def encode_states(states: np.ndarray, cfg: Config, device: torch.device) -> torch.Tensor:
+    """Decoded states (B, C, 128, 128) -> what the network eats (B, C, P, P), channels_last: visit
+    counts as log(1 + f) (inputs stay O(1)), area-resized to net_input_px, cast to input_dtype().
+    The replay stores this once per state; acting and the health check call it per batch."""
+    x = torch.from_numpy(states).to(device).contiguous(memory_format=torch.channels_last)
+    if cfg.use_vfm:
+        x = torch.cat([x[:, :VFM_CHANNEL], torch.log1p(x[:, VFM_CHANNEL:VFM_CHANNEL + 1]),
+                       x[:, VFM_CHANNEL + 1:]], dim=1)
+    if cfg.net_input_px != LOCAL_PX:
+        x = F.interpolate(x, size=(cfg.net_input_px, cfg.net_input_px), mode="area")
+    return x.to(input_dtype(cfg))
 
 
 def use_all_cores() -> int:
@@ -1456,19 +1467,23 @@ HEALTH_DEAD_MAX = 0.95  # a watched layer with at least this share of units neve
 HEALTH_SPREAD_MIN = 1e-4  # ... and so is a Q-map flatter than this (median over probes of max - min)
 
 
-REPLAY_ARRAYS = ("overhead", "vfm", "distance", "s", "s2", "action", "reward", "moved", "terminal")
+REPLAY_ARRAYS = ("inputs", "valid", "s", "s2", "action", "reward", "moved", "terminal")
 
 
 class Replay:
-    """Compact replay: each state is stored once (a LocalState); a transition points at two stored states."""
+    """Replay of what the network eats: each state is stored once, encoded (encode_states: resized,
+    log-VFM, in the first conv's dtype, channels last) with its valid-action mask as bits; a
+    transition points at two stored states. Sampling then only gathers."""
 
-    def __init__(self, capacity: int, use_vfm: bool):
-        self.capacity = capacity
+    def __init__(self, capacity: int, cfg: Config):
+        self.cfg, self.capacity = cfg, capacity
         self.n_states = capacity + capacity // 4 + 2  # room for each episode's extra final state
-        shape = (self.n_states, LOCAL_PX, LOCAL_PX)
-        self.overhead = np.zeros(shape, np.uint8)
-        self.vfm = np.zeros(shape, np.uint16) if use_vfm else None
-        self.distance = np.zeros(shape, np.float16)
+        px = cfg.net_input_px
+        # bf16 has no numpy dtype: its bits are kept as uint16 and viewed back when sampled
+        store = np.uint16 if input_dtype(cfg) == torch.bfloat16 else np.float32
+        self.inputs = np.zeros((self.n_states, px, px, cfg.channels), store)  # NHWC = channels_last
+        spatial = cfg.action == "spatial"
+        self.valid = np.zeros((self.n_states, LOCAL_PX * LOCAL_PX // 8), np.uint8) if spatial else None
         self.s = np.zeros(capacity, np.int64)  # absolute state numbers of state and next state
         self.s2 = np.zeros(capacity, np.int64)
         self.action = np.zeros(capacity, np.int64)
@@ -1486,13 +1501,13 @@ class Replay:
         """Bytes held by the buffer's arrays."""
         return sum(getattr(self, name).nbytes for name in REPLAY_ARRAYS if getattr(self, name) is not None)
 
-    def add_state(self, state: LocalState) -> int:
-        """Store a state; returns its absolute state number."""
+    def add_state(self, observation: np.ndarray, mask: np.ndarray) -> int:
+        """Store a decoded state (C, 128, 128) and its action mask; returns its absolute state number."""
         k = self.states_written % self.n_states
-        self.overhead[k] = state.overhead
-        if self.vfm is not None:
-            self.vfm[k] = state.vfm
-        self.distance[k] = state.distance
+        x = encode_states(observation[None], self.cfg, torch.device("cpu"))[0].permute(1, 2, 0)
+        self.inputs[k] = (x.view(torch.int16) if x.dtype == torch.bfloat16 else x).numpy()
+        if self.valid is not None:
+            self.valid[k] = np.packbits(mask)
         self.states_written += 1
         return self.states_written - 1
 
@@ -1514,11 +1529,18 @@ class Replay:
             idx[stale] = rng.integers(0, len(self), int(stale.sum()))
         raise RuntimeError("replay holds too few intact transitions")
 
-    def states(self, numbers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Decoded states (B, C, 128, 128) and their overhead codes for absolute state numbers."""
-        k = numbers % self.n_states
-        vfm = self.vfm[k] if self.vfm is not None else None
-        return decode_states(self.overhead[k], vfm, self.distance[k]), self.overhead[k]
+    def states(self, numbers: np.ndarray, device: torch.device) -> torch.Tensor:
+        """Encoded states (B, C, P, P), channels_last on the device, for absolute state numbers."""
+        x = torch.from_numpy(self.inputs[numbers % self.n_states])
+        if self.inputs.dtype == np.uint16:
+            x = x.view(torch.bfloat16)
+        return x.to(device).permute(0, 3, 1, 2)
+
+    def masks(self, numbers: np.ndarray) -> np.ndarray | None:
+        """Valid-action masks (B, n_actions) of stored states; None for steering (all valid)."""
+        if self.valid is None:
+            return None
+        return np.unpackbits(self.valid[numbers % self.n_states], axis=1).view(bool)
 
     def state_dict(self) -> dict[str, Any]:
         """Everything, as tensors and ints (loadable with weights_only=True)."""
@@ -1540,14 +1562,15 @@ class Replay:
                 getattr(self, name)[...] = d[name].numpy()
 
 
-def _to_device(states: np.ndarray, device: torch.device) -> torch.Tensor:
-    return torch.from_numpy(states).to(device).contiguous(memory_format=torch.channels_last)
+def q_of_inputs(net: nn.Module, x: torch.Tensor, cfg: Config) -> torch.Tensor:
+    """Q-values (B, n_actions) in fp32 for encoded states, without gradients."""
+    with torch.no_grad(), autocast(cfg, x.device):
+        return net(x).float()
 
 
 def q_values(net: nn.Module, states: np.ndarray, cfg: Config, device: torch.device) -> torch.Tensor:
     """Q-values (B, n_actions) in fp32 for decoded states (B, C, 128, 128), without gradients."""
-    with torch.no_grad(), autocast(cfg, device):
-        return net(_to_device(states, device)).float()
+    return q_of_inputs(net, encode_states(states, cfg, device), cfg)
 
 
 def argmax_random_ties(q: torch.Tensor) -> torch.Tensor:
@@ -1576,21 +1599,21 @@ def double_dqn_targets(q2_online: torch.Tensor, q2_target: torch.Tensor, reward:
 
 def fill_replay(cfg: Config, n: int, room_seed: int, policy_seed: int = 0) -> Replay:
     """A replay of n random-policy transitions (each state stored once), for benchmarks and tests."""
-    replay = Replay(n, cfg.use_vfm)
+    replay = Replay(n, cfg)
     env = VfmEnv(cfg)
     rng = np.random.default_rng(policy_seed)
     try:
-        env.reset(seed=room_seed)
-        s = replay.add_state(env.state)
+        obs, _ = env.reset(seed=room_seed)
+        s = replay.add_state(obs, env.action_mask())
         for _ in range(n):
             a = random_policy(env, rng)
-            _, r, term, trunc, info = env.step(a)
-            s2 = replay.add_state(env.state)
+            obs, r, term, trunc, info = env.step(a)
+            s2 = replay.add_state(obs, env.action_mask())
             replay.add(s, a, r, info["moved_m"], term, s2)
             s = s2
             if term or trunc:
-                env.reset()
-                s = replay.add_state(env.state)
+                obs, _ = env.reset()
+                s = replay.add_state(obs, env.action_mask())
     finally:
         env.close()
     return replay
@@ -1662,19 +1685,17 @@ class Learner:
 
     def update(self, replay: Replay, idx: np.ndarray) -> tuple[float, float]:
         """One double-DQN step on replay slots: returns (Huber loss, max Q(s, a))."""
-        cfg = self.cfg
-        s, _ = replay.states(replay.s[idx])
-        s2, codes2 = replay.states(replay.s2[idx])
-        action = torch.from_numpy(replay.action[idx]).to(self.device)
-        reward = torch.from_numpy(replay.reward[idx] * cfg.reward_scale).to(self.device)
-        discount = step_discount(cfg, replay.moved[idx], replay.terminal[idx])
-        discount_t = torch.from_numpy(discount).to(self.device)
-        mask = None
-        if self.net.spatial:
-            mask = torch.from_numpy(valid_actions(codes2).reshape(len(idx), -1)).to(self.device)
-        y = double_dqn_targets(self.q_values(s2), self.q_values(s2, self.target), reward, discount_t, mask)
-        with autocast(cfg, self.device):
-            q = self.net(_to_device(s, self.device))
+        cfg, dev = self.cfg, self.device
+        s, s2 = replay.states(replay.s[idx], dev), replay.states(replay.s2[idx], dev)
+        action = torch.from_numpy(replay.action[idx]).to(dev)
+        reward = torch.from_numpy(replay.reward[idx] * cfg.reward_scale).to(dev)
+        discount = torch.from_numpy(step_discount(cfg, replay.moved[idx], replay.terminal[idx])).to(dev)
+        valid = replay.masks(replay.s2[idx])
+        mask = None if valid is None else torch.from_numpy(valid).to(dev)
+        y = double_dqn_targets(q_of_inputs(self.net, s2, cfg), q_of_inputs(self.target, s2, cfg),
+                               reward, discount, mask)
+        with autocast(cfg, dev):
+            q = self.net(s)
         q_sa = q.float().gather(1, action[:, None]).squeeze(1)
         loss = F.smooth_l1_loss(q_sa, y)
         self.opt.zero_grad(set_to_none=True)
@@ -1712,7 +1733,7 @@ class Trainer:
         self.cfg, self.out, self.device = cfg, out, device
         torch.manual_seed(cfg.train_seed)
         self.learner = Learner(cfg, device)
-        self.replay = Replay(cfg.replay_size, cfg.use_vfm)
+        self.replay = Replay(cfg.replay_size, cfg)
         self.rng = np.random.default_rng(np.random.SeedSequence([cfg.train_seed, TRAIN_STREAM]))
         self.policy = QPolicy(self.learner.net, cfg, device, 1.0)
         self.env = training_env(cfg)
@@ -1730,14 +1751,14 @@ class Trainer:
     # -- episode bookkeeping --
     def begin_episode(self) -> None:
         """Reset the env into the next training room and store its first state."""
-        self.env.reset(seed=self.cfg.train_seed, options={"episode": self.episode})
-        self.slot = self.replay.add_state(self.env.state)
+        obs, _ = self.env.reset(seed=self.cfg.train_seed, options={"episode": self.episode})
+        self.slot = self.replay.add_state(obs, self.env.action_mask())
         self.episode_actions, self.episode_reward = [], 0.0
         self.episode_losses, self.episode_q = [], []
 
-    def remember(self, action: int, reward: float, moved_m: float, terminated: bool) -> None:
-        """Store the transition from the current state to the env's new one (one environment step)."""
-        nxt = self.replay.add_state(self.env.state)
+    def remember(self, obs: np.ndarray, action: int, reward: float, moved_m: float, terminated: bool) -> None:
+        """Store the transition from the current state to the env's new one, `obs` (one environment step)."""
+        nxt = self.replay.add_state(obs, self.env.action_mask())
         self.replay.add(self.slot, action, reward, moved_m, terminated, nxt)
         self.slot = nxt
         self.episode_actions.append(action)
@@ -1929,8 +1950,8 @@ def train(cfg: Config, out: Path, on_log: Callable[[dict[str, Any]], None] | Non
                 break
             t.policy.epsilon = epsilon_at(cfg, t.step)
             action = t.policy(t.env, t.rng)  # act: epsilon-greedy over the online network
-            _, reward, terminated, truncated, info = t.env.step(action)
-            t.remember(action, reward, info["moved_m"], terminated)  # store (s, a, r, moved, done, s')
+            obs, reward, terminated, truncated, info = t.env.step(action)
+            t.remember(obs, action, reward, info["moved_m"], terminated)  # store (s, a, r, moved, done, s')
             if t.step > cfg.learning_starts:
                 t.learn()  # one double-DQN update per step once the random phase is over
             if t.step % cfg.target_update == 0:
@@ -3060,7 +3081,7 @@ def bench_cmd(
         "torch_threads": threads,
     }
     paper = load_config(None, "sam-vfm-sig")
-    result["replay_bytes_per_transition"] = Replay(paper.replay_size, True).nbytes / paper.replay_size
+    result["replay_bytes_per_transition"] = Replay(paper.replay_size, paper).nbytes / paper.replay_size
     if updates:
         cpu_cfg = load_config(CONFIG_DIR / "cpu.toml", "sam-vfm-sig")
         result["update_s_cpu"] = round(bench_update(cpu_cfg, 5 * updates), 4)

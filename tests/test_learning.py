@@ -79,18 +79,35 @@ def test_every_command_is_discounted_even_a_turn_on_the_spot():
     assert abs(q - (-p / (1 - 0.99))) < 1e-3
 
 
-def test_replay_stores_states_compactly_and_exactly():
-    cfg = smoke()
+@pytest.mark.parametrize("profile, method", [("smoke", "sam-vfm-sig"), ("cpu", "sam-vfm-sig"), ("cpu", "st-com")])
+def test_replay_holds_what_the_network_eats(profile, method):
+    cfg = vfm.load_config(vfm.CONFIG_DIR / f"{profile}.toml", method)
     env = vfm.VfmEnv(cfg)
     obs, _ = env.reset(seed=1)
-    replay = vfm.Replay(10, cfg.use_vfm)
-    k = replay.add_state(env.state)
-    states, codes = replay.states(np.array([k]))
-    assert np.array_equal(states[0], obs)  # the env's observation is the stored frame, decoded
+    replay = vfm.Replay(10, cfg)
+    k = replay.add_state(obs, env.action_mask())
     env.close()
+    stored = replay.states(np.array([k]), torch.device("cpu"))
+    encoded = vfm.encode_states(obs[None], cfg, torch.device("cpu"))
+    # bit for bit what encoding the observation gives, in the first conv's dtype and layout
+    assert stored.dtype == encoded.dtype == vfm.input_dtype(cfg)
+    assert stored.shape == (1, cfg.channels, cfg.net_input_px, cfg.net_input_px)
+    assert stored.is_contiguous(memory_format=torch.channels_last)
+    assert torch.equal(stored, encoded)
+    masks = replay.masks(np.array([k]))
+    if cfg.action == "spatial":
+        assert np.array_equal(masks[0], env.action_mask())
+    else:
+        assert masks is None  # every steering command is valid
+
+
+def test_replay_memory_per_transition():
+    cpu = vfm.load_config(vfm.CONFIG_DIR / "cpu.toml", "sam-vfm-sig")
     paper = vfm.load_config(None, "sam-vfm-sig")
-    per = vfm.Replay(paper.replay_size, True).nbytes / paper.replay_size
-    assert per * paper.replay_size <= 1e9  # paper scale fits in 1 GB (raw float32: 3.1 GB)
+    per_cpu = vfm.Replay(cpu.replay_size, cpu).nbytes / cpu.replay_size
+    per_paper = vfm.Replay(paper.replay_size, paper).nbytes / paper.replay_size
+    assert per_cpu < 45e3  # 64 px bf16: smaller than the compact 128 px codes it replaced (102 KB)
+    assert per_paper * paper.replay_size <= 2.1e9  # 128 px fp32, 4 channels, 1.25 states per transition
 
 
 def test_a_few_updates_on_a_fixed_batch_lower_the_loss():
