@@ -4,17 +4,19 @@
 Reproduces "Spatial Action Maps Augmented with Visit Frequency Maps for Exploration Tasks": a robot
 in a PyBullet room explores until it sees a target cube. Sections, in data-flow order:
 
-  config                        Config (defaults: the paper), TOML and --set loading, validation, files
+  config                        Config (defaults: the paper), TOML and --set loading, validation,
+                                files (atomic writes, whole-line appends, one process per run folder)
   world                         seeded rooms; the PyBullet scene, contacts and sensor rays
   sensing and maps              scans -> overhead map, configuration space, VFM; planner; local state
   actions, rewards and metrics  spatial goals, revisit penalties, GRER / CE / PE, the record schema
-  environment                   VfmEnv (gymnasium): one command per step
+  environment                   VfmEnv (gymnasium, registered as vfm/Explore-v0): one command per step
   policies                      RAND, epsilon-greedy over a Q-network, FRONTIER
-  network                       the ResNet-18 Q-network and its checkpoints
-  replay and training           compact replay, double DQN, health checks, the training loop, selection
+  network                       the input encoding, the ResNet-18 Q-network and its checkpoints
+  replay and training           replay of encoded states, double DQN, health checks, the training
+                                loop, selection
   evaluation and tables         seeded evaluation, records, Tables 4.1-4.4 and Figure 4.1
   rendering                     GIFs of episodes, training curves
-  benchmark                     env step and update timings
+  benchmark                     env step, update and whole training-step timings
   CLI                           train, eval, render, tables, paper-tables, reproduce, curves, bench
 
 `python vfm.py --help` lists the commands.
@@ -23,11 +25,13 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import fcntl
 import json
 import math
 import os
 import re
 import sys
+import tempfile
 import time
 import tomllib
 from dataclasses import dataclass
@@ -312,6 +316,10 @@ def atomic_output(path: Path) -> Iterator[Path]:
         finally:
             os.close(fd)
         os.replace(tmp, path)
+    except OSError as exc:  # a writer's "no space left" names no file: name the one being written
+        if exc.filename is None:
+            raise OSError(exc.errno, exc.strerror, str(path)) from None
+        raise
     finally:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
@@ -323,11 +331,67 @@ def atomic_write_text(path: Path, text: str) -> None:
         tmp.write_text(text)
 
 
+def append_line(fh: Any, path: Path, text: str) -> None:
+    """Append one line to a log opened with open(path, "ab", buffering=0) and fsync it; a failed write (disk full, a signal)
+    is cut back off, so the file never ends in a torn line. OSErrors name the path."""
+    fd = fh.fileno()
+    size = os.lseek(fd, 0, os.SEEK_END)
+    try:
+        data = memoryview((text + "\n").encode())
+        while data:  # a full disk may take part of a write before it refuses the rest
+            data = data[os.write(fd, data):]
+        os.fsync(fd)
+    except BaseException as exc:
+        with contextlib.suppress(OSError):
+            os.ftruncate(fd, size)
+        if isinstance(exc, OSError) and exc.filename is None:
+            raise OSError(exc.errno, exc.strerror, str(path)) from None
+        raise
+
+
 def copy_atomic(src: Path, dst: Path) -> None:
     """Copy a file atomically."""
     import shutil
     with atomic_output(dst) as tmp:
         shutil.copyfile(src, tmp)
+
+
+_HELD: dict[Path, list[int]] = {}  # run folders this process holds: [lock fd, nesting depth]
+
+
+@contextlib.contextmanager
+def hold_run_dir(out: Path) -> Iterator[None]:
+    """Hold a run folder for this process: flock on OUT/.lock, which the OS releases when the holder
+    dies (a crash leaves no stale lock). Another process holding it: KitError naming its pid.
+    Re-entrant, so a pipeline that holds a folder may call a step that holds it too."""
+    key = out.resolve()
+    if key in _HELD:
+        _HELD[key][1] += 1
+        try:
+            yield
+        finally:
+            _HELD[key][1] -= 1
+        return
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        fd = os.open(out / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as exc:
+        raise KitError(f"cannot create {out}: {exc.strerror}") from None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+        os.close(fd)
+        raise KitError(f"{out} is in use by process {holder} (one run per folder); "
+                       "wait for it to end or choose another --out") from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    _HELD[key] = [fd, 1]
+    try:
+        yield
+    finally:
+        del _HELD[key]
+        os.close(fd)  # releases the lock
 
 
 def claim_run_dir(out: Path, cfg: Config) -> Path:
@@ -585,6 +649,15 @@ def world_to_local(xy: np.ndarray, yaw: float, pts: np.ndarray) -> tuple[np.ndar
     return d[..., 0] * cy + d[..., 1] * sy, d[..., 0] * sy - d[..., 1] * cy
 
 
+def octile_distance(size: int, start: tuple[int, int]) -> np.ndarray:
+    """8-connected path length (px) from `start` to every pixel of an empty size x size window: the
+    closed form of MCP_Geometric's field with no obstacle (equal to it up to float rounding)."""
+    dr = np.abs(np.arange(size) - start[0])[:, None]
+    dc = np.abs(np.arange(size) - start[1])[None, :]
+    lo, hi = np.minimum(dr, dc), np.maximum(dr, dc)
+    return (hi - lo) + math.sqrt(2) * lo
+
+
 class Maps:
     """The agent's global maps (overhead segmentation, configuration space, VFM) and its planner."""
 
@@ -747,6 +820,9 @@ class Maps:
         c0 = min(max(col - PLAN_HALF_PX, 0), self.n - size)
         blocked, start = self.passable(xy, r0, r0 + size, c0, c0 + size)
         self.plan_window, self.plan_blocked, self.plan_start = (r0, c0), blocked, start
+        if not blocked.any():  # nothing known blocks: every straight line is clear, no search needed
+            self.mcp, self.plan_costs = None, octile_distance(size, start)
+            return
         self.mcp = MCP_Geometric(np.where(blocked, np.inf, 1.0), fully_connected=True)
         self.plan_costs, _ = self.mcp.find_costs([start])
 
@@ -932,12 +1008,20 @@ def episode_metrics(vfm_room: np.ndarray, commands: int, distance_m: float) -> d
 # =====================================================================================
 
 
+ENV_ID = "vfm/Explore-v0"  # gym.make(ENV_ID, method=..., config=..., overrides=..., render_mode=...)
+RENDER_FPS = 8  # rgb_array frames per second (the GIFs show a frame for 120 ms)
+
+
 class VfmEnv(gym.Env):
     """Gymnasium env: reset(seed=S, options={'episode': i}) gives room i of seed S."""
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": RENDER_FPS}
 
-    def __init__(self, cfg: Config | None = None):
+    def __init__(self, cfg: Config | None = None, render_mode: str | None = None):
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise KitError(f"render_mode {render_mode!r}: this env renders 'rgb_array' only")
+        self.render_mode = render_mode
+        self._renderer: Any = None  # a Renderer of the current room, made on the first render()
         self.cfg = validate_config(cfg or Config())
         self.world = World(self.cfg)
         self.maps = Maps(self.cfg)
@@ -1011,6 +1095,17 @@ class VfmEnv(gym.Env):
         if self.done:
             info["episode_record"] = self.record()
         return self.observation(), reward, terminated, truncated, info
+
+    def render(self) -> np.ndarray | None:
+        """rgb_array: the GIFs' picture of the current state (room and path, VFM, state channels)."""
+        if self.render_mode is None:
+            return None
+        if self.room is None:
+            raise RuntimeError("render() before reset(): there is no room to draw yet")
+        if self._renderer is None or self._renderer.room is not self.room:
+            self._renderer = Renderer(self)
+        return self._renderer.image(f"{self.cfg.label}  seed {self.base_seed}  room {self.episode}  "
+                                    f"command {self.commands}" + ("  TARGET FOUND" if self.found else ""))
 
     def close(self) -> None:
         """Release the PyBullet client."""
@@ -1138,6 +1233,17 @@ class VfmEnv(gym.Env):
             backed += BACKOFF_STEP_M
             m.moved_m += BACKOFF_STEP_M
             m.scanned_here = False
+
+
+def make_gym_env(method: str = "sam-vfm-sig", config: str | Path | None = None,
+                 overrides: dict[str, Any] | None = None, render_mode: str | None = None) -> VfmEnv:
+    """The entry point of gym.make(ENV_ID, ...): a method's preset, a TOML profile, overrides."""
+    return VfmEnv(load_config(Path(config) if config is not None else None, method, overrides), render_mode)
+
+
+if ENV_ID not in gym.registry:  # registered on import; a second import (e.g. as __main__) keeps the first
+    # The env truncates at its config's command_budget itself; TimeLimit's cap is the paper's budget.
+    gym.register(id=ENV_ID, entry_point=make_gym_env, max_episode_steps=Config().command_budget)
 
 
 # =====================================================================================
@@ -1936,10 +2042,21 @@ class TrainLog:
 
 
 def train(cfg: Config, out: Path, on_log: Callable[[dict[str, Any]], None] | None = None,
-          stop: Callable[[int], bool] = lambda updates: False, workers: int = 1) -> dict[str, Any]:
-    """Train a method into a run directory (resuming it when it holds a checkpoint), then choose the
-    model to ship on the validation rooms (select_model). The loop is the algorithm (act, store,
-    learn, sync the target); the Trainer holds the run's state, TrainLog reports it."""
+          stop: Callable[[int], bool] = lambda updates: False, workers: int = 1,
+          select: bool = True) -> dict[str, Any]:
+    """Train a method into a run directory (resuming it when it holds a checkpoint), then (select)
+    choose the model to ship on the validation rooms (select_model). The loop is the algorithm
+    (act, store, learn, sync the target); the Trainer holds the run's state, TrainLog reports it."""
+    with hold_run_dir(out):
+        result = _train_loop(cfg, out, on_log, stop)
+        if result["status"] == "finished" and select:
+            result["selected"] = select_model(cfg, out, workers)
+    return result
+
+
+def _train_loop(cfg: Config, out: Path, on_log: Callable[[dict[str, Any]], None] | None,
+                stop: Callable[[int], bool]) -> dict[str, Any]:
+    """train()'s loop: until total_updates or stop(updates); a checkpoint at the end either way."""
     t, resumed = _open_run(cfg, out)
     log = TrainLog(t, on_log)
     status = "finished"
@@ -1964,11 +2081,7 @@ def train(cfg: Config, out: Path, on_log: Callable[[dict[str, Any]], None] | Non
     finally:
         log.close()
         t.env.close()
-    result = {"status": status, "step": t.step, "updates": t.updates, "episodes": t.episode,
-              "resumed": resumed}
-    if status == "finished":
-        result["selected"] = select_model(cfg, out, workers)
-    return result
+    return {"status": status, "step": t.step, "updates": t.updates, "episodes": t.episode, "resumed": resumed}
 
 
 def choose_model(entries: list[dict[str, Any]], criterion: str) -> dict[str, Any] | None:
@@ -2052,7 +2165,7 @@ def parse_records(path: Path, repair_tail: bool = False) -> list[dict[str, Any]]
         else:
             with open(path, "r+b") as fh:  # drop the torn line so appends continue cleanly
                 fh.truncate(len(raw) - len(tail))
-    records = []
+    records, first_line = [], {}
     for no, text in enumerate(lines, 1):
         if not text.strip():
             continue
@@ -2065,6 +2178,12 @@ def parse_records(path: Path, repair_tail: bool = False) -> list[dict[str, Any]]
         problem = _record_problem(rec)
         if problem:
             raise KitError(f"{path}:{no}: {problem}")
+        # the same room twice would count twice in every mean and narrow every interval
+        key = (rec["method"], rec.get("seed"), rec["episode"], rec.get("train_seed"))
+        if key in first_line:
+            raise KitError(f"{path}:{no}: repeats line {first_line[key]} ({rec['method']} seed "
+                           f"{rec.get('seed')} episode {rec['episode']}); each room may be recorded once")
+        first_line[key] = no
         records.append(complete_record(rec))
     return records
 
@@ -2170,9 +2289,10 @@ def evaluate(make_policy: "PolicyFactory", seed: int, episodes: int, out: Path,
     With workers > 1 episodes run in parallel processes and are written in order: same file.
     `done`: the records prepare_run_dir() already returned for `out`, if the caller has them."""
     cfg, checkpoint = make_policy.cfg, make_policy.checkpoint
-    records = list(done) if done is not None else prepare_run_dir(out, cfg, seed, checkpoint)
-    todo = [(seed, i) for i in range(len(records), episodes)]
     with contextlib.ExitStack() as stack:
+        stack.enter_context(hold_run_dir(out))
+        records = list(done) if done is not None else prepare_run_dir(out, cfg, seed, checkpoint)
+        todo = [(seed, i) for i in range(len(records), episodes)]
         if workers > 1 and len(todo) > 1:
             import multiprocessing
             pool = stack.enter_context(multiprocessing.get_context("spawn").Pool(
@@ -2184,16 +2304,14 @@ def evaluate(make_policy: "PolicyFactory", seed: int, episodes: int, out: Path,
             env, policy = VfmEnv(cfg), make_policy()
             stack.callback(env.close)
             results = (run_episode(env, policy, s, i) for s, i in todo)
-        with open(out / "episodes.jsonl", "a") as fh:
+        with open(out / "episodes.jsonl", "ab", buffering=0) as fh:
             for rec in results:
-                fh.write(json.dumps(rec) + "\n")
-                fh.flush()
-                os.fsync(fh.fileno())
+                append_line(fh, out / "episodes.jsonl", json.dumps(rec))
                 records.append(rec)
                 if on_episode is not None:
                     on_episode(rec)
-    records = records[:episodes]
-    atomic_write_text(out / "summary.json", json.dumps(summarize(records), indent=2) + "\n")
+        records = records[:episodes]
+        atomic_write_text(out / "summary.json", json.dumps(summarize(records), indent=2) + "\n")
     return records
 
 
@@ -2439,6 +2557,7 @@ class Renderer:
     def __init__(self, env: VfmEnv, show_q: bool = False):
         self.env, self.show_q = env, show_q and env.cfg.action == "spatial"
         maps, room, cfg = env.maps, env.room, env.cfg
+        self.room = room  # the room this renderer's ground truth was drawn from
         assert room is not None
         half = cfg.room_size_m / 2
         pad = WALL_THICKNESS_M
@@ -2687,6 +2806,30 @@ def bench_update(cfg: Config, repeats: int) -> float:
     return float(np.median(times[1:]))
 
 
+BENCH_WARMUP_UPDATES = 3  # first updates (allocation, kernel choice) are not steady state
+
+
+def bench_train_step(cfg: Config, steps: int) -> float:
+    """Median wall time of one steady-state training step of a profile: train() itself (act at the
+    final epsilon, env step, store, sample, update, and its share of target syncs and health
+    logging), timed between its loop iterations in a scratch run directory."""
+    cfg = dataclasses.replace(cfg, learning_starts=max(2 * cfg.batch_size, 64), eps_steps=1,
+                              total_updates=steps + BENCH_WARMUP_UPDATES + 1)
+    times: list[float] = []
+    last = [time.perf_counter()]
+
+    def tick(updates: int) -> bool:  # train() calls this once per loop iteration
+        now = time.perf_counter()
+        if updates > BENCH_WARMUP_UPDATES:
+            times.append(now - last[0])
+        last[0] = now
+        return len(times) >= steps  # stop before the run finishes: no model selection
+
+    with tempfile.TemporaryDirectory(prefix="vfm-bench-") as tmp:
+        train(cfg, Path(tmp) / "run", stop=tick)
+    return float(np.median(times))
+
+
 # =====================================================================================
 # CLI
 # =====================================================================================
@@ -2743,6 +2886,12 @@ def _progress_bar() -> Progress:
 def _evaluate_with_progress(make_policy: PolicyFactory, seed: int, episodes: int, out: Path,
                             workers: int) -> list[dict[str, Any]]:
     """evaluate() with a rich progress bar, or plain lines every 10% when stderr is no terminal."""
+    with hold_run_dir(out):
+        return _evaluate_held(make_policy, seed, episodes, out, workers)
+
+
+def _evaluate_held(make_policy: PolicyFactory, seed: int, episodes: int, out: Path,
+                   workers: int) -> list[dict[str, Any]]:
     interactive, cfg = err.is_terminal, make_policy.cfg
     prior = prepare_run_dir(out, cfg, seed, make_policy.checkpoint)
     done = len(prior)
@@ -2810,18 +2959,35 @@ def render_cmd(
                       f"GRER {rec['grer']:.3f}")
 
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)  # Ctrl-C; docker stop, SLURM and Ray send SIGTERM
+EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}  # 128 + the signal's number, as a shell reports it
+
+
+class Terminated(BaseException):
+    """SIGTERM outside a training loop: unwinds like Ctrl-C (records stay whole), exit code 143."""
+
+
+def _raise_terminated(signum: int, frame: Any) -> None:
+    raise Terminated
+
+
 def _train_with_progress(cfg: Config, out: Path, workers: int = 2) -> dict[str, Any]:
-    """train() with a rich progress bar (plain lines when stderr is no terminal); Ctrl-C saves a
-    checkpoint and raises typer.Exit(130)."""
+    """train() with a rich progress bar (plain lines when stderr is no terminal); Ctrl-C or SIGTERM
+    during the loop saves a checkpoint at the current update and exits 130 or 143."""
+    with hold_run_dir(out):
+        return _train_held(cfg, out, workers)
+
+
+def _train_held(cfg: Config, out: Path, workers: int) -> dict[str, Any]:
     threads = use_all_cores()
     if (out / "checkpoint.pt").exists():
         err.print(f"resuming {out} from its checkpoint")
-    stop = {"asked": False}
+    stop: dict[str, int | None] = {"signal": None}
 
-    def on_sigint(signum: int, frame: Any) -> None:
-        stop["asked"] = True
+    def on_signal(signum: int, frame: Any) -> None:  # the loop sees it between steps, then saves
+        stop["signal"] = signum
 
-    previous = signal.signal(signal.SIGINT, on_sigint)
+    previous = {sig: signal.signal(sig, on_signal) for sig in STOP_SIGNALS}
     total_steps = cfg.learning_starts + cfg.total_updates
     interactive = err.is_terminal
     try:
@@ -2841,14 +3007,16 @@ def _train_with_progress(cfg: Config, out: Path, workers: int = 2) -> dict[str, 
                     err.print(f"train {cfg.label}: step {info['step']}/{total_steps}, "
                               f"updates {info['updates']}, {text}")
 
-            result = train(cfg, out, on_log, stop=lambda updates: stop["asked"], workers=workers)
+            result = train(cfg, out, on_log, stop=lambda updates: stop["signal"] is not None, select=False)
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     if result["status"] == "interrupted":
         err.print(f"interrupted at update {result['updates']}: checkpoint saved in {out}; "
                   "rerun the same command to resume")
-        raise typer.Exit(130)
-    sel = result["selected"]
+        raise typer.Exit(EXIT_CODES[stop["signal"]])
+    # validation: its records are whole lines, so a signal here may simply unwind (rerun resumes it)
+    sel = result["selected"] = select_model(cfg, out, workers)
     err.print(f"shipped the model at {sel['updates']} updates ({cfg.select_criterion} on {sel['episodes']} rooms "
               f"of seed {sel['seed']}): GRER {sel['grer']:.3f}, {sel['failures']} failed, "
               f"Q spread {sel['q_spread']:.3g}; see {out / 'validation.jsonl'}")
@@ -2880,7 +3048,8 @@ def tables_cmd(
     out: Path = typer.Option(..., "--out", "-o", help="folder for tables.md, tables.csv, figure-4-1.png"),
 ) -> None:
     """The paper's Tables 4.1-4.4 and Figure 4.1 from episode records, ours beside the paper's."""
-    rows, missing = write_tables(runs, out)
+    with hold_run_dir(out):
+        rows, missing = write_tables(runs, out)
     if not rows:
         raise KitError("no episodes in the given runs")
     if missing:
@@ -2934,8 +3103,9 @@ def paper_tables_cmd(
     if models is not None and not models.is_dir():
         raise KitError(f"--models: no folder '{models}'")
     overrides = {"command_budget": budget, **parse_sets(sets)}
-    runs = _eval_all(config, out, seed, episodes, workers, overrides, lambda name, fn: fn(), models)
-    write_tables(runs, out)
+    with hold_run_dir(out):
+        runs = _eval_all(config, out, seed, episodes, workers, overrides, lambda name, fn: fn(), models)
+        write_tables(runs, out)
     out_console.print((out / "tables.md").read_text(), markup=False, highlight=False)
     out_console.print(f"wrote {out / 'tables.md'}, {out / 'tables.csv'}, {out / 'figure-4-1.png'}")
 
@@ -3013,8 +3183,14 @@ def reproduce_cmd(
     overrides = {"device": device, "total_updates": updates, "command_budget": budget, **parse_sets(sets)}
     for m in LEARNED_METHODS:  # validate every config before hours of work
         load_config(config, m, overrides)
-    report = Reproduction(out, config)
+    with hold_run_dir(out):
+        _reproduce(config, out, work, seed, episodes, workers, overrides)
 
+
+def _reproduce(config: Path, out: Path, work: Path, seed: int, episodes: int, workers: int,
+               overrides: dict[str, Any]) -> None:
+    """reproduce's stages, each recorded in the ledger (OUT/report.json) and skipped once done."""
+    report = Reproduction(out, config)
     for method in LEARNED_METHODS:
         cfg = load_config(config, method, overrides)
 
@@ -3064,7 +3240,8 @@ def bench_cmd(
     as_json: bool = typer.Option(False, "--json", help="print one JSON object only"),
     steps: int = typer.Option(300, "--steps", min=10, help="env steps per measurement"),
     updates: int = typer.Option(2, "--updates", min=0,
-                                help="timed updates per paper network, 5x as many for the cpu one (0: skip)"),
+                                help="timed updates per paper network, 5x as many for the cpu one and 10x "
+                                     "as many training steps of the cpu profile (0: skip)"),
 ) -> None:
     """Benchmark the environment and the double-DQN update (medians)."""
     threads = use_all_cores()
@@ -3081,10 +3258,16 @@ def bench_cmd(
         "torch_threads": threads,
     }
     paper = load_config(None, "sam-vfm-sig")
-    result["replay_bytes_per_transition"] = Replay(paper.replay_size, paper).nbytes / paper.replay_size
+    cpu_cfg = load_config(CONFIG_DIR / "cpu.toml", "sam-vfm-sig")
+    for key, c in (("replay_bytes_per_transition", paper), ("replay_bytes_per_transition_cpu", cpu_cfg)):
+        result[key] = round(Replay(c.replay_size, c).nbytes / c.replay_size)
     if updates:
-        cpu_cfg = load_config(CONFIG_DIR / "cpu.toml", "sam-vfm-sig")
         result["update_s_cpu"] = round(bench_update(cpu_cfg, 5 * updates), 4)
+        step_s = bench_train_step(cpu_cfg, 10 * updates)
+        result["train_step_s"] = round(step_s, 4)
+        # what a cpu-profile run costs: the random phase at the env's speed, then one update per step
+        run_s = cpu_cfg.learning_starts * sam["step_ms"] / 1e3 + cpu_cfg.total_updates * step_s
+        result["train_run_min_cpu_predicted"] = round(run_s / 60, 1)
         result["update_s_paper_bf16"] = round(bench_update(dataclasses.replace(paper, precision="bf16"), updates), 3)
         result["update_s_paper_fp32"] = round(bench_update(paper, updates), 3)
     if as_json:
@@ -3100,6 +3283,14 @@ def bench_cmd(
 
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; user errors become one line on stderr and exit code 2, never a traceback."""
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        return _main(argv)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _main(argv: list[str] | None) -> int:
     try:
         rv = app(args=argv, prog_name="vfm.py", standalone_mode=False)
         return rv if isinstance(rv, int) else 0
@@ -3117,6 +3308,13 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("vfm.py: interrupted", file=sys.stderr)
         return 130
+    except Terminated:
+        print("vfm.py: terminated (SIGTERM); finished records are kept, rerun to resume", file=sys.stderr)
+        return 143
+    except OSError as exc:  # the machine's fault (disk full, read-only, permissions): one line
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"vfm.py: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

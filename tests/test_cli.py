@@ -123,7 +123,21 @@ def test_bench_json_has_the_fields():
     data = json.loads(p.stdout)
     for key in ("env_sam_step_ms", "env_stcom_step_ms", "env_reset_ms", "scans_per_step"):
         assert data[key] > 0
-    assert 60_000 < data["replay_bytes_per_transition"] < 1e9 / 6000
+    # the paper's 128 px fp32 inputs take more room than the cpu profile's 64 px bf16 ones
+    assert 0 < data["replay_bytes_per_transition_cpu"] < data["replay_bytes_per_transition"] / 4
+    assert "train_step_s" not in data  # --updates 0 skips every network timing
+
+
+def test_bench_train_step_times_whole_training_steps(monkeypatch):
+    updates, env_steps = [], []
+    update, step = vfm.Learner.update, vfm.VfmEnv.step
+    monkeypatch.setattr(vfm.Learner, "update", lambda self, *a: updates.append(1) or update(self, *a))
+    monkeypatch.setattr(vfm.VfmEnv, "step", lambda self, *a: env_steps.append(1) or step(self, *a))
+    seconds = vfm.bench_train_step(vfm.load_config(SMOKE, "sam-vfm-sig"), 4)
+    assert seconds > 0
+    # each timed step is an env step plus an update: the warm-up and the 4 timed ones
+    assert len(updates) == 4 + vfm.BENCH_WARMUP_UPDATES
+    assert len(env_steps) >= len(updates)
 
 
 def test_bench_update_measures_a_real_update():

@@ -127,6 +127,26 @@ def test_distance_channel_grows_away_and_routes_around_obstacles(empty_cfg):
     env.close()
 
 
+def test_an_empty_planning_window_gets_the_closed_form_field_which_is_the_searched_one(empty_cfg):
+    from skimage.graph import MCP_Geometric
+    size = 2 * vfm.PLAN_HALF_PX + 1
+    for start in [(size // 2, size // 2), (0, 7), (size - 1, 40)]:
+        searched, _ = MCP_Geometric(np.ones((size, size)), fully_connected=True).find_costs([start])
+        closed = vfm.octile_distance(size, start)
+        assert np.allclose(closed, searched, rtol=1e-12, atol=0)
+        # what the distance channel keeps of it (metres, float16) is bit for bit the same
+        assert np.array_equal((closed / vfm.PIXELS_PER_M).astype(np.float16),
+                              (searched / vfm.PIXELS_PER_M).astype(np.float16))
+    # The env takes the closed form exactly where nothing known blocks its window, and searches otherwise.
+    env = make_env(empty_cfg)
+    assert not env.maps.plan_blocked.any() and env.maps.mcp is None
+    np.testing.assert_allclose(env.maps.plan_costs, vfm.octile_distance(size, env.maps.plan_start), rtol=0)
+    env.close()
+    env = make_env(empty_cfg, obstacles=[(0.2, 0.0)])
+    assert env.maps.plan_blocked.any() and env.maps.mcp is not None
+    env.close()
+
+
 def test_observation_channels_per_method():
     for method, channels in (("sam-vfm-sig", 4), ("sam", 3), ("st-com", 4)):
         cfg = vfm.load_config(None, method)
