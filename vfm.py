@@ -302,6 +302,19 @@ def config_to_toml(cfg: Config) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _naming(exc: OSError, path: Path) -> OSError:
+    """The OSError with the path being written, when it names none (a writer's "no space left")."""
+    return exc if exc.filename is not None else OSError(exc.errno, exc.strerror, str(path))
+
+
+def make_dir(out: Path) -> None:
+    """mkdir -p, an OS refusal as one KitError line."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise KitError(f"cannot create {out}: {exc.strerror}") from None
+
+
 @contextlib.contextmanager
 def atomic_output(path: Path) -> Iterator[Path]:
     """A temp path beside `path` to write; on success it is fsynced and renamed onto `path`, on
@@ -316,10 +329,8 @@ def atomic_output(path: Path) -> Iterator[Path]:
         finally:
             os.close(fd)
         os.replace(tmp, path)
-    except OSError as exc:  # a writer's "no space left" names no file: name the one being written
-        if exc.filename is None:
-            raise OSError(exc.errno, exc.strerror, str(path)) from None
-        raise
+    except OSError as exc:
+        raise _naming(exc, path) from None
     finally:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
@@ -332,8 +343,8 @@ def atomic_write_text(path: Path, text: str) -> None:
 
 
 def append_line(fh: Any, path: Path, text: str) -> None:
-    """Append one line to a log opened with open(path, "ab", buffering=0) and fsync it; a failed write (disk full, a signal)
-    is cut back off, so the file never ends in a torn line. OSErrors name the path."""
+    """Append one line to a log opened with open(path, "ab", buffering=0) and fsync it; a failed
+    write (disk full, a signal) is cut back off, so the file never ends in a torn line."""
     fd = fh.fileno()
     size = os.lseek(fd, 0, os.SEEK_END)
     try:
@@ -341,11 +352,11 @@ def append_line(fh: Any, path: Path, text: str) -> None:
         while data:  # a full disk may take part of a write before it refuses the rest
             data = data[os.write(fd, data):]
         os.fsync(fd)
-    except BaseException as exc:
+    except BaseException as exc:  # disk full, or a signal between two writes
         with contextlib.suppress(OSError):
             os.ftruncate(fd, size)
-        if isinstance(exc, OSError) and exc.filename is None:
-            raise OSError(exc.errno, exc.strerror, str(path)) from None
+        if isinstance(exc, OSError):
+            raise _naming(exc, path) from None
         raise
 
 
@@ -356,7 +367,7 @@ def copy_atomic(src: Path, dst: Path) -> None:
         shutil.copyfile(src, tmp)
 
 
-_HELD: dict[Path, list[int]] = {}  # run folders this process holds: [lock fd, nesting depth]
+_HELD: set[Path] = set()  # run folders this process holds
 
 
 @contextlib.contextmanager
@@ -365,18 +376,14 @@ def hold_run_dir(out: Path) -> Iterator[None]:
     dies (a crash leaves no stale lock). Another process holding it: KitError naming its pid.
     Re-entrant, so a pipeline that holds a folder may call a step that holds it too."""
     key = out.resolve()
-    if key in _HELD:
-        _HELD[key][1] += 1
-        try:
-            yield
-        finally:
-            _HELD[key][1] -= 1
+    if key in _HELD:  # held already by an outer step of this process
+        yield
         return
+    make_dir(out)
     try:
-        out.mkdir(parents=True, exist_ok=True)
         fd = os.open(out / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
     except OSError as exc:
-        raise KitError(f"cannot create {out}: {exc.strerror}") from None
+        raise KitError(f"cannot create {out / '.lock'}: {exc.strerror}") from None
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
@@ -386,21 +393,18 @@ def hold_run_dir(out: Path) -> Iterator[None]:
                        "wait for it to end or choose another --out") from None
     os.ftruncate(fd, 0)
     os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-    _HELD[key] = [fd, 1]
+    _HELD.add(key)
     try:
         yield
     finally:
-        del _HELD[key]
+        _HELD.discard(key)
         os.close(fd)  # releases the lock
 
 
 def claim_run_dir(out: Path, cfg: Config) -> Path:
     """Create a run directory, or accept one made with this very config; returns the path of its
     config.toml (the caller writes it once the rest of the directory checks out)."""
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise KitError(f"cannot create {out}: {exc.strerror}") from None
+    make_dir(out)
     cfg_path = out / "config.toml"
     if cfg_path.exists() and cfg_path.read_text() != config_to_toml(cfg):
         raise KitError(f"{out} holds a run with a different config ({cfg_path}); use another --out")
@@ -1104,8 +1108,7 @@ class VfmEnv(gym.Env):
             raise RuntimeError("render() before reset(): there is no room to draw yet")
         if self._renderer is None or self._renderer.room is not self.room:
             self._renderer = Renderer(self)
-        return self._renderer.image(f"{self.cfg.label}  seed {self.base_seed}  room {self.episode}  "
-                                    f"command {self.commands}" + ("  TARGET FOUND" if self.found else ""))
+        return self._renderer.image()
 
     def close(self) -> None:
         """Release the PyBullet client."""
@@ -2580,7 +2583,14 @@ class Renderer:
         rows, cols = self.env.maps.to_grid(xy)
         return list(zip(((cols - c0) * scale).tolist(), ((rows - r0) * scale).tolist()))
 
-    def image(self, note: str = "", qmap: np.ndarray | None = None, action: int | None = None) -> np.ndarray:
+    def caption(self) -> str:
+        """What a picture says on top: method, room, progress."""
+        env = self.env
+        return (f"{env.cfg.label}  seed {env.base_seed}  room {env.episode}  command {env.commands}  "
+                f"explored {int((env.maps.vfm[env.maps.room] > 0).sum())} px"
+                + ("  TARGET FOUND" if env.found else ""))
+
+    def image(self, qmap: np.ndarray | None = None, action: int | None = None) -> np.ndarray:
         """One RGB frame of the env's current state (with the Q-map and chosen pixel, if given)."""
         from PIL import Image, ImageDraw
         chans, names = self._state_panels(qmap, action)
@@ -2591,7 +2601,7 @@ class Renderer:
         for k, img in enumerate(chans):
             canvas.paste(_resize(img, CHANNEL_PX), (k * CHANNEL_PX, HEADER_PX * 3 + PANEL_PX))
         d = ImageDraw.Draw(canvas)
-        d.text((4, 2), note, fill=(0, 0, 0))
+        d.text((4, 2), self.caption(), fill=(0, 0, 0))
         d.text((4, HEADER_PX + 2), "room (truth), explored, path", fill=(0, 0, 0))
         d.text((PANEL_PX + 4, HEADER_PX + 2), "visit frequency map (global)", fill=(0, 0, 0))
         for k, name in enumerate(names):
@@ -2681,20 +2691,15 @@ def render_episode(cfg: Config, policy: Policy, seed: int, episode: int, out: Pa
         env.reset(seed=seed, options={"episode": episode})
         renderer = Renderer(env, show_q=isinstance(policy, QPolicy))
 
-        def note() -> str:
-            return (f"{cfg.label}  seed {seed}  room {episode}  command {env.commands}  "
-                    f"explored {int((env.maps.vfm[env.maps.room] > 0).sum())} px"
-                    + ("  TARGET FOUND" if env.found else ""))
-
         def draw() -> np.ndarray:
             q = getattr(policy, "last_q", None)
-            return renderer.image(note(), q, getattr(policy, "last_action", None) if q is not None else None)
+            return renderer.image(q, getattr(policy, "last_action", None) if q is not None else None)
 
         def on_scan(e: VfmEnv) -> None:
             if e.maps.scans % 4 == 0:
                 sink.offer(draw)
 
-        sink.offer(lambda: renderer.image(note()), force=True)
+        sink.offer(renderer.image, force=True)
         env.on_scan = on_scan
         while True:
             _, _, terminated, truncated, info = env.step(policy(env, rng))
@@ -2960,7 +2965,6 @@ def render_cmd(
 
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)  # Ctrl-C; docker stop, SLURM and Ray send SIGTERM
-EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}  # 128 + the signal's number, as a shell reports it
 
 
 class Terminated(BaseException):
@@ -3014,7 +3018,7 @@ def _train_held(cfg: Config, out: Path, workers: int) -> dict[str, Any]:
     if result["status"] == "interrupted":
         err.print(f"interrupted at update {result['updates']}: checkpoint saved in {out}; "
                   "rerun the same command to resume")
-        raise typer.Exit(EXIT_CODES[stop["signal"]])
+        raise typer.Exit(128 + stop["signal"])  # 130 or 143, as a shell reports a death by that signal
     # validation: its records are whole lines, so a signal here may simply unwind (rerun resumes it)
     sel = result["selected"] = select_model(cfg, out, workers)
     err.print(f"shipped the model at {sel['updates']} updates ({cfg.select_criterion} on {sel['episodes']} rooms "
