@@ -45,6 +45,7 @@ import torch.nn.functional as F
 from torch import nn
 from skimage.draw import line as draw_line
 from skimage.graph import MCP_Geometric
+from scipy import ndimage
 
 
 class KitError(Exception):
@@ -630,7 +631,16 @@ def _disk_offsets(radius_px: float) -> tuple[np.ndarray, np.ndarray]:
     return dr[keep], dc[keep]
 
 
+def _footprint(offsets: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """Pixel offsets (centred) as a boolean structuring element for ndimage."""
+    r = int(np.abs(offsets[0]).max())
+    fp = np.zeros((2 * r + 1, 2 * r + 1), bool)
+    fp[offsets[0] + r, offsets[1] + r] = True
+    return fp
+
+
 CSPACE_DISK = _disk_offsets(ROBOT_RADIUS_M * PIXELS_PER_M)
+ROBOT_FOOTPRINT = _footprint(CSPACE_DISK)  # the robot's disk, for dilating the reachable set
 
 # Local-frame coordinates of the local map's pixel centres: forward (up) and right, metres.
 _LOCAL_IDX = np.arange(LOCAL_PX)
@@ -686,6 +696,7 @@ class Maps:
         self.plan_window: tuple[int, int] = (0, 0)
         self.plan_costs = np.zeros((1, 1))
         self.plan_blocked = np.zeros((1, 1), bool)
+        self.plan_reach = np.ones((1, 1), bool)
         self.mcp: MCP_Geometric | None = None
         self.scans = 0
 
@@ -824,11 +835,16 @@ class Maps:
         c0 = min(max(col - PLAN_HALF_PX, 0), self.n - size)
         blocked, start = self.passable(xy, r0, r0 + size, c0, c0 + size)
         self.plan_window, self.plan_blocked, self.plan_start = (r0, c0), blocked, start
+        self.plan_reach = np.ones((size, size), bool)
         if not blocked.any():  # nothing known blocks: every straight line is clear, no search needed
             self.mcp, self.plan_costs = None, octile_distance(size, start)
             return
         self.mcp = MCP_Geometric(np.where(blocked, np.inf, 1.0), fully_connected=True)
         self.plan_costs, _ = self.mcp.find_costs([start])
+        if self.cfg.action == "spatial":  # (steering commands name no goal pixel)
+            # A goal is reachable when the robot's disk can cover it from a pixel with a path: the
+            # face of a known obstacle is, what lies behind a wall or inside an obstacle is not.
+            self.plan_reach = ndimage.binary_dilation(np.isfinite(self.plan_costs), structure=ROBOT_FOOTPRINT)
 
     def path_to(self, goal_xy: np.ndarray) -> tuple[list[np.ndarray], float]:
         """Waypoints to the goal (straight if clear, else the 8-connected shortest path) and the
@@ -871,9 +887,11 @@ class Maps:
         overhead[LOCAL_ROBOT_BOX] = ROBOT_CODE
         r0, c0 = self.plan_window
         size = self.plan_costs.shape[0]
-        dist = self.plan_costs[np.clip(rows - r0, 0, size - 1), np.clip(cols - c0, 0, size - 1)]
+        wr, wc = np.clip(rows - r0, 0, size - 1), np.clip(cols - c0, 0, size - 1)
+        dist = self.plan_costs[wr, wc]
         dist = np.where(np.isfinite(dist), np.minimum(dist / PIXELS_PER_M, DIST_CAP_M), DIST_CAP_M)
-        return LocalState(overhead=overhead, vfm=self.vfm[rows, cols], distance=dist.astype(np.float16))
+        return LocalState(overhead=overhead, vfm=self.vfm[rows, cols], distance=dist.astype(np.float16),
+                          reachable=self.plan_reach[wr, wc])
 
 
 @dataclass(frozen=True)
@@ -883,6 +901,7 @@ class LocalState:
     overhead: np.ndarray  # (..., 128, 128) uint8 codes: unknown, floor, obstacle, target, robot
     vfm: np.ndarray  # (..., 128, 128) uint16 visit counts
     distance: np.ndarray  # (..., 128, 128) float16 shortest-path distance from the robot, metres
+    reachable: np.ndarray  # (..., 128, 128) bool: the planner can bring the robot's disk over the pixel
 
 
 def decode_states(overhead: np.ndarray, vfm: np.ndarray | None, distance: np.ndarray) -> np.ndarray:
@@ -892,9 +911,10 @@ def decode_states(overhead: np.ndarray, vfm: np.ndarray | None, distance: np.nda
     return np.stack(chans + [distance.astype(np.float32)], axis=-3)
 
 
-def valid_actions(overhead: np.ndarray) -> np.ndarray:
-    """Spatial actions allowed in a state: pixels not on a known obstacle, wall or target."""
-    return (overhead != OBSTACLE) & (overhead != TARGET)
+def valid_actions(overhead: np.ndarray, reachable: np.ndarray) -> np.ndarray:
+    """Spatial actions allowed in a state: pixels not on a known obstacle, wall or target, that the
+    planner can reach (a pixel sealed off behind known obstacles would leave the robot where it is)."""
+    return (overhead != OBSTACLE) & (overhead != TARGET) & reachable
 
 
 # =====================================================================================
@@ -1121,10 +1141,10 @@ class VfmEnv(gym.Env):
         return decode_states(s.overhead, s.vfm if self.cfg.use_vfm else None, s.distance)
 
     def action_mask(self) -> np.ndarray:
-        """Valid actions: spatial pixels not on a known obstacle or wall; every steering command."""
+        """Valid actions: reachable spatial pixels not on a known obstacle or wall; every steering command."""
         if self.cfg.action == "steering":
             return np.ones(self.cfg.n_actions, bool)
-        return valid_actions(self.state.overhead).reshape(-1)
+        return valid_actions(self.state.overhead, self.state.reachable).reshape(-1)
 
     def record(self) -> dict[str, Any]:
         """This episode's metrics so far, as one episodes.jsonl record."""
@@ -1257,7 +1277,7 @@ Policy = Callable[[VfmEnv, np.random.Generator], int]  # (env, the episode's pol
 
 
 def random_policy(env: VfmEnv, rng: np.random.Generator) -> int:
-    """RAND (and the random phase of training): a uniformly random valid (not known-obstacle) pixel of the local action map."""
+    """RAND (and the random phase of training): a uniformly random valid (reachable, not known-obstacle) pixel of the local action map."""
     valid = np.flatnonzero(env.action_mask())
     return int(rng.choice(valid)) if valid.size else int(rng.integers(env.cfg.n_actions))
 
@@ -1309,7 +1329,6 @@ class FrontierPolicy:
 
     def frontier(self, maps: Maps) -> np.ndarray:
         """Frontier pixels worth visiting: floor with an unknown 4-neighbour inside the room."""
-        from scipy import ndimage
         unknown = (maps.seg == UNKNOWN) & maps.room
         near = np.zeros_like(unknown)
         near[1:] |= unknown[:-1]

@@ -132,3 +132,36 @@ def test_truncate_path():
     pts = vfm.truncate_path(np.zeros(2), [np.array([1.0, 0.0]), np.array([1.0, 1.0])], 0.5)
     assert len(pts) == 2 and np.allclose(pts[-1], [1.0, 0.5])
     assert vfm.truncate_path(np.zeros(2), [np.array([0.05, 0.0])], 0.064) == []
+
+
+def test_a_pixel_sealed_off_behind_known_walls_is_not_a_valid_action(empty_cfg):
+    """The corner trap: facing out of a corner whose walls are known, a pixel behind the walls is
+    unknown (not an obstacle) but unreachable; going there leaves the robot where it stands, so it
+    must not be an action. Pixels at the walls' faces, which the robot's disk can cover, stay valid."""
+    half = empty_cfg.room_size_m / 2
+    env = make_env(empty_cfg, xy=(half - 0.1, -(half - 0.1)), yaw=-math.pi / 4)
+    along = np.linspace(-half, half, 800)
+    env.maps.mark_contact(np.concatenate([np.stack([np.full_like(along, half), along], 1),
+                                          np.stack([along, np.full_like(along, -half)], 1)]))
+    env.step(local_action(0.0, 0.0))  # a command that goes nowhere: the robot replans with both walls known
+    mask = env.action_mask()
+    behind, at_face, free = local_action(0.26, 0.0), local_action(0.08, 0.0), local_action(-0.3, 0.0)
+    assert env.state.overhead.reshape(-1)[behind] == vfm.UNKNOWN
+    assert not mask[behind] and mask[at_face] and mask[free]
+    rng = np.random.default_rng(0)
+    assert all(mask[vfm.random_policy(env, rng)] for _ in range(200))
+    # What the mask prevents: the first such command ends at the reachable point nearest the pixel,
+    # every later one there goes nowhere (the failed-move penalty, and the same state again).
+    env.step(behind)
+    start = env.world.xy.copy()
+    _, _, _, _, info = env.step(behind)
+    assert np.hypot(*(env.world.xy - start)) < vfm.STUCK_MOVE_M and info["no_movement"]
+    assert not env.action_mask()[behind]
+    env.close()
+
+
+def test_with_nothing_known_in_reach_every_unknown_pixel_is_valid(empty_cfg):
+    env = make_env(empty_cfg)
+    assert env.maps.mcp is None and env.state.reachable.all()
+    assert np.array_equal(env.action_mask(), vfm.valid_actions(env.state.overhead, env.state.reachable).reshape(-1))
+    env.close()
