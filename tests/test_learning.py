@@ -106,7 +106,7 @@ def test_replay_memory_per_transition():
     paper = vfm.load_config(None, "sam-vfm-sig")
     per_cpu = vfm.Replay(cpu.replay_size, cpu).nbytes / cpu.replay_size
     per_paper = vfm.Replay(paper.replay_size, paper).nbytes / paper.replay_size
-    assert per_cpu < 45e3  # 64 px bf16: smaller than the compact 128 px codes it replaced (102 KB)
+    assert per_cpu < 45e3  # 32 px bf16 (64 px: 43.6 KB): smaller than the compact 128 px codes it replaced (102 KB)
     assert per_paper * paper.replay_size <= 2.1e9  # 128 px fp32, 4 channels, 1.25 states per transition
 
 
