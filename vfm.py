@@ -128,7 +128,8 @@ class Config:
     precision: str = "fp32"  # "fp32" or "bf16" (autocast; master weights stay fp32)
     device: str = "auto"  # "cpu", "cuda" or "auto" (cuda when available)
     # --- training (double DQN) ---
-    train_seed: int = 1000  # room seed of the training episodes (evaluation uses other seeds)
+    train_seed: int = 1000  # training seed: network init, replay sampling, exploration and training rooms
+    train_seeds: int = 1  # training runs per learned method in `reproduce`: seeds train_seed, train_seed + 1, ...
     total_updates: int = 35000  # gradient updates, one per environment step after learning_starts
     learning_starts: int = 1000  # random-policy transitions before the first update
     replay_size: int = 6000  # transitions kept in the replay buffer
@@ -187,7 +188,8 @@ FIELD_RULES: list[tuple[tuple[str, ...], Callable[[Any], bool], str]] = [
     (("gamma", "eps_start", "eps_end", "eval_epsilon"), lambda v: 0.0 <= v <= 1.0, "must lie in [0, 1]"),
     (("net_width", "total_updates", "replay_size", "batch_size", "target_update", "eps_steps",
       "checkpoint_every", "log_every", "qmap_every", "select_every", "select_episodes",
-      "train_command_budget", "command_budget", "steering_directions"), lambda v: v >= 1, "must be >= 1"),
+      "train_command_budget", "command_budget", "steering_directions", "train_seeds"), lambda v: v >= 1,
+     "must be >= 1"),
     (("obstacles_min", "train_seed", "select_seed"), lambda v: v >= 0, "must be >= 0"),
     (("sensor_rays",), lambda v: v >= 2, "must be >= 2"),
     (("net_input_px",), lambda v: v in (16, 32, 64, 128), "must be one of 16, 32, 64, 128 (128 divided by a power of two)"),
@@ -200,6 +202,9 @@ FIELD_RULES: list[tuple[tuple[str, ...], Callable[[Any], bool], str]] = [
 CROSS_RULES: list[tuple[str, Callable[[Any], bool], Callable[[Any], str]]] = [
     ("select_seed", lambda c: c.select_seed != TEST_SEED,
      lambda c: f"seed {TEST_SEED} is the test set; choose models on another seed (1)"),
+    ("train_seed", lambda c: not {c.select_seed, TEST_SEED} & set(training_seeds(c)),
+     lambda c: f"its runs {training_seeds(c)} would train on the rooms of the validation seed "
+               f"({c.select_seed}) or of the test seed ({TEST_SEED}); choose seeds away from both (1000)"),
     ("learning_starts", lambda c: c.learning_starts >= c.batch_size, lambda c: f"must be >= batch_size ({c.batch_size})"),
     ("replay_size", lambda c: c.replay_size >= c.batch_size, lambda c: f"must be >= batch_size ({c.batch_size})"),
     ("obstacles_max", lambda c: c.obstacles_max >= c.obstacles_min,
@@ -207,6 +212,11 @@ CROSS_RULES: list[tuple[str, Callable[[Any], bool], Callable[[Any], str]]] = [
     ("label", lambda c: c.label == c.method or c.label not in METHODS,
      lambda c: f"names another method; an ablation of {c.method} needs a label of its own"),
 ]
+
+
+def training_seeds(cfg: Config) -> list[int]:
+    """The training seeds of a learned method's runs: train_seed and the train_seeds - 1 after it."""
+    return list(range(cfg.train_seed, cfg.train_seed + cfg.train_seeds))
 
 
 def validate_config(cfg: Config) -> Config:
@@ -1001,9 +1011,10 @@ PE_MIN_DISTANCE_M = 1.0  # PE counts only episodes that travelled more than this
 
 # One line of episodes.jsonl per episode, fields in file order: field -> (what its value must be,
 # required when read). "method" holds the config's label (the method's name unless an ablation
-# sets one). The authors' released file has no seed, ce, pe or stuck_streak.
+# sets one). train_seed names the training run of a learned method's model (null for RAND and
+# FRONTIER). The authors' released file has no seed, train_seed, ce, pe or stuck_streak.
 RECORD_SCHEMA: dict[str, tuple[str, bool]] = {
-    "method": ("label", True), "seed": ("count", False), "episode": ("count", True),
+    "method": ("label", True), "seed": ("count", False), "train_seed": ("count", False), "episode": ("count", True),
     "found": ("flag", True), "failed": ("flag", True), "commands": ("count", True),
     "explored_px": ("count", True), "distance_m": ("amount", True), "grer": ("amount", True),
     "ce": ("number", False), "pe": ("number", False), "stuck_streak": ("count", False),
@@ -1149,7 +1160,8 @@ class VfmEnv(gym.Env):
     def record(self) -> dict[str, Any]:
         """This episode's metrics so far, as one episodes.jsonl record."""
         m = episode_metrics(self.maps.vfm[self.maps.room], self.commands, self.distance_m)
-        values = {"method": self.cfg.label, "seed": self.base_seed, "episode": self.episode,
+        train_seed = self.cfg.train_seed if self.cfg.policy == "learned" else None
+        values = {"method": self.cfg.label, "seed": self.base_seed, "train_seed": train_seed, "episode": self.episode,
                   "found": self.found, "failed": not self.found, "commands": self.commands,
                   "distance_m": self.distance_m, "stuck_streak": self.stuck_streak, **m}
         return {k: values[k] for k in RECORD_FIELDS}
@@ -1506,7 +1518,10 @@ def net_meta(cfg: Config) -> dict[str, Any]:
     """What a checkpoint must match to be loaded into a config's network."""
     return {"kit": "vfm", "format": QNET_FORMAT, "method": cfg.method, "use_vfm": cfg.use_vfm,
             "action": cfg.action, "channels": cfg.channels, "n_actions": cfg.n_actions,
-            "net_width": cfg.net_width, "net_input_px": cfg.net_input_px}
+            "net_width": cfg.net_width, "net_input_px": cfg.net_input_px, "train_seed": cfg.train_seed}
+
+
+META_PROVENANCE = ("method", "train_seed")  # said by a checkpoint's meta, not required to match
 
 
 def pick_device(name: str) -> torch.device:
@@ -1564,7 +1579,7 @@ def load_checkpoint_file(path: Path) -> dict[str, Any]:
 def check_meta(path: Path, meta: dict[str, Any], cfg: Config) -> None:
     """Refuse a checkpoint made for another method or network."""
     want = net_meta(cfg)
-    diff = [k for k in want if k != "method" and meta.get(k) != want[k]]
+    diff = [k for k in want if k not in META_PROVENANCE and meta.get(k) != want[k]]
     if diff:
         have = ", ".join(f"{k}={meta.get(k)!r}" for k in diff)
         need = ", ".join(f"{k}={want[k]!r}" for k in diff)
@@ -2121,7 +2136,7 @@ def validate_saved_model(cfg: Config, out: Path, path: Path, workers: int) -> di
     data = load_checkpoint_file(path)
     entry = {"updates": int(data["updates"]), "model": f"models/{path.name}", **data["health"]}
     if entry["healthy"]:  # a dead network is not worth validating: it is never shipped
-        records = evaluate(PolicyFactory(cfg, path), cfg.select_seed, cfg.select_episodes,
+        records = evaluate([PolicyFactory(cfg, path)], cfg.select_seed, cfg.select_episodes,
                            out / "validation" / path.stem, workers=workers)
         summary = summarize(records)
         entry.update(seed=cfg.select_seed, episodes=len(records), grer=summary["grer"]["mean"],
@@ -2260,6 +2275,7 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
     return {
         "method": records[0]["method"] if records else None,
         "seed": records[0].get("seed") if records else None,
+        "train_seeds": sorted({r["train_seed"] for r in records if r.get("train_seed") is not None}),
         "episodes": n,
         "failures": sum(bool(r["failed"]) for r in records),
         "grer": _stats([r["grer"] for r in records]),
@@ -2273,21 +2289,40 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def prepare_run_dir(out: Path, cfg: Config, seed: int, checkpoint: Path | None = None) -> list[dict[str, Any]]:
-    """Create or resume a run directory; refuse one that holds another method, seed, config or model."""
+def model_sources(factories: list["PolicyFactory"]) -> list[dict[str, Any]]:
+    """What source.json says of each model a run directory evaluates: its training seed and file hash."""
+    return [{"train_seed": f.cfg.train_seed if f.checkpoint else None,
+             "checkpoint": str(f.checkpoint) if f.checkpoint else None,
+             "sha256": file_digest(f.checkpoint) if f.checkpoint else None} for f in factories]
+
+
+def expected_room(index: int, parts: int, episodes: int) -> tuple[int, int]:
+    """(model part, episode) the index-th record of a run directory must hold: parts in order,
+    rooms 0..episodes-1 each (one part: rooms 0, 1, ... without end, so a run can be extended)."""
+    return (0, index) if parts == 1 else divmod(index, episodes)
+
+
+def prepare_run_dir(out: Path, factories: list["PolicyFactory"], seed: int, episodes: int) -> list[dict[str, Any]]:
+    """Create or resume a run directory for one method's models (one for RAND and FRONTIER, one per
+    training seed for a learned method); refuse one that holds another method, seed, config or model."""
+    cfg = factories[0].cfg  # (the models' configs differ in train_seed at most: records name each one's)
     cfg_path, rec_path = claim_run_dir(out, cfg), out / "episodes.jsonl"
-    source = {"checkpoint": str(checkpoint) if checkpoint else None,
-              "sha256": file_digest(checkpoint) if checkpoint else None}
+    sources = model_sources(factories)
     src_path = out / "source.json"
-    if src_path.exists() and json.loads(src_path.read_text()).get("sha256") != source["sha256"]:
-        raise KitError(f"{out} holds episodes of another checkpoint ({src_path}); use another --out")
+    if src_path.exists():
+        held = [m.get("sha256") for m in json.loads(src_path.read_text()).get("models", [{}])]
+        if held != [m["sha256"] for m in sources][:len(held)]:
+            raise KitError(f"{out} holds episodes of other models ({src_path}); use another --out")
     records = parse_records(rec_path, repair_tail=True) if rec_path.exists() else []
     for no, rec in enumerate(records, 1):
-        if rec["method"] != cfg.label or rec.get("seed") != seed or rec["episode"] != no - 1:
-            raise KitError(f"{rec_path}:{no}: holds {rec['method']} seed {rec.get('seed')} episode "
-                           f"{rec['episode']}, not {cfg.label} seed {seed} episode {no - 1}; use another --out")
+        part, episode = expected_room(no - 1, len(factories), episodes)
+        want = sources[part]["train_seed"] if part < len(factories) else "none"
+        if (rec["method"], rec.get("seed"), rec.get("train_seed"), rec["episode"]) != (cfg.label, seed, want, episode):
+            raise KitError(f"{rec_path}:{no}: holds {rec['method']} seed {rec.get('seed')} train_seed "
+                           f"{rec.get('train_seed')} episode {rec['episode']}, not {cfg.label} seed {seed} "
+                           f"train_seed {want} episode {episode}; use another --out")
     atomic_write_text(cfg_path, config_to_toml(cfg))
-    atomic_write_text(src_path, json.dumps(source, indent=2) + "\n")
+    atomic_write_text(src_path, json.dumps({"models": sources}, indent=2) + "\n")
     return records
 
 
@@ -2304,17 +2339,29 @@ def _worker_episode(job: tuple[int, int]) -> dict[str, Any]:
     return run_episode(_WORKER["env"], _WORKER["policy"], *job)
 
 
-def evaluate(make_policy: "PolicyFactory", seed: int, episodes: int, out: Path,
+def evaluate(factories: list["PolicyFactory"], seed: int, episodes: int, out: Path,
              on_episode: Callable[[dict[str, Any]], None] | None = None, workers: int = 1,
              done: list[dict[str, Any]] | None = None) -> list[dict[str, Any]]:
-    """Evaluate episodes [done, episodes) into out/episodes.jsonl (flushed per episode), resumable.
-    With workers > 1 episodes run in parallel processes and are written in order: same file.
-    `done`: the records prepare_run_dir() already returned for `out`, if the caller has them."""
-    cfg, checkpoint = make_policy.cfg, make_policy.checkpoint
+    """Evaluate rooms 0..episodes-1 of `seed` for each model in turn into out/episodes.jsonl (one line
+    per episode, flushed), resumable. With workers > 1 episodes run in parallel processes and are
+    written in order: the same file. `done`: what prepare_run_dir() already returned for `out`."""
+    with hold_run_dir(out):
+        records = list(done) if done is not None else prepare_run_dir(out, factories, seed, episodes)
+        for part, factory in enumerate(factories):
+            have = len(records) if len(factories) == 1 else min(max(len(records) - part * episodes, 0), episodes)
+            _play_rooms(factory, [(seed, i) for i in range(have, episodes)], out, records, on_episode, workers)
+        if len(factories) == 1:
+            records = records[:episodes]
+        atomic_write_text(out / "summary.json", json.dumps(summarize(records), indent=2) + "\n")
+    return records
+
+
+def _play_rooms(make_policy: "PolicyFactory", todo: list[tuple[int, int]], out: Path, records: list[dict[str, Any]],
+                on_episode: Callable[[dict[str, Any]], None] | None, workers: int) -> None:
+    """Play (seed, room) jobs with one model, appending each record to out/episodes.jsonl and `records`."""
+    if not todo:
+        return
     with contextlib.ExitStack() as stack:
-        stack.enter_context(hold_run_dir(out))
-        records = list(done) if done is not None else prepare_run_dir(out, cfg, seed, checkpoint)
-        todo = [(seed, i) for i in range(len(records), episodes)]
         if workers > 1 and len(todo) > 1:
             import multiprocessing
             pool = stack.enter_context(multiprocessing.get_context("spawn").Pool(
@@ -2323,7 +2370,7 @@ def evaluate(make_policy: "PolicyFactory", seed: int, episodes: int, out: Path,
         else:
             stack.callback(torch.set_num_threads, torch.get_num_threads())  # a trainer's threads stay
             torch.set_num_threads(1)  # batch-1 inference: the same numbers as in a worker
-            env, policy = VfmEnv(cfg), make_policy()
+            env, policy = VfmEnv(make_policy.cfg), make_policy()
             stack.callback(env.close)
             results = (run_episode(env, policy, s, i) for s, i in todo)
         with open(out / "episodes.jsonl", "ab", buffering=0) as fh:
@@ -2332,9 +2379,6 @@ def evaluate(make_policy: "PolicyFactory", seed: int, episodes: int, out: Path,
                 records.append(rec)
                 if on_episode is not None:
                     on_episode(rec)
-        records = records[:episodes]
-        atomic_write_text(out / "summary.json", json.dumps(summarize(records), indent=2) + "\n")
-    return records
 
 
 # The paper's Tables 4.1-4.4 (mean, std; failures of 200), printed beside ours for comparison.
@@ -2349,36 +2393,119 @@ TABLE_METHODS = METHODS
 BOOTSTRAP_RESAMPLES = 10000
 
 
-def bootstrap_ci(values: np.ndarray, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = 0) -> tuple[float, float]:
-    """95% percentile-bootstrap confidence interval of the mean (seeded: the same data, the same CI)."""
-    values = np.asarray(values, float)
-    if values.size == 0:
-        return (math.nan, math.nan)
-    rng = np.random.default_rng(seed)
-    means = np.empty(resamples)
-    for k in range(0, resamples, 1000):  # in blocks: bounded memory for long runs
-        idx = rng.integers(0, values.size, (min(1000, resamples - k), values.size))
-        means[k:k + len(idx)] = values[idx].mean(axis=1)
-    lo, hi = np.percentile(means, [2.5, 97.5])
+BOOTSTRAP_SEED = 0  # every interval is seeded: the same records give the same tables
+BOOTSTRAP_BLOCK = 500  # resamples drawn at once (bounded memory)
+IQM_TRIM = 0.25  # the interquartile mean drops the lowest and highest quarter (Agarwal et al. 2021)
+TABLE_KEYS = ("grer", "ce", "pe_tables", "pe_text")  # a table row's metrics (pe both ways, Section 4.2)
+LOWER_IS_BETTER = {"grer": True, "ce": False, "pe_tables": False, "pe_text": False}
+
+
+def score_matrix(records: list[dict[str, Any]], key: str) -> tuple[np.ndarray, list[Any], list[int]]:
+    """A metric as a (training runs, rooms) matrix, with the runs' training seeds and the rooms: one
+    row for RAND and FRONTIER. PE: 'pe_tables' counts an episode of 1 m or less as 0 (the paper's
+    tables), 'pe_text' leaves it out (NaN; the paper's text)."""
+    field = key.split("_")[0]
+    runs: dict[Any, dict[int, float]] = {}
+    for r in records:
+        v = r[field]
+        runs.setdefault(r.get("train_seed"), {})[r["episode"]] = (
+            v if v is not None else (0.0 if key == "pe_tables" else math.nan))
+    seeds = sorted(runs, key=lambda k: (k is None, k))
+    rooms = sorted(runs[seeds[0]])
+    for k in seeds:
+        if sorted(runs[k]) != rooms:
+            raise KitError(f"{records[0]['method']}: training seed {k} has other rooms than seed {seeds[0]} "
+                           f"({len(runs[k])} vs {len(rooms)}); every run must play the same rooms")
+    return np.array([[runs[k][e] for e in rooms] for k in seeds], float), seeds, rooms
+
+
+def iqm(values: np.ndarray, axis: int = -1) -> np.ndarray:
+    """Interquartile mean: the mean of the middle half of the values (NaNs are not allowed)."""
+    from scipy.stats import trim_mean
+    return trim_mean(values, IQM_TRIM, axis=axis)
+
+
+def bootstrap(matrices: list[np.ndarray], stat: Callable[[np.ndarray], np.ndarray],
+              resamples: int = BOOTSTRAP_RESAMPLES) -> np.ndarray:
+    """(resamples, methods) bootstrap replicates of stat over (runs, rooms) matrices. Each replicate
+    draws rooms with replacement, the same rooms for every method (they played the same rooms: a
+    paired design), and, per method and independently, training runs with replacement: the
+    interval covers both the luck of the rooms and the luck of the training runs."""
+    rng = np.random.default_rng(BOOTSTRAP_SEED)
+    n_rooms = matrices[0].shape[1]
+    out = np.empty((resamples, len(matrices)))
+    for b0 in range(0, resamples, BOOTSTRAP_BLOCK):
+        b = min(BOOTSTRAP_BLOCK, resamples - b0)
+        rooms = rng.integers(0, n_rooms, (b, 1, n_rooms))
+        for j, m in enumerate(matrices):
+            runs = rng.integers(0, m.shape[0], (b, m.shape[0], 1))
+            out[b0:b0 + b, j] = stat(m[runs, rooms].reshape(b, -1))
+    return out
+
+
+def _interval(replicates: np.ndarray) -> tuple[float, float]:
+    lo, hi = np.percentile(replicates, [2.5, 97.5])
     return float(lo), float(hi)
 
 
+def _nanmean_rows(x: np.ndarray) -> np.ndarray:
+    with np.errstate(all="ignore"):
+        return np.nanmean(x, axis=1)
+
+
+def metric_summary(m: np.ndarray) -> dict[str, Any]:
+    """Mean, population std (as the paper), IQM, each mean and IQM with its 95% bootstrap interval."""
+    valid = m[~np.isnan(m)]
+    row: dict[str, Any] = {**_stats(valid, math.nan), "runs": m.shape[0]}
+    if valid.size == 0:
+        return {**row, "ci_low": math.nan, "ci_high": math.nan, "iqm": math.nan,
+                "iqm_low": math.nan, "iqm_high": math.nan}
+    row["ci_low"], row["ci_high"] = _interval(bootstrap([m], _nanmean_rows)[:, 0])
+    if np.isnan(m).any():  # an IQM over a varying number of episodes is not defined here
+        row.update(iqm=math.nan, iqm_low=math.nan, iqm_high=math.nan)
+    else:
+        row["iqm"] = float(iqm(m.reshape(-1)))
+        row["iqm_low"], row["iqm_high"] = _interval(bootstrap([m], iqm)[:, 0])
+    return row
+
+
 def method_table_row(records: list[dict[str, Any]]) -> dict[str, Any]:
-    """One method's numbers for Tables 4.1-4.4: GRER, CE, PE both ways, failures, with 95% CIs."""
-    n = len(records)
-    grer = np.array([r["grer"] for r in records], float)
-    ce = np.array([r["ce"] for r in records if r["ce"] is not None], float)
-    pe_valid = np.array([r["pe"] for r in records if r["pe"] is not None], float)
-    pe_zero = np.array([r["pe"] if r["pe"] is not None else 0.0 for r in records], float)
+    """One method's numbers for Tables 4.1-4.4 over all its training runs and rooms."""
+    row: dict[str, Any] = {"n": len(records), "failures": sum(bool(r["failed"]) for r in records)}
+    for key in TABLE_KEYS:
+        m, seeds, _ = score_matrix(records, key)
+        row[key] = metric_summary(m)
+    row["train_seeds"] = [k for k in seeds if k is not None]
+    return row
 
-    def stat(v: np.ndarray) -> dict[str, Any]:
-        lo, hi = bootstrap_ci(v)
-        return {**_stats(v, math.nan), "ci_low": lo, "ci_high": hi}
 
-    return {"n": n, "grer": stat(grer), "ce": stat(ce),
-            "pe_tables": stat(pe_zero),  # the paper's tables: sum over episodes > 1 m, divided by all N
-            "pe_text": stat(pe_valid),  # the paper's text: mean over the episodes > 1 m
-            "failures": sum(bool(r["failed"]) for r in records)}
+def compare(a: list[dict[str, Any]], b: list[dict[str, Any]], key: str) -> dict[str, Any]:
+    """A paired comparison of two methods on the same rooms: the difference of their means (a - b)
+    with its 95% bootstrap interval, the probability that a run of `a` beats a run of `b` in a room
+    (Agarwal et al.'s probability of improvement), and a verdict on "a is better than b": holds
+    (the interval lies on the better side of 0), does not hold (on the worse side), inconclusive."""
+    ma, _, rooms_a = score_matrix(a, key)
+    mb, _, rooms_b = score_matrix(b, key)
+    if rooms_a != rooms_b:
+        raise KitError(f"{a[0]['method']} and {b[0]['method']} played different rooms; a paired comparison needs the same")
+    reps = bootstrap([ma, mb], _nanmean_rows)
+    lo, hi = _interval(reps[:, 0] - reps[:, 1])
+    sign = -1.0 if LOWER_IS_BETTER[key] else 1.0
+    x, y = sign * ma[:, None, :], sign * mb[None, :, :]  # higher is better now; (runs a, runs b, rooms)
+    with np.errstate(invalid="ignore"):
+        wins = np.where(np.isnan(x) | np.isnan(y), np.nan, (x > y) + 0.5 * (x == y))
+    better_side = (hi < 0) if sign < 0 else (lo > 0)
+    worse_side = (lo > 0) if sign < 0 else (hi < 0)
+    return {"key": key, "diff": float(np.nanmean(ma) - np.nanmean(mb)), "low": lo, "high": hi,
+            "p_better": float(np.nanmean(wins)),
+            "verdict": "holds" if better_side else ("does not hold" if worse_side else "inconclusive")}
+
+
+def combine(verdicts: list[str]) -> str:
+    """A claim made of several comparisons holds when all hold, fails when any fails."""
+    if "does not hold" in verdicts:
+        return "does not hold"
+    return "holds" if all(v == "holds" for v in verdicts) else "inconclusive"
 
 
 def load_runs(inputs: list[Path]) -> tuple[dict[str, list[dict[str, Any]]], dict[str, Path]]:
@@ -2403,85 +2530,110 @@ def _fmt(v: float, digits: int) -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
 
 
-def paper_claims(rows: dict[str, dict[str, Any]]) -> list[tuple[str, bool | None, str]]:
-    """The paper's four claims checked on the means of these rows: (claim, holds, the numbers
-    behind the verdict); holds is None when a method the claim needs has no runs."""
-    learned = LEARNED_METHODS  # SAM-VFM-SIG first
-    keys = {"grer": ("GRER", 3), "ce": ("CE", 1), "pe_tables": ("PE", 1)}
-
-    def mean(m: str, k: str) -> float:
-        return rows[m][k]["mean"]
-
-    def show(m: str, k: str) -> str:
-        return f"{m.upper()} {mean(m, k):.{keys[k][1]}f}"
-
-    def claim1() -> tuple[bool, str]:
-        best = {k: (min if k == "grer" else max)(learned[1:], key=lambda m, k=k: mean(m, k)) for k in keys}
-        ok = all((mean("sam-vfm-sig", k) < mean(b, k)) if k == "grer" else (mean("sam-vfm-sig", k) > mean(b, k))
-                 for k, b in best.items())
-        return ok, "; ".join(f"{keys[k][0]} {show('sam-vfm-sig', k)} vs {show(b, k)}" for k, b in best.items())
-
-    def claim2() -> tuple[bool, str]:
-        ok = max(mean("sam-vfm-sig", "grer"), mean("sam-vfm", "grer")) < mean("sam", "grer")
-        return ok, "GRER " + ", ".join(show(m, "grer") for m in ("sam-vfm-sig", "sam-vfm", "sam"))
-
-    def claim3() -> tuple[bool, str]:
-        losers = [m.upper() for m in learned
-                  if not (mean(m, "grer") < mean("rand", "grer") and mean(m, "ce") > mean("rand", "ce"))]
-        return not losers, (f"RAND GRER {mean('rand', 'grer'):.3f}, CE {mean('rand', 'ce'):.1f}; "
-                            + (f"not beaten on both by {', '.join(losers)}" if losers else "all four beat both"))
-
-    def claim4() -> tuple[bool, str]:
-        r = rows["sam-vfm-sig"]
-        return r["failures"] == 0, f"{r['failures']} of {r['n']}"
-
-    specs = [("SAM-VFM-SIG has the lowest GRER and the highest CE and PE of the four learned methods",
-              learned, claim1),
-             ("SAM-VFM and SAM-VFM-SIG have lower GRER than SAM", ("sam-vfm-sig", "sam-vfm", "sam"), claim2),
-             ("every learned method beats RAND on GRER and CE", (*learned, "rand"), claim3),
-             ("SAM-VFM-SIG fails 0 of its episodes", ("sam-vfm-sig",), claim4)]
-    out: list[tuple[str, bool | None, str]] = []
-    for text, needs, check in specs:
-        missing = [m.upper() for m in needs if m not in rows]
-        out.append((text, None, f"not checked: no runs for {', '.join(missing)}") if missing else (text, *check()))
-    return out
+CLAIM_KEYS = {"grer": ("GRER", 3), "ce": ("CE", 1), "pe_tables": ("PE", 1)}  # what the claims compare
 
 
-def tables_markdown(rows: dict[str, dict[str, Any]], source: dict[str, Path]) -> str:
-    """Tables 4.1-4.4 as Markdown, ours beside the paper's."""
+def _comparison_line(a: str, b: str, c: dict[str, Any]) -> str:
+    name, d = CLAIM_KEYS[c["key"]]
+    return (f"{name}: {a.upper()} - {b.upper()} = {c['diff']:+.{d}f} [{c['low']:+.{d}f}, {c['high']:+.{d}f}], "
+            f"P({a.upper()} better) = {c['p_better']:.2f}: {c['verdict']}")
+
+
+def paper_claims(by_method: dict[str, list[dict[str, Any]]]) -> list[tuple[str, str | None, list[str]]]:
+    """The paper's four claims, each tested on the same rooms: (claim, verdict, the comparisons
+    behind it). verdict: holds, does not hold, inconclusive; None when a method it needs has no runs."""
+    sig, others = LEARNED_METHODS[0], LEARNED_METHODS[1:]
+    specs = [
+        ("SAM-VFM-SIG has the lowest GRER and the highest CE and PE of the four learned methods",
+         [(sig, m, k) for k in CLAIM_KEYS for m in others]),
+        ("SAM-VFM and SAM-VFM-SIG have lower GRER than SAM", [(sig, "sam", "grer"), ("sam-vfm", "sam", "grer")]),
+        ("every learned method beats RAND on GRER and CE",
+         [(m, "rand", k) for m in LEARNED_METHODS for k in ("grer", "ce")]),
+    ]
+    out: list[tuple[str, str | None, list[str]]] = []
+    for text, pairs in specs:
+        missing = sorted({m for a, b, _ in pairs for m in (a, b) if m not in by_method}, key=METHODS.index)
+        if missing:
+            out.append((text, None, [f"not checked: no runs for {', '.join(m.upper() for m in missing)}"]))
+            continue
+        done = [(a, b, compare(by_method[a], by_method[b], k)) for a, b, k in pairs]
+        out.append((text, combine([c["verdict"] for _, _, c in done]), [_comparison_line(a, b, c) for a, b, c in done]))
+    text = "SAM-VFM-SIG fails 0 of its episodes"
+    if sig not in by_method:
+        return out + [(text, None, ["not checked: no runs for SAM-VFM-SIG"])]
+    recs = by_method[sig]
+    per_run = {}
+    for r in recs:
+        per_run.setdefault(r.get("train_seed"), []).append(r["failed"])
+    fails = sum(sum(v) for v in per_run.values())
+    runs = ", ".join(f"t{k}: {sum(v)}" for k, v in per_run.items() if k is not None)
+    return out + [(text, "holds" if fails == 0 else "does not hold",
+                   [f"{fails} of {len(recs)} episodes failed" + (f" ({runs})" if runs else "")])]
+
+
+def _ci(s: dict[str, Any], d: int, low: str = "ci_low", high: str = "ci_high") -> str:
+    return f"[{_fmt(s[low], d)}, {_fmt(s[high], d)}]"
+
+
+def appendix_markdown(by_method: dict[str, list[dict[str, Any]]]) -> list[str]:
+    """Every training run of every method on its own: means over its rooms."""
+    out = ["## Appendix: every training run", "",
+           "| method | train seed | N | GRER | CE | PE (tables) | failures | max stuck streak |",
+           "|---|---|---|---|---|---|---|---|"]
+    for m, recs in by_method.items():
+        runs: dict[Any, list[dict[str, Any]]] = {}
+        for r in recs:
+            runs.setdefault(r.get("train_seed"), []).append(r)
+        for k, rs in runs.items():
+            s = summarize(rs)
+            out.append(f"| {m.upper()} | {'-' if k is None else k} | {len(rs)} | {_fmt(s['grer']['mean'], 3)} | "
+                       f"{_fmt(s['ce']['mean'], 1)} | {_fmt(s['pe_sum_over_n'], 1)} | {s['failures']} | "
+                       f"{'-' if s['max_stuck_streak'] is None else s['max_stuck_streak']} |")
+    return out + [""]
+
+
+def tables_markdown(rows: dict[str, dict[str, Any]], by_method: dict[str, list[dict[str, Any]]],
+                    source: dict[str, Path]) -> str:
+    """Tables 4.1-4.4 as Markdown, ours beside the paper's, then the claims and every run."""
     out = ["# Tables 4.1-4.4", "",
-           "Ours: mean, population std (as the paper), and a 95% bootstrap CI of the mean "
-           f"({BOOTSTRAP_RESAMPLES} resamples, seed 0). Paper: the printed values.", ""]
+           "Ours, over every training run and room of a method: mean, population std (as the paper), interquartile "
+           f"mean (IQM), each with a 95% bootstrap interval ({BOOTSTRAP_RESAMPLES} resamples of rooms and of "
+           f"training runs, seed {BOOTSTRAP_SEED}). Paper: the printed values.", ""]
     specs = [("4.1", "GRER (lower is better)", "grer", 3),
              ("4.2", "CE, explored px per command (higher is better)", "ce", 1),
              ("4.3", "PE, explored px per metre (higher is better), as the paper's tables compute it: "
                      "sum over episodes longer than 1 m / N (std counts the others as 0)", "pe_tables", 1)]
     for no, title, key, d in specs:
         out += [f"## Table {no}: {title}", "",
-                "| method | N | mean | std | 95% CI | paper mean | paper std |", "|---|---|---|---|---|---|---|"]
+                "| method | runs | N | mean | std | 95% CI | IQM | IQM 95% CI | paper mean | paper std |",
+                "|---|---|---|---|---|---|---|---|---|---|"]
         for m, row in rows.items():
             s = row[key]
             paper = PAPER_TABLES.get(m, {}).get(key.split("_")[0])
             pm, ps = (paper if paper else (None, None))
-            out.append(f"| {m.upper()} | {s['n']} | {_fmt(s['mean'], d)} | {_fmt(s['std'], d)} | "
-                       f"[{_fmt(s['ci_low'], d)}, {_fmt(s['ci_high'], d)}] | {_fmt(pm, d)} | {_fmt(ps, d)} |")
+            out.append(f"| {m.upper()} | {s['runs']} | {s['n']} | {_fmt(s['mean'], d)} | {_fmt(s['std'], d)} | "
+                       f"{_ci(s, d)} | {_fmt(s['iqm'], d)} | {_ci(s, d, 'iqm_low', 'iqm_high')} | "
+                       f"{_fmt(pm, d)} | {_fmt(ps, d)} |")
         out.append("")
     out += ["## Table 4.3b: PE as the paper's text defines it: mean over episodes longer than 1 m", "",
             "| method | episodes > 1 m | mean | std | 95% CI |", "|---|---|---|---|---|"]
     for m, row in rows.items():
         s = row["pe_text"]
-        out.append(f"| {m.upper()} | {s['n']} of {row['n']} | {_fmt(s['mean'], 1)} | {_fmt(s['std'], 1)} | "
-                   f"[{_fmt(s['ci_low'], 1)}, {_fmt(s['ci_high'], 1)}] |")
+        out.append(f"| {m.upper()} | {s['n']} of {row['n']} | {_fmt(s['mean'], 1)} | {_fmt(s['std'], 1)} | {_ci(s, 1)} |")
     out += ["", "## Table 4.4: failures (command budget reached)", "",
             "| method | failures | paper |", "|---|---|---|"]
     for m, row in rows.items():
         paper = PAPER_TABLES.get(m, {}).get("failures")
         out.append(f"| {m.upper()} | {row['failures']} / {row['n']} | "
                    f"{'-' if paper is None else f'{paper} / 200'} |")
-    out += ["", "## The paper's claims, on these means", ""]
-    for i, (claim, ok, why) in enumerate(paper_claims(rows), 1):
-        verdict = "not checked" if ok is None else ("holds" if ok else "does NOT hold")
-        out.append(f"{i}. {claim}: **{verdict}** ({why})." if ok is not None else f"{i}. {claim}: {why}.")
+    out += ["", *appendix_markdown(by_method), "## The paper's claims, tested on the same rooms", "",
+            "Each comparison: the difference of the means with its 95% paired bootstrap interval and the "
+            "probability that a training run of the first method beats one of the second in a room. A claim "
+            "holds when every interval lies on its side of 0, does not hold when one lies on the other side, "
+            "and is inconclusive otherwise.", ""]
+    for i, (claim, verdict, lines) in enumerate(paper_claims(by_method), 1):
+        out.append(f"{i}. {claim}: **{verdict}**" if verdict else f"{i}. {claim}: {lines[0]}")
+        out += [f"   - {line}" for line in (lines if verdict else [])]
     out += ["", "Sources: " + ", ".join(f"{m}: `{p}`" for m, p in source.items()), ""]
     return "\n".join(out)
 
@@ -2492,15 +2644,17 @@ def tables_csv(rows: dict[str, dict[str, Any]]) -> str:
     import io
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["method", "metric", "n", "mean", "std", "ci_low", "ci_high", "paper_mean", "paper_std"])
+    w.writerow(["method", "metric", "runs", "n", "mean", "std", "ci_low", "ci_high", "iqm", "iqm_low", "iqm_high",
+                "paper_mean", "paper_std"])
     for m, row in rows.items():
-        for key in ("grer", "ce", "pe_tables", "pe_text"):
+        for key in TABLE_KEYS:
             s = row[key]
             paper = PAPER_TABLES.get(m, {}).get(key.split("_")[0]) if key != "pe_text" else None
-            w.writerow([m, key, s["n"], s["mean"], s["std"], s["ci_low"], s["ci_high"],
-                        paper[0] if paper else "", paper[1] if paper else ""])
+            w.writerow([m, key, s["runs"], s["n"], s["mean"], s["std"], s["ci_low"], s["ci_high"], s["iqm"],
+                        s["iqm_low"], s["iqm_high"], paper[0] if paper else "", paper[1] if paper else ""])
         paper_f = PAPER_TABLES.get(m, {}).get("failures")
-        w.writerow([m, "failures", row["n"], row["failures"], "", "", "", "" if paper_f is None else paper_f, ""])
+        w.writerow([m, "failures", row["grer"]["runs"], row["n"], row["failures"], "", "", "", "", "", "",
+                    "" if paper_f is None else paper_f, ""])
     return buf.getvalue()
 
 
@@ -2516,23 +2670,31 @@ def save_figure(fig: Any, out: Path) -> None:
 
 
 def plot_figure_4_1(by_method: dict[str, list[dict[str, Any]]], out: Path) -> None:
-    """Figure 4.1: each method's per-episode GRER, CE and PE sorted low to high, one line per method."""
+    """Figure 4.1: each method's per-episode GRER, CE and PE sorted low to high; over several
+    training runs the line is their mean at each rank and the band spans the runs."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    share = np.linspace(0.0, 1.0, 201)
     for m, recs in by_method.items():
-        for ax, key in zip(axes, METRICS):
-            vals = np.sort([r[key] for r in recs if r[key] is not None])
-            ax.plot(np.arange(len(vals)), vals, label=m.upper(), lw=1.5)
+        for ax, key in zip(axes, ("grer", "ce", "pe_text")):
+            mat, seeds, _ = score_matrix(recs, key)
+            curves = np.array([np.quantile(row[~np.isnan(row)], share) for row in mat if (~np.isnan(row)).any()])
+            if not len(curves):
+                continue
+            runs = f" ({len(curves)} runs)" if len(curves) > 1 else ""
+            line, = ax.plot(share, curves.mean(axis=0), label=m.upper() + runs, lw=1.5)
+            if len(curves) > 1:
+                ax.fill_between(share, curves.min(axis=0), curves.max(axis=0), color=line.get_color(), alpha=0.2)
     titles = {"grer": "GRER (lower is better)", "ce": "CE (higher is better)",
-              "pe": "PE, episodes > 1 m (higher is better)"}
-    for ax, key in zip(axes, METRICS):
-        ax.set(title=titles[key], xlabel="episode (sorted by score)", ylabel=key.upper())
+              "pe_text": "PE, episodes > 1 m (higher is better)"}
+    for ax, key in zip(axes, ("grer", "ce", "pe_text")):
+        ax.set(title=titles[key], xlabel="share of episodes (sorted by score)", ylabel=key.split("_")[0].upper())
         ax.grid(alpha=0.3)
     axes[0].legend()
-    fig.suptitle("Figure 4.1: per-episode scores, each method sorted low to high "
-                 "(positions are not comparable across methods)")
+    fig.suptitle("Figure 4.1: per-episode scores, each method sorted low to high; bands: lowest to highest "
+                 "training run (positions are not comparable across methods)")
     save_figure(fig, out)
 
 
@@ -2542,8 +2704,8 @@ def write_tables(inputs: list[Path], out: Path) -> tuple[dict[str, dict[str, Any
     order = [m for m in TABLE_METHODS if m in by_method] + sorted(set(by_method) - set(TABLE_METHODS))
     by_method = {m: by_method[m] for m in order}
     rows = {m: method_table_row(recs) for m, recs in by_method.items()}
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "tables.md", tables_markdown(rows, {m: source[m] for m in order}))
+    make_dir(out)
+    atomic_write_text(out / "tables.md", tables_markdown(rows, by_method, {m: source[m] for m in order}))
     atomic_write_text(out / "tables.csv", tables_csv(rows))
     plot_figure_4_1(by_method, out / "figure-4-1.png")
     return rows, [m for m in TABLE_METHODS if m not in by_method]
@@ -2749,11 +2911,14 @@ def read_train_log(path: Path) -> list[dict[str, Any]]:
 
 
 def plot_training(runs: list[Path], out: Path, window: int = 20) -> None:
-    """PNG of episode reward and length against environment steps, one line per run directory."""
+    """PNG of episode reward and length against environment steps, one line per run directory (a
+    colour per method, a line style per training seed)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    seen: dict[str, list[Any]] = {}
+    colors: dict[str, str] = {}
     for run in runs:
         log = run / "train.jsonl"
         if not log.is_file():
@@ -2761,10 +2926,15 @@ def plot_training(runs: list[Path], out: Path, window: int = 20) -> None:
         rows = read_train_log(log)
         if not rows:
             continue
-        label = run.name
-        with contextlib.suppress(KitError, OSError):
+        label, seed = run.name, None
+        with contextlib.suppress(KitError, OSError, tomllib.TOMLDecodeError):
             saved = tomllib.loads((run / "config.toml").read_text())
-            label = saved.get("label", saved.get("method", run.name))
+            label, seed = saved.get("label", saved.get("method", run.name)), saved.get("train_seed")
+        # one colour per method, one line style per training seed of it
+        runs_of = seen.setdefault(label, [])
+        runs_of.append(seed)
+        color = colors.setdefault(label, f"C{len(colors) % 10}")
+        style = ("-", "--", ":", "-.")[(len(runs_of) - 1) % 4]
         steps = np.array([r["step"] for r in rows])
         for ax, key in zip(axes, ("reward", "length")):
             vals = np.array([r[key] for r in rows], float)
@@ -2773,13 +2943,14 @@ def plot_training(runs: list[Path], out: Path, window: int = 20) -> None:
             c = np.concatenate([[0.0], np.cumsum(vals)])
             i = np.arange(1, len(vals) + 1)
             lo = np.maximum(i - window, 0)
-            line, = ax.plot(steps, (c[i] - c[lo]) / (i - lo), label=label)
-            ax.plot(steps, vals, color=line.get_color(), alpha=0.2, lw=0.8)
+            ax.plot(steps, (c[i] - c[lo]) / (i - lo), color=color, ls=style,
+                    label=label if seed is None else f"{label} t{seed}")
+            ax.plot(steps, vals, color=color, alpha=0.12, lw=0.6)
     axes[0].set(title=f"episode reward (mean of {window})", xlabel="environment step", ylabel="reward")
     axes[1].set(title=f"episode length (mean of {window})", xlabel="environment step", ylabel="commands")
     for ax in axes:
         ax.grid(alpha=0.3)
-        ax.legend()
+        ax.legend(fontsize="small", ncol=2 if len(runs) > 6 else 1)
     save_figure(fig, out)
 
 
@@ -2875,6 +3046,8 @@ MethodOpt = typer.Option(..., "--method", "-m", help=f"one of: {', '.join(METHOD
 ConfigOpt = typer.Option(None, "--config", "-c", help="TOML config (defaults: the paper)")
 BudgetOpt = typer.Option(None, "--budget", min=1, help="override command_budget (commands per episode)")
 CheckpointOpt = typer.Option(None, "--checkpoint", help="model.pt or checkpoint.pt of a learned method")
+CheckpointsOpt = typer.Option([], "--checkpoint", help="model.pt of a learned method; repeat for its other "
+                                                     "training seeds (all go into one run directory)")
 DeviceOpt = typer.Option(None, "--device", help="cpu, cuda or auto (overrides the config)")
 
 
@@ -2907,33 +3080,47 @@ def _progress_bar() -> Progress:
     return Progress(*columns, console=err, disable=not err.is_terminal)
 
 
-def _evaluate_with_progress(make_policy: PolicyFactory, seed: int, episodes: int, out: Path,
+def _evaluate_with_progress(factories: list[PolicyFactory], seed: int, episodes: int, out: Path,
                             workers: int) -> list[dict[str, Any]]:
     """evaluate() with a rich progress bar, or plain lines every 10% when stderr is no terminal."""
     with hold_run_dir(out):
-        return _evaluate_held(make_policy, seed, episodes, out, workers)
+        return _evaluate_held(factories, seed, episodes, out, workers)
 
 
-def _evaluate_held(make_policy: PolicyFactory, seed: int, episodes: int, out: Path,
+def _evaluate_held(factories: list[PolicyFactory], seed: int, episodes: int, out: Path,
                    workers: int) -> list[dict[str, Any]]:
-    interactive, cfg = err.is_terminal, make_policy.cfg
-    prior = prepare_run_dir(out, cfg, seed, make_policy.checkpoint)
-    done = len(prior)
+    interactive, cfg = err.is_terminal, factories[0].cfg
+    prior = prepare_run_dir(out, factories, seed, episodes)
+    total = episodes * len(factories)
+    done = min(len(prior), total)
     if done:
-        err.print(f"resuming {out}: {min(done, episodes)} of {episodes} episode(s) already done")
+        err.print(f"resuming {out}: {done} of {total} episode(s) already done")
     with _progress_bar() as progress:
-        task = progress.add_task(f"eval {cfg.label}", total=episodes, completed=min(done, episodes), note="")
-        t0, started = time.perf_counter(), done
+        task = progress.add_task(f"eval {cfg.label}", total=total, completed=done, note="")
+        t0, count = time.perf_counter(), [done, done]  # started at, done now
 
         def on_episode(rec: dict[str, Any]) -> None:
-            last = f"ep {rec['episode']}: {'found' if rec['found'] else 'FAILED'} in {rec['commands']} cmds"
+            model = "" if rec.get("train_seed") is None else f" (t{rec['train_seed']})"
+            last = f"ep {rec['episode']}{model}: {'found' if rec['found'] else 'FAILED'} in {rec['commands']} cmds"
             progress.update(task, advance=1, note=last)
-            k = rec["episode"] + 1
-            if not interactive and (k == episodes or k % max(episodes // 10, 1) == 0):
-                rate = (k - started) / max(time.perf_counter() - t0, 1e-9)
-                err.print(f"eval {cfg.label}: {k}/{episodes} episodes, {rate:.2f} episodes/s, {last}")
+            count[1] += 1
+            if not interactive and (count[1] == total or count[1] % max(total // 10, 1) == 0):
+                rate = (count[1] - count[0]) / max(time.perf_counter() - t0, 1e-9)
+                err.print(f"eval {cfg.label}: {count[1]}/{total} episodes, {rate:.2f} episodes/s, {last}")
 
-        return evaluate(make_policy, seed, episodes, out, on_episode, workers, prior)
+        return evaluate(factories, seed, episodes, out, on_episode, workers, prior)
+
+
+def model_factories(cfg: Config, checkpoints: list[Path]) -> list[PolicyFactory]:
+    """One policy per model (each evaluated under its own training seed, read from the model), or
+    the one policy of RAND and FRONTIER."""
+    if cfg.policy != "learned" or not checkpoints:  # (PolicyFactory names a missing or surplus model)
+        return [PolicyFactory(cfg, checkpoints[0] if checkpoints else None)]
+    seeds = [load_checkpoint_file(p)["meta"].get("train_seed", Config.train_seed) for p in checkpoints]
+    if len(set(seeds)) < len(seeds):
+        raise KitError(f"models of the same training seed given twice: {', '.join(map(str, checkpoints))}")
+    # (a model saved before training seeds were recorded was trained with the default seed)
+    return [PolicyFactory(dataclasses.replace(cfg, train_seed=int(k)), p) for k, p in zip(seeds, checkpoints)]
 
 
 @app.command("eval")
@@ -2944,14 +3131,14 @@ def eval_cmd(
     out: Path = typer.Option(..., "--out", "-o", help="run directory (rerun to resume)"),
     config: Path | None = ConfigOpt,
     budget: int | None = BudgetOpt,
-    checkpoint: Path | None = CheckpointOpt,
+    checkpoints: list[Path] = CheckpointsOpt,
     device: str | None = DeviceOpt,
     workers: int = typer.Option(1, "--workers", "-w", min=1, help="episodes in parallel processes"),
     sets: list[str] = SetOpt,
 ) -> None:
     """Evaluate a method on seeded rooms: DIR/episodes.jsonl, DIR/summary.json, a summary table."""
     cfg = _config(config, method, budget, device, sets)
-    records = _evaluate_with_progress(PolicyFactory(cfg, checkpoint), seed, episodes, out, workers)
+    records = _evaluate_with_progress(model_factories(cfg, checkpoints), seed, episodes, out, workers)
     out_console.print(_summary_table(summarize(records)))
     out_console.print(f"wrote {out / 'episodes.jsonl'} and {out / 'summary.json'}")
 
@@ -3054,11 +3241,13 @@ def train_cmd(
     device: str | None = DeviceOpt,
     updates: int | None = typer.Option(None, "--updates", min=1, help="override total_updates"),
     workers: int = typer.Option(2, "--workers", "-w", min=1, help="processes for the validation episodes"),
+    train_seed: int | None = typer.Option(None, "--train-seed", min=0,
+                                          help="training seed (network init, replay, exploration, rooms)"),
     sets: list[str] = SetOpt,
 ) -> None:
     """Train a learned method (double DQN) into DIR: checkpoints, a model per checkpoint, train.jsonl
     (episodes and health), TensorBoard; then validate on seed 1 and ship the chosen DIR/model.pt."""
-    cfg = _config(config, method, device=device, sets=sets, total_updates=updates)
+    cfg = _config(config, method, device=device, sets=sets, total_updates=updates, train_seed=train_seed)
     result = _train_with_progress(cfg, out, workers)
     out_console.print(f"trained {cfg.label}: {result['updates']} updates, {result['episodes']} episodes; "
                       f"wrote {out / 'model.pt'} (chosen: {out / 'selected.json'}), {out / 'checkpoint.pt'}, "
@@ -3084,28 +3273,39 @@ def tables_cmd(
 PROFILE_CONFIG = CONFIG_DIR / "cpu.toml"
 
 
-def model_path(models: Path, method: str) -> Path | None:
-    """The shipped model of a learned method in a models folder; None for RAND and FRONTIER."""
-    return models / f"{method}.pt" if method in LEARNED_METHODS else None
+def model_file(models: Path, method: str, train_seed: int) -> Path:
+    """Where a learned method's model of one training seed ships: MODELS/METHOD-tK.pt."""
+    return models / f"{method}-t{train_seed}.pt"
+
+
+def shipped_models(models: Path, method: str) -> list[Path]:
+    """A learned method's models in a models folder (METHOD-tK.pt), by training seed."""
+    name = re.compile(rf"{re.escape(method)}-t(\d+)\.pt")
+    found = [(int(m.group(1)), p) for p in models.glob(f"{method}-t*.pt") if (m := name.fullmatch(p.name))]
+    return [p for _, p in sorted(found)]
 
 
 def _eval_all(config: Path | None, out: Path, seed: int, episodes: int, workers: int,
               overrides: dict[str, Any], stage: Callable[[str, Callable[[], None]], None],
-              models: Path | None = None) -> list[Path]:
-    """Evaluate every method that can be (learned ones need MODELS/METHOD.pt, MODELS = OUT/models
-    by default) into OUT/METHOD-seedS, each with the same profile config; returns the run directories."""
+              models: Path | None = None, chosen: dict[str, list[Path]] | None = None) -> list[Path]:
+    """Evaluate every method that can be (learned ones need MODELS/METHOD-tK.pt, MODELS = OUT/models
+    by default, or the `chosen` models; all of a method's training seeds go into one run) into
+    OUT/METHOD-seedS, each with the same profile config; returns the run directories."""
     models = out / "models" if models is None else models
     runs = []
     for method in METHODS:
         cfg = load_config(config, method, overrides)
-        checkpoint = model_path(models, method)
-        if checkpoint is not None and not checkpoint.is_file():
-            err.print(f"left out {method}: no {checkpoint}; make it with `python vfm.py train --method {method} "
-                      f"--config {config} --out runs/{method}` and copy runs/{method}/model.pt there")
+        checkpoints = [] if method not in LEARNED_METHODS else (
+            chosen[method] if chosen and method in chosen else shipped_models(models, method))
+        if method in LEARNED_METHODS and not checkpoints:
+            k = cfg.train_seed
+            err.print(f"left out {method}: no {model_file(models, method, k).with_name(f'{method}-tK.pt')}; make "
+                      f"one with `python vfm.py train --method {method} --config {config} --train-seed {k} --out "
+                      f"runs/{method}-t{k}` and copy runs/{method}-t{k}/model.pt to {model_file(models, method, k)}")
             continue
         run_dir = out / f"{method}-seed{seed}"
-        stage(f"eval {method}", lambda cfg=cfg, checkpoint=checkpoint, run_dir=run_dir: _evaluate_with_progress(
-            PolicyFactory(cfg, checkpoint), seed, episodes, run_dir, workers))
+        stage(f"eval {method}", lambda cfg=cfg, checkpoints=checkpoints, run_dir=run_dir: _evaluate_with_progress(
+            model_factories(cfg, checkpoints), seed, episodes, run_dir, workers))
         runs.append(run_dir)
     return runs
 
@@ -3118,10 +3318,10 @@ def paper_tables_cmd(
     episodes: int = typer.Option(200, "--episodes", "-n", min=1, help="episodes per method"),
     workers: int = typer.Option(2, "--workers", "-w", min=1, help="episodes in parallel processes"),
     budget: int | None = BudgetOpt,
-    models: Path | None = typer.Option(None, "--models", help="folder of METHOD.pt models (default: OUT/models)"),
+    models: Path | None = typer.Option(None, "--models", help="folder of METHOD-tK.pt models (default: OUT/models)"),
     sets: list[str] = SetOpt,
 ) -> None:
-    """Evaluate every method available (RAND, FRONTIER, and learned ones from MODELS/METHOD.pt),
+    """Evaluate every method available (RAND, FRONTIER, and learned ones from MODELS/METHOD-tK.pt),
     then write OUT/tables.md, OUT/tables.csv and OUT/figure-4-1.png."""
     if models is not None and not models.is_dir():
         raise KitError(f"--models: no folder '{models}'")
@@ -3201,8 +3401,9 @@ def reproduce_cmd(
     budget: int | None = BudgetOpt,
     sets: list[str] = SetOpt,
 ) -> None:
-    """From nothing to the paper's tables: train the four learned methods, evaluate all six, write
-    tables, figure, GIFs, training curves and report.json. A rerun skips finished stages."""
+    """From nothing to the paper's tables: train the four learned methods (train_seeds runs each),
+    evaluate all six, write tables, figure, GIFs, training curves and report.json. A rerun skips
+    finished stages."""
     overrides = {"device": device, "total_updates": updates, "command_budget": budget, **parse_sets(sets)}
     for m in LEARNED_METHODS:  # validate every config before hours of work
         load_config(config, m, overrides)
@@ -3214,30 +3415,36 @@ def _reproduce(config: Path, out: Path, work: Path, seed: int, episodes: int, wo
                overrides: dict[str, Any]) -> None:
     """reproduce's stages, each recorded in the ledger (OUT/report.json) and skipped once done."""
     report = Reproduction(out, config)
+    trained: list[str] = []  # every training run, METHOD-tK: its folder in WORK and its model's name
+    chosen: dict[str, list[Path]] = {}  # each method's models, whatever else OUT/models holds
     for method in LEARNED_METHODS:
-        cfg = load_config(config, method, overrides)
+        for k in training_seeds(load_config(config, method, overrides)):
+            cfg = load_config(config, method, {**overrides, "train_seed": k})
+            model = model_file(out / "models", method, k)
+            trained.append(model.stem)
+            chosen.setdefault(method, []).append(model)
 
-        def train_stage(cfg: Config = cfg, method: str = method) -> None:
-            _train_with_progress(cfg, work / method, workers)
-            (out / "models").mkdir(parents=True, exist_ok=True)
-            copy_atomic(work / method / "model.pt", out / "models" / f"{method}.pt")
+            def train_stage(cfg: Config = cfg, run: Path = work / model.stem, model: Path = model) -> None:
+                _train_with_progress(cfg, run, workers)
+                make_dir(model.parent)
+                copy_atomic(run / "model.pt", model)
 
-        report.stage(f"train {method}", train_stage)
-    runs = _eval_all(config, out, seed, episodes, workers, overrides, report.stage)
+            report.stage(f"train {model.stem}", train_stage)
+    runs = _eval_all(config, out, seed, episodes, workers, overrides, report.stage, chosen=chosen)
     report.stage("tables", lambda: write_tables(runs, out))
-    for method in METHODS:
-        cfg = load_config(config, method, overrides)
-        checkpoint = model_path(out / "models", method)
-        report.stage(f"gif {method}", lambda cfg=cfg, checkpoint=checkpoint, method=method: render_episode(
-            cfg, policy_for(cfg, checkpoint), seed, 0, out / "gifs" / f"{method}.gif"))
+    for method in METHODS:  # one GIF per method: room 0, played by its first training seed's model
+        checkpoints = chosen.get(method, [])[:1]
+        factory = model_factories(load_config(config, method, overrides), checkpoints)[0]
+        report.stage(f"gif {method}", lambda f=factory: render_episode(
+            f.cfg, f(), seed, 0, out / "gifs" / f"{f.cfg.method}.gif"))
 
     def curves_stage() -> None:
         # The logs travel with the artifacts (the checkpoints in WORK are too big to ship), so the
-        # curves can be replotted from a clone: `vfm.py curves --runs artifacts/training/METHOD ...`.
-        for m in LEARNED_METHODS:
+        # curves can be replotted from a clone: `vfm.py curves --runs artifacts/training/METHOD-tK ...`.
+        for run in trained:
             for name in ("train.jsonl", "config.toml", "validation.jsonl", "selected.json"):
-                copy_atomic(work / m / name, out / "training" / m / name)
-        plot_training([out / "training" / m for m in LEARNED_METHODS], out / "training-curves.png")
+                copy_atomic(work / run / name, out / "training" / run / name)
+        plot_training([out / "training" / run for run in trained], out / "training-curves.png")
 
     report.stage("curves", curves_stage)
     report.finish({m: load_config(config, m, overrides) for m in METHODS})

@@ -152,10 +152,11 @@ def test_help_on_every_command():
 
 def test_train_smoke_then_eval_and_render_its_checkpoint(tmp_path):
     out = tmp_path / "train"
-    p = run("train", "--method", "sam-vfm-sig", "--config", str(SMOKE), "--out", str(out))
+    p = run("train", "--method", "sam-vfm-sig", "--config", str(SMOKE), "--out", str(out), "--train-seed", "1001")
     assert p.returncode == 0, p.stderr
     for name in ("model.pt", "checkpoint.pt", "config.toml", "train.jsonl", "validation.jsonl", "selected.json"):
         assert (out / name).is_file()
+    assert "train_seed = 1001" in (out / "config.toml").read_text()
     assert any((out / "tb").glob("events.out.tfevents.*"))
     lines = [json.loads(l) for l in (out / "train.jsonl").read_text().splitlines()]
     episodes = [l for l in lines if l.get("kind") != "health"]
@@ -170,7 +171,10 @@ def test_train_smoke_then_eval_and_render_its_checkpoint(tmp_path):
             "--episodes", "2", "--out", str(ev))
     assert p.returncode == 0, p.stderr
     assert len((ev / "episodes.jsonl").read_text().splitlines()) == 2
-    assert json.loads((ev / "source.json").read_text())["sha256"] == vfm.file_digest(out / "model.pt")
+    # the records name the model's own training run (from the model file; the config says 1000)
+    assert json.loads((ev / "source.json").read_text())["models"] == [
+        {"train_seed": 1001, "checkpoint": str(out / "model.pt"), "sha256": vfm.file_digest(out / "model.pt")}]
+    assert {json.loads(l)["train_seed"] for l in (ev / "episodes.jsonl").read_text().splitlines()} == {1001}
     ev2 = tmp_path / "eval2"
     p = run("eval", "--method", "sam-vfm-sig", "--config", str(SMOKE), "--checkpoint", str(out / "model.pt"),
             "--episodes", "2", "--out", str(ev2), "--workers", "2")

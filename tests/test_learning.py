@@ -343,3 +343,10 @@ def test_training_episodes_have_their_own_command_cap(tmp_path):
 def test_the_test_seed_cannot_choose_models():
     with pytest.raises(vfm.KitError, match="select_seed.*test set"):
         smoke(select_seed=9)
+
+
+def test_training_seeds_never_train_on_the_validation_or_test_rooms():
+    assert vfm.training_seeds(vfm.load_config(None, "sam", {"train_seeds": 3})) == [1000, 1001, 1002]
+    for seed, runs in ((9, 1), (1, 1), (7, 3)):  # 7, 8, 9 would include the test seed
+        with pytest.raises(vfm.KitError, match="train_seed"):
+            vfm.load_config(None, "sam", {"train_seed": seed, "train_seeds": runs})

@@ -13,19 +13,21 @@ SMOKE = ROOT / "configs" / "smoke.toml"
 def test_reproduce_writes_everything_and_a_rerun_skips_finished_stages(tmp_path, capsys):
     out, work = tmp_path / "art", tmp_path / "work"
     args = ["reproduce", "--config", str(SMOKE), "--out", str(out), "--work", str(work), "--episodes", "2",
-            "--workers", "1", "--updates", "3", "--budget", "12"]
+            "--workers", "1", "--updates", "3", "--budget", "12", "--set", "train_seeds=2"]
     assert vfm.main(args) == 0
-    for m in vfm.LEARNED_METHODS:
-        assert (out / "models" / f"{m}.pt").is_file()
+    runs = [f"{m}-t{k}" for m in vfm.LEARNED_METHODS for k in (1000, 1001)]  # two training runs per method
+    assert sorted(p.stem for p in (out / "models").glob("*.pt")) == sorted(runs)
     for m in vfm.METHODS:
-        assert len((out / f"{m}-seed9" / "episodes.jsonl").read_text().splitlines()) == 2
+        lines = [json.loads(l) for l in (out / f"{m}-seed9" / "episodes.jsonl").read_text().splitlines()]
+        seeds = [1000, 1000, 1001, 1001] if m in vfm.LEARNED_METHODS else [None, None]
+        assert [r["train_seed"] for r in lines] == seeds
         assert (out / "gifs" / f"{m}.gif").stat().st_size > 1000
     for name in ("tables.md", "tables.csv", "figure-4-1.png", "training-curves.png"):
         assert (out / name).stat().st_size > 100
-    for m in vfm.LEARNED_METHODS:  # the training logs ship with the artifacts, identical to the run's
-        assert (out / "training" / m / "train.jsonl").read_bytes() == (work / m / "train.jsonl").read_bytes()
+    for run in runs:  # the training logs ship with the artifacts, identical to the run's
+        assert (out / "training" / run / "train.jsonl").read_bytes() == (work / run / "train.jsonl").read_bytes()
     report = json.loads((out / "report.json").read_text())
-    assert all(s["done"] for s in report["stages"].values()) and len(report["stages"]) == 4 + 6 + 1 + 6 + 1
+    assert all(s["done"] for s in report["stages"].values()) and len(report["stages"]) == 8 + 6 + 1 + 6 + 1
     assert report["packages"]["torch"].startswith("2.13.0") and set(report["config_sha256"]) == set(vfm.METHODS)
     tables = (out / "tables.md").read_bytes()
     capsys.readouterr()

@@ -32,7 +32,7 @@ def test_authors_file_gives_the_papers_tables(tmp_path, capsys):
         assert f"{float(rows[(method, 'ce')]['mean']):.1f}" == ce
         assert f"{float(rows[(method, 'pe_tables')]['mean']):.1f}" == pe
         assert int(rows[(method, "failures")]["mean"]) == fails
-        assert f"| {method.upper()} | 200 | {g} | {gs} |" in md
+        assert f"| {method.upper()} | 1 | 200 | {g} | {gs} |" in md
     # the text's PE (mean over episodes > 1 m) is about 6% higher than the tables' (sum / 200)
     sig_text = float(rows[("sam-vfm-sig", "pe_text")]["mean"])
     assert 1.03 < sig_text / 6479.335 < 1.10
@@ -41,11 +41,53 @@ def test_authors_file_gives_the_papers_tables(tmp_path, capsys):
     assert img.shape[1] > 1000 and img.std() > 5
 
 
-def test_bootstrap_ci_is_seeded_and_brackets_the_mean():
-    v = np.random.default_rng(3).normal(10, 2, 200)
-    lo, hi = vfm.bootstrap_ci(v)
-    assert lo < v.mean() < hi and (lo, hi) == vfm.bootstrap_ci(v)
-    assert hi - lo == pytest.approx(2 * 1.96 * v.std() / np.sqrt(200), rel=0.15)
+def _records(method: str, grer: np.ndarray, train_seeds=(None,)) -> list[dict]:
+    """Episode records of a method: grer[k, room] for its k-th training run."""
+    grer = np.atleast_2d(grer)
+    return [{"method": method, "seed": 9, "train_seed": k, "episode": e, "found": True, "failed": False,
+             "commands": 10, "explored_px": 1000, "distance_m": 2.0, "grer": float(g), "ce": 100.0, "pe": 500.0,
+             "stuck_streak": 0} for k, row in zip(train_seeds, grer) for e, g in enumerate(row)]
+
+
+def test_bootstrap_is_seeded_and_its_interval_covers_rooms_and_training_runs():
+    rng = np.random.default_rng(3)
+    one = rng.normal(10, 2, (1, 200))
+    lo, hi = vfm._interval(vfm.bootstrap([one], vfm._nanmean_rows)[:, 0])
+    assert lo < one.mean() < hi and (lo, hi) == vfm._interval(vfm.bootstrap([one], vfm._nanmean_rows)[:, 0])
+    assert hi - lo == pytest.approx(2 * 1.96 * one.std() / np.sqrt(200), rel=0.15)  # rooms only: the classic CI
+    # Three training runs that disagree (means 9, 10, 11): the interval must widen to cover that luck
+    # too, beyond what the same 600 values would give if they were 600 rooms of one run.
+    runs = one + np.array([[-1.0], [0.0], [1.0]])
+    row = vfm.metric_summary(runs)
+    pooled = vfm.metric_summary(runs.reshape(1, -1))
+    assert row["runs"] == 3 and row["mean"] == pytest.approx(pooled["mean"])
+    assert (row["ci_high"] - row["ci_low"]) > 2 * (pooled["ci_high"] - pooled["ci_low"])
+
+
+def test_iqm_is_the_mean_of_the_middle_half():
+    assert vfm.iqm(np.arange(100.0)) == pytest.approx(49.5)
+    assert vfm.iqm(np.array([1.0, 2, 3, 4, 5, 6, 7, 1e9])) == pytest.approx(4.5)  # an outlier does not move it
+
+
+def test_a_method_whose_runs_played_other_rooms_is_refused():
+    recs = _records("sam", np.ones((2, 3)), (1000, 1001))[:-1]  # the second run lacks room 2
+    with pytest.raises(vfm.KitError, match="training seed 1001 has other rooms"):
+        vfm.score_matrix(recs, "grer")
+
+
+def test_paired_comparison_verdicts():
+    rng = np.random.default_rng(0)
+    rooms = rng.gamma(2.0, 0.5, 200)  # some rooms are hard for everyone: pairing removes that spread
+    good = _records("a", rooms[None] * np.array([[0.6], [0.7], [0.65]]), (1, 2, 3))
+    bad = _records("b", rooms[None] * np.array([[1.0], [1.1], [0.9]]), (1, 2, 3))
+    c = vfm.compare(good, bad, "grer")  # lower GRER is better
+    assert c["verdict"] == "holds" and c["high"] < 0 and c["p_better"] > 0.9
+    assert vfm.compare(bad, good, "grer")["verdict"] == "does not hold"
+    noisy = _records("c", rooms[None] * rng.uniform(0.5, 1.5, (3, 200)), (1, 2, 3))
+    same = vfm.compare(noisy, _records("d", rooms[None] * rng.uniform(0.5, 1.5, (3, 200)), (1, 2, 3)), "grer")
+    assert same["verdict"] == "inconclusive" and same["low"] < 0 < same["high"] and 0.4 < same["p_better"] < 0.6
+    assert vfm.combine(["holds", "holds"]) == "holds" and vfm.combine(["holds", "inconclusive"]) == "inconclusive"
+    assert vfm.combine(["holds", "does not hold", "inconclusive"]) == "does not hold"
 
 
 def test_ce_and_pe_are_derived_when_absent():
@@ -72,34 +114,47 @@ def test_a_method_in_two_inputs_is_refused(tmp_path, capsys):
     assert "is in both" in capsys.readouterr().err
 
 
-def _rows() -> dict:
-    by_method, _ = vfm.load_runs([AUTHORS])
-    return {m: vfm.method_table_row(recs) for m, recs in by_method.items()}
-
-
 def test_the_authors_evaluation_shows_all_four_claims_and_tables_md_says_so(tmp_path):
-    claims = vfm.paper_claims(_rows())
-    assert [ok for _, ok, _ in claims] == [True, True, True, True]
-    assert "GRER SAM-VFM-SIG 0.502 vs SAM-VFM 0.839" in claims[0][2] and claims[3][2] == "0 of 200"
+    by_method, _ = vfm.load_runs([AUTHORS])
+    claims = vfm.paper_claims(by_method)
+    assert [verdict for _, verdict, _ in claims] == ["holds"] * 4
+    assert any(l.startswith("GRER: SAM-VFM-SIG - SAM-VFM = -0.337 [") for l in claims[0][2])
+    assert claims[3][2] == ["0 of 200 episodes failed"]
     assert vfm.main(["tables", "--runs", str(AUTHORS), "--out", str(tmp_path)]) == 0
     md = (tmp_path / "tables.md").read_text()
-    assert md.count("**holds**") == 4 and "does NOT hold" not in md
+    assert md.count(": **holds**") == 4 and "**does not hold**" not in md and "**inconclusive**" not in md
+    assert "| SAM-VFM-SIG | - | 200 | 0.502 |" in md  # the appendix: one run, no training seed recorded
 
 
 def test_a_claim_that_fails_is_reported_with_its_numbers():
-    rows = _rows()
-    rows["sam"]["grer"]["mean"] = 0.7  # now SAM-VFM (0.839) is no better than SAM
-    rows["st-com"]["ce"]["mean"] = 800.0  # below RAND's 834.3
-    rows["sam-vfm-sig"]["failures"] = 2
-    c1, c2, c3, c4 = vfm.paper_claims(rows)
-    assert c1[1] is True and "GRER SAM-VFM-SIG 0.502 vs SAM 0.700" in c1[2]
-    assert c2[1] is False and "SAM 0.700" in c2[2]
-    assert c3[1] is False and "not beaten on both by ST-COM" in c3[2]
-    assert c4 == ("SAM-VFM-SIG fails 0 of its episodes", False, "2 of 200")
-    del rows["st-com"]
-    c1, c2, c3, c4 = vfm.paper_claims(rows)
-    assert c1[1] is None and c1[2] == "not checked: no runs for ST-COM" and c3[1] is None
-    assert c2[1] is False and c4[1] is False  # these need no ST-COM
+    by_method, _ = vfm.load_runs([AUTHORS])
+    for r in by_method["sam"]:
+        r["grer"] = 0.2 * r["grer"]  # SAM (now 0.332) explores better than SAM-VFM (0.839) and SIG (0.502)
+    for r in by_method["sam-vfm-sig"][:2]:
+        r["failed"] = True
+    c1, c2, c3, c4 = vfm.paper_claims(by_method)
+    assert c2[1] == "does not hold" and any(l.startswith("GRER: SAM-VFM - SAM = +") and l.endswith("does not hold")
+                                            for l in c2[2])
+    assert c4 == ("SAM-VFM-SIG fails 0 of its episodes", "does not hold", ["2 of 200 episodes failed"])
+    del by_method["st-com"]
+    c1, c2, c3, c4 = vfm.paper_claims(by_method)
+    assert c1[1] is None and c1[2] == ["not checked: no runs for ST-COM"] and c3[1] is None
+    assert c2[1] == "does not hold" and c4[1] == "does not hold"  # these need no ST-COM
+
+
+def test_tables_of_several_training_runs_show_each_run_and_the_aggregate(tmp_path):
+    rng = np.random.default_rng(1)
+    runs = tmp_path / "sam.jsonl"
+    recs = _records("sam", rng.gamma(2.0, 0.5, (3, 20)), (1000, 1001, 1002))
+    runs.write_text("".join(json.dumps(r) + "\n" for r in recs))
+    assert vfm.main(["tables", "--runs", str(runs), "--out", str(tmp_path / "t")]) == 0
+    md = (tmp_path / "t" / "tables.md").read_text()
+    assert "| SAM | 3 | 60 |" in md  # Table 4.1: three runs, 60 episodes
+    for k in (1000, 1001, 1002):  # the appendix: each run on its own
+        mine = np.mean([r["grer"] for r in recs if r["train_seed"] == k])
+        assert f"| SAM | {k} | 20 | {mine:.3f} |" in md
+    rows = {(r["method"], r["metric"]): r for r in csv.DictReader(open(tmp_path / "t" / "tables.csv"))}
+    assert rows[("sam", "grer")]["runs"] == "3" and float(rows[("sam", "grer")]["iqm"]) > 0
 
 
 def _untrained_model(path: Path, cfg: "vfm.Config") -> Path:
@@ -122,9 +177,9 @@ def test_an_ablation_is_a_set_option_with_its_own_label_beside_the_real_method(t
     assert {json.loads(l)["method"] for l in (run / "episodes.jsonl").read_text().splitlines()} == {"sig-no-penalty"}
     assert vfm.main(["tables", "--runs", str(AUTHORS), "--runs", str(run), "--out", str(tmp_path / "t")]) == 0
     md = (tmp_path / "t" / "tables.md").read_text()
-    row = next(l for l in md.splitlines() if l.startswith("| SIG-NO-PENALTY | 2 |"))
+    row = next(l for l in md.splitlines() if l.startswith("| SIG-NO-PENALTY | 1 | 2 |"))
     assert row.endswith("| - | - |")  # no paper value beside an ablation
-    assert any(l.startswith("| SAM-VFM-SIG | 200 |") and l.endswith("| 0.502 | 0.452 |") for l in md.splitlines())
+    assert any(l.startswith("| SAM-VFM-SIG | 1 | 200 |") and l.endswith("| 0.502 | 0.452 |") for l in md.splitlines())
     # without a label of its own the ablation would pose as the method, and sit beside it refused
     same = tmp_path / "unlabelled"
     assert vfm.main(base + ["-o", str(same)]) == 0
@@ -145,3 +200,40 @@ def test_set_options_are_read_as_toml_values_and_checked_like_a_config():
     with pytest.raises(vfm.KitError, match="label"):
         vfm.load_config(None, "sam-vfm-sig", vfm.parse_sets(["label=Has Spaces"]))
     assert vfm.load_config(None, "sam").label == "sam"  # the default label is the method's name
+
+
+def test_models_of_several_training_seeds_share_one_run_directory_in_order_and_resume(tmp_path, monkeypatch):
+    smoke = Path(__file__).resolve().parents[1] / "configs" / "smoke.toml"
+    models = []
+    for k in (1000, 1001):  # two models, each saying which training run made it
+        cfg = vfm.load_config(smoke, "sam", {"train_seed": k})
+        models.append(_untrained_model(tmp_path / f"sam-t{k}.pt", cfg))
+    assert vfm.shipped_models(tmp_path, "sam") == models and vfm.shipped_models(tmp_path, "sam-vfm") == []
+    base = ["eval", "-m", "sam", "-c", str(smoke), "-n", "2", "--budget", "4",
+            "--checkpoint", str(models[0]), "--checkpoint", str(models[1])]
+    assert vfm.main(base + ["-o", str(tmp_path / "clean")]) == 0
+    lines = [json.loads(l) for l in (tmp_path / "clean" / "episodes.jsonl").read_text().splitlines()]
+    assert [(r["train_seed"], r["episode"]) for r in lines] == [(1000, 0), (1000, 1), (1001, 0), (1001, 1)]
+    summary = json.loads((tmp_path / "clean" / "summary.json").read_text())
+    assert summary["train_seeds"] == [1000, 1001] and summary["episodes"] == 4
+    source = json.loads((tmp_path / "clean" / "source.json").read_text())
+    assert [m["train_seed"] for m in source["models"]] == [1000, 1001]
+    # Interrupted in the second model's rooms, a rerun finishes to the clean run's bytes.
+    real, calls = vfm.run_episode, []
+
+    def flaky(env, policy, seed, episode):
+        calls.append((env.cfg.train_seed, episode))
+        if calls[-1] == (1001, 1) and calls.count((1001, 1)) == 1:
+            raise KeyboardInterrupt
+        return real(env, policy, seed, episode)
+
+    monkeypatch.setattr(vfm, "run_episode", flaky)
+    assert vfm.main(base + ["-o", str(tmp_path / "cut")]) == 130
+    assert len((tmp_path / "cut" / "episodes.jsonl").read_text().splitlines()) == 3
+    assert vfm.main(base + ["-o", str(tmp_path / "cut")]) == 0
+    assert (tmp_path / "cut" / "episodes.jsonl").read_bytes() == (tmp_path / "clean" / "episodes.jsonl").read_bytes()
+    # The same model twice, or other models into the folder, are refused with one line.
+    assert vfm.main(["eval", "-m", "sam", "-c", str(smoke), "-n", "2", "--checkpoint", str(models[0]),
+                     "--checkpoint", str(models[0]), "-o", str(tmp_path / "twice")]) == 2
+    assert vfm.main(["eval", "-m", "sam", "-c", str(smoke), "-n", "2", "--budget", "4",
+                     "--checkpoint", str(models[1]), "-o", str(tmp_path / "clean")]) == 2
