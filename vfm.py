@@ -921,12 +921,6 @@ def decode_states(overhead: np.ndarray, vfm: np.ndarray | None, distance: np.nda
     return np.stack(chans + [distance.astype(np.float32)], axis=-3)
 
 
-def valid_actions(overhead: np.ndarray, reachable: np.ndarray) -> np.ndarray:
-    """Spatial actions allowed in a state: pixels not on a known obstacle, wall or target, that the
-    planner can reach (a pixel sealed off behind known obstacles would leave the robot where it is)."""
-    return (overhead != OBSTACLE) & (overhead != TARGET) & reachable
-
-
 # =====================================================================================
 # actions, rewards and metrics
 # =====================================================================================
@@ -936,6 +930,17 @@ NO_TURN_DEG = 1.0  # ... and less than this turned is "no movement"
 STUCK_MOVE_M = 0.01  # a command that ends less than this from where it began went nowhere (stuck_streak)
 BACKOFF_MAX_M = 0.05  # after a bump the robot reverses at most this far ...
 BACKOFF_STEP_M = 0.005  # ... in checked steps of this, until it stands outside the configuration space
+# Local pixels that command nothing: the robot would stop a radius short of them without moving and
+# face them without turning (its centre and the pixels just ahead of it). The same state comes back.
+LOCAL_NO_OP = ((np.hypot(LOCAL_FWD_M, LOCAL_RIGHT_M) < ROBOT_RADIUS_M + NO_MOVE_M)
+               & (np.abs(np.degrees(np.arctan2(LOCAL_RIGHT_M, LOCAL_FWD_M))) < NO_TURN_DEG))
+
+
+def valid_actions(overhead: np.ndarray, reachable: np.ndarray) -> np.ndarray:
+    """Spatial actions allowed in a state: pixels not on a known obstacle, wall or target, that the
+    planner can reach (a pixel sealed off behind known obstacles would leave the robot where it is),
+    and that command something (LOCAL_NO_OP)."""
+    return (overhead != OBSTACLE) & (overhead != TARGET) & reachable & ~LOCAL_NO_OP
 
 
 def revisit_penalty(penalty: str, counts: np.ndarray, room_px: int, new_px: int = 0) -> float:
@@ -2289,6 +2294,30 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+def model_file(models: Path, method: str, train_seed: int) -> Path:
+    """Where a learned method's model of one training seed ships: MODELS/METHOD-tK.pt."""
+    return models / f"{method}-t{train_seed}.pt"
+
+
+def shipped_models(models: Path, method: str) -> list[Path]:
+    """A learned method's models in a models folder (METHOD-tK.pt), by training seed."""
+    name = re.compile(rf"{re.escape(method)}-t(\d+)\.pt")
+    found = [(int(m.group(1)), p) for p in models.glob(f"{method}-t*.pt") if (m := name.fullmatch(p.name))]
+    return [p for _, p in sorted(found)]
+
+
+def model_factories(cfg: Config, checkpoints: list[Path]) -> list[PolicyFactory]:
+    """One policy per model (each evaluated under its own training seed, read from the model), or
+    the one policy of RAND and FRONTIER."""
+    if cfg.policy != "learned" or not checkpoints:  # (PolicyFactory names a missing or surplus model)
+        return [PolicyFactory(cfg, checkpoints[0] if checkpoints else None)]
+    seeds = [load_checkpoint_file(p)["meta"].get("train_seed", Config.train_seed) for p in checkpoints]
+    if len(set(seeds)) < len(seeds):
+        raise KitError(f"models of the same training seed given twice: {', '.join(map(str, checkpoints))}")
+    # (a model saved before training seeds were recorded was trained with the default seed)
+    return [PolicyFactory(dataclasses.replace(cfg, train_seed=int(k)), p) for k, p in zip(seeds, checkpoints)]
+
+
 def model_sources(factories: list["PolicyFactory"]) -> list[dict[str, Any]]:
     """What source.json says of each model a run directory evaluates: its training seed and file hash."""
     return [{"train_seed": f.cfg.train_seed if f.checkpoint else None,
@@ -3111,18 +3140,6 @@ def _evaluate_held(factories: list[PolicyFactory], seed: int, episodes: int, out
         return evaluate(factories, seed, episodes, out, on_episode, workers, prior)
 
 
-def model_factories(cfg: Config, checkpoints: list[Path]) -> list[PolicyFactory]:
-    """One policy per model (each evaluated under its own training seed, read from the model), or
-    the one policy of RAND and FRONTIER."""
-    if cfg.policy != "learned" or not checkpoints:  # (PolicyFactory names a missing or surplus model)
-        return [PolicyFactory(cfg, checkpoints[0] if checkpoints else None)]
-    seeds = [load_checkpoint_file(p)["meta"].get("train_seed", Config.train_seed) for p in checkpoints]
-    if len(set(seeds)) < len(seeds):
-        raise KitError(f"models of the same training seed given twice: {', '.join(map(str, checkpoints))}")
-    # (a model saved before training seeds were recorded was trained with the default seed)
-    return [PolicyFactory(dataclasses.replace(cfg, train_seed=int(k)), p) for k, p in zip(seeds, checkpoints)]
-
-
 @app.command("eval")
 def eval_cmd(
     method: str = MethodOpt,
@@ -3271,18 +3288,6 @@ def tables_cmd(
 
 
 PROFILE_CONFIG = CONFIG_DIR / "cpu.toml"
-
-
-def model_file(models: Path, method: str, train_seed: int) -> Path:
-    """Where a learned method's model of one training seed ships: MODELS/METHOD-tK.pt."""
-    return models / f"{method}-t{train_seed}.pt"
-
-
-def shipped_models(models: Path, method: str) -> list[Path]:
-    """A learned method's models in a models folder (METHOD-tK.pt), by training seed."""
-    name = re.compile(rf"{re.escape(method)}-t(\d+)\.pt")
-    found = [(int(m.group(1)), p) for p in models.glob(f"{method}-t*.pt") if (m := name.fullmatch(p.name))]
-    return [p for _, p in sorted(found)]
 
 
 def _eval_all(config: Path | None, out: Path, seed: int, episodes: int, workers: int,

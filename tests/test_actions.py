@@ -165,3 +165,24 @@ def test_with_nothing_known_in_reach_every_unknown_pixel_is_valid(empty_cfg):
     assert env.maps.mcp is None and env.state.reachable.all()
     assert np.array_equal(env.action_mask(), vfm.valid_actions(env.state.overhead, env.state.reachable).reshape(-1))
     env.close()
+
+
+def test_pixels_that_command_nothing_are_not_actions(empty_cfg):
+    """The robot's centre and the pixels just ahead of it (closer than a radius, dead ahead) stop it
+    a radius short without moving and face them without turning: the no-movement penalty and the
+    same state again, which a greedy policy repeats (a cpu-profile SAM-VFM-SIG model did, 50 times in
+    a corner of seed-1 room 0). They are masked; a pixel beside them (a turn on the spot) is not."""
+    no_op = np.flatnonzero(vfm.LOCAL_NO_OP.reshape(-1))
+    assert no_op.size == 9 and local_action(0.0, 0.0) in no_op and local_action(0.06, 0.0) in no_op
+    for action in no_op:
+        env = make_env(empty_cfg)
+        assert not env.action_mask()[action]
+        _, reward, _, _, info = env.step(int(action))
+        assert info["no_movement"] and reward == -15000.0
+        env.close()
+    env = make_env(empty_cfg)
+    beside = local_action(0.06, 0.016)  # 15 degrees to the right: a turn on the spot
+    assert env.action_mask()[beside]
+    _, _, _, _, info = env.step(beside)
+    assert not info["no_movement"] and env.world.yaw == pytest.approx(-math.atan2(2, 8), abs=1e-6)  # 2 px right, 8 ahead
+    env.close()
