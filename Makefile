@@ -24,7 +24,7 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PY) vfm.py bench --json
 
-# Tables 4.1-4.4 and Figure 4.1: RAND and FRONTIER always, learned methods from $(OUT)/models/
+# Tables 4.1-4.4 and Figure 4.1: RAND and FRONTIER always, learned methods from $(OUT)/models/METHOD-tK.pt
 # (or MODELS); a missing model is named and left out.
 # `make paper-tables OUT=runs/fresh MODELS=artifacts/models` re-evaluates the shipped models from scratch.
 paper-tables: $(STAMP)

@@ -60,16 +60,16 @@ def test_paper_tables_evaluates_what_it_can_and_names_the_rest(tmp_path):
                         "-o", str(train_dir), "--updates", "3"], capture_output=True, text=True, cwd=ROOT)
     assert p.returncode == 0, p.stderr
     (art / "models").mkdir(parents=True)
-    (art / "models" / "sam-vfm-sig.pt").write_bytes((train_dir / "model.pt").read_bytes())
+    (art / "models" / "sam-vfm-sig-t1000.pt").write_bytes((train_dir / "model.pt").read_bytes())
     p = subprocess.run([sys.executable, str(ROOT / "vfm.py"), "paper-tables", "--out", str(art), "--episodes", "2",
                         "--budget", "15", "--workers", "2", "--config", str(SMOKE)],
                        capture_output=True, text=True, cwd=ROOT)
     assert p.returncode == 0, p.stderr
     for method in ("sam-vfm", "sam", "st-com"):
-        assert f"left out {method}: no {art / 'models' / (method + '.pt')}" in p.stderr
+        assert f"left out {method}: no {art / 'models' / (method + '-tK.pt')}" in p.stderr
     md = (art / "tables.md").read_text()
     for method in ("SAM-VFM-SIG", "RAND", "FRONTIER"):
-        assert f"| {method} | 2 |" in md
+        assert f"| {method} | 1 | 2 |" in md
     assert "| SAM | " not in md
     assert (art / "figure-4-1.png").stat().st_size > 10_000
     recs = [json.loads(l) for l in (art / "frontier-seed9" / "episodes.jsonl").read_text().splitlines()]
