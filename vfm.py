@@ -3416,6 +3416,9 @@ def reproduce_cmd(
         _reproduce(config, out, work, seed, episodes, workers, overrides)
 
 
+TRAINING_RECORDS = ("train.jsonl", "config.toml", "validation.jsonl", "selected.json")  # what ships of a run
+
+
 def _reproduce(config: Path, out: Path, work: Path, seed: int, episodes: int, workers: int,
                overrides: dict[str, Any]) -> None:
     """reproduce's stages, each recorded in the ledger (OUT/report.json) and skipped once done."""
@@ -3433,6 +3436,10 @@ def _reproduce(config: Path, out: Path, work: Path, seed: int, episodes: int, wo
                 _train_with_progress(cfg, run, workers)
                 make_dir(model.parent)
                 copy_atomic(run / "model.pt", model)
+                # The logs travel with the artifacts at once (WORK's checkpoints are too big to ship, and
+                # a finished stage must not need them): `vfm.py curves --runs artifacts/training/METHOD-tK`.
+                for name in TRAINING_RECORDS:
+                    copy_atomic(run / name, out / "training" / model.stem / name)
 
             report.stage(f"train {model.stem}", train_stage)
     runs = _eval_all(config, out, seed, episodes, workers, overrides, report.stage, chosen=chosen)
@@ -3443,15 +3450,8 @@ def _reproduce(config: Path, out: Path, work: Path, seed: int, episodes: int, wo
         report.stage(f"gif {method}", lambda f=factory: render_episode(
             f.cfg, f(), seed, 0, out / "gifs" / f"{f.cfg.method}.gif"))
 
-    def curves_stage() -> None:
-        # The logs travel with the artifacts (the checkpoints in WORK are too big to ship), so the
-        # curves can be replotted from a clone: `vfm.py curves --runs artifacts/training/METHOD-tK ...`.
-        for run in trained:
-            for name in ("train.jsonl", "config.toml", "validation.jsonl", "selected.json"):
-                copy_atomic(work / run / name, out / "training" / run / name)
-        plot_training([out / "training" / run for run in trained], out / "training-curves.png")
-
-    report.stage("curves", curves_stage)
+    report.stage("curves", lambda: plot_training([out / "training" / run for run in trained],
+                                                 out / "training-curves.png"))
     report.finish({m: load_config(config, m, overrides) for m in METHODS})
     out_console.print((out / "tables.md").read_text(), markup=False, highlight=False)
     out_console.print(f"reproduced in {report.total_s / 60:.1f} min of stage time; wrote {out}/")

@@ -1,6 +1,7 @@
 """The reproduce pipeline on the smoke profile, its resumption, and the Docker image's recipe."""
 import json
 import re
+import shutil
 import time
 from pathlib import Path
 
@@ -57,7 +58,11 @@ def test_an_interrupted_stage_resumes(tmp_path, monkeypatch):
     report = json.loads((out / "report.json").read_text())
     assert report["stages"]["eval rand"]["done"] is False
     assert len((out / "rand-seed9" / "episodes.jsonl").read_text().splitlines()) == 1  # kept, not lost
+    # A fresh machine has the artifacts but not WORK (the checkpoints): the finished training stages
+    # left all they need in OUT, so the run still finishes.
+    shutil.rmtree(work)
     assert vfm.main(args) == 0
+    assert (out / "training-curves.png").stat().st_size > 100
     assert len((out / "rand-seed9" / "episodes.jsonl").read_text().splitlines()) == 3
 
 
