@@ -628,6 +628,8 @@ LOCAL_CENTRE_PX = LOCAL_PX // 2  # the robot sits at local pixel (64, 64), headi
 MAP_MARGIN_M = 0.75  # grid margin outside the room, so every rotated local crop stays inside it
 PLAN_HALF_PX = int(math.ceil(LOCAL_HALF_M * math.sqrt(2) * PIXELS_PER_M)) + 1  # planning window half-size
 DIST_CAP_M = 1.5  # shortest-path channel value for unreachable pixels
+PLAN_ALL_REACHABLE = np.ones((2 * PLAN_HALF_PX + 1,) * 2, bool)  # a window where nothing is sealed off
+PLAN_ALL_REACHABLE.setflags(write=False)
 UNKNOWN, FLOOR, OBSTACLE, TARGET = 0, 1, 2, 3  # overhead segmentation classes
 ROBOT_CODE = 4  # overhead code of the robot's own footprint in the local state
 OVERHEAD_LEVELS = np.array([0.0, 0.25, 0.5, 0.75, 1.0], dtype=np.float32)  # channel value per code
@@ -845,7 +847,7 @@ class Maps:
         c0 = min(max(col - PLAN_HALF_PX, 0), self.n - size)
         blocked, start = self.passable(xy, r0, r0 + size, c0, c0 + size)
         self.plan_window, self.plan_blocked, self.plan_start = (r0, c0), blocked, start
-        self.plan_reach = np.ones((size, size), bool)
+        self.plan_reach = PLAN_ALL_REACHABLE
         if not blocked.any():  # nothing known blocks: every straight line is clear, no search needed
             self.mcp, self.plan_costs = None, octile_distance(size, start)
             return
@@ -2377,7 +2379,7 @@ def evaluate(factories: list["PolicyFactory"], seed: int, episodes: int, out: Pa
     with hold_run_dir(out):
         records = list(done) if done is not None else prepare_run_dir(out, factories, seed, episodes)
         for part, factory in enumerate(factories):
-            have = len(records) if len(factories) == 1 else min(max(len(records) - part * episodes, 0), episodes)
+            have = sum(expected_room(i, len(factories), episodes)[0] == part for i in range(len(records)))
             _play_rooms(factory, [(seed, i) for i in range(have, episodes)], out, records, on_episode, workers)
         if len(factories) == 1:
             records = records[:episodes]
@@ -2429,17 +2431,22 @@ TABLE_KEYS = ("grer", "ce", "pe_tables", "pe_text")  # a table row's metrics (pe
 LOWER_IS_BETTER = {"grer": True, "ce": False, "pe_tables": False, "pe_text": False}
 
 
+def by_training_run(records: list[dict[str, Any]]) -> dict[Any, list[dict[str, Any]]]:
+    """A method's records per training seed, seeds in order (None, RAND's and FRONTIER's, last)."""
+    runs: dict[Any, list[dict[str, Any]]] = {}
+    for r in records:
+        runs.setdefault(r.get("train_seed"), []).append(r)
+    return {k: runs[k] for k in sorted(runs, key=lambda k: (k is None, k))}
+
+
 def score_matrix(records: list[dict[str, Any]], key: str) -> tuple[np.ndarray, list[Any], list[int]]:
     """A metric as a (training runs, rooms) matrix, with the runs' training seeds and the rooms: one
     row for RAND and FRONTIER. PE: 'pe_tables' counts an episode of 1 m or less as 0 (the paper's
     tables), 'pe_text' leaves it out (NaN; the paper's text)."""
-    field = key.split("_")[0]
-    runs: dict[Any, dict[int, float]] = {}
-    for r in records:
-        v = r[field]
-        runs.setdefault(r.get("train_seed"), {})[r["episode"]] = (
-            v if v is not None else (0.0 if key == "pe_tables" else math.nan))
-    seeds = sorted(runs, key=lambda k: (k is None, k))
+    field, missing = key.split("_")[0], (0.0 if key == "pe_tables" else math.nan)
+    runs = {k: {r["episode"]: missing if r[field] is None else r[field] for r in rs}
+            for k, rs in by_training_run(records).items()}
+    seeds = list(runs)
     rooms = sorted(runs[seeds[0]])
     for k in seeds:
         if sorted(runs[k]) != rooms:
@@ -2591,11 +2598,9 @@ def paper_claims(by_method: dict[str, list[dict[str, Any]]]) -> list[tuple[str, 
     if sig not in by_method:
         return out + [(text, None, ["not checked: no runs for SAM-VFM-SIG"])]
     recs = by_method[sig]
-    per_run = {}
-    for r in recs:
-        per_run.setdefault(r.get("train_seed"), []).append(r["failed"])
-    fails = sum(sum(v) for v in per_run.values())
-    runs = ", ".join(f"t{k}: {sum(v)}" for k, v in per_run.items() if k is not None)
+    fails = sum(bool(r["failed"]) for r in recs)
+    runs = ", ".join(f"t{k}: {sum(bool(r['failed']) for r in rs)}" for k, rs in by_training_run(recs).items()
+                     if k is not None)
     return out + [(text, "holds" if fails == 0 else "does not hold",
                    [f"{fails} of {len(recs)} episodes failed" + (f" ({runs})" if runs else "")])]
 
@@ -2610,10 +2615,7 @@ def appendix_markdown(by_method: dict[str, list[dict[str, Any]]]) -> list[str]:
            "| method | train seed | N | GRER | CE | PE (tables) | failures | max stuck streak |",
            "|---|---|---|---|---|---|---|---|"]
     for m, recs in by_method.items():
-        runs: dict[Any, list[dict[str, Any]]] = {}
-        for r in recs:
-            runs.setdefault(r.get("train_seed"), []).append(r)
-        for k, rs in runs.items():
+        for k, rs in by_training_run(recs).items():
             s = summarize(rs)
             out.append(f"| {m.upper()} | {'-' if k is None else k} | {len(rs)} | {_fmt(s['grer']['mean'], 3)} | "
                        f"{_fmt(s['ce']['mean'], 1)} | {_fmt(s['pe_sum_over_n'], 1)} | {s['failures']} | "
@@ -2708,7 +2710,7 @@ def plot_figure_4_1(by_method: dict[str, list[dict[str, Any]]], out: Path) -> No
     share = np.linspace(0.0, 1.0, 201)
     for m, recs in by_method.items():
         for ax, key in zip(axes, ("grer", "ce", "pe_text")):
-            mat, seeds, _ = score_matrix(recs, key)
+            mat, _, _ = score_matrix(recs, key)
             curves = np.array([np.quantile(row[~np.isnan(row)], share) for row in mat if (~np.isnan(row)).any()])
             if not len(curves):
                 continue
