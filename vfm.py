@@ -358,14 +358,17 @@ def append_line(fh: Any, path: Path, text: str) -> None:
     write (disk full, a signal) is cut back off, so the file never ends in a torn line."""
     fd = fh.fileno()
     size = os.lseek(fd, 0, os.SEEK_END)
+    whole = False
     try:
         data = memoryview((text + "\n").encode())
         while data:  # a full disk may take part of a write before it refuses the rest
             data = data[os.write(fd, data):]
+        whole = True
         os.fsync(fd)
-    except BaseException as exc:  # disk full, or a signal between two writes
-        with contextlib.suppress(OSError):
-            os.ftruncate(fd, size)
+    except BaseException as exc:  # disk full, or a signal between two writes or during the fsync
+        if not whole or isinstance(exc, OSError):  # a torn line, or one the disk would not keep
+            with contextlib.suppress(OSError):
+                os.ftruncate(fd, size)
         if isinstance(exc, OSError):
             raise _naming(exc, path) from None
         raise
