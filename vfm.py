@@ -67,7 +67,8 @@ ACTIONS = ("spatial", "steering")
 POLICIES = ("learned", "random", "frontier")
 PRECISIONS = ("fp32", "bf16")
 DEVICES = ("auto", "cpu", "cuda")
-SELECT_CRITERIA = ("grer-no-failures", "last")
+SELECT_CRITERIA = ("grer-clean", "grer-no-failures", "last")
+SELECT_MAX_STREAK = 20  # a validated model with a stuck run this long (commands that went nowhere) is not clean
 DISCOUNTS = ("command", "distance")
 CHOICES = {"method": METHODS, "penalty": PENALTIES, "action": ACTIONS, "policy": POLICIES,
            "precision": PRECISIONS, "device": DEVICES, "select_criterion": SELECT_CRITERIA,
@@ -153,8 +154,9 @@ class Config:
     select_every: int = 7000  # the saved models at multiples of this many updates are validated, and the last
     select_seed: int = 1  # room seed of the validation episodes (seed 1: the validation set)
     select_episodes: int = 20  # validation rooms per validated model
-    select_criterion: str = "grer-no-failures"  # among healthy validated models: lowest GRER of those with
-    # no failure (else fewest failures, then lowest GRER; ties go to the later model); "last": the last healthy
+    select_criterion: str = "grer-clean"  # among healthy validated models: lowest GRER of the clean ones (no
+    # failure, longest stuck run < SELECT_MAX_STREAK; else fewest failures, then shorter streak, then GRER; ties
+    # go to the later model); "grer-no-failures": the same without the streak; "last": the last healthy
 
     def with_method(self, method: str) -> "Config":
         """This config with a method preset applied (the preset's fields only)."""
@@ -255,7 +257,7 @@ def _coerce(name: str, value: Any) -> Any:
 
 
 def load_config(path: Path | None, method: str, overrides: dict[str, Any] | None = None) -> Config:
-    """Defaults <- method preset <- TOML file <- explicit overrides, validated."""
+    """Defaults <- method preset <- TOML file (its [METHOD] table last) <- explicit overrides, validated."""
     cfg = Config().with_method(method)
     values: dict[str, Any] = {}
     if path is not None:
@@ -266,7 +268,14 @@ def load_config(path: Path | None, method: str, overrides: dict[str, Any] | None
             raise KitError(f"config file not found: {path}") from None
         except tomllib.TOMLDecodeError as exc:
             raise KitError(f"config file {path} is not valid TOML: {exc}") from None
-        values = {key: _field_value(key, value, f"config file {path}") for key, value in data.items()}
+        values = {key: _field_value(key, value, f"config file {path}") for key, value in data.items()
+                  if not isinstance(value, dict)}
+        for table, fields in ((k, v) for k, v in data.items() if isinstance(v, dict)):
+            if table not in METHODS:  # [METHOD] tables: fields that apply to that method only
+                raise KitError(f"config file {path}: table [{table}] is not a method ({', '.join(METHODS)})")
+            if table == method:
+                values.update({key: _field_value(key, value, f"config file {path} [{table}]")
+                               for key, value in fields.items()})
     for key, value in (overrides or {}).items():
         if value is not None:
             values[key] = _field_value(key, value, "override")
@@ -948,6 +957,21 @@ def valid_actions(overhead: np.ndarray, reachable: np.ndarray) -> np.ndarray:
     return (overhead != OBSTACLE) & (overhead != TARGET) & reachable & ~LOCAL_NO_OP
 
 
+STEER_CHECK_M = 0.01  # a steering command's straight drive is checked against the known map every this far
+
+
+def steering_valid(maps: "Maps", xy: np.ndarray, yaw: float, directions: int, step_m: float) -> np.ndarray:
+    """Steering commands allowed in a pose: those whose straight drive stays out of the known
+    configuration space (it would bump a known obstacle: -collision_penalty, and at a wall two such
+    commands in turn were a loop); every one when none is left."""
+    headings = yaw + 2 * np.pi * np.arange(directions) / directions
+    along = np.arange(1, int(math.ceil(step_m / STEER_CHECK_M)) + 1) * (step_m / math.ceil(step_m / STEER_CHECK_M))
+    pts = xy + along[None, :, None] * np.stack([np.cos(headings), np.sin(headings)], -1)[:, None, :]
+    rows, cols = maps.to_px(pts)
+    ok = ~maps.cspace[rows, cols].any(axis=1)
+    return ok if ok.any() else np.ones(directions, bool)
+
+
 def revisit_penalty(penalty: str, counts: np.ndarray, room_px: int, new_px: int = 0) -> float:
     """Penalty of one action from the updated visit counts f of its re-seen pixels (and its new ones).
 
@@ -1162,9 +1186,11 @@ class VfmEnv(gym.Env):
         return decode_states(s.overhead, s.vfm if self.cfg.use_vfm else None, s.distance)
 
     def action_mask(self) -> np.ndarray:
-        """Valid actions: reachable spatial pixels not on a known obstacle or wall; every steering command."""
+        """Valid actions: reachable spatial pixels not on a known obstacle or wall; steering commands
+        that do not drive into one."""
         if self.cfg.action == "steering":
-            return np.ones(self.cfg.n_actions, bool)
+            return steering_valid(self.maps, self.world.xy, self.world.yaw, self.cfg.steering_directions,
+                                  self.cfg.steering_step_m)
         return valid_actions(self.state.overhead, self.state.reachable).reshape(-1)
 
     def record(self) -> dict[str, Any]:
@@ -1635,8 +1661,7 @@ class Replay:
         # bf16 has no numpy dtype: its bits are kept as uint16 and viewed back when sampled
         store = np.uint16 if input_dtype(cfg) == torch.bfloat16 else np.float32
         self.inputs = np.zeros((self.n_states, px, px, cfg.channels), store)  # NHWC = channels_last
-        spatial = cfg.action == "spatial"
-        self.valid = np.zeros((self.n_states, LOCAL_PX * LOCAL_PX // 8), np.uint8) if spatial else None
+        self.valid = np.zeros((self.n_states, -(-cfg.n_actions // 8)), np.uint8)  # packed valid-action masks
         self.s = np.zeros(capacity, np.int64)  # absolute state numbers of state and next state
         self.s2 = np.zeros(capacity, np.int64)
         self.action = np.zeros(capacity, np.int64)
@@ -1659,8 +1684,7 @@ class Replay:
         k = self.states_written % self.n_states
         x = encode_states(observation[None], self.cfg, torch.device("cpu"))[0].permute(1, 2, 0)
         self.inputs[k] = (x.view(torch.int16) if x.dtype == torch.bfloat16 else x).numpy()
-        if self.valid is not None:
-            self.valid[k] = np.packbits(mask)
+        self.valid[k] = np.packbits(mask)
         self.states_written += 1
         return self.states_written - 1
 
@@ -1690,10 +1714,8 @@ class Replay:
         return x.to(device).permute(0, 3, 1, 2)
 
     def masks(self, numbers: np.ndarray) -> np.ndarray | None:
-        """Valid-action masks (B, n_actions) of stored states; None for steering (all valid)."""
-        if self.valid is None:
-            return None
-        return np.unpackbits(self.valid[numbers % self.n_states], axis=1).view(bool)
+        """Valid-action masks (B, n_actions) of stored states."""
+        return np.unpackbits(self.valid[numbers % self.n_states], axis=1, count=self.cfg.n_actions).view(bool)
 
     def state_dict(self) -> dict[str, Any]:
         """Everything, as tensors and ints (loadable with weights_only=True)."""
@@ -1843,8 +1865,7 @@ class Learner:
         action = torch.from_numpy(replay.action[idx]).to(dev)
         reward = torch.from_numpy(replay.reward[idx] * cfg.reward_scale).to(dev)
         discount = torch.from_numpy(step_discount(cfg, replay.moved[idx], replay.terminal[idx])).to(dev)
-        valid = replay.masks(replay.s2[idx])
-        mask = None if valid is None else torch.from_numpy(valid).to(dev)
+        mask = torch.from_numpy(replay.masks(replay.s2[idx])).to(dev)
         y = double_dqn_targets(q_of_inputs(self.net, s2, cfg), q_of_inputs(self.target, s2, cfg),
                                reward, discount, mask)
         with autocast(cfg, dev):
@@ -2138,7 +2159,11 @@ def choose_model(entries: list[dict[str, Any]], criterion: str) -> dict[str, Any
         return None
     if criterion == "last":
         return max(ok, key=lambda e: e["updates"])
-    return min(ok, key=lambda e: (e["failures"], e["grer"], -e["updates"]))
+    if criterion == "grer-no-failures":
+        return min(ok, key=lambda e: (e["failures"], e["grer"], -e["updates"]))
+    # grer-clean: a model that loops in place for SELECT_MAX_STREAK commands is stuck, whatever its GRER
+    return min(ok, key=lambda e: (e["failures"] > 0 or e["max_stuck_streak"] >= SELECT_MAX_STREAK,
+                                  e["failures"], e["max_stuck_streak"], e["grer"], -e["updates"]))
 
 
 def validate_saved_model(cfg: Config, out: Path, path: Path, workers: int) -> dict[str, Any]:

@@ -116,6 +116,34 @@ def test_steering_commands_turn_by_20_degrees():
     env.close()
 
 
+def test_a_steering_command_into_a_known_wall_is_not_a_valid_action():
+    """The wall loop of ST-COM (two commands into a known wall in turn, each a -15000 bump that
+    leaves the robot where it was): a heading whose straight drive enters the known configuration
+    space is masked; every heading that bumps is masked, and only headings towards the wall are (the
+    configuration space uses the bounding radius, so a steep one that would just graze past counts)."""
+    cfg = vfm.load_config(None, "st-com", {"obstacles_min": 0, "obstacles_max": 0})
+    env = make_env(cfg, xy=(1.25, 0.0), yaw=0.0)  # the wall 0.19 m ahead, seen at reset
+    mask = env.action_mask()
+    env.close()
+    assert not mask[0] and mask[9] and 0 < mask.sum() < 18
+    for action in range(18):
+        env = make_env(cfg, xy=(1.25, 0.0), yaw=0.0)
+        _, _, _, _, info = env.step(action)
+        env.close()
+        if info["collided"]:
+            assert not mask[action], action
+        if not mask[action]:
+            assert math.cos(2 * math.pi * action / 18) > 0.5, action  # within 60 degrees of the wall
+
+
+def test_a_robot_boxed_in_by_known_walls_may_still_steer():
+    cfg = vfm.load_config(None, "st-com", {"obstacles_min": 0, "obstacles_max": 0})
+    env = make_env(cfg)
+    env.maps.cspace[...] = True  # nowhere is free: masking everything would leave no action
+    assert env.action_mask().all()
+    env.close()
+
+
 def test_scans_during_motion_every_5cm(empty_cfg):
     env = make_env(empty_cfg)
     scans = env.maps.scans

@@ -85,7 +85,8 @@ def test_replay_holds_what_the_network_eats(profile, method):
     env = vfm.VfmEnv(cfg)
     obs, _ = env.reset(seed=1)
     replay = vfm.Replay(10, cfg)
-    k = replay.add_state(obs, env.action_mask())
+    mask = env.action_mask()
+    k = replay.add_state(obs, mask)
     env.close()
     stored = replay.states(np.array([k]), torch.device("cpu"))
     encoded = vfm.encode_states(obs[None], cfg, torch.device("cpu"))
@@ -94,11 +95,21 @@ def test_replay_holds_what_the_network_eats(profile, method):
     assert stored.shape == (1, cfg.channels, cfg.net_input_px, cfg.net_input_px)
     assert stored.is_contiguous(memory_format=torch.channels_last)
     assert torch.equal(stored, encoded)
-    masks = replay.masks(np.array([k]))
-    if cfg.action == "spatial":
-        assert np.array_equal(masks[0], env.action_mask())
-    else:
-        assert masks is None  # every steering command is valid
+    assert np.array_equal(replay.masks(np.array([k]))[0], mask)  # spatial pixels or steering headings
+
+
+def test_a_method_table_in_a_profile_applies_to_that_method_only(tmp_path):
+    profile = tmp_path / "p.toml"
+    profile.write_text("total_updates = 2000\n\n[st-com]\ntotal_updates = 3000\n")
+    assert vfm.load_config(profile, "st-com").total_updates == 3000
+    assert vfm.load_config(profile, "sam").total_updates == 2000
+    assert vfm.load_config(profile, "st-com", {"total_updates": 10}).total_updates == 10  # an option still wins
+    profile.write_text("[sam-vgm]\ntotal_updates = 3000\n")
+    with pytest.raises(vfm.KitError, match=r"table \[sam-vgm\] is not a method"):
+        vfm.load_config(profile, "sam")
+    profile.write_text("[sam]\ntotal_updatez = 3000\n")
+    with pytest.raises(vfm.KitError, match=r"\[sam\]: unknown field 'total_updatez'"):
+        vfm.load_config(profile, "sam")
 
 
 def test_replay_memory_per_transition():
@@ -330,6 +341,20 @@ def test_selection_prefers_no_failures_then_lowest_grer():
     assert vfm.choose_model(rows, "last")["updates"] == 3000  # the last *healthy* one
     assert vfm.choose_model(rows[1:2], "grer-no-failures")["updates"] == 2000
     assert vfm.choose_model(rows[3:], "grer-no-failures") is None
+
+
+def test_selection_rejects_a_model_that_loops_in_place_on_the_validation_rooms():
+    rows = [dict(updates=1000, healthy=True, failures=0, grer=0.7, max_stuck_streak=3),
+            dict(updates=2000, healthy=True, failures=0, grer=0.4, max_stuck_streak=vfm.SELECT_MAX_STREAK),
+            dict(updates=3000, healthy=True, failures=1, grer=0.2, max_stuck_streak=2)]
+    assert vfm.choose_model(rows, "grer-clean")["updates"] == 1000
+    assert vfm.choose_model(rows, "grer-no-failures")["updates"] == 2000  # blind to the loop
+    # none clean: fewest failures first, then the shorter loop
+    assert vfm.choose_model(rows[1:], "grer-clean")["updates"] == 2000
+    rows[1]["max_stuck_streak"] = 50
+    rows.append(dict(updates=4000, healthy=True, failures=0, grer=0.9, max_stuck_streak=25))
+    assert vfm.choose_model(rows[1:], "grer-clean")["updates"] == 4000
+    assert vfm.Config().select_criterion == "grer-clean"
 
 
 def test_training_episodes_have_their_own_command_cap(tmp_path):
