@@ -125,7 +125,7 @@ def test_a_full_disk_while_writing_a_gif_is_one_line_and_leaves_no_file(tmp_path
 def test_tables_into_a_folder_that_cannot_exist_is_one_line(tmp_path, capsys):
     blocker = tmp_path / "a-file"
     blocker.write_text("not a folder")
-    records = ROOT / "artifacts" / "rand-seed9" / "episodes.jsonl"
+    records = ROOT / "tests" / "data" / "authors-eval-seed9.jsonl"
     assert vfm.main(["tables", "--runs", str(records), "-o", str(blocker / "tables")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and str(blocker / "tables") in err[0]
