@@ -19,7 +19,7 @@ $(STAMP): requirements.txt
 	touch $(STAMP)
 
 test: $(STAMP)
-	$(PY) -m pytest -q -p no:cacheprovider -W ignore::DeprecationWarning tests
+	$(PY) -m pytest -q -p no:cacheprovider -W ignore::DeprecationWarning --durations=10 tests
 
 bench: $(STAMP)
 	$(PY) vfm.py bench --json
