@@ -965,7 +965,8 @@ def steering_valid(maps: "Maps", xy: np.ndarray, yaw: float, directions: int, st
     configuration space (it would bump a known obstacle: -collision_penalty, and at a wall two such
     commands in turn were a loop); every one when none is left."""
     headings = yaw + 2 * np.pi * np.arange(directions) / directions
-    along = np.arange(1, int(math.ceil(step_m / STEER_CHECK_M)) + 1) * (step_m / math.ceil(step_m / STEER_CHECK_M))
+    checks = math.ceil(step_m / STEER_CHECK_M)
+    along = np.arange(1, checks + 1) * (step_m / checks)  # metres ahead of each check
     pts = xy + along[None, :, None] * np.stack([np.cos(headings), np.sin(headings)], -1)[:, None, :]
     rows, cols = maps.to_px(pts)
     ok = ~maps.cspace[rows, cols].any(axis=1)
@@ -1713,7 +1714,7 @@ class Replay:
             x = x.view(torch.bfloat16)
         return x.to(device).permute(0, 3, 1, 2)
 
-    def masks(self, numbers: np.ndarray) -> np.ndarray | None:
+    def masks(self, numbers: np.ndarray) -> np.ndarray:
         """Valid-action masks (B, n_actions) of stored states."""
         return np.unpackbits(self.valid[numbers % self.n_states], axis=1, count=self.cfg.n_actions).view(bool)
 
@@ -2161,9 +2162,12 @@ def choose_model(entries: list[dict[str, Any]], criterion: str) -> dict[str, Any
         return max(ok, key=lambda e: e["updates"])
     if criterion == "grer-no-failures":
         return min(ok, key=lambda e: (e["failures"], e["grer"], -e["updates"]))
-    # grer-clean: a model that loops in place for SELECT_MAX_STREAK commands is stuck, whatever its GRER
-    return min(ok, key=lambda e: (e["failures"] > 0 or e["max_stuck_streak"] >= SELECT_MAX_STREAK,
-                                  e["failures"], e["max_stuck_streak"], e["grer"], -e["updates"]))
+    # grer-clean: a model that loops in place for SELECT_MAX_STREAK commands is stuck, whatever its GRER;
+    # among clean models only GRER counts, among the others fewer failures, then the shorter loop
+    def key(e: dict[str, Any]) -> tuple:
+        clean = e["failures"] == 0 and e["max_stuck_streak"] < SELECT_MAX_STREAK
+        return (not clean, e["failures"], 0 if clean else e["max_stuck_streak"], e["grer"], -e["updates"])
+    return min(ok, key=key)
 
 
 def validate_saved_model(cfg: Config, out: Path, path: Path, workers: int) -> dict[str, Any]:

@@ -348,6 +348,9 @@ def test_selection_rejects_a_model_that_loops_in_place_on_the_validation_rooms()
             dict(updates=2000, healthy=True, failures=0, grer=0.4, max_stuck_streak=vfm.SELECT_MAX_STREAK),
             dict(updates=3000, healthy=True, failures=1, grer=0.2, max_stuck_streak=2)]
     assert vfm.choose_model(rows, "grer-clean")["updates"] == 1000
+    rows.append(dict(updates=1500, healthy=True, failures=0, grer=0.5, max_stuck_streak=9))
+    assert vfm.choose_model(rows, "grer-clean")["updates"] == 1500  # among clean ones a short loop is no matter
+    rows.pop()
     assert vfm.choose_model(rows, "grer-no-failures")["updates"] == 2000  # blind to the loop
     # none clean: fewest failures first, then the shorter loop
     assert vfm.choose_model(rows[1:], "grer-clean")["updates"] == 2000
