@@ -155,8 +155,8 @@ class Config:
     select_seed: int = 1  # room seed of the validation episodes (seed 1: the validation set)
     select_episodes: int = 20  # validation rooms per validated model
     select_criterion: str = "grer-clean"  # among healthy validated models: lowest GRER of the clean ones (no
-    # failure, longest stuck run < SELECT_MAX_STREAK; else fewest failures, then shorter streak, then GRER; ties
-    # go to the later model); "grer-no-failures": the same without the streak; "last": the last healthy
+    # failure, longest stuck run < SELECT_MAX_STREAK; else fewest failures, then the shorter such run, then GRER;
+    # ties go to the later model); "grer-no-failures": the same without the streak; "last": the last healthy
 
     def with_method(self, method: str) -> "Config":
         """This config with a method preset applied (the preset's fields only)."""
@@ -2160,13 +2160,14 @@ def choose_model(entries: list[dict[str, Any]], criterion: str) -> dict[str, Any
         return None
     if criterion == "last":
         return max(ok, key=lambda e: e["updates"])
-    if criterion == "grer-no-failures":
-        return min(ok, key=lambda e: (e["failures"], e["grer"], -e["updates"]))
     # grer-clean: a model that loops in place for SELECT_MAX_STREAK commands is stuck, whatever its GRER;
-    # among clean models only GRER counts, among the others fewer failures, then the shorter loop
+    # grer-no-failures is the same with no streak limit. Among clean models only GRER counts.
+    limit = SELECT_MAX_STREAK if criterion == "grer-clean" else math.inf
+
     def key(e: dict[str, Any]) -> tuple:
-        clean = e["failures"] == 0 and e["max_stuck_streak"] < SELECT_MAX_STREAK
-        return (not clean, e["failures"], 0 if clean else e["max_stuck_streak"], e["grer"], -e["updates"])
+        loop = e.get("max_stuck_streak") or 0
+        loop = loop if loop >= limit else 0
+        return (e["failures"] > 0 or loop > 0, e["failures"], loop, e["grer"], -e["updates"])
     return min(ok, key=key)
 
 
