@@ -132,6 +132,8 @@ class Config:
     net_input_px: int = 128  # the 128 px state is resized to this for the network (128 = the paper)
     precision: str = "fp32"  # "fp32" or "bf16" (autocast; master weights stay fp32)
     device: str = "auto"  # "cpu", "cuda" or "auto" (cuda when available)
+    train_threads: int = 1  # torch threads of a training run: its bytes depend on it, so it is config, not the
+    # machine's core count (1: two 1-thread runs side by side learn 1.25-2.2x faster than one 2-thread run)
     # --- training (double DQN) ---
     train_seed: int = 1000  # training seed: network init, replay sampling, exploration and training rooms
     train_seeds: int = 1  # training runs per learned method in `reproduce`: seeds train_seed, train_seed + 1, ...
@@ -194,7 +196,8 @@ FIELD_RULES: list[tuple[tuple[str, ...], Callable[[Any], bool], str]] = [
     (("gamma", "eps_start", "eps_end", "eval_epsilon"), lambda v: 0.0 <= v <= 1.0, "must lie in [0, 1]"),
     (("net_width", "total_updates", "replay_size", "batch_size", "target_update", "eps_steps",
       "checkpoint_every", "log_every", "qmap_every", "select_every", "select_episodes",
-      "train_command_budget", "command_budget", "steering_directions", "train_seeds"), lambda v: v >= 1,
+      "train_command_budget", "command_budget", "steering_directions", "train_seeds", "train_threads"),
+     lambda v: v >= 1,
      "must be >= 1"),
     (("obstacles_min", "train_seed", "select_seed"), lambda v: v >= 0, "must be >= 0"),
     (("sensor_rays",), lambda v: v >= 2, "must be >= 2"),
@@ -490,6 +493,7 @@ ROBOT_RADIUS_M = 0.064  # bounding radius used for the configuration space and s
 ROBOT_HULL_RADIUS_M = math.hypot(ROBOT_LENGTH_M / 2, ROBOT_WIDTH_M / 2)
 ROBOT_Z_M = ROBOT_HEIGHT_M / 2 + 0.001  # hovering 1 mm: there is no floor body to touch
 WALL_THICKNESS_M = 0.10
+CONTACT_CUSHION_M = 0.01  # geometric clearance beyond which PyBullet is not asked for contacts (World.collides)
 WALL_HEIGHT_M = 0.10
 SPAWN_CLEARANCE_M = 0.02  # extra gap around the robot at spawn, so it can turn on the spot
 RAY_HEIGHT_M = 0.02  # sensor rays run below the target's top (0.044 m), above the floor
@@ -570,6 +574,8 @@ class World:
             self.client = bullet_client.BulletClient(connection_mode=pb.DIRECT)
         self.xy = np.zeros(2)
         self.yaw = 0.0
+        self.body_stale = False  # the robot body lags the pose (synced before a contact query needs it)
+        self.clear: tuple[float, float, float] = (0.0, 0.0, -1.0)  # (x, y, r): no contact within r of (x, y)
         n = cfg.sensor_rays
         self.ray_offsets = np.deg2rad(np.linspace(-cfg.sensor_fov_deg / 2, cfg.sensor_fov_deg / 2, n))
 
@@ -591,6 +597,10 @@ class World:
                 [pb.GEOM_BOX] * len(room.obstacles), halfExtents=[[h, h, h]] * len(room.obstacles),
                 collisionFramePositions=[[x, y, h] for x, y in room.obstacles])
             self.static_ids.append(c.createMultiBody(0, shape))
+        # what the robot can touch, as axis-aligned squares (centre x, y, half side): see clearance_m
+        self.squares = [(float(x), float(y), cfg.obstacle_size_m / 2) for x, y in room.obstacles]
+        self.squares.append((float(room.target[0]), float(room.target[1]), cfg.target_size_m / 2))
+        self.clear = (0.0, 0.0, -1.0)
         th = cfg.target_size_m / 2
         self.target_id = c.createMultiBody(
             0, c.createCollisionShape(pb.GEOM_BOX, halfExtents=[th, th, th]),
@@ -606,19 +616,45 @@ class World:
         self.set_pose(room.robot_xy, room.robot_yaw)
 
     def set_pose(self, xy: np.ndarray, yaw: float) -> None:
-        """Teleport the robot (kinematic driving: motion is a sequence of checked poses)."""
+        """Teleport the robot (kinematic driving: motion is a sequence of checked poses); the body
+        follows when a contact query needs it (rays ignore the robot)."""
         self.xy = np.asarray(xy, dtype=float).copy()
         self.yaw = float(yaw)
-        self.client.resetBasePositionAndOrientation(self.robot_id, [self.xy[0], self.xy[1], ROBOT_Z_M],
-                                                    _quat(self.yaw))
+        self.body_stale = True
+
+    def _sync_body(self) -> None:
+        if self.body_stale:
+            self.client.resetBasePositionAndOrientation(self.robot_id, [self.xy[0], self.xy[1], ROBOT_Z_M],
+                                                        _quat(self.yaw))
+            self.body_stale = False
+
+    def clearance_m(self) -> float:
+        """Distance from the robot's centre to the nearest wall face, obstacle or target (the robot
+        is a cylinder: its yaw does not matter)."""
+        x, y = float(self.xy[0]), float(self.xy[1])
+        gap = self.cfg.room_size_m / 2 - max(abs(x), abs(y))
+        for cx, cy, h in self.squares:
+            gap = min(gap, math.hypot(max(abs(x - cx) - h, 0.0), max(abs(y - cy) - h, 0.0)))
+        return gap
 
     def collides(self) -> bool:
-        """True when the robot touches a wall, an obstacle or the target (a PyBullet contact)."""
+        """True when the robot touches a wall, an obstacle or the target (a PyBullet contact). A pose
+        inside a disk known to be CONTACT_CUSHION_M clear of touching anything skips the query: the
+        answer is the same, no contact, and a command's ~60 checked poses mostly lie in one such disk."""
+        cx, cy, r = self.clear
+        if math.hypot(self.xy[0] - cx, self.xy[1] - cy) < r:
+            return False
+        free = self.clearance_m() - ROBOT_HULL_RADIUS_M - CONTACT_CUSHION_M
+        self.clear = (float(self.xy[0]), float(self.xy[1]), free)
+        if free > 0:
+            return False
+        self._sync_body()
         c = self.client
         return any(c.getClosestPoints(self.robot_id, b, 0.0) for b in (*self.static_ids, self.target_id))
 
     def contact_points(self) -> np.ndarray:
         """World (x, y) of every point where the robot touches something (on the touched body), (K, 2)."""
+        self._sync_body()
         c = self.client
         pts = [p[6][:2] for b in (*self.static_ids, self.target_id) for p in c.getClosestPoints(self.robot_id, b, 0.0)]
         return np.array(pts, float).reshape(-1, 2)
@@ -1611,14 +1647,18 @@ def encode_states(states: np.ndarray, cfg: Config, device: torch.device) -> torc
     return x.to(input_dtype(cfg))
 
 
-_CPU_LIMIT: list[int | None] = [None]  # a Ray task's declared CPUs (None: every core the process may use)
+EVAL_THREADS = 1  # torch threads of every action choice (eval workers, validation, render): batch-1 inference
 
 
-def use_cores() -> int:
-    """Give torch one thread per core this process may use (a Ray task: its declared CPUs); returns the count."""
-    n = min(available_cores(), _CPU_LIMIT[0] or sys.maxsize)
+@contextlib.contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """Run with n torch threads, then give back the caller's (a trainer's threads are its config's)."""
+    before = torch.get_num_threads()
     torch.set_num_threads(n)
-    return n
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def available_cores() -> int:
@@ -2071,14 +2111,35 @@ def _rewrite_log_upto(path: Path, step: int) -> None:
     atomic_write_text(path, "".join(k + "\n" for k in keep))
 
 
+FINISHED_MARK = "finished.json"  # a finished run that kept its model and records but not its resume checkpoint
+
+
+def drop_checkpoint(out: Path) -> None:
+    """A finished run keeps what its artifacts need (model.pt, the validated models, the records)
+    and gives up what only a resume needs: checkpoint.pt (the paper profile's is 2.1 GB, mostly the
+    replay) and the saved models validation skipped (45 MB each there). FINISHED_MARK says so first."""
+    mark = out / FINISHED_MARK
+    if not mark.exists():  # (else a drop that died half-way: finish it)
+        validated = {json.loads(line)["model"] for line in (out / "validation.jsonl").read_text().splitlines()}
+        spare = [f"models/{p.name}" for p in sorted((out / "models").glob("u*.pt")) if f"models/{p.name}" not in validated]
+        atomic_write_text(mark, json.dumps({"model_sha256": file_digest(out / "model.pt"), "kept": sorted(validated),
+                                            "dropped": ["checkpoint.pt"] + spare}, indent=2) + "\n")
+    for name in json.loads(mark.read_text())["dropped"]:
+        with contextlib.suppress(FileNotFoundError):
+            (out / name).unlink()
+
+
 def _open_run(cfg: Config, out: Path) -> tuple["Trainer", bool]:
     """A Trainer for a run directory: resumed from its checkpoint when there is one."""
     if cfg.policy != "learned":
         raise KitError(f"method '{cfg.method}' has nothing to train")
     device = pick_device(cfg.device)
     cfg_path = claim_run_dir(out, cfg)
-    trainer = Trainer(cfg, out, device)
     resumed = (out / "checkpoint.pt").exists()
+    if not resumed and (out / FINISHED_MARK).exists():
+        raise KitError(f"{out} holds a finished run whose resume checkpoint was dropped ({out / FINISHED_MARK}); "
+                       f"its model is {out / 'model.pt'}; train into another --out")
+    trainer = Trainer(cfg, out, device)
     if resumed:
         trainer.load(out / "checkpoint.pt")
     else:
@@ -2143,8 +2204,9 @@ def train(cfg: Config, out: Path, on_log: Callable[[dict[str, Any]], None] | Non
           select: bool = True) -> dict[str, Any]:
     """Train a method into a run directory (resuming it when it holds a checkpoint), then (select)
     choose the model to ship on the validation rooms (select_model). The loop is the algorithm
-    (act, store, learn, sync the target); the Trainer holds the run's state, TrainLog reports it."""
-    with hold_run_dir(out):
+    (act, store, learn, sync the target); the Trainer holds the run's state, TrainLog reports it.
+    Torch runs cfg.train_threads threads, whatever the machine: the same seed gives the same bytes."""
+    with hold_run_dir(out), torch_threads(cfg.train_threads):
         result = _train_loop(cfg, out, on_log, stop)
         if result["status"] == "finished" and select:
             result["selected"] = select_model(cfg, out, workers)
@@ -2423,7 +2485,7 @@ _WORKER: dict[str, Any] = {}
 
 def _worker_init(make_policy: "PolicyFactory") -> None:
     """Each worker process builds its own env and policy (and uses one torch thread)."""
-    torch.set_num_threads(1)
+    torch.set_num_threads(EVAL_THREADS)
     _WORKER["env"], _WORKER["policy"] = VfmEnv(make_policy.cfg), make_policy()
 
 
@@ -2460,8 +2522,7 @@ def _play_rooms(make_policy: "PolicyFactory", todo: list[tuple[int, int]], out: 
                 min(workers, len(todo)), initializer=_worker_init, initargs=(make_policy,)))
             results: Iterator[dict[str, Any]] = pool.imap(_worker_episode, todo)
         else:
-            stack.callback(torch.set_num_threads, torch.get_num_threads())  # a trainer's threads stay
-            torch.set_num_threads(1)  # batch-1 inference: the same numbers as in a worker
+            stack.enter_context(torch_threads(EVAL_THREADS))  # the same numbers as in a worker
             env, policy = VfmEnv(make_policy.cfg), make_policy()
             stack.callback(env.close)
             results = (run_episode(env, policy, s, i) for s, i in todo)
@@ -2960,7 +3021,7 @@ def render_episode(cfg: Config, policy: Policy, seed: int, episode: int, out: Pa
     import imageio.v3 as iio
     env = VfmEnv(cfg)
     sink = FrameSink(max_frames)
-    try:
+    with contextlib.closing(env), torch_threads(EVAL_THREADS):  # the action choices of the eval records
         rng = np.random.default_rng(np.random.SeedSequence([seed, episode, POLICY_STREAM]))
         env.reset(seed=seed, options={"episode": episode})
         renderer = Renderer(env, show_q=isinstance(policy, QPolicy))
@@ -2980,8 +3041,6 @@ def render_episode(cfg: Config, policy: Policy, seed: int, episode: int, out: Pa
             sink.offer(draw, force=terminated or truncated)
             if terminated or truncated:
                 break
-    finally:
-        env.close()
     frames = sink.frames + [sink.frames[-1]] * 8  # hold the last frame
     with atomic_output(out) as tmp:
         iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=frame_ms, loop=0)
@@ -3080,7 +3139,12 @@ def bench_env(cfg: Config, steps: int, seed: int = 0) -> dict[str, float]:
 
 
 def bench_update(cfg: Config, repeats: int) -> float:
-    """Median seconds of one double-DQN update (batch from the config) after a warm-up update."""
+    """Median seconds of one double-DQN update (batch and train_threads from the config) after a warm-up update."""
+    with torch_threads(cfg.train_threads):
+        return _bench_update(cfg, repeats)
+
+
+def _bench_update(cfg: Config, repeats: int) -> float:
     device = pick_device(cfg.device)
     learner = Learner(cfg, device)
     replay = fill_replay(cfg, max(2 * cfg.batch_size, 64), room_seed=0)
@@ -3097,16 +3161,19 @@ def bench_update(cfg: Config, repeats: int) -> float:
 BENCH_WARMUP_UPDATES = 3  # first updates (allocation, kernel choice) are not steady state
 
 
-def bench_train_step(cfg: Config, steps: int) -> float:
+def bench_train_step(cfg: Config, steps: int, ready: Callable[[], Any] = lambda: None) -> float:
     """Median wall time of one steady-state training step of a profile: train() itself (act at the
     final epsilon, env step, store, sample, update, and its share of target syncs and health
-    logging), timed between its loop iterations in a scratch run directory."""
+    logging), timed between its loop iterations in a scratch run directory. `ready` is called
+    once, just before the timed steps (runs side by side wait there for each other)."""
     cfg = dataclasses.replace(cfg, learning_starts=max(2 * cfg.batch_size, 64), eps_steps=1,
                               total_updates=steps + BENCH_WARMUP_UPDATES + 1)
     times: list[float] = []
     last = [time.perf_counter()]
 
     def tick(updates: int) -> bool:  # train() calls this once per loop iteration
+        if updates == BENCH_WARMUP_UPDATES and not times:
+            ready()
         now = time.perf_counter()
         if updates > BENCH_WARMUP_UPDATES:
             times.append(now - last[0])
@@ -3116,6 +3183,36 @@ def bench_train_step(cfg: Config, steps: int) -> float:
     with tempfile.TemporaryDirectory(prefix="vfm-bench-") as tmp:
         train(cfg, Path(tmp) / "run", stop=tick)
     return float(np.median(times))
+
+
+def _bench_train_worker(cfg: Config, steps: int, barrier: Any, results: Any) -> None:
+    results.put(bench_train_step(cfg, steps, barrier.wait))
+
+
+def bench_train_side_by_side(cfg: Config, steps: int, runs: int) -> list[float]:
+    """bench_train_step of `runs` trainings of a profile at once, one process each, their timed
+    steps started together (what reproduce's training slots do): each run's median seconds."""
+    import multiprocessing
+    import queue
+    ctx = multiprocessing.get_context("spawn")
+    barrier, results = ctx.Barrier(runs), ctx.Queue()
+    procs = [ctx.Process(target=_bench_train_worker, args=(cfg, steps, barrier, results)) for _ in range(runs)]
+    for p in procs:
+        p.start()
+    medians: list[float] = []
+    try:
+        while len(medians) < runs:
+            try:
+                medians.append(results.get(timeout=1.0))
+            except queue.Empty:
+                if any(p.exitcode not in (None, 0) for p in procs):
+                    raise KitError("bench: a training run side by side failed") from None
+    finally:
+        for p in procs:
+            p.join(timeout=10)
+            if p.is_alive():
+                p.kill()
+    return sorted(medians)
 
 
 # =====================================================================================
@@ -3242,7 +3339,6 @@ def render_cmd(
     if out.suffix.lower() != ".gif":
         raise KitError(f"--out must name a .gif file, got '{out}'")
     cfg = _config(config, method, budget, device, sets)
-    use_cores()
     policy = policy_for(cfg, checkpoint)
     with err.status(f"rendering {cfg.label} seed {seed} room {episode}"):
         result = render_episode(cfg, policy, seed, episode, out, max_frames)
@@ -3271,7 +3367,6 @@ def _train_with_progress(cfg: Config, out: Path, workers: int = 2) -> dict[str, 
 
 
 def _train_held(cfg: Config, out: Path, workers: int) -> dict[str, Any]:
-    threads = use_cores()
     if (out / "checkpoint.pt").exists():
         err.print(f"resuming {out} from its checkpoint")
     stop: dict[str, int | None] = {"signal": None}
@@ -3284,7 +3379,7 @@ def _train_held(cfg: Config, out: Path, workers: int) -> dict[str, Any]:
     interactive = err.is_terminal
     try:
         with _progress_bar() as progress:
-            task = progress.add_task(f"train {cfg.label} ({pick_device(cfg.device).type}, {threads} threads)",
+            task = progress.add_task(f"train {cfg.label} ({pick_device(cfg.device).type}, {cfg.train_threads} threads)",
                                      total=total_steps, note="")
 
             def on_log(info: dict[str, Any]) -> None:
@@ -3379,13 +3474,15 @@ def _paths(items: list[str]) -> list[Path]:
 
 def _run_train(a: dict[str, Any]) -> None:
     run, model, logs = Path(a["run"]), Path(a["model"]), Path(a["logs"])
-    _train_with_progress(_stage_config(a), run, a["workers"])
+    if not (run / FINISHED_MARK).exists():  # (a stage that died after dropping its checkpoint: just copy)
+        _train_with_progress(_stage_config(a), run, a["workers"])
     make_dir(model.parent)
     copy_atomic(run / "model.pt", model)
     # The logs travel with the artifacts at once (WORK's checkpoints are too big to ship, and a
     # finished stage must not need them): `vfm.py curves --runs artifacts/training/METHOD-tK`.
     for name in TRAINING_RECORDS:
         copy_atomic(run / name, logs / name)
+    drop_checkpoint(run)
 
 
 def _run_eval(a: dict[str, Any]) -> None:
@@ -3412,16 +3509,16 @@ def run_stage(kind: str, args: dict[str, Any]) -> None:
     STAGE_KINDS[kind](args)
 
 
-def ray_stage_task(kind: str, args: dict[str, Any], cwd: str, cpus: int) -> float:
-    """A stage as a Ray task: in the driver's folder (relative paths mean the same), torch on the
-    CPUs the task declared; returns its seconds for the ledger."""
+def ray_stage_task(kind: str, args: dict[str, Any], cwd: str) -> float:
+    """A stage as a Ray task: in the driver's folder (relative paths mean the same), on the CPUs
+    it declared (a training's train_threads, an evaluation's workers); returns its seconds."""
     os.chdir(cwd)
-    _CPU_LIMIT[0] = cpus
     t = time.perf_counter()
     run_stage(kind, args)
     return time.perf_counter() - t
 
 
+STAGE_PHASES = {"train": "train", "eval": "eval", "tables": "outputs", "gif": "outputs", "curves": "outputs"}
 TRAINING_RECORDS = ("train.jsonl", "config.toml", "validation.jsonl", "selected.json")  # what ships of a run
 
 
@@ -3461,20 +3558,22 @@ def tables_stage(evals: list[Stage], out: Path) -> Stage:
 
 
 def reproduce_stages(config: Path, out: Path, work: Path, seed: int, episodes: int, workers: int,
-                     overrides: dict[str, Any], train_cpus: int, train_gpus: float) -> list[Stage]:
+                     overrides: dict[str, Any], train_gpus: float) -> list[Stage]:
     """reproduce's stages in the order a local run takes them: every training run of the learned
     methods, every evaluation, the tables, a GIF per method (room 0, its first training seed's model),
-    the training curves."""
+    the training curves. A training stage uses its config's train_threads cores throughout (its
+    validation runs that many workers too)."""
     stages: list[Stage] = []
     chosen: dict[str, list[Path]] = {}  # each method's models, whatever else OUT/models holds
     for method in LEARNED_METHODS:
-        for k in training_seeds(load_config(config, method, overrides)):
+        cfg = load_config(config, method, overrides)
+        for k in training_seeds(cfg):
             model = model_file(out / "models", method, k)
             chosen.setdefault(method, []).append(model)
             args = dict(config=str(config), method=method, overrides={**overrides, "train_seed": k},
                         run=str(work / model.stem), model=str(model), logs=str(out / "training" / model.stem),
-                        workers=workers)
-            stages.append(Stage(train_stage_name(model), "train", args, cpus=train_cpus, gpus=train_gpus))
+                        workers=cfg.train_threads)
+            stages.append(Stage(train_stage_name(model), "train", args, cpus=cfg.train_threads, gpus=train_gpus))
     trains = list(stages)
     evals = eval_stages(config, out, seed, episodes, workers, overrides, chosen=chosen)
     stages += evals + [tables_stage(evals, out)]
@@ -3516,8 +3615,8 @@ class Reproduction:
     """The reproduce pipeline's ledger: which stages are done and how long each took, in
     OUT/report.json, so a rerun skips finished stages and resumes an interrupted one."""
 
-    def __init__(self, out: Path, config: Path, stages: list[Stage]):
-        self.out, self.path = out, out / "report.json"
+    def __init__(self, out: Path, config: Path, stages: list[Stage], cores: int | None = None):
+        self.out, self.path, self.cores = out, out / "report.json", cores
         out.mkdir(parents=True, exist_ok=True)
         self.report: dict[str, Any] = {"stages": {}}
         if self.path.exists():
@@ -3528,17 +3627,39 @@ class Reproduction:
         self.report["profile"] = str(config)
         for s in stages:  # the ledger lists the stages in the local run's order, however they run
             self.report["stages"].setdefault(s.name, {"done": False, "seconds": 0.0})
+        self.phase_of = {s.name: STAGE_PHASES.get(s.kind, "outputs") for s in stages}
+        self.wall_before = dict(self.report.get("wall_seconds", {}))  # earlier invocations' wall-clock
+        self.started = time.perf_counter()
+        self.spans: list[tuple[str, float, float | None]] = []  # (phase, start, end): this invocation's stages
 
     def done(self, name: str) -> bool:
         """Whether a stage has finished (in this run or an earlier one)."""
         return bool(self.report["stages"][name]["done"])
 
     def record(self, name: str, seconds: float, done: bool = True) -> None:
-        """Add a stage's seconds (summed across resumes) and whether it finished; saved at once."""
+        """Add a stage's seconds (summed across resumes) and whether it finished, and its span of
+        wall-clock time (it ended now); saved at once."""
         entry = self.report["stages"][name]
         entry["done"] = done
         entry["seconds"] = round(entry["seconds"] + seconds, 2)
+        now = time.perf_counter()
+        self.spans.append((self.phase_of[name], now - seconds, now))
         self._save()
+
+    def wall_seconds(self) -> dict[str, float]:
+        """Wall-clock seconds of the whole run and of each phase (the time in which at least one of
+        its stages ran), summed over the invocations that resumed it: parallel stages lower these,
+        not the stages' own seconds."""
+        now = time.perf_counter()
+        wall = {"total": now - self.started}
+        for phase in dict.fromkeys(STAGE_PHASES.values()):
+            spans = sorted((a, b) for p, a, b in self.spans if p == phase)
+            covered, reach = 0.0, -math.inf
+            for a, b in spans:  # the union of the phase's stage spans
+                covered += max(b - max(a, reach), 0.0)
+                reach = max(reach, b)
+            wall[phase] = covered
+        return {k: round(v + self.wall_before.get(k, 0.0), 2) for k, v in wall.items()}
 
     def pending(self, stages: list[Stage]) -> list[Stage]:
         """The stages still to run, in order; the finished ones are named as done."""
@@ -3574,12 +3695,152 @@ class Reproduction:
         self.report["config_sha256"] = {m: hashlib.sha256(config_to_toml(c).encode()).hexdigest()
                                         for m, c in cfgs.items()}
         self.report["machine"] = {"platform": platform.platform(), "processor": platform.machine(),
-                                  "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+                                  "cpu_count": os.cpu_count(), "cores_used": self.cores,
+                                  "train_threads": sorted({c.train_threads for c in cfgs.values()}),
                                   "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}
         self._save()
 
     def _save(self) -> None:
+        self.report["wall_seconds"] = self.wall_seconds()
         atomic_write_text(self.path, json.dumps(self.report, indent=2) + "\n")
+
+class StageProcess:
+    """A stage run as `vfm.py stage KIND ARGS` in a child process of its own session (a Ctrl-C
+    reaches it once, forwarded): its output goes line by line to WORK/logs/NAME.log and a queue."""
+
+    def __init__(self, s: Stage, log: Path, lines: Any):
+        import subprocess
+        import threading
+        self.stage, self.log, self.started, self.last = s, log, time.perf_counter(), ""
+        make_dir(log.parent)
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "COLUMNS": "200"}  # whole lines, as they come
+        self.proc = subprocess.Popen([sys.executable, str(KIT_DIR / "vfm.py"), "stage", s.kind, json.dumps(s.args)],
+                                     stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                     text=True, env=env, start_new_session=True)
+        self.reader = threading.Thread(target=self._read, args=(lines,), daemon=True)
+        self.reader.start()
+
+    def _read(self, lines: Any) -> None:
+        with open(self.log, "w") as fh:
+            for line in self.proc.stdout:
+                fh.write(line)
+                fh.flush()
+                if line.strip():
+                    self.last = line.rstrip()
+                    lines.put((self.stage.name, self.last))
+
+    @property
+    def seconds(self) -> float:
+        """Wall-clock seconds since it started."""
+        return time.perf_counter() - self.started
+
+    def stop(self, sig: int) -> None:
+        """Ask it to stop (a training saves a checkpoint, an evaluation keeps its whole records) and wait."""
+        import subprocess
+        with contextlib.suppress(ProcessLookupError):
+            self.proc.send_signal(sig)
+        try:
+            self.proc.wait(timeout=STAGE_STOP_S)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+
+STAGE_STOP_S = 120  # a stopped stage gets this long to save its state before it is killed
+
+
+class StageBoard:
+    """What a side-by-side run shows: in a terminal one line per running stage (its name, its
+    minutes, its last output line); elsewhere every output line, prefixed with its stage's name."""
+
+    def __init__(self) -> None:
+        self.rows: dict[str, list[Any]] = {}
+        self.live: Any = None
+
+    def __enter__(self) -> "StageBoard":
+        if err.is_terminal:
+            from rich.live import Live
+            self.live = Live(self._table(), console=err, refresh_per_second=4, transient=True)
+            self.live.__enter__()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self.live is not None:
+            self.live.__exit__(*exc)
+
+    def started(self, name: str) -> None:
+        self.rows[name] = [time.perf_counter(), "starting"]
+        err.print(f"[started] {name}", markup=False)
+
+    def line(self, name: str, text: str) -> None:
+        if name in self.rows:
+            self.rows[name][1] = text
+        if self.live is None:
+            err.print(f"[{name}] {text}", markup=False, highlight=False)
+
+    def ended(self, name: str, seconds: float, ok: bool) -> None:
+        self.rows.pop(name, None)
+        err.print(f"[{'finished' if ok else 'FAILED'}] {name} in {seconds:.1f} s", markup=False)
+
+    def refresh(self) -> None:
+        if self.live is not None:
+            self.live.update(self._table())
+
+    def _table(self) -> Table:
+        from rich.text import Text
+        table = Table.grid(padding=(0, 2))
+        for name, (t0, last) in self.rows.items():
+            table.add_row(Text(name, style="bold"), f"{(time.perf_counter() - t0) / 60:4.1f} min", Text(last[-120:]))
+        return table
+
+
+def run_side_by_side(stages: list[Stage], report: Reproduction, cores: int, logs: Path) -> None:
+    """Run the stages not done, each in a child process once the stages it needs are done, as many
+    at once as their CPUs fit in `cores` (first in ledger order, then any later one that fits; one
+    that needs more than `cores` runs alone). Each stage's files depend only on its arguments, so
+    the artifacts are those of a one-at-a-time run. A failed stage stops the others (they keep
+    what they finished) and the run, with its error."""
+    import queue
+    todo, running, lines = report.pending(stages), [], queue.Queue()
+    with StageBoard() as board:
+        try:
+            while todo or running:
+                free = cores - sum(min(p.stage.cpus, cores) for p in running)
+                for s in [s for s in todo if all(report.done(n) for n in s.needs)]:
+                    if min(s.cpus, cores) <= free:
+                        running.append(StageProcess(s, logs / f"{s.name.replace(' ', '-')}.log", lines))
+                        todo.remove(s)
+                        free -= min(s.cpus, cores)
+                        board.started(s.name)
+                if not running:
+                    raise KitError(f"stages wait on stages that are not in the run: {', '.join(s.name for s in todo)}")
+                _show_lines(board, lines, wait_s=0.25)
+                for p in [p for p in running if p.proc.poll() is not None]:
+                    p.reader.join()
+                    _show_lines(board, lines)
+                    running.remove(p)
+                    ok = p.proc.returncode == 0
+                    report.record(p.stage.name, p.seconds, ok)
+                    board.ended(p.stage.name, p.seconds, ok)
+                    if not ok:
+                        raise KitError(f"stage '{p.stage.name}' failed ({p.last or f'exit code {p.proc.returncode}'}); "
+                                       f"its output: {p.log}; rerun to resume")
+        except BaseException as exc:  # Ctrl-C, SIGTERM or a failed stage: the others stop cleanly
+            sig = signal.SIGINT if isinstance(exc, KeyboardInterrupt) else signal.SIGTERM
+            for p in running:
+                p.stop(sig)
+                report.record(p.stage.name, p.seconds, False)
+            raise
+
+
+def _show_lines(board: StageBoard, lines: Any, wait_s: float = 0.0) -> None:
+    """Show the stages' output lines queued so far (waiting up to wait_s for the first one)."""
+    import queue
+    with contextlib.suppress(queue.Empty):
+        board.line(*(lines.get(timeout=wait_s) if wait_s else lines.get_nowait()))
+        while True:
+            board.line(*lines.get_nowait())
+    board.refresh()
 
 
 def ray_connect(address: str) -> Any:
@@ -3642,7 +3903,7 @@ def run_on_ray(ray: Any, stages: list[Stage], report: Reproduction, info: dict[s
         if not ready and not running:
             raise KitError(f"stages wait on stages that are not in the run: {', '.join(s.name for s in todo)}")
         for s in ready:
-            ref = task.options(num_cpus=s.cpus, num_gpus=s.gpus, runtime_env=env).remote(s.kind, s.args, cwd, s.cpus)
+            ref = task.options(num_cpus=s.cpus, num_gpus=s.gpus, runtime_env=env).remote(s.kind, s.args, cwd)
             running[ref] = s
             todo.remove(s)
             err.print(f"[ray] started {s.name} ({s.cpus} CPUs, {s.gpus:g} GPUs)", markup=False)
@@ -3676,31 +3937,54 @@ def reproduce_cmd(
     sets: list[str] = SetOpt,
     ray_address: str | None = typer.Option(None, "--ray", help="run the stages as Ray tasks: ADDRESS of a "
                                            "cluster, 'auto' (the running one) or 'local' (start one here)"),
-    train_cpus: int = typer.Option(available_cores(), "--train-cpus", min=1,
-                                   help="CPUs (torch threads) per training stage; default: this machine's cores"),
+    train_cpus: int | None = typer.Option(None, "--train-cpus", min=1,
+                                          help="torch threads per training stage: sets the config's train_threads "
+                                               "(so the models' bytes follow it); default: the profile's"),
     train_gpus: float = typer.Option(0.0, "--train-gpus", min=0.0, help="GPUs per training stage (Ray only)"),
+    cores: int = typer.Option(available_cores(), "--cores", min=1,
+                              help="cores a local run keeps busy: stages run side by side while their CPUs fit "
+                                   "(a training: train_threads, an evaluation: --workers); 1: one at a time, here"),
 ) -> None:
     """From nothing to the paper's tables: train the four learned methods (train_seeds runs each),
     evaluate all six, write tables, figure, GIFs, training curves and report.json. A rerun skips
-    finished stages. With --ray, independent stages run at once as Ray tasks: the same files."""
-    overrides = {"device": device, "total_updates": updates, "command_budget": budget, **parse_sets(sets)}
+    finished stages. Stages run side by side where the cores allow (or as Ray tasks with --ray):
+    the same files whatever the parallelism."""
+    overrides = {"device": device, "total_updates": updates, "command_budget": budget, "train_threads": train_cpus,
+                 **parse_sets(sets)}
     if train_gpus and ray_address is None:
         raise KitError("--train-gpus needs --ray (a local run trains on the config's device)")
-    stages = reproduce_stages(config, out, work, seed, episodes, workers, overrides, train_cpus, train_gpus)
+    stages = reproduce_stages(config, out, work, seed, episodes, workers, overrides, train_gpus)
     ray = info = None
     if ray_address is not None:  # connect and check the cluster before anything is written
         ray = ray_connect(ray_address)
         info = ray_capacity(ray, stages, ray_address)
     with hold_run_dir(out):
-        report = Reproduction(out, config, stages)
-        if ray is None:
+        report = Reproduction(out, config, stages, cores if ray is None else None)
+        if ray is not None:
+            run_on_ray(ray, stages, report, info)
+        elif cores == 1:
             for s in report.pending(stages):
                 report.run_here(s)
         else:
-            run_on_ray(ray, stages, report, info)
+            run_side_by_side(stages, report, cores, work / "logs")
         report.finish({m: load_config(config, m, overrides) for m in METHODS})
     out_console.print((out / "tables.md").read_text(), markup=False, highlight=False)
-    out_console.print(f"reproduced in {report.total_s / 60:.1f} min of stage time; wrote {out}/")
+    wall = report.report["wall_seconds"]["total"]
+    out_console.print(f"reproduced in {wall / 60:.1f} min of wall-clock time ({report.total_s / 60:.1f} min of "
+                      f"stage time); wrote {out}/")
+
+
+@app.command("stage", hidden=True)
+def stage_cmd(kind: str = typer.Argument(..., help="a stage kind"),
+              args: str = typer.Argument(..., help="its arguments, JSON")) -> None:
+    """Run one stage of reproduce: what a side-by-side run starts in each child process."""
+    if kind not in STAGE_KINDS:
+        raise KitError(f"unknown stage kind '{kind}' (choose from: {', '.join(STAGE_KINDS)})")
+    try:
+        parsed = json.loads(args)
+    except json.JSONDecodeError as exc:
+        raise KitError(f"stage arguments are not JSON ({exc})") from None
+    run_stage(kind, parsed)
 
 
 @app.command("curves")
@@ -3724,8 +4008,8 @@ def bench_cmd(
                                 help="timed updates per paper network, 5x as many for the cpu one and 10x "
                                      "as many training steps of the cpu profile (0: skip)"),
 ) -> None:
-    """Benchmark the environment and the double-DQN update (medians)."""
-    threads = use_cores()
+    """Benchmark the environment, the double-DQN update and training steps, one run alone and as
+    many side by side as reproduce would run (medians; each training on its config's train_threads)."""
     sam = bench_env(load_config(None, "sam-vfm-sig"), steps)
     stcom = bench_env(load_config(None, "st-com"), steps)
     result: dict[str, Any] = {
@@ -3736,16 +4020,24 @@ def bench_cmd(
         "scans_per_step_stcom": round(stcom["scans_per_step"], 3),
         "steps": sam["steps"],
         "cpu_count": os.cpu_count(),
-        "torch_threads": threads,
+        "cores": available_cores(),
     }
     paper = load_config(None, "sam-vfm-sig")
     cpu_cfg = load_config(CONFIG_DIR / "cpu.toml", "sam-vfm-sig")
+    slots = max(available_cores() // cpu_cfg.train_threads, 1)
+    result.update(train_threads=cpu_cfg.train_threads, train_slots=slots, eval_threads=EVAL_THREADS)
     for key, c in (("replay_bytes_per_transition", paper), ("replay_bytes_per_transition_cpu", cpu_cfg)):
         result[key] = round(Replay(c.replay_size, c).nbytes / c.replay_size)
     if updates:
         result["update_s_cpu"] = round(bench_update(cpu_cfg, 5 * updates), 4)
         step_s = bench_train_step(cpu_cfg, 10 * updates)
         result["train_step_s"] = round(step_s, 4)
+        result["train_updates_per_s_alone"] = round(1 / step_s, 3)
+        if slots > 1:
+            side = bench_train_side_by_side(cpu_cfg, 10 * updates, slots)
+            result["train_step_s_side_by_side"] = [round(v, 4) for v in side]
+            step_s = float(np.median(side))
+        result["train_updates_per_s_machine"] = round(slots / step_s, 3)  # all slots busy
         # what a cpu-profile run costs: the random phase at the env's speed, then one update per step
         run_s = cpu_cfg.learning_starts * sam["step_ms"] / 1e3 + cpu_cfg.total_updates * step_s
         result["train_run_min_cpu_predicted"] = round(run_s / 60, 1)

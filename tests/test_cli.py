@@ -117,6 +117,24 @@ def test_render_writes_a_gif(tmp_path, tiny):
     assert not (frames[0] == frames[len(frames) // 2]).all()  # and it moves
 
 
+def train_model_bytes(out: Path, threads: int, cores: set[int] | None) -> bytes:
+    """A short smoke training with `threads` torch threads, on the given cores only (None: all)."""
+    pin = (lambda: __import__("os").sched_setaffinity(0, cores)) if cores else None
+    p = subprocess.run([sys.executable, str(ROOT / "vfm.py"), "train", "-m", "sam-vfm-sig", "-c", str(SMOKE),
+                        "--updates", "12", "--set", f"train_threads={threads}", "-o", str(out)],
+                       capture_output=True, text=True, cwd=ROOT, timeout=300, preexec_fn=pin)
+    assert p.returncode == 0, p.stderr
+    assert f"train_threads = {threads}" in (out / "config.toml").read_text()  # part of the resolved config
+    return (out / "model.pt").read_bytes()
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_a_training_writes_the_same_model_bytes_on_one_core_and_on_all(tmp_path, threads):
+    """The thread count is the config's, not the machine's: pinned to one core (taskset -c 0) or
+    free on every core, the same model (the old code followed the core count: different bytes)."""
+    assert train_model_bytes(tmp_path / "one", threads, {0}) == train_model_bytes(tmp_path / "all", threads, None)
+
+
 def test_bench_json_has_the_fields():
     p = run("bench", "--json", "--steps", "20", "--updates", "0")
     assert p.returncode == 0, p.stderr
@@ -126,6 +144,8 @@ def test_bench_json_has_the_fields():
     # the paper's 128 px fp32 inputs take more room than the cpu profile's 64 px bf16 ones
     assert 0 < data["replay_bytes_per_transition_cpu"] < data["replay_bytes_per_transition"] / 4
     assert "train_step_s" not in data  # --updates 0 skips every network timing
+    assert data["train_threads"] == 1 and data["eval_threads"] == 1  # what the trainings and evaluations use
+    assert data["train_slots"] == max(data["cores"] // data["train_threads"], 1)
 
 
 def test_bench_train_step_times_whole_training_steps(monkeypatch):
@@ -138,6 +158,11 @@ def test_bench_train_step_times_whole_training_steps(monkeypatch):
     # each timed step is an env step plus an update: the warm-up and the 4 timed ones
     assert len(updates) == 4 + vfm.BENCH_WARMUP_UPDATES
     assert len(env_steps) >= len(updates)
+
+
+def test_bench_times_trainings_side_by_side():
+    medians = vfm.bench_train_side_by_side(vfm.load_config(SMOKE, "sam-vfm-sig"), 3, 2)
+    assert len(medians) == 2 and all(m > 0 for m in medians)
 
 
 def test_bench_update_measures_a_real_update():

@@ -17,6 +17,7 @@ SMOKE = ROOT / "configs" / "smoke.toml"
 
 SMOKE_ARGS = ["reproduce", "--config", str(SMOKE), "--out", "art", "--work", "work", "--episodes", "2",
               "--workers", "1", "--updates", "3", "--budget", "12", "--set", "train_seeds=2"]
+ONE_AT_A_TIME = ["--cores", "1"]  # every stage in this process, in ledger order
 RUNS = [f"{m}-t{k}" for m in vfm.LEARNED_METHODS for k in (1000, 1001)]  # two training runs per method
 
 
@@ -29,9 +30,10 @@ def run_in(folder: Path, args: list[str]) -> int:
 
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory) -> Path:
-    """One local smoke reproduce (2 training seeds, 3 updates, 2 rooms), shared by the tests below."""
+    """One local smoke reproduce (2 training seeds, 3 updates, 2 rooms), one stage at a time, shared
+    by the tests below."""
     folder = tmp_path_factory.mktemp("local")
-    assert run_in(folder, SMOKE_ARGS) == 0
+    assert run_in(folder, SMOKE_ARGS + ONE_AT_A_TIME) == 0
     return folder
 
 
@@ -52,13 +54,80 @@ def test_reproduce_writes_everything_and_a_rerun_skips_finished_stages(smoke_run
     assert list(report["stages"])[:2] == ["train sam-vfm-sig-t1000", "train sam-vfm-sig-t1001"]
     assert report["packages"]["torch"].startswith("2.13.0") and set(report["config_sha256"]) == set(vfm.METHODS)
     assert "ray" not in report
+    wall = report["wall_seconds"]  # the run's wall-clock time and each phase's
+    assert set(wall) == {"total", "train", "eval", "outputs"} and 0 < wall["train"] < wall["total"]
+    assert report["machine"]["train_threads"] == [1] and report["machine"]["cores_used"] == 1
     tables = (out / "tables.md").read_bytes()
     capsys.readouterr()
     t = time.perf_counter()
-    assert run_in(smoke_run, SMOKE_ARGS) == 0
+    assert run_in(smoke_run, SMOKE_ARGS + ONE_AT_A_TIME) == 0
     assert time.perf_counter() - t < 20
     assert capsys.readouterr().err.count("[done]") == len(report["stages"])
     assert (out / "tables.md").read_bytes() == tables
+
+
+def test_a_finished_training_stage_keeps_its_records_and_drops_what_only_a_resume_needs(smoke_run, capsys):
+    run = smoke_run / "work" / "sam-t1000"
+    assert (run / "model.pt").is_file() and not (run / "checkpoint.pt").exists()
+    mark = json.loads((run / vfm.FINISHED_MARK).read_text())
+    assert mark["dropped"][0] == "checkpoint.pt" and mark["kept"] == ["models/u000003.pt"]
+    assert sorted(p.name for p in (run / "models").glob("*.pt")) == ["u000003.pt"]  # the validated one
+    # training into it again would start over and overwrite its records: refused, nothing touched
+    log = (run / "train.jsonl").read_bytes()
+    capsys.readouterr()
+    assert vfm.main(["train", "-m", "sam", "-c", str(SMOKE), "--updates", "3", "--set", "command_budget=12",
+                     "-o", str(run)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "resume checkpoint was dropped" in err
+    assert (run / "train.jsonl").read_bytes() == log
+
+
+def same_files_but_clocks(a: Path, b: Path) -> None:
+    """Two artifacts folders hold the same files, byte for byte, but for what a clock writes."""
+    names = sorted(str(p.relative_to(a)) for p in a.rglob("*") if p.is_file() and p.name != ".lock")
+    assert names == sorted(str(p.relative_to(b)) for p in b.rglob("*") if p.is_file() and p.name != ".lock")
+    for name in names:
+        if name.endswith("train.jsonl"):
+            assert train_log_without_clock(a / name) == train_log_without_clock(b / name), name
+        elif name != "report.json":
+            assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    ours, theirs = (json.loads((d / "report.json").read_text()) for d in (a, b))
+    assert ({k: v["done"] for k, v in ours["stages"].items()}.items()
+            == {k: v["done"] for k, v in theirs["stages"].items()}.items())
+    assert list(ours["stages"]) == list(theirs["stages"])
+
+
+def test_stages_side_by_side_write_what_one_at_a_time_writes(smoke_run, tmp_path, capsys):
+    """Two cores: trainings (1 thread each) and evaluations (1 worker) run two at a time, each in a
+    child process with its own log and one progress line at a time: the same artifacts."""
+    assert run_in(tmp_path, SMOKE_ARGS + ["--cores", "2"]) == 0
+    same_files_but_clocks(smoke_run / "art", tmp_path / "art")
+    err = capsys.readouterr().err
+    assert err.count("[started] ") == err.count("[finished] ") == 8 + 6 + 1 + 6 + 1
+    assert "[train sam-t1000] train sam:" in err  # each output line names its stage
+    assert "eval sam" in (tmp_path / "work" / "logs" / "eval-sam.log").read_text()
+    report = json.loads((tmp_path / "art" / "report.json").read_text())
+    assert report["machine"]["cores_used"] == 2
+    stage_s = sum(s["seconds"] for s in report["stages"].values())
+    assert report["wall_seconds"]["train"] < sum(report["stages"][f"train {r}"]["seconds"] for r in RUNS)
+    assert report["wall_seconds"]["total"] < stage_s  # stages overlapped
+
+
+def test_a_failed_stage_side_by_side_is_one_line_and_a_rerun_resumes(tmp_path, capsys):
+    art = tmp_path / "art"
+    (art / "models").mkdir(parents=True)
+    (art / "rand-seed9").mkdir()
+    (art / "rand-seed9" / "episodes.jsonl").write_text("not a record\n")  # the rand evaluation will refuse it
+    args = SMOKE_ARGS + ["--cores", "2", "--set", "train_seeds=1"]
+    assert run_in(tmp_path, args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("vfm.py: error: stage 'eval rand' failed (vfm.py: error: ")
+    report = json.loads((art / "report.json").read_text())
+    assert report["stages"]["eval rand"]["done"] is False
+    (art / "rand-seed9" / "episodes.jsonl").unlink()
+    assert run_in(tmp_path, args) == 0
+    report = json.loads((art / "report.json").read_text())
+    assert all(s["done"] for s in report["stages"].values())
 
 
 def test_a_ray_cluster_that_cannot_be_reached_is_one_line_before_anything_is_written(tmp_path, capfd, monkeypatch):
@@ -109,7 +178,7 @@ def test_a_stage_no_ray_node_can_hold_is_refused_before_anything_is_written(ray_
 def test_an_interrupted_stage_resumes(tmp_path, monkeypatch):
     out, work = tmp_path / "art", tmp_path / "work"
     args = ["reproduce", "--config", str(SMOKE), "--out", str(out), "--work", str(work), "--episodes", "3",
-            "--workers", "1", "--updates", "2", "--budget", "10"]
+            "--workers", "1", "--updates", "2", "--budget", "10"] + ONE_AT_A_TIME
     real = vfm.run_episode
     calls = {"n": 0}
 

@@ -192,11 +192,14 @@ def test_set_options_are_read_as_toml_values_and_checked_like_a_config():
     assert got == {"lr": 0.001, "use_vfm": False, "penalty": "none", "label": "x-1", "net_width": 16}
     assert vfm.parse_sets(["lr=1"]) == {"lr": 1.0}  # an int for a float field, as in a TOML file
     for bad, needle in [(["lr"], "KEY=VALUE"), (["nope=1"], "unknown field 'nope'"),
-                        (["method=sam"], "--method"), (["net_width=wide"], "expected int")]:
+                        (["method=sam"], "--method"), (["net_width=wide"], "expected int"),
+                        (["train_threads=1.5"], "expected int")]:
         with pytest.raises(vfm.KitError, match=needle):
             vfm.parse_sets(bad)
     with pytest.raises(vfm.KitError, match="names another method"):
         vfm.load_config(None, "sam-vfm-sig", vfm.parse_sets(["label=sam"]))
+    with pytest.raises(vfm.KitError, match="'train_threads' = 0: must be >= 1"):
+        vfm.load_config(None, "sam", vfm.parse_sets(["train_threads=0"]))
     with pytest.raises(vfm.KitError, match="label"):
         vfm.load_config(None, "sam-vfm-sig", vfm.parse_sets(["label=Has Spaces"]))
     assert vfm.load_config(None, "sam").label == "sam"  # the default label is the method's name
