@@ -16,9 +16,11 @@ in a PyBullet room explores until it sees a target cube. Sections, in data-flow 
                                 loop, selection
   evaluation and tables         seeded evaluation, records, Tables 4.1-4.4 and Figure 4.1
   rendering                     GIFs of episodes, training curves
-  benchmark                     env step, update and whole training-step timings
-  CLI                           train, eval, render, tables, paper-tables, reproduce (its stages, here
-                                or as Ray tasks, and its ledger), curves, bench
+  benchmark                     env step, update and whole training-step timings (one run alone and
+                                runs side by side)
+  CLI                           train, eval, render, tables, paper-tables, reproduce (its stages, one at
+                                a time here, side by side in child processes or as Ray tasks, and its
+                                ledger), curves, bench
 
 `python vfm.py --help` lists the commands.
 """

@@ -76,7 +76,7 @@ def test_a_finished_training_stage_keeps_its_records_and_drops_what_only_a_resum
     log = (run / "train.jsonl").read_bytes()
     capsys.readouterr()
     assert vfm.main(["train", "-m", "sam", "-c", str(SMOKE), "--updates", "3", "--set", "command_budget=12",
-                     "-o", str(run)]) == 2
+                     "--set", "train_seeds=2", "-o", str(run)]) == 2  # (the stage's very config)
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "resume checkpoint was dropped" in err
     assert (run / "train.jsonl").read_bytes() == log
