@@ -3289,7 +3289,8 @@ def _evaluate_held(factories: list[PolicyFactory], seed: int, episodes: int, out
     if done:
         err.print(f"resuming {out}: {done} of {total} episode(s) already done")
     with _progress_bar() as progress:
-        task = progress.add_task(f"eval {cfg.label}", total=total, completed=done, note="")
+        task = progress.add_task(f"eval {cfg.label} ({workers} worker(s), {EVAL_THREADS} torch thread each)",
+                                 total=total, completed=done, note="")
         t0, count = time.perf_counter(), [done, done]  # started at, done now
 
         def on_episode(rec: dict[str, Any]) -> None:
