@@ -577,7 +577,6 @@ class World:
         self.xy = np.zeros(2)
         self.yaw = 0.0
         self.body_stale = False  # the robot body lags the pose (synced before a contact query needs it)
-        self.clear: tuple[float, float, float] = (0.0, 0.0, -1.0)  # (x, y, r): no contact within r of (x, y)
         n = cfg.sensor_rays
         self.ray_offsets = np.deg2rad(np.linspace(-cfg.sensor_fov_deg / 2, cfg.sensor_fov_deg / 2, n))
 
@@ -602,7 +601,7 @@ class World:
         # what the robot can touch, as axis-aligned squares (centre x, y, half side): see clearance_m
         self.squares = [(float(x), float(y), cfg.obstacle_size_m / 2) for x, y in room.obstacles]
         self.squares.append((float(room.target[0]), float(room.target[1]), cfg.target_size_m / 2))
-        self.clear = (0.0, 0.0, -1.0)
+        self.clear = (0.0, 0.0, -1.0)  # (x, y, r): no contact is possible within r of (x, y); none known yet
         th = cfg.target_size_m / 2
         self.target_id = c.createMultiBody(
             0, c.createCollisionShape(pb.GEOM_BOX, halfExtents=[th, th, th]),
@@ -3142,21 +3141,17 @@ def bench_env(cfg: Config, steps: int, seed: int = 0) -> dict[str, float]:
 
 def bench_update(cfg: Config, repeats: int) -> float:
     """Median seconds of one double-DQN update (batch and train_threads from the config) after a warm-up update."""
-    with torch_threads(cfg.train_threads):
-        return _bench_update(cfg, repeats)
-
-
-def _bench_update(cfg: Config, repeats: int) -> float:
     device = pick_device(cfg.device)
     learner = Learner(cfg, device)
     replay = fill_replay(cfg, max(2 * cfg.batch_size, 64), room_seed=0)
     rng = np.random.default_rng(0)
     times = []
-    for _ in range(repeats + 1):
-        idx = replay.sample(rng, cfg.batch_size)
-        t = time.perf_counter()
-        learner.update(replay, idx)
-        times.append(time.perf_counter() - t)
+    with torch_threads(cfg.train_threads):
+        for _ in range(repeats + 1):
+            idx = replay.sample(rng, cfg.batch_size)
+            t = time.perf_counter()
+            learner.update(replay, idx)
+            times.append(time.perf_counter() - t)
     return float(np.median(times[1:]))
 
 
@@ -3215,6 +3210,25 @@ def bench_train_side_by_side(cfg: Config, steps: int, runs: int) -> list[float]:
             if p.is_alive():
                 p.kill()
     return sorted(medians)
+
+
+def bench_networks(cpu_cfg: Config, paper: Config, updates: int, slots: int, env_step_ms: float) -> dict[str, Any]:
+    """bench's network timings: the cpu profile's update, its training step alone and `slots` runs
+    side by side (what reproduce runs), the predicted run length, and the paper network's update."""
+    result: dict[str, Any] = {"update_s_cpu": round(bench_update(cpu_cfg, 5 * updates), 4)}
+    step_s = bench_train_step(cpu_cfg, 10 * updates)
+    result.update(train_step_s=round(step_s, 4), train_updates_per_s_alone=round(1 / step_s, 3))
+    if slots > 1:
+        side = bench_train_side_by_side(cpu_cfg, 10 * updates, slots)
+        result["train_step_s_side_by_side"] = [round(v, 4) for v in side]
+        step_s = float(np.median(side))
+    result["train_updates_per_s_machine"] = round(slots / step_s, 3)  # all slots busy
+    # what a cpu-profile run costs: the random phase at the env's speed, then one update per step
+    run_s = cpu_cfg.learning_starts * env_step_ms / 1e3 + cpu_cfg.total_updates * step_s
+    result["train_run_min_cpu_predicted"] = round(run_s / 60, 1)
+    result["update_s_paper_bf16"] = round(bench_update(dataclasses.replace(paper, precision="bf16"), updates), 3)
+    result["update_s_paper_fp32"] = round(bench_update(paper, updates), 3)
+    return result
 
 
 # =====================================================================================
@@ -3630,10 +3644,10 @@ class Reproduction:
         self.report["profile"] = str(config)
         for s in stages:  # the ledger lists the stages in the local run's order, however they run
             self.report["stages"].setdefault(s.name, {"done": False, "seconds": 0.0})
-        self.phase_of = {s.name: STAGE_PHASES.get(s.kind, "outputs") for s in stages}
+        self.phase_of = {s.name: STAGE_PHASES[s.kind] for s in stages}
         self.wall_before = dict(self.report.get("wall_seconds", {}))  # earlier invocations' wall-clock
         self.started = time.perf_counter()
-        self.spans: list[tuple[str, float, float | None]] = []  # (phase, start, end): this invocation's stages
+        self.spans: list[tuple[str, float, float]] = []  # (phase, start, end): this invocation's stages
 
     def done(self, name: str) -> bool:
         """Whether a stage has finished (in this run or an earlier one)."""
@@ -3663,6 +3677,14 @@ class Reproduction:
                 reach = max(reach, b)
             wall[phase] = covered
         return {k: round(v + self.wall_before.get(k, 0.0), 2) for k, v in wall.items()}
+
+    def ready(self, todo: list[Stage], running: Any) -> list[Stage]:
+        """The stages of `todo` whose needs are done; KitError when none is and nothing runs (they
+        wait on stages that are not in the run)."""
+        ready = [s for s in todo if all(self.done(n) for n in s.needs)]
+        if not ready and not running:
+            raise KitError(f"stages wait on stages that are not in the run: {', '.join(s.name for s in todo)}")
+        return ready
 
     def pending(self, stages: list[Stage]) -> list[Stage]:
         """The stages still to run, in order; the finished ones are named as done."""
@@ -3706,6 +3728,7 @@ class Reproduction:
     def _save(self) -> None:
         self.report["wall_seconds"] = self.wall_seconds()
         atomic_write_text(self.path, json.dumps(self.report, indent=2) + "\n")
+
 
 class StageProcess:
     """A stage run as `vfm.py stage KIND ARGS` in a child process of its own session (a Ctrl-C
@@ -3805,18 +3828,17 @@ def run_side_by_side(stages: list[Stage], report: Reproduction, cores: int, logs
     what they finished) and the run, with its error."""
     import queue
     todo, running, lines = report.pending(stages), [], queue.Queue()
+    takes = lambda s: min(s.cpus, cores)  # noqa: E731  (a stage bigger than the machine runs alone)
     with StageBoard() as board:
         try:
             while todo or running:
-                free = cores - sum(min(p.stage.cpus, cores) for p in running)
-                for s in [s for s in todo if all(report.done(n) for n in s.needs)]:
-                    if min(s.cpus, cores) <= free:
+                free = cores - sum(takes(p.stage) for p in running)
+                for s in report.ready(todo, running):
+                    if takes(s) <= free:
                         running.append(StageProcess(s, logs / f"{s.name.replace(' ', '-')}.log", lines))
                         todo.remove(s)
-                        free -= min(s.cpus, cores)
+                        free -= takes(s)
                         board.started(s.name)
-                if not running:
-                    raise KitError(f"stages wait on stages that are not in the run: {', '.join(s.name for s in todo)}")
                 _show_lines(board, lines, wait_s=0.25)
                 for p in [p for p in running if p.proc.poll() is not None]:
                     p.reader.join()
@@ -3902,10 +3924,7 @@ def run_on_ray(ray: Any, stages: list[Stage], report: Reproduction, info: dict[s
     todo = report.pending(stages)
     running: dict[Any, Stage] = {}
     while todo or running:
-        ready = [s for s in todo if all(report.done(n) for n in s.needs)]
-        if not ready and not running:
-            raise KitError(f"stages wait on stages that are not in the run: {', '.join(s.name for s in todo)}")
-        for s in ready:
+        for s in report.ready(todo, running):
             ref = task.options(num_cpus=s.cpus, num_gpus=s.gpus, runtime_env=env).remote(s.kind, s.args, cwd)
             running[ref] = s
             todo.remove(s)
@@ -4032,20 +4051,7 @@ def bench_cmd(
     for key, c in (("replay_bytes_per_transition", paper), ("replay_bytes_per_transition_cpu", cpu_cfg)):
         result[key] = round(Replay(c.replay_size, c).nbytes / c.replay_size)
     if updates:
-        result["update_s_cpu"] = round(bench_update(cpu_cfg, 5 * updates), 4)
-        step_s = bench_train_step(cpu_cfg, 10 * updates)
-        result["train_step_s"] = round(step_s, 4)
-        result["train_updates_per_s_alone"] = round(1 / step_s, 3)
-        if slots > 1:
-            side = bench_train_side_by_side(cpu_cfg, 10 * updates, slots)
-            result["train_step_s_side_by_side"] = [round(v, 4) for v in side]
-            step_s = float(np.median(side))
-        result["train_updates_per_s_machine"] = round(slots / step_s, 3)  # all slots busy
-        # what a cpu-profile run costs: the random phase at the env's speed, then one update per step
-        run_s = cpu_cfg.learning_starts * sam["step_ms"] / 1e3 + cpu_cfg.total_updates * step_s
-        result["train_run_min_cpu_predicted"] = round(run_s / 60, 1)
-        result["update_s_paper_bf16"] = round(bench_update(dataclasses.replace(paper, precision="bf16"), updates), 3)
-        result["update_s_paper_fp32"] = round(bench_update(paper, updates), 3)
+        result.update(bench_networks(cpu_cfg, paper, updates, slots, sam["step_ms"]))
     if as_json:
         print(json.dumps(result))
         return
