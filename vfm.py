@@ -29,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import fcntl
+import functools
 import json
 import math
 import os
@@ -124,6 +125,8 @@ class Config:
     collision_penalty: float = 15000.0  # reward for a collision or no movement (replaces the step's)
     idle_is_no_movement: bool = False  # a command that goes nowhere and sees almost nothing new (a turn in a
     # corner) also gets collision_penalty, as the stuck metric counts it (the paper: only no movement does)
+    mask_idle: bool = True  # no action the plan says is idle (ends < 1 cm away, can reveal < 10 new px): README
+    # Deviations 23 (the paper masks nothing of the kind); false gives the masks of earlier versions
     command_budget: int = 500  # commands before an evaluation episode is truncated and counted as failed
     train_command_budget: int = 500  # commands before a training episode is cut (bootstrapped, not terminal)
     # --- policy ---
@@ -132,6 +135,8 @@ class Config:
     # --- network ---
     net_width: int = 64  # channels of the first ResNet-18 stage (64 = the paper; stages are 1x,2x,4x,8x)
     net_input_px: int = 128  # the 128 px state is resized to this for the network (128 = the paper)
+    head_leak: float = 0.0  # negative slope of the spatial head's hidden ReLUs (0 = the paper's ReLU); > 0 keeps a
+    # region where every unit of a narrow head is off from being one exact value, the head's bias (README Deviations 24)
     precision: str = "fp32"  # "fp32" or "bf16" (autocast; master weights stay fp32)
     device: str = "auto"  # "cpu", "cuda" or "auto" (cuda when available)
     train_threads: int = 1  # torch threads of a training run: its bytes depend on it, so it is config, not the
@@ -162,6 +167,8 @@ class Config:
     select_every: int = 7000  # the saved models at multiples of this many updates are validated, and the last
     select_seed: int = 1  # room seed of the validation episodes (seed 1: the validation set)
     select_episodes: int = 20  # validation rooms per validated model
+    gate_episodes: int = 100  # reproduce's final gate: rooms of select_seed every shipped model plays before any
+    # seed-9 evaluation (0 failures, stuck run < GATE_MAX_STREAK, plateau <= GATE_PLATEAU_MAX, or the run stops); 0: none
     select_criterion: str = "grer-clean"  # among healthy validated models: lowest GRER of the clean ones (no
     # failure, longest stuck run < SELECT_MAX_STREAK; else fewest failures, then the shorter such run, then GRER;
     # ties go to the later model); "grer-no-failures": the same without the streak; "last": the last healthy
@@ -195,13 +202,14 @@ FIELD_RULES: list[tuple[tuple[str, ...], Callable[[Any], bool], str]] = [
      lambda v: _finite_number(v) and v > 0, "must be a positive number"),
     (("obstacle_gap_m", "min_target_distance_m", "collision_penalty", "momentum", "weight_decay",
       "grad_clip"), lambda v: _finite_number(v) and v >= 0, "must be a finite number >= 0"),
+    (("head_leak",), lambda v: _finite_number(v) and 0 <= v < 1, "must lie in [0, 1)"),
     (("gamma", "eps_start", "eps_end", "eval_epsilon"), lambda v: 0.0 <= v <= 1.0, "must lie in [0, 1]"),
     (("net_width", "total_updates", "replay_size", "batch_size", "target_update", "eps_steps",
       "checkpoint_every", "log_every", "qmap_every", "select_every", "select_episodes",
       "train_command_budget", "command_budget", "steering_directions", "train_seeds", "train_threads"),
      lambda v: v >= 1,
      "must be >= 1"),
-    (("obstacles_min", "train_seed", "select_seed"), lambda v: v >= 0, "must be >= 0"),
+    (("obstacles_min", "train_seed", "select_seed", "gate_episodes"), lambda v: v >= 0, "must be >= 0"),
     (("sensor_rays",), lambda v: v >= 2, "must be >= 2"),
     (("net_input_px",), lambda v: v in (16, 32, 64, 128), "must be one of 16, 32, 64, 128 (128 divided by a power of two)"),
     (("room_size_m",), lambda v: 1.0 <= v <= 20.0, "must lie in [1, 20] m"),
@@ -690,6 +698,7 @@ LOCAL_CENTRE_PX = LOCAL_PX // 2  # the robot sits at local pixel (64, 64), headi
 MAP_MARGIN_M = 0.75  # grid margin outside the room, so every rotated local crop stays inside it
 PLAN_HALF_PX = int(math.ceil(LOCAL_HALF_M * math.sqrt(2) * PIXELS_PER_M)) + 1  # planning window half-size
 DIST_CAP_M = 1.5  # shortest-path channel value for unreachable pixels
+NEAREST_BOX_PX = 16  # path_to looks for the reachable pixel nearest an unreachable goal in this box first
 PLAN_ALL_REACHABLE = np.ones((2 * PLAN_HALF_PX + 1,) * 2, bool)  # a window where nothing is sealed off
 PLAN_ALL_REACHABLE.setflags(write=False)
 UNKNOWN, FLOOR, OBSTACLE, TARGET = 0, 1, 2, 3  # overhead segmentation classes
@@ -792,6 +801,12 @@ class Maps:
         """Global (row, col) of world points (..., 2), clipped to the grid."""
         row, col = (np.floor(v).astype(np.int64) for v in self.to_grid(xy))
         return np.clip(row, 0, self.n - 1), np.clip(col, 0, self.n - 1)
+
+    def pixel_of(self, xy: np.ndarray) -> tuple[int, int]:
+        """to_px of one point, without numpy's per-call overhead (the same floor of the same floats)."""
+        row = math.floor((self.extent_m - float(xy[1])) * PIXELS_PER_M)
+        col = math.floor((float(xy[0]) + self.extent_m) * PIXELS_PER_M)
+        return min(max(row, 0), self.n - 1), min(max(col, 0), self.n - 1)
 
     def to_world(self, row: np.ndarray, col: np.ndarray) -> np.ndarray:
         """World (x, y) of pixel centres."""
@@ -909,6 +924,8 @@ class Maps:
         c0 = min(max(col - PLAN_HALF_PX, 0), self.n - size)
         blocked, start = self.passable(xy, r0, r0 + size, c0, c0 + size)
         self.plan_window, self.plan_blocked, self.plan_start = (r0, c0), blocked, start
+        self._finite: np.ndarray | None = None  # pixels with a path (path_to, made when first needed)
+        self._paths: dict[tuple[int, int], np.ndarray] = {}  # _corners of this plan
         self.plan_reach = PLAN_ALL_REACHABLE
         if not blocked.any():  # nothing known blocks: every straight line is clear, no search needed
             self.mcp, self.plan_costs = None, octile_distance(size, start)
@@ -920,11 +937,83 @@ class Maps:
             # face of a known obstacle is, what lies behind a wall or inside an obstacle is not.
             self.plan_reach = ndimage.binary_dilation(np.isfinite(self.plan_costs), structure=ROBOT_FOOTPRINT)
 
+    def lines_clear(self, goals_xy: np.ndarray) -> np.ndarray:
+        """For goals (G, 2): True where path_to drives straight there (no blocked pixel on the
+        draw_line from the robot's pixel to the goal's; its Bresenham pixels in closed form)."""
+        r0, c0 = self.plan_window
+        sr, sc = self.plan_start
+        gr, gc = self.to_px(goals_xy)
+        dr, dc = gr - r0 - sr, gc - c0 - sc
+        steep = np.abs(dr) > np.abs(dc)
+        major, minor = np.where(steep, np.abs(dr), np.abs(dc)), np.where(steep, np.abs(dc), np.abs(dr))
+        i = np.minimum(np.arange(int(major.max()) + 1)[None, :], major[:, None])  # the last pixel repeats
+        off = (2 * minor[:, None] * i + major[:, None]) // np.maximum(2 * major[:, None], 1)
+        rows = sr + np.sign(dr)[:, None] * np.where(steep[:, None], i, off)
+        cols = sc + np.sign(dc)[:, None] * np.where(steep[:, None], off, i)
+        return ~self.plan_blocked[rows, cols].any(axis=1)
+
+    def short_plans(self, xy: np.ndarray, yaw: float, goals: np.ndarray) -> tuple[np.ndarray, list[list[tuple[float, float]]]]:
+        """planned_turns of path_to + truncate_path (what plan_command plans) for goals (G, 2) near the
+        robot whose straight line is blocked: (travel, turns), the nearest reachable pixels found at once."""
+        r0, c0 = self.plan_window
+        gr, gc = self.to_px(goals)
+        gr, gc = gr - r0, gc - c0
+        if self._finite is None:
+            self._finite = np.isfinite(self.plan_costs)
+        sr, sc = self.plan_start
+        h = int(3 * max(np.abs(gr - sr).max(), np.abs(gc - sc).max())) + 2  # holds every pixel nearer a goal than the start
+        a0, b0 = max(sr - h, 0), max(sc - h, 0)
+        fr, fc = np.nonzero(self._finite[a0:sr + h + 1, b0:sc + h + 1])
+        d2 = (fr[None, :] + a0 - gr[:, None]) ** 2 + (fc[None, :] + b0 - gc[:, None]) ** 2
+        k = np.argmin(d2, axis=1)  # the first nearest in row-major order, as _nearest_finite finds it
+        reach = self._finite[gr, gc]
+        er, ec = np.where(reach, gr, fr[k] + a0), np.where(reach, gc, fc[k] + b0)
+        travel, legs = np.zeros(len(goals)), []
+        for n, (g, end) in enumerate(zip(goals, zip(er.tolist(), ec.tolist()))):
+            pts = self._corners(end)
+            last = g if reach[n] else pts[-1]
+            short_by = float(np.hypot(*(last - g)))
+            waypoints = truncate_path(xy, [*pts[:-1], last], max(ROBOT_RADIUS_M - short_by, 0.0))
+            travel[n], leg = planned_turns(xy, yaw, waypoints, g if not waypoints else None)
+            legs.append(leg)
+        return travel, legs
+
+    def _corners(self, end: tuple[int, int]) -> np.ndarray:
+        """World points of the shortest path's turns to a planning pixel, its end included (kept per
+        plan: the idle mask asks for the same ends many times)."""
+        if end not in self._paths:
+            path = np.array(self.mcp.traceback(end))  # (K, 2), from the start to `end`
+            if len(path) > 2:
+                turn = np.any(np.diff(path[1:], axis=0) != np.diff(path[:-1], axis=0), axis=1)
+                path = np.vstack([path[1:-1][turn], path[-1:]])
+            else:
+                path = path[-1:]
+            r0, c0 = self.plan_window
+            self._paths[end] = self.to_world(path[:, 0] + r0, path[:, 1] + c0)
+        return self._paths[end]
+
+    def _nearest_finite(self, gr: int, gc: int) -> tuple[int, int]:
+        """The planning pixel with a path nearest to (gr, gc), the first in row-major order among
+        equals: searched in a box around it first (the same answer when the nearest lies within the
+        box's half-size), the whole window otherwise."""
+        if self._finite is None:
+            self._finite = np.isfinite(self.plan_costs)
+        h = NEAREST_BOX_PX
+        r0, c0 = max(gr - h, 0), max(gc - h, 0)
+        for a, b, box in ((r0, c0, self._finite[r0:gr + h + 1, c0:gc + h + 1]), (0, 0, self._finite)):
+            rr, cc = np.nonzero(box)
+            if rr.size:
+                d2 = (rr + a - gr) ** 2 + (cc + b - gc) ** 2
+                k = int(np.argmin(d2))
+                if d2[k] <= h * h or box is self._finite:
+                    return int(rr[k] + a), int(cc[k] + b)
+        raise ValueError("no pixel of the planning window has a path")
+
     def path_to(self, goal_xy: np.ndarray) -> tuple[list[np.ndarray], float]:
         """Waypoints to the goal (straight if clear, else the 8-connected shortest path) and the
         distance from the path's end to the goal (non-zero when the goal itself is unreachable)."""
         r0, c0 = self.plan_window
-        gr, gc = (int(v) for v in self.to_px(goal_xy))
+        gr, gc = self.pixel_of(goal_xy)
         gr, gc = gr - r0, gc - c0
         size = self.plan_blocked.shape[0]
         if not (0 <= gr < size and 0 <= gc < size):
@@ -935,17 +1024,8 @@ class Maps:
             return [np.asarray(goal_xy, float)], 0.0
         end = (gr, gc)
         if not np.isfinite(self.plan_costs[gr, gc]):
-            finite = np.isfinite(self.plan_costs)
-            rr, cc = np.nonzero(finite)
-            k = int(np.argmin((rr - gr) ** 2 + (cc - gc) ** 2))
-            end = (int(rr[k]), int(cc[k]))
-        path = np.array(self.mcp.traceback(end))  # (K, 2), from the start to `end`
-        if len(path) > 2:
-            turn = np.any(np.diff(path[1:], axis=0) != np.diff(path[:-1], axis=0), axis=1)
-            path = np.vstack([path[1:-1][turn], path[-1:]])
-        else:
-            path = path[-1:]
-        pts = self.to_world(path[:, 0] + r0, path[:, 1] + c0)
+            end = self._nearest_finite(gr, gc)
+        pts = self._corners(end).copy()
         end_xy = pts[-1] if end != (gr, gc) else np.asarray(goal_xy, float)
         pts[-1] = end_xy
         return list(pts), float(np.hypot(*(end_xy - goal_xy)))
@@ -1012,18 +1092,210 @@ def valid_actions(overhead: np.ndarray, reachable: np.ndarray) -> np.ndarray:
 STEER_CHECK_M = 0.01  # a steering command's straight drive is checked against the known map every this far
 
 
-def steering_valid(maps: "Maps", xy: np.ndarray, yaw: float, directions: int, step_m: float) -> np.ndarray:
-    """Steering commands allowed in a pose: those whose straight drive stays out of the known
-    configuration space (it would bump a known obstacle: -collision_penalty, and at a wall two such
-    commands in turn were a loop); every one when none is left."""
+def steering_free(maps: "Maps", xy: np.ndarray, yaw: float, directions: int, length_m: float) -> np.ndarray:
+    """Steering headings whose straight drive of `length_m` stays out of the known configuration
+    space (a drive into it bumps a known obstacle: -collision_penalty, and at a wall two such commands
+    in turn were a loop)."""
     headings = yaw + 2 * np.pi * np.arange(directions) / directions
-    checks = math.ceil(step_m / STEER_CHECK_M)
-    along = np.arange(1, checks + 1) * (step_m / checks)  # metres ahead of each check
+    checks = math.ceil(length_m / STEER_CHECK_M)
+    along = np.arange(1, checks + 1) * (length_m / checks)  # metres ahead of each check
     pts = xy + along[None, :, None] * np.stack([np.cos(headings), np.sin(headings)], -1)[:, None, :]
     rows, cols = maps.to_px(pts)
-    ok = ~maps.cspace[rows, cols].any(axis=1)
-    return ok if ok.any() else np.ones(directions, bool)
+    return ~maps.cspace[rows, cols].any(axis=1)
 
+
+# --- idle commands (README Deviations 23): a command the plan says ends within STUCK_MOVE_M of its
+# start and whose scans cannot reveal IDLE_NEW_PX new pixels changes nothing but the visit counts, so
+# it is not an action. The bound is conservative: it never masks a command that can move or reveal.
+IDLE_NEAR_M = ROBOT_RADIUS_M + STUCK_MOVE_M + 1.0 / PIXELS_PER_M  # farther goals always move the robot
+# (a plan travels at least |goal| - max(radius, its shortfall), and the shortfall of a reachable goal
+# is under a radius plus half a pixel diagonal)
+LOCAL_GOAL_M = np.hypot(LOCAL_FWD_M, LOCAL_RIGHT_M)  # distance of each local pixel's centre from the robot
+LOCAL_NEAR = LOCAL_GOAL_M < IDLE_NEAR_M
+LOCAL_TURN_RAD = -np.arctan2(LOCAL_RIGHT_M, LOCAL_FWD_M)  # heading of each local pixel (left positive)
+
+
+def plan_command(maps: "Maps", xy: np.ndarray, yaw: float, action: int, cfg: Config) -> tuple[list[np.ndarray], np.ndarray | None]:
+    """The waypoints a command drives through (turning to face each first) and the point it turns to
+    face when it has none: what VfmEnv executes, and what the idle mask predicts from."""
+    if cfg.action == "steering":
+        heading = yaw + 2 * math.pi * action / cfg.steering_directions
+        return [xy + cfg.steering_step_m * np.array([math.cos(heading), math.sin(heading)])], None
+    goal = spatial_goal(xy, yaw, action)
+    path, short_by = maps.path_to(goal)
+    waypoints = truncate_path(xy, path, max(ROBOT_RADIUS_M - short_by, 0.0))
+    return waypoints, (goal if not waypoints else None)
+
+
+POSE_KEY_DIGITS = 9  # poses and plans equal to 1e-9 m (and rad) count as the same (VfmEnv._seen_idle)
+
+
+def plan_signature(waypoints: list[np.ndarray], face: np.ndarray | None) -> bytes:
+    """A plan as bytes: two plans with the same signature drive the same motion."""
+    pts = [*waypoints, *([face] if face is not None else [])]
+    return np.round(np.array(pts, float).reshape(-1), POSE_KEY_DIGITS).tobytes() + (b"f" if face is not None else b"")
+
+
+def turn_angle(start: float, target: float) -> float:
+    """The signed turn (radians, the shorter way) from one heading to another, as the robot turns."""
+    return (target - start + math.pi) % (2 * math.pi) - math.pi
+
+
+def planned_turns(xy: np.ndarray, yaw: float, waypoints: list[np.ndarray], face: np.ndarray | None) -> tuple[float, list[tuple[float, float]]]:
+    """Travel (m) and the turns (start, signed angle; radians relative to `yaw`) of a planned command."""
+    travel, here, heading, turns = 0.0, np.asarray(xy, float), 0.0, []
+    legs = [(w, True) for w in waypoints] + ([(face, False)] if face is not None else [])
+    for p, drive in legs:
+        d = p - here
+        if np.hypot(*d) < 1e-9:
+            continue
+        delta = turn_angle(heading, math.atan2(d[1], d[0]) - yaw)
+        turns.append((heading, delta))
+        heading += delta
+        if drive:
+            travel += float(np.hypot(*d))
+            here = p
+    return travel, turns
+
+
+
+HIT_SLACK_M = math.sqrt(0.5) / PIXELS_PER_M  # a hit pixel's centre lies within this of the point its ray marks
+VIEW_RHO_STEP_M = 0.0005  # radial resolution of the view tables (view_table)
+VIEW_BETA_STEP_RAD = math.radians(0.1)  # their angular resolution
+
+
+def sector_distance(px: np.ndarray, py: np.ndarray, half: float, radius: float) -> np.ndarray:
+    """Distance of points (px, py; apex at the origin, axis +x) to a circular sector of half-angle
+    `half` (< 90 degrees) and `radius`: 0 inside."""
+    r, ang = np.hypot(px, py), np.abs(np.arctan2(py, px))
+    ex, ey = math.cos(half), math.sin(half)
+    t = np.clip(px * ex + np.abs(py) * ey, 0.0, radius)
+    return np.where(ang <= half, np.maximum(r - radius, 0.0), np.hypot(px - t * ex, np.abs(py) - t * ey))
+
+
+@functools.lru_cache(maxsize=32)
+def view_table(half: float, radius: float, margin_m: float) -> np.ndarray:
+    """B[k]: the widest bearing off the heading (radians, seen from the robot's centre) of a point
+    k * VIEW_RHO_STEP_M from the centre that lies within margin_m of the sensor's sector (apex on the
+    front face), rounded up (to the wider neighbour row, plus an angular step); -1 where none does."""
+    rho = np.arange(0.0, SENSOR_OFFSET_M + radius + margin_m + 3 * VIEW_RHO_STEP_M, VIEW_RHO_STEP_M)
+    beta = np.arange(0.0, math.pi + VIEW_BETA_STEP_RAD, VIEW_BETA_STEP_RAD)
+    px, py = rho[:, None] * np.cos(beta) - SENSOR_OFFSET_M, rho[:, None] * np.sin(beta)
+    near = sector_distance(px, py, half, radius) <= margin_m + 1e-9
+    b = np.where(near.any(axis=1), np.where(near, beta, -1.0).max(axis=1), -1.0)
+    b = np.maximum(b, np.concatenate([b[1:], [-1.0]]))
+    return np.where(b >= 0, np.minimum(b + VIEW_BETA_STEP_RAD, math.pi), -1.0)
+
+
+def sensor_sectors(cfg: Config) -> tuple[tuple[float, float], tuple[float, float]]:
+    """(half-angle, radius) of what one scan can mark: pixel centres its rays pass (integrate_scan's
+    test), and the points its hits mark (pushed half a pixel into what they hit)."""
+    fov = math.radians(cfg.sensor_fov_deg)
+    return (fov / 2 + fov / (cfg.sensor_rays - 1) / 2, cfg.sensor_range_m), (fov / 2, cfg.sensor_range_m + 0.5 / PIXELS_PER_M)
+
+
+SHADOW_APEXES = 24  # sensor positions around the robot from which occlusion is judged (unseen_near)
+SHADOW_BIN_RAD = math.radians(0.5)  # angular bins of the depth maps seen from them
+SHADOW_SLACK_M = 1.0 / PIXELS_PER_M  # a pixel this far past the nearest known obstacle still counts as seen
+
+
+def hidden_everywhere(points: np.ndarray, obstacles: np.ndarray, xy: np.ndarray, yaw: float) -> np.ndarray:
+    """Points (P, 2) that known obstacle pixels (K, 2, centres; each blocking the rays within half a
+    pixel diagonal of it) hide from the sensor at every heading the robot could turn to here: obstacle
+    interiors and the shadows behind seen faces, which no scan from this spot can mark."""
+    hidden = np.ones(len(points), bool)
+    bins = int(round(2 * math.pi / SHADOW_BIN_RAD))
+    for phi in yaw + 2 * math.pi * np.arange(SHADOW_APEXES) / SHADOW_APEXES:
+        apex = xy + SENSOR_OFFSET_M * np.array([math.cos(phi), math.sin(phi)])
+        q = obstacles - apex
+        r = np.hypot(q[:, 0], q[:, 1])
+        w = np.arcsin(np.minimum(HIT_SLACK_M / np.maximum(r, 1e-9), 1.0))
+        lo = np.floor((np.arctan2(q[:, 1], q[:, 0]) - w) / SHADOW_BIN_RAD).astype(np.int64)
+        n = np.floor((np.arctan2(q[:, 1], q[:, 0]) + w) / SHADOW_BIN_RAD).astype(np.int64) - lo + 1
+        depth = np.full(bins, np.inf)
+        idx = np.repeat(lo, n) + (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n))
+        np.minimum.at(depth, idx % bins, np.repeat(r, n))
+        p = points - apex
+        b = np.floor(np.arctan2(p[:, 1], p[:, 0]) / SHADOW_BIN_RAD).astype(np.int64) % bins
+        hidden &= np.hypot(p[:, 0], p[:, 1]) > depth[b] + SHADOW_SLACK_M
+        if not hidden.any():
+            break
+    return hidden
+
+
+@dataclass
+class Unseen:
+    """The room pixels never seen (visit count 0) near a pose: where they lie from the robot (bearing
+    off its heading, distance), whether a hit on a known obstacle could mark them, and per pixel the
+    half-width of the headings from which a scan here could mark it (`half`; -1: none)."""
+
+    alpha: np.ndarray
+    rho: np.ndarray
+    by_hit: np.ndarray
+    half: np.ndarray
+
+
+def unseen_near(maps: "Maps", xy: np.ndarray, yaw: float, cfg: Config, moved: bool = False) -> Unseen:
+    """The Unseen pixels a command that stays within STUCK_MOVE_M of this pose could mark: turning on
+    the spot here (moved=False), or from anywhere within STUCK_MOVE_M (moved=True, a looser bound)."""
+    (vis_half, vis_r), (hit_half, hit_r) = sensor_sectors(cfg)
+    slack = STUCK_MOVE_M if moved else 0.0
+    vis, hit = view_table(vis_half, vis_r, slack), view_table(hit_half, hit_r, HIT_SLACK_M + slack)
+    reach_m = len(hit) * VIEW_RHO_STEP_M + STUCK_MOVE_M  # (a final scan from up to STUCK_MOVE_M on: reveal_bounds)
+    reach = int(math.ceil(reach_m * PIXELS_PER_M)) + 2
+    row, col = (int(v) for v in maps.to_px(xy))
+    r0, c0 = max(row - reach, 0), max(col - reach, 0)
+    win = (slice(r0, row + reach + 1), slice(c0, col + reach + 1))
+    rows, cols = np.nonzero(maps.room[win] & (maps.vfm[win] == 0))
+    known = ndimage.binary_dilation((maps.seg[win] == OBSTACLE) | (maps.seg[win] == TARGET), np.ones((3, 3), bool))
+    d = maps.to_world(rows + r0, cols + c0) - xy
+    rho = np.hypot(d[:, 0], d[:, 1])
+    k = (rho / VIEW_RHO_STEP_M).astype(np.int64)
+    by_hit = known[rows, cols]
+    half = np.where(k < len(vis), vis[np.minimum(k, len(vis) - 1)], -1.0)
+    half = np.where(by_hit & (k < len(hit)), np.maximum(half, hit[np.minimum(k, len(hit) - 1)]), half)
+    keep = (half >= 0) | (rho <= reach_m)
+    orow, ocol = np.nonzero((maps.seg[win] == OBSTACLE) | (maps.seg[win] == TARGET))
+    if orow.size and keep.any():
+        obstacles = maps.to_world(orow + r0, ocol + c0)
+        keep[keep] = ~hidden_everywhere(d[keep] + xy, obstacles, xy, yaw)
+    alpha = (np.arctan2(d[keep, 1], d[keep, 0]) - yaw + math.pi) % (2 * math.pi) - math.pi
+    return Unseen(alpha=alpha, rho=rho[keep], by_hit=by_hit[keep], half=half[keep])
+
+
+def reveal_bounds(u: Unseen, deltas: np.ndarray, travels: np.ndarray, cfg: Config) -> np.ndarray:
+    """For commands that turn on the spot by `deltas` (signed radians) and then drive `travels`
+    (< STUCK_MOVE_M) straight on: how many Unseen pixels their scans could mark, at most. The turn's
+    scans see what some heading it passes sees; the final scan, from up to `travel` further on, can add
+    a crescent beyond the range (points a shifted sector holds that the unshifted one does not lie
+    beyond its arc)."""
+    inside, never = np.abs(u.alpha) <= u.half, u.half < 0  # (never: only a drive's final scan reaches them)
+    first_left = np.where(inside, 0.0, np.where(never, np.inf, (u.alpha - u.half) % (2 * math.pi)))
+    first_right = np.where(inside, 0.0, np.where(never, np.inf, (-u.alpha - u.half) % (2 * math.pi)))
+    counts = np.where(deltas >= 0, np.searchsorted(np.sort(first_left), np.maximum(deltas, 0.0), side="right"),
+                      np.searchsorted(np.sort(first_right), np.maximum(-deltas, 0.0), side="right"))
+    (vis_half, vis_r), (hit_half, hit_r) = sensor_sectors(cfg)
+    far = u.rho >= vis_r - SENSOR_OFFSET_M  # only they can lie beyond the arc of some heading's sector
+    drive = np.flatnonzero((travels > 1e-9) & (counts < IDLE_NEW_PX))  # (the rest can reveal enough already)
+    if drive.size and far.any():
+        d, t = deltas[drive, None], travels[drive, None]
+        unturned = np.where(d >= 0, first_left[far] > d, first_right[far] > -d)  # not seen on the turn
+        b = u.alpha[far] - d
+        px, py = u.rho[far] * np.cos(b) - SENSOR_OFFSET_M - t, u.rho[far] * np.sin(b)
+        new = (sector_distance(px, py, vis_half, vis_r) <= 1e-9) | (
+            u.by_hit[far] & (sector_distance(px, py, hit_half, hit_r) <= HIT_SLACK_M))
+        counts[drive] += (unturned & new).sum(axis=1)
+    return counts
+
+
+def reveal_bound(u: Unseen, turns: list[tuple[float, float]]) -> int:
+    """How many Unseen pixels (with moved=True) a command's turns could bring into view: those within
+    `half` of some heading it passes, its first and last included."""
+    hit = np.abs(u.alpha) <= u.half
+    for start, delta in turns:
+        centre, width = start + delta / 2, abs(delta) / 2
+        hit |= np.abs((u.alpha - centre + math.pi) % (2 * math.pi) - math.pi) - width <= u.half
+    return int(hit.sum())
 
 def revisit_penalty(penalty: str, counts: np.ndarray, room_px: int, new_px: int = 0) -> float:
     """Penalty of one action from the updated visit counts f of its re-seen pixels (and its new ones).
@@ -1105,6 +1377,7 @@ RECORD_SCHEMA: dict[str, tuple[str, bool]] = {
     "found": ("flag", True), "failed": ("flag", True), "commands": ("count", True),
     "explored_px": ("count", True), "distance_m": ("amount", True), "grer": ("amount", True),
     "ce": ("number", False), "pe": ("number", False), "stuck_streak": ("count", False),
+    "mask_fallbacks": ("count", False),
 }
 RECORD_FIELDS = tuple(RECORD_SCHEMA)
 
@@ -1161,6 +1434,9 @@ class VfmEnv(gym.Env):
         self.distance_m = 0.0
         self.stuck_now = 0  # consecutive commands so far that went nowhere
         self.stuck_streak = 0  # the longest such run this episode
+        self.mask_fallbacks = 0  # states where every valid action was idle (action_mask kept them all)
+        self._mask: np.ndarray | None = None  # action_mask() of the current state
+        self._idle_seen: dict[tuple[float, float, float], dict[int, bytes]] = {}  # pose -> idle command -> its plan
         self.found = False
         self.done = False
         self.state: LocalState | None = None
@@ -1192,8 +1468,9 @@ class VfmEnv(gym.Env):
             raise RuntimeError("step() called on a finished episode; call reset()")
         if not self.action_space.contains(int(action)):
             raise ValueError(f"action {action!r} outside {self.action_space}")
-        start_xy = self.world.xy.copy()
-        motion = self._execute(int(action))
+        start_xy, pose = self.world.xy.copy(), self._pose_key()
+        plan = plan_command(self.maps, self.world.xy, self.world.yaw, int(action), self.cfg)
+        motion = self._execute(*plan)
         new_px, reseen = self.maps.end_action()
         self.commands += 1
         went_nowhere = float(np.hypot(*(self.world.xy - start_xy))) < STUCK_MOVE_M
@@ -1205,10 +1482,13 @@ class VfmEnv(gym.Env):
         # A turn on the spot that sees nothing new is as stuck as no movement (the corner loops of
         # the revisit penalties, README Deviations 22), but only the paper's reward is the default.
         idle = went_nowhere and new_px < IDLE_NEW_PX
+        if idle:  # the same plan from the same pose is idle again (the world is fixed; fewer pixels are new)
+            self._idle_seen.setdefault(pose, {})[int(action)] = plan_signature(*plan)
         failed_move = motion.collided or no_move or (self.cfg.idle_is_no_movement and idle)
         reward = step_reward(self.cfg, new_px, reseen, self.maps.room_px, failed_move)
         self.maps.plan_from(self.world.xy)
         self.state = self.maps.local_state(self.world.xy, self.world.yaw)
+        self._mask = None
         terminated = self.found
         truncated = not terminated and self.commands >= self.cfg.command_budget
         self.done = terminated or truncated
@@ -1242,12 +1522,91 @@ class VfmEnv(gym.Env):
         return decode_states(s.overhead, s.vfm if self.cfg.use_vfm else None, s.distance)
 
     def action_mask(self) -> np.ndarray:
-        """Valid actions: reachable spatial pixels not on a known obstacle or wall; steering commands
-        that do not drive into one."""
-        if self.cfg.action == "steering":
-            return steering_valid(self.maps, self.world.xy, self.world.yaw, self.cfg.steering_directions,
-                                  self.cfg.steering_step_m)
-        return valid_actions(self.state.overhead, self.state.reachable).reshape(-1)
+        """Valid actions (read-only, computed once per state): reachable spatial pixels not on a known
+        obstacle or wall, or steering commands that do not drive into one; with mask_idle, none the
+        plan says is idle, unless no other is left (counted in mask_fallbacks)."""
+        if self._mask is None:
+            mask = self._steering_mask() if self.cfg.action == "steering" else self._spatial_mask()
+            mask.setflags(write=False)
+            self._mask = mask
+        return self._mask
+
+    def _pose_key(self) -> tuple[float, float, float]:
+        """The pose, to POSE_KEY_DIGITS (a turn there and back lands within float rounding of it)."""
+        yaw = self.world.yaw % (2 * math.pi)
+        return tuple(round(float(v), POSE_KEY_DIGITS) for v in (*self.world.xy, yaw))  # type: ignore[return-value]
+
+    def _seen_idle(self, allowed: np.ndarray) -> np.ndarray:
+        """Allowed commands that were idle before from this very pose with the same plan as now."""
+        idle = np.zeros_like(allowed)
+        xy, yaw = self.world.xy, self.world.yaw
+        for action, sig in self._idle_seen.get(self._pose_key(), {}).items():
+            if allowed[action] and plan_signature(*plan_command(self.maps, xy, yaw, action, self.cfg)) == sig:
+                idle[action] = True
+        return idle
+
+    def _spatial_mask(self) -> np.ndarray:
+        valid = valid_actions(self.state.overhead, self.state.reachable).reshape(-1)
+        if not self.cfg.mask_idle:
+            return valid
+        idle = self.idle_pixels(valid)
+        idle |= self._seen_idle(valid & ~idle)
+        if idle.any() and not (valid & ~idle).any():
+            self.mask_fallbacks += 1
+            return valid
+        return valid & ~idle
+
+    def _steering_mask(self) -> np.ndarray:
+        cfg, xy, yaw, n = self.cfg, self.world.xy, self.world.yaw, self.cfg.steering_directions
+        free = steering_free(self.maps, xy, yaw, n, cfg.steering_step_m)
+        if not cfg.mask_idle:
+            return free if free.any() else np.ones(n, bool)
+        free &= ~self._seen_idle(free)
+        if free.any():
+            return free
+        # No full drive is free: keep the headings that can still move STUCK_MOVE_M (checked a step
+        # beyond it) before the configuration space, and those whose turn could reveal enough.
+        moving = steering_free(self.maps, xy, yaw, n, STUCK_MOVE_M + STEER_CHECK_M)
+        turns = np.array([turn_angle(0.0, 2 * math.pi * a / n) for a in range(n)])
+        revealing = reveal_bounds(unseen_near(self.maps, xy, yaw, cfg), turns, np.zeros(n), cfg) >= IDLE_NEW_PX
+        keep = moving | revealing
+        keep &= ~self._seen_idle(keep)
+        if keep.any():
+            return keep
+        self.mask_fallbacks += 1
+        return np.ones(n, bool)
+
+    def idle_pixels(self, valid: np.ndarray) -> np.ndarray:
+        """Valid spatial actions (flat) the plan says are idle: they travel under STUCK_MOVE_M and no
+        heading they pass can bring IDLE_NEW_PX never-seen room pixels into the sensor's reach."""
+        idle = np.zeros_like(valid)
+        cand = np.flatnonzero(valid & LOCAL_NEAR.reshape(-1))
+        if cand.size == 0:
+            return idle
+        xy, yaw = self.world.xy, self.world.yaw
+        # Goals the planner drives to straight: a turn to face them, then their distance less a radius.
+        travel = np.maximum(LOCAL_GOAL_M.reshape(-1)[cand] - ROBOT_RADIUS_M, 0.0)
+        turns = [[(0.0, float(t))] for t in LOCAL_TURN_RAD.reshape(-1)[cand]]
+        i, j = np.divmod(cand, LOCAL_PX)
+        goals = local_to_world(xy, yaw, LOCAL_FWD_M[i, j], LOCAL_RIGHT_M[i, j])
+        around = np.flatnonzero(~self.maps.lines_clear(goals))
+        if around.size:
+            travel[around], legs = self.maps.short_plans(xy, yaw, goals[around])
+            for k, leg in zip(around, legs):
+                turns[k] = leg
+        still = travel < STUCK_MOVE_M - 1e-6
+        quiet = still.copy()
+        single = np.array([len(t) == 0 or (len(t) == 1 and t[0][0] == 0.0) for t in turns])
+        if (still & single).any():
+            k = np.flatnonzero(still & single)
+            deltas = np.array([turns[i][0][1] if turns[i] else 0.0 for i in k])
+            quiet[k] = reveal_bounds(unseen_near(self.maps, xy, yaw, self.cfg), deltas, travel[k], self.cfg) < IDLE_NEW_PX
+        if (still & ~single).any():  # paths of several legs (rare): the looser bound
+            u = unseen_near(self.maps, xy, yaw, self.cfg, moved=True)
+            for i in np.flatnonzero(still & ~single):
+                quiet[i] = reveal_bound(u, turns[i]) < IDLE_NEW_PX
+        idle[cand[quiet]] = True
+        return idle
 
     def record(self) -> dict[str, Any]:
         """This episode's metrics so far, as one episodes.jsonl record."""
@@ -1255,7 +1614,8 @@ class VfmEnv(gym.Env):
         train_seed = self.cfg.train_seed if self.cfg.policy == "learned" else None
         values = {"method": self.cfg.label, "seed": self.base_seed, "train_seed": train_seed, "episode": self.episode,
                   "found": self.found, "failed": not self.found, "commands": self.commands,
-                  "distance_m": self.distance_m, "stuck_streak": self.stuck_streak, **m}
+                  "distance_m": self.distance_m, "stuck_streak": self.stuck_streak,
+                  "mask_fallbacks": self.mask_fallbacks, **m}
         return {k: values[k] for k in RECORD_FIELDS}
 
     def _scan(self) -> bool:
@@ -1266,18 +1626,8 @@ class VfmEnv(gym.Env):
             self.on_scan(self)
         return bool((what == HIT_TARGET).any())
 
-    def _execute(self, action: int) -> Motion:
-        """Turn-then-drive along the command's waypoints, scanning on the way, stopping on contact."""
-        xy, yaw = self.world.xy, self.world.yaw
-        if self.cfg.action == "steering":
-            heading = yaw + 2 * math.pi * action / self.cfg.steering_directions
-            waypoints = [xy + self.cfg.steering_step_m * np.array([math.cos(heading), math.sin(heading)])]
-            face = None
-        else:
-            goal = spatial_goal(xy, yaw, action)
-            path, short_by = self.maps.path_to(goal)
-            waypoints = truncate_path(xy, path, max(ROBOT_RADIUS_M - short_by, 0.0))
-            face = goal if not waypoints else None
+    def _execute(self, waypoints: list[np.ndarray], face: np.ndarray | None) -> Motion:
+        """Turn-then-drive along a command's waypoints, scanning on the way, stopping on contact."""
         m = Motion()
         for wp in waypoints:
             delta = wp - self.world.xy
@@ -1408,7 +1758,7 @@ class QPolicy:
             self.last_q = None
         else:
             q = q_values(self.net, env.observation()[None], self.cfg, self.device)[0]
-            q = q.masked_fill(~torch.from_numpy(env.action_mask()).to(q.device), -torch.inf)
+            q = q.masked_fill(~torch.from_numpy(env.action_mask().copy()).to(q.device), -torch.inf)
             self.last_q = q.cpu().numpy()
             action = greedy_action(self.last_q, rng)
         self.last_action = action
@@ -1560,9 +1910,10 @@ class QNet(nn.Module):
     """ResNet-18 backbone (no BN, no conv biases; stem stride 2 + max-pool, stages stride 1) with
     a 1x1-conv head giving a 128x128 Q-map, or global pooling + linear for steering commands."""
 
-    def __init__(self, in_channels: int, n_actions: int, width: int = 64):
+    def __init__(self, in_channels: int, n_actions: int, width: int = 64, head_leak: float = 0.0):
         super().__init__()
         w = width
+        self.head_leak = head_leak
         self.spatial = n_actions == LOCAL_PX * LOCAL_PX
         self.stem = nn.Conv2d(in_channels, w, 7, stride=2, padding=3, bias=False)
         self.pool = nn.MaxPool2d(3, stride=2, padding=1)
@@ -1586,12 +1937,17 @@ class QNet(nn.Module):
             if not self.spatial:
                 return self.fc(x.mean(dim=(2, 3)))
             h1, h2, h3 = self.head
-            x = F.interpolate(F.relu(h1(x), inplace=True), scale_factor=2, mode="bilinear", align_corners=False)
-            x = F.interpolate(F.relu(h2(x), inplace=True), scale_factor=2, mode="bilinear", align_corners=False)
+            x = F.interpolate(self._head_act(h1(x)), scale_factor=2, mode="bilinear", align_corners=False)
+            x = F.interpolate(self._head_act(h2(x)), scale_factor=2, mode="bilinear", align_corners=False)
             x = h3(x)
             if x.shape[-1] != LOCAL_PX:
                 x = F.interpolate(x, size=(LOCAL_PX, LOCAL_PX), mode="bilinear", align_corners=False)
             return x.flatten(1)
+
+    def _head_act(self, x: torch.Tensor) -> torch.Tensor:
+        if self.head_leak == 0.0:
+            return F.relu(x, inplace=True)
+        return F.leaky_relu(x, self.head_leak, inplace=True)
 
     def watched_layers(self) -> dict[str, nn.Module]:
         """Layers whose ReLU units the health check watches: a layer with none ever active makes the
@@ -1603,17 +1959,19 @@ class QNet(nn.Module):
 
 def build_qnet(cfg: Config) -> QNet:
     """The Q-network a config describes."""
-    return QNet(cfg.channels, cfg.n_actions, cfg.net_width)
+    return QNet(cfg.channels, cfg.n_actions, cfg.net_width, cfg.head_leak)
 
 
 def net_meta(cfg: Config) -> dict[str, Any]:
     """What a checkpoint must match to be loaded into a config's network."""
     return {"kit": "vfm", "format": QNET_FORMAT, "method": cfg.method, "use_vfm": cfg.use_vfm,
             "action": cfg.action, "channels": cfg.channels, "n_actions": cfg.n_actions,
-            "net_width": cfg.net_width, "net_input_px": cfg.net_input_px, "train_seed": cfg.train_seed}
+            "net_width": cfg.net_width, "net_input_px": cfg.net_input_px, "head_leak": cfg.head_leak,
+            "train_seed": cfg.train_seed}
 
 
 META_PROVENANCE = ("method", "train_seed")  # said by a checkpoint's meta, not required to match
+META_DEFAULTS = {"head_leak": 0.0}  # what a checkpoint saved before the field existed was made with
 
 
 def pick_device(name: str) -> torch.device:
@@ -1683,7 +2041,7 @@ def load_checkpoint_file(path: Path) -> dict[str, Any]:
 def check_meta(path: Path, meta: dict[str, Any], cfg: Config) -> None:
     """Refuse a checkpoint made for another method or network."""
     want = net_meta(cfg)
-    diff = [k for k in want if k not in META_PROVENANCE and meta.get(k) != want[k]]
+    diff = [k for k in want if k not in META_PROVENANCE and meta.get(k, META_DEFAULTS.get(k)) != want[k]]
     if diff:
         have = ", ".join(f"{k}={meta.get(k)!r}" for k in diff)
         need = ", ".join(f"{k}={want[k]!r}" for k in diff)
@@ -1905,9 +2263,11 @@ def network_health(net: "QNet", cfg: Config, device: torch.device, probes: tuple
             h.remove()
     q = np.where(probes[1], q, np.nan)
     spread = float(np.median(np.nanmax(q, axis=1) - np.nanmin(q, axis=1)))
+    # A plateau: valid actions tied exactly at the Q-map's max, where greedy is a random pick among them.
+    plateau = float(np.median((q == np.nanmax(q, axis=1, keepdims=True)).sum(axis=1) / probes[1].sum(axis=1)))
     dead = {f"dead_{name}": float(1.0 - a.float().mean()) for name, a in active.items()}
     healthy = math.isfinite(spread) and spread >= HEALTH_SPREAD_MIN and max(dead.values()) < HEALTH_DEAD_MAX
-    return {"q_spread": spread, "q_mean": float(np.nanmean(q)), **dead, "healthy": bool(healthy)}
+    return {"q_spread": spread, "q_mean": float(np.nanmean(q)), "plateau": plateau, **dead, "healthy": bool(healthy)}
 
 
 class Learner:
@@ -2656,9 +3016,23 @@ def compare(a: list[dict[str, Any]], b: list[dict[str, Any]], key: str) -> dict[
         wins = np.where(np.isnan(x) | np.isnan(y), np.nan, (x > y) + 0.5 * (x == y))
     better_side = (hi < 0) if sign < 0 else (lo > 0)
     worse_side = (lo > 0) if sign < 0 else (hi < 0)
-    return {"key": key, "diff": float(np.nanmean(ma) - np.nanmean(mb)), "low": lo, "high": hi,
-            "p_better": float(np.nanmean(wins)),
-            "verdict": "holds" if better_side else ("does not hold" if worse_side else "inconclusive")}
+    diff = float(np.nanmean(ma) - np.nanmean(mb))
+    return {"key": key, "diff": diff, "low": lo, "high": hi, "p_better": float(np.nanmean(wins)),
+            "verdict": "holds" if better_side else ("does not hold" if worse_side else "inconclusive"),
+            **power(diff, lo, hi, min(ma.shape[0], mb.shape[0]))}
+
+
+POWER_Z = 1.959964 + 0.841621  # a two-sided 5% test with 80% power: z_0.975 + z_0.8
+
+
+def power(diff: float, low: float, high: float, runs: int) -> dict[str, Any]:
+    """What a paired interval can detect: the smallest difference a test at 5% would find 80% of the
+    time (detectable), and the training runs per method at which a difference the size of this one
+    would be conclusive (runs_needed), both from the interval's own half-width, assuming it shrinks as
+    1 / sqrt(runs) (the rooms' share of it does not: an optimistic count)."""
+    half = (high - low) / 2
+    needed = math.ceil(runs * (half / abs(diff)) ** 2) if diff != 0 else None
+    return {"runs": runs, "detectable": POWER_Z / 1.959964 * half, "runs_needed": needed}
 
 
 def combine(verdicts: list[str]) -> str:
@@ -2695,8 +3069,13 @@ CLAIM_KEYS = {"grer": ("GRER", 3), "ce": ("CE", 1), "pe_tables": ("PE", 1)}  # w
 
 def _comparison_line(a: str, b: str, c: dict[str, Any]) -> str:
     name, d = CLAIM_KEYS[c["key"]]
-    return (f"{name}: {a.upper()} - {b.upper()} = {c['diff']:+.{d}f} [{c['low']:+.{d}f}, {c['high']:+.{d}f}], "
+    line = (f"{name}: {a.upper()} - {b.upper()} = {c['diff']:+.{d}f} [{c['low']:+.{d}f}, {c['high']:+.{d}f}], "
             f"P({a.upper()} better) = {c['p_better']:.2f}: {c['verdict']}")
+    if c["verdict"] != "inconclusive":
+        return line
+    need = "no number of runs" if c["runs_needed"] is None else f"~{c['runs_needed']} runs per method"
+    return (line + f" (with {c['runs']} runs it detects +-{c['detectable']:.{d}f} at 80% power; {need} would make "
+            f"a difference this size conclusive)")
 
 
 def paper_claims(by_method: dict[str, list[dict[str, Any]]]) -> list[tuple[str, str | None, list[str]]]:
@@ -3507,6 +3886,45 @@ def _run_eval(a: dict[str, Any]) -> None:
     _evaluate_with_progress(factories, a["seed"], a["episodes"], Path(a["run_dir"]), a["workers"])
 
 
+GATE_MAX_STREAK = 10  # the gate: a shipped model's longest run of commands that went nowhere stays under this ...
+GATE_PLATEAU_MAX = 0.01  # ... and its median share of valid actions tied at the Q-map's max at most this
+# (both fixed before the five-seed final run, issue 23; the gate also asks for 0 failures)
+
+
+def gate_verdicts(cfg: Config, checkpoints: list[Path], records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The gate on each model: its failures, longest stuck run and plateau share on select_seed's
+    rooms, and whether it passes (0 failures, stuck < GATE_MAX_STREAK, plateau <= GATE_PLATEAU_MAX)."""
+    runs = by_training_run(records)
+    out = []
+    for f in model_factories(cfg, checkpoints):
+        recs = runs.get(f.cfg.train_seed, [])
+        net = load_qnet(f.checkpoint, f.cfg, torch.device("cpu"))
+        with torch_threads(EVAL_THREADS):
+            plateau = network_health(net, f.cfg, torch.device("cpu"), health_probes(f.cfg))["plateau"]
+        fails = sum(bool(r["failed"]) for r in recs)
+        stuck = max((r.get("stuck_streak") or 0 for r in recs), default=0)
+        out.append({"model": str(f.checkpoint), "train_seed": f.cfg.train_seed, "rooms": len(recs), "failures": fails,
+                    "max_stuck_streak": stuck, "plateau": plateau,
+                    "passed": bool(recs) and fails == 0 and stuck < GATE_MAX_STREAK and plateau <= GATE_PLATEAU_MAX})
+    return out
+
+
+def _run_gate(a: dict[str, Any]) -> None:
+    """The final gate (an alarm, not a filter): every model that would ship plays gate_episodes rooms
+    of select_seed; one that fails stops reproduce, to be fixed on seed 1 and the run restarted."""
+    _run_eval(a)
+    run_dir = Path(a["run_dir"])
+    verdicts = gate_verdicts(_stage_config(a), _paths(a["checkpoints"]), parse_records(run_dir / "episodes.jsonl"))
+    atomic_write_text(run_dir / "gate.json", json.dumps(verdicts, indent=1) + "\n")
+    failed = [v for v in verdicts if not v["passed"]]
+    if failed:
+        v = failed[0]
+        raise KitError(f"gate: {Path(v['model']).name} failed on {v['rooms']} rooms of seed {a['seed']} "
+                       f"({v['failures']} failures, longest stuck run {v['max_stuck_streak']}, plateau {v['plateau']:.3f}; "
+                       f"needs 0, < {GATE_MAX_STREAK}, <= {GATE_PLATEAU_MAX}): find the cause on seed 1, fix it, "
+                       f"and start the final run again ({run_dir / 'gate.json'})")
+
+
 def _run_gif(a: dict[str, Any]) -> None:
     f = model_factories(_stage_config(a), _paths(a["checkpoints"]))[0]
     render_episode(f.cfg, f(), a["seed"], 0, Path(a["gif"]))
@@ -3515,6 +3933,7 @@ def _run_gif(a: dict[str, Any]) -> None:
 STAGE_KINDS: dict[str, Callable[[dict[str, Any]], Any]] = {
     "train": _run_train,
     "eval": _run_eval,
+    "gate": _run_gate,
     "tables": lambda a: write_tables(_paths(a["runs"]), Path(a["out"])),
     "gif": _run_gif,
     "curves": lambda a: plot_training(_paths(a["runs"]), Path(a["png"])),
@@ -3535,7 +3954,7 @@ def ray_stage_task(kind: str, args: dict[str, Any], cwd: str) -> float:
     return time.perf_counter() - t
 
 
-STAGE_PHASES = {"train": "train", "eval": "eval", "tables": "outputs", "gif": "outputs", "curves": "outputs"}
+STAGE_PHASES = {"train": "train", "gate": "eval", "eval": "eval", "tables": "outputs", "gif": "outputs", "curves": "outputs"}
 TRAINING_RECORDS = ("train.jsonl", "config.toml", "validation.jsonl", "selected.json")  # what ships of a run
 
 
@@ -3568,6 +3987,22 @@ def eval_stages(config: Path, out: Path, seed: int, episodes: int, workers: int,
     return stages
 
 
+def gate_stages(config: Path, out: Path, workers: int, overrides: dict[str, Any],
+                chosen: dict[str, list[Path]]) -> list[Stage]:
+    """One gate stage per learned method whose profile asks for one (gate_episodes > 0): all its
+    models on gate_episodes rooms of select_seed, into OUT/gate/METHOD-seedS, after its trainings."""
+    stages = []
+    for method, models in chosen.items():
+        cfg = load_config(config, method, overrides)
+        if cfg.gate_episodes == 0:
+            continue
+        args = dict(config=str(config), method=method, overrides=overrides, seed=cfg.select_seed,
+                    episodes=cfg.gate_episodes, workers=workers, checkpoints=[str(p) for p in models],
+                    run_dir=str(out / "gate" / f"{method}-seed{cfg.select_seed}"))
+        stages.append(Stage(f"gate {method}", "gate", args, tuple(train_stage_name(p) for p in models), cpus=workers))
+    return stages
+
+
 def tables_stage(evals: list[Stage], out: Path) -> Stage:
     """Tables 4.1-4.4 and Figure 4.1 from the evaluation stages' runs."""
     return Stage("tables", "tables", dict(runs=[s.args["run_dir"] for s in evals], out=str(out)),
@@ -3592,8 +4027,11 @@ def reproduce_stages(config: Path, out: Path, work: Path, seed: int, episodes: i
                         workers=cfg.train_threads)
             stages.append(Stage(train_stage_name(model), "train", args, cpus=cfg.train_threads, gpus=train_gpus))
     trains = list(stages)
+    gates = gate_stages(config, out, workers, overrides, chosen)
     evals = eval_stages(config, out, seed, episodes, workers, overrides, chosen=chosen)
-    stages += evals + [tables_stage(evals, out)]
+    evals = [dataclasses.replace(s, needs=s.needs + tuple(g.name for g in gates if g.args["method"] == s.args["method"]))
+             for s in evals]  # no seed-9 evaluation of a method before its models passed the gate
+    stages += gates + evals + [tables_stage(evals, out)]
     for method in METHODS:
         first = chosen.get(method, [])[:1]
         args = dict(config=str(config), method=method, overrides=overrides, seed=seed,

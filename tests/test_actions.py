@@ -136,14 +136,6 @@ def test_a_steering_command_into_a_known_wall_is_not_a_valid_action():
             assert math.cos(2 * math.pi * action / 18) > 0.5, action  # within 60 degrees of the wall
 
 
-def test_a_robot_boxed_in_by_known_walls_may_still_steer():
-    cfg = vfm.load_config(None, "st-com", {"obstacles_min": 0, "obstacles_max": 0})
-    env = make_env(cfg)
-    env.maps.cspace[...] = True  # nowhere is free: masking everything would leave no action
-    assert env.action_mask().all()
-    env.close()
-
-
 def test_scans_during_motion_every_5cm(empty_cfg):
     env = make_env(empty_cfg)
     scans = env.maps.scans

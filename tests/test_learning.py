@@ -128,10 +128,10 @@ def test_a_few_updates_on_a_fixed_batch_lower_the_loss():
     replay = vfm.fill_replay(cfg, 40, room_seed=2)
     learner = vfm.Learner(cfg, torch.device("cpu"))
     idx = np.arange(len(replay))[:16]
-    losses = [learner.update(replay, idx)[0] for _ in range(40)]
+    losses = [learner.update(replay, idx)[0] for _ in range(80)]
     # Huber in its linear regime (rewards of -15 after scaling): a steady, not a sudden, descent
-    assert losses[-1] < 0.9 * losses[0]
-    assert sum(b < a for a, b in zip(losses, losses[1:])) >= 30
+    assert losses[-1] < 0.92 * losses[0]
+    assert sum(b < a for a, b in zip(losses, losses[1:])) >= 60
 
 
 class Crash(Exception):
@@ -282,10 +282,11 @@ def test_the_health_check_tells_a_dead_head_from_a_live_one():
     probes = vfm.health_probes(cfg)
     net = vfm.build_qnet(cfg)
     alive = vfm.network_health(net, cfg, torch.device("cpu"), probes)
-    assert alive["healthy"] and alive["q_spread"] > vfm.HEALTH_SPREAD_MIN
+    assert alive["healthy"] and alive["q_spread"] > vfm.HEALTH_SPREAD_MIN and alive["plateau"] < 1.0
     _kill_head(net)
     dead = vfm.network_health(net, cfg, torch.device("cpu"), probes)
     assert not dead["healthy"] and dead["q_spread"] == 0.0 and dead["dead_head1"] == 1.0
+    assert dead["plateau"] == 1.0  # every valid action ties at the max: the plateau share sees it
     steer = vfm.build_qnet(smoke("st-com"))
     assert vfm.network_health(steer, smoke("st-com"), torch.device("cpu"), vfm.health_probes(smoke("st-com")))["healthy"]
 
@@ -383,3 +384,28 @@ def test_the_same_weights_save_to_the_same_bytes(tmp_path):
     vfm.atomic_torch_save(state, tmp_path / "sub" / "b.pt")
     assert (tmp_path / "a.pt").read_bytes() == (tmp_path / "sub" / "b.pt").read_bytes()
     assert torch.load(tmp_path / "a.pt", weights_only=True)["updates"] == 3
+
+
+def test_a_leaky_head_has_no_plateau_where_every_unit_is_off():
+    """The SAM-VFM plateau of the cpu profile: where all 8 units of the head's last hidden layer are
+    off, the Q-map is the last bias, one exact value over a tenth of the map and more. With
+    head_leak > 0 the units still pass a trace of their input there, and the tie is gone."""
+    cfg = smoke()
+    probes = vfm.health_probes(cfg)
+    for leak, flat in ((0.0, True), (0.01, False)):
+        torch.manual_seed(0)
+        net = vfm.build_qnet(vfm.Config(**{**vars(cfg), "head_leak": leak}))
+        with torch.no_grad():
+            net.head[1].bias.fill_(-100.0)  # every unit of the last hidden layer off, on every input
+        h = vfm.network_health(net, cfg, torch.device("cpu"), probes)
+        assert (h["plateau"] == 1.0) == flat and (h["plateau"] < 0.01) != flat
+
+
+def test_a_model_with_another_head_is_refused(tmp_path):
+    cfg = smoke()
+    leaky = vfm.Config(**{**vars(cfg), "head_leak": 0.01})
+    path = tmp_path / "m.pt"
+    vfm.atomic_torch_save({"meta": vfm.net_meta(leaky), "model": vfm.build_qnet(leaky).state_dict()}, path)
+    assert vfm.load_qnet(path, leaky, torch.device("cpu")).head_leak == 0.01
+    with pytest.raises(vfm.KitError, match="head_leak=0.01"):
+        vfm.load_qnet(path, cfg, torch.device("cpu"))

@@ -212,3 +212,34 @@ def test_dockerfile_installs_what_the_makefile_installs_and_runs_the_kit():
     assert 'ENTRYPOINT ["python", "vfm.py"]' in docker
     reqs = [l for l in (ROOT / "requirements.txt").read_text().splitlines() if l.strip() and not l.startswith("#")]
     assert all("==" in l for l in reqs) and "torch==2.13.0" in reqs
+
+
+def test_the_final_gate_runs_before_any_seed9_evaluation_of_its_method():
+    stages = vfm.reproduce_stages(SMOKE, Path("art"), Path("work"), 9, 2, 1, {"gate_episodes": 3, "train_seeds": 2}, 0.0)
+    names = [s.name for s in stages]
+    for m in vfm.LEARNED_METHODS:
+        gate = stages[names.index(f"gate {m}")]
+        assert gate.args["seed"] == 1 and gate.args["episodes"] == 3 and gate.args["run_dir"] == f"art/gate/{m}-seed1"
+        assert set(gate.needs) == {f"train {m}-t1000", f"train {m}-t1001"}
+        assert f"gate {m}" in stages[names.index(f"eval {m}")].needs
+    assert not any(n.startswith("gate") for n in (s.name for s in vfm.reproduce_stages(
+        SMOKE, Path("art"), Path("work"), 9, 2, 1, {}, 0.0)))  # smoke.toml: gate_episodes = 0
+
+
+def test_a_model_that_fails_the_gate_stops_the_run_with_one_line(smoke_run, tmp_path):
+    """The gate is an alarm: a 3-update smoke model fails rooms of seed 1, so the gate stage raises
+    one line naming the model and what it needs; gate.json keeps every model's numbers."""
+    models = [str(smoke_run / "art" / "models" / f"sam-t{k}.pt") for k in (1000, 1001)]
+    args = dict(config=str(SMOKE), method="sam", overrides={"command_budget": 12, "gate_episodes": 2}, seed=1,
+                episodes=2, workers=1, checkpoints=models, run_dir=str(tmp_path / "gate" / "sam-seed1"))
+    with pytest.raises(vfm.KitError, match=r"gate: sam-t100[01]\.pt failed on 2 rooms of seed 1 .*needs 0, < 10, <= 0\.01"):
+        vfm.run_stage("gate", args)
+    verdicts = json.loads((tmp_path / "gate" / "sam-seed1" / "gate.json").read_text())
+    assert [v["train_seed"] for v in verdicts] == [1000, 1001] and all(v["rooms"] == 2 for v in verdicts)
+    assert all(set(v) >= {"failures", "max_stuck_streak", "plateau", "passed"} for v in verdicts)
+    records = [{"train_seed": k, "failed": False, "stuck_streak": 3} for k in (1000, 1001)]
+    cfg = vfm.load_config(SMOKE, "sam", {"command_budget": 12})
+    passed = vfm.gate_verdicts(cfg, [Path(m) for m in models], records)
+    assert [v["passed"] for v in passed] == [v["plateau"] <= vfm.GATE_PLATEAU_MAX for v in passed]
+    stuck = vfm.gate_verdicts(cfg, [Path(m) for m in models], [{**r, "stuck_streak": 10} for r in records])
+    assert not any(v["passed"] for v in stuck)

@@ -1,5 +1,6 @@
 """Tables 4.1-4.4 and Figure 4.1: the authors' released evaluation must give the paper's numbers."""
 import csv
+import math
 import json
 from pathlib import Path
 
@@ -240,3 +241,23 @@ def test_models_of_several_training_seeds_share_one_run_directory_in_order_and_r
                      "--checkpoint", str(models[0]), "-o", str(tmp_path / "twice")]) == 2
     assert vfm.main(["eval", "-m", "sam", "-c", str(smoke), "-n", "2", "--budget", "4",
                      "--checkpoint", str(models[1]), "-o", str(tmp_path / "clean")]) == 2
+
+
+def test_an_inconclusive_verdict_says_what_the_runs_could_detect():
+    """Two methods whose run means spread widely (training luck): the interval's half-width gives the
+    smallest difference 80% power would find, and the runs per method that would make a difference
+    this size conclusive; a smaller observed difference needs more runs."""
+    rng = np.random.default_rng(1)
+    rooms = rng.gamma(2.0, 0.5, 200)
+    a = _records("sam-vfm", rooms[None] * np.array([[0.8], [1.2], [1.0]]), (1, 2, 3))
+    b = _records("sam", rooms[None] * np.array([[0.7], [1.3], [1.1]]), (1, 2, 3))
+    c = vfm.compare(a, b, "grer")
+    half = (c["high"] - c["low"]) / 2
+    assert c["verdict"] == "inconclusive" and c["runs"] == 3
+    assert c["detectable"] == pytest.approx(half * (1.959964 + 0.841621) / 1.959964)
+    assert c["runs_needed"] == math.ceil(3 * (half / abs(c["diff"])) ** 2) > 3
+    smaller = vfm.power(c["diff"] / 2, c["low"], c["high"], 3)
+    assert smaller["runs_needed"] >= 3 * c["runs_needed"]
+    line = vfm._comparison_line("sam-vfm", "sam", c)
+    assert f"~{c['runs_needed']} runs per method" in line and "80% power" in line
+    assert "power" not in vfm._comparison_line("sam-vfm", "sam", {**c, "verdict": "holds"})
