@@ -698,7 +698,6 @@ LOCAL_CENTRE_PX = LOCAL_PX // 2  # the robot sits at local pixel (64, 64), headi
 MAP_MARGIN_M = 0.75  # grid margin outside the room, so every rotated local crop stays inside it
 PLAN_HALF_PX = int(math.ceil(LOCAL_HALF_M * math.sqrt(2) * PIXELS_PER_M)) + 1  # planning window half-size
 DIST_CAP_M = 1.5  # shortest-path channel value for unreachable pixels
-NEAREST_BOX_PX = 16  # path_to looks for the reachable pixel nearest an unreachable goal in this box first
 PLAN_ALL_REACHABLE = np.ones((2 * PLAN_HALF_PX + 1,) * 2, bool)  # a window where nothing is sealed off
 PLAN_ALL_REACHABLE.setflags(write=False)
 UNKNOWN, FLOOR, OBSTACLE, TARGET = 0, 1, 2, 3  # overhead segmentation classes
@@ -801,12 +800,6 @@ class Maps:
         """Global (row, col) of world points (..., 2), clipped to the grid."""
         row, col = (np.floor(v).astype(np.int64) for v in self.to_grid(xy))
         return np.clip(row, 0, self.n - 1), np.clip(col, 0, self.n - 1)
-
-    def pixel_of(self, xy: np.ndarray) -> tuple[int, int]:
-        """to_px of one point, without numpy's per-call overhead (the same floor of the same floats)."""
-        row = math.floor((self.extent_m - float(xy[1])) * PIXELS_PER_M)
-        col = math.floor((float(xy[0]) + self.extent_m) * PIXELS_PER_M)
-        return min(max(row, 0), self.n - 1), min(max(col, 0), self.n - 1)
 
     def to_world(self, row: np.ndarray, col: np.ndarray) -> np.ndarray:
         """World (x, y) of pixel centres."""
@@ -958,16 +951,10 @@ class Maps:
         r0, c0 = self.plan_window
         gr, gc = self.to_px(goals)
         gr, gc = gr - r0, gc - c0
-        if self._finite is None:
-            self._finite = np.isfinite(self.plan_costs)
-        sr, sc = self.plan_start
-        h = int(3 * max(np.abs(gr - sr).max(), np.abs(gc - sc).max())) + 2  # holds every pixel nearer a goal than the start
-        a0, b0 = max(sr - h, 0), max(sc - h, 0)
-        fr, fc = np.nonzero(self._finite[a0:sr + h + 1, b0:sc + h + 1])
-        d2 = (fr[None, :] + a0 - gr[:, None]) ** 2 + (fc[None, :] + b0 - gc[:, None]) ** 2
-        k = np.argmin(d2, axis=1)  # the first nearest in row-major order, as _nearest_finite finds it
-        reach = self._finite[gr, gc]
-        er, ec = np.where(reach, gr, fr[k] + a0), np.where(reach, gc, fc[k] + b0)
+        reach = np.isfinite(self.plan_costs[gr, gc])
+        er, ec = gr.copy(), gc.copy()
+        if not reach.all():
+            er[~reach], ec[~reach] = self.nearest_finite(gr[~reach], gc[~reach])
         travel, legs = np.zeros(len(goals)), []
         for n, (g, end) in enumerate(zip(goals, zip(er.tolist(), ec.tolist()))):
             pts = self._corners(end)
@@ -992,28 +979,24 @@ class Maps:
             self._paths[end] = self.to_world(path[:, 0] + r0, path[:, 1] + c0)
         return self._paths[end]
 
-    def _nearest_finite(self, gr: int, gc: int) -> tuple[int, int]:
-        """The planning pixel with a path nearest to (gr, gc), the first in row-major order among
-        equals: searched in a box around it first (the same answer when the nearest lies within the
-        box's half-size), the whole window otherwise."""
+    def nearest_finite(self, gr: np.ndarray, gc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For planning pixels (G,): the pixel with a path nearest to each, the first in row-major order
+        among equals. The start has a path, so each lies within its distance from the start: only the
+        box holding those disks is searched (the same answer as the whole window)."""
         if self._finite is None:
             self._finite = np.isfinite(self.plan_costs)
-        h = NEAREST_BOX_PX
-        r0, c0 = max(gr - h, 0), max(gc - h, 0)
-        for a, b, box in ((r0, c0, self._finite[r0:gr + h + 1, c0:gc + h + 1]), (0, 0, self._finite)):
-            rr, cc = np.nonzero(box)
-            if rr.size:
-                d2 = (rr + a - gr) ** 2 + (cc + b - gc) ** 2
-                k = int(np.argmin(d2))
-                if d2[k] <= h * h or box is self._finite:
-                    return int(rr[k] + a), int(cc[k] + b)
-        raise ValueError("no pixel of the planning window has a path")
+        sr, sc = self.plan_start
+        h = np.ceil(np.hypot(gr - sr, gc - sc)).astype(np.int64) + 1
+        a0, b0 = max(int((gr - h).min()), 0), max(int((gc - h).min()), 0)
+        fr, fc = np.nonzero(self._finite[a0:int((gr + h).max()) + 1, b0:int((gc + h).max()) + 1])
+        k = np.argmin((fr[None, :] + a0 - gr[:, None]) ** 2 + (fc[None, :] + b0 - gc[:, None]) ** 2, axis=1)
+        return fr[k] + a0, fc[k] + b0
 
     def path_to(self, goal_xy: np.ndarray) -> tuple[list[np.ndarray], float]:
         """Waypoints to the goal (straight if clear, else the 8-connected shortest path) and the
         distance from the path's end to the goal (non-zero when the goal itself is unreachable)."""
         r0, c0 = self.plan_window
-        gr, gc = self.pixel_of(goal_xy)
+        gr, gc = (int(v) for v in self.to_px(goal_xy))
         gr, gc = gr - r0, gc - c0
         size = self.plan_blocked.shape[0]
         if not (0 <= gr < size and 0 <= gc < size):
@@ -1024,7 +1007,8 @@ class Maps:
             return [np.asarray(goal_xy, float)], 0.0
         end = (gr, gc)
         if not np.isfinite(self.plan_costs[gr, gc]):
-            end = self._nearest_finite(gr, gc)
+            er, ec = self.nearest_finite(np.array([gr]), np.array([gc]))
+            end = (int(er[0]), int(ec[0]))
         pts = self._corners(end).copy()
         end_xy = pts[-1] if end != (gr, gc) else np.asarray(goal_xy, float)
         pts[-1] = end_xy
@@ -1247,7 +1231,8 @@ def unseen_near(maps: "Maps", xy: np.ndarray, yaw: float, cfg: Config, moved: bo
     r0, c0 = max(row - reach, 0), max(col - reach, 0)
     win = (slice(r0, row + reach + 1), slice(c0, col + reach + 1))
     rows, cols = np.nonzero(maps.room[win] & (maps.vfm[win] == 0))
-    known = ndimage.binary_dilation((maps.seg[win] == OBSTACLE) | (maps.seg[win] == TARGET), np.ones((3, 3), bool))
+    solid = (maps.seg[win] == OBSTACLE) | (maps.seg[win] == TARGET)
+    known = ndimage.binary_dilation(solid, np.ones((3, 3), bool))
     d = maps.to_world(rows + r0, cols + c0) - xy
     rho = np.hypot(d[:, 0], d[:, 1])
     k = (rho / VIEW_RHO_STEP_M).astype(np.int64)
@@ -1255,7 +1240,7 @@ def unseen_near(maps: "Maps", xy: np.ndarray, yaw: float, cfg: Config, moved: bo
     half = np.where(k < len(vis), vis[np.minimum(k, len(vis) - 1)], -1.0)
     half = np.where(by_hit & (k < len(hit)), np.maximum(half, hit[np.minimum(k, len(hit) - 1)]), half)
     keep = (half >= 0) | (rho <= reach_m)
-    orow, ocol = np.nonzero((maps.seg[win] == OBSTACLE) | (maps.seg[win] == TARGET))
+    orow, ocol = np.nonzero(solid)
     if orow.size and keep.any():
         obstacles = maps.to_world(orow + r0, ocol + c0)
         keep[keep] = ~hidden_everywhere(d[keep] + xy, obstacles, xy, yaw)
@@ -1586,25 +1571,30 @@ class VfmEnv(gym.Env):
         xy, yaw = self.world.xy, self.world.yaw
         # Goals the planner drives to straight: a turn to face them, then their distance less a radius.
         travel = np.maximum(LOCAL_GOAL_M.reshape(-1)[cand] - ROBOT_RADIUS_M, 0.0)
-        turns = [[(0.0, float(t))] for t in LOCAL_TURN_RAD.reshape(-1)[cand]]
+        turn = LOCAL_TURN_RAD.reshape(-1)[cand]
         i, j = np.divmod(cand, LOCAL_PX)
         goals = local_to_world(xy, yaw, LOCAL_FWD_M[i, j], LOCAL_RIGHT_M[i, j])
         around = np.flatnonzero(~self.maps.lines_clear(goals))
+        legs: dict[int, list[tuple[float, float]]] = {}  # plans of several turns (rare): the looser bound
         if around.size:
-            travel[around], legs = self.maps.short_plans(xy, yaw, goals[around])
-            for k, leg in zip(around, legs):
-                turns[k] = leg
+            travel[around], plans = self.maps.short_plans(xy, yaw, goals[around])
+            for k, leg in zip(around, plans):
+                if len(leg) > 1 or (leg and leg[0][0] != 0.0):
+                    legs[int(k)] = leg
+                else:
+                    turn[k] = leg[0][1] if leg else 0.0
         still = travel < STUCK_MOVE_M - 1e-6
         quiet = still.copy()
-        single = np.array([len(t) == 0 or (len(t) == 1 and t[0][0] == 0.0) for t in turns])
-        if (still & single).any():
-            k = np.flatnonzero(still & single)
-            deltas = np.array([turns[i][0][1] if turns[i] else 0.0 for i in k])
-            quiet[k] = reveal_bounds(unseen_near(self.maps, xy, yaw, self.cfg), deltas, travel[k], self.cfg) < IDLE_NEW_PX
-        if (still & ~single).any():  # paths of several legs (rare): the looser bound
+        single = still.copy()
+        single[list(legs)] = False
+        if single.any():
+            quiet[single] = reveal_bounds(unseen_near(self.maps, xy, yaw, self.cfg), turn[single], travel[single],
+                                          self.cfg) < IDLE_NEW_PX
+        if still[list(legs)].any():
             u = unseen_near(self.maps, xy, yaw, self.cfg, moved=True)
-            for i in np.flatnonzero(still & ~single):
-                quiet[i] = reveal_bound(u, turns[i]) < IDLE_NEW_PX
+            for k, leg in legs.items():
+                if still[k]:
+                    quiet[k] = reveal_bound(u, leg) < IDLE_NEW_PX
         idle[cand[quiet]] = True
         return idle
 
@@ -3022,7 +3012,7 @@ def compare(a: list[dict[str, Any]], b: list[dict[str, Any]], key: str) -> dict[
             **power(diff, lo, hi, min(ma.shape[0], mb.shape[0]))}
 
 
-POWER_Z = 1.959964 + 0.841621  # a two-sided 5% test with 80% power: z_0.975 + z_0.8
+Z_95, Z_80 = 1.959964, 0.841621  # a two-sided 5% test (z_0.975) with 80% power (z_0.8)
 
 
 def power(diff: float, low: float, high: float, runs: int) -> dict[str, Any]:
@@ -3032,7 +3022,7 @@ def power(diff: float, low: float, high: float, runs: int) -> dict[str, Any]:
     1 / sqrt(runs) (the rooms' share of it does not: an optimistic count)."""
     half = (high - low) / 2
     needed = math.ceil(runs * (half / abs(diff)) ** 2) if diff != 0 else None
-    return {"runs": runs, "detectable": POWER_Z / 1.959964 * half, "runs_needed": needed}
+    return {"runs": runs, "detectable": (Z_95 + Z_80) / Z_95 * half, "runs_needed": needed}
 
 
 def combine(verdicts: list[str]) -> str:
