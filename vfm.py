@@ -66,6 +66,9 @@ PIXELS_PER_M = 128  # all maps: 1 px = 7.8 mm
 LOCAL_PX = 128  # local state and action maps are 128 x 128 px ...
 LOCAL_HALF_M = LOCAL_PX / PIXELS_PER_M / 2  # ... covering 1.0 x 1.0 m around the robot
 
+KIT_DIR = Path(__file__).resolve().parent  # on PYTHONPATH of every Ray worker: the kit at the same path on each node
+CONFIG_DIR = KIT_DIR / "configs"  # the profiles: paper.toml, cpu.toml, ...
+
 METHODS = ("sam-vfm-sig", "sam-vfm", "sam", "st-com", "rand", "frontier")
 PENALTIES = ("sigmoid", "incremental-sum", "incremental", "incremental-mean", "none")
 ACTIONS = ("spatial", "steering")
@@ -273,8 +276,10 @@ def _coerce(name: str, value: Any) -> Any:
     return float(value) if type_name == "float" else value
 
 
-def load_config(path: Path | None, method: str, overrides: dict[str, Any] | None = None) -> Config:
-    """Defaults <- method preset <- TOML file (its [METHOD] table last) <- explicit overrides, validated."""
+def load_config(path: Path | None, method: str, overrides: dict[str, Any] | None = None,
+                run_config: bool = False) -> Config:
+    """Defaults <- method preset <- TOML file (its [METHOD] table last) <- explicit overrides, validated.
+    run_config: the file is a resolved config.toml saved beside a run, whose method must be `method`."""
     cfg = Config().with_method(method)
     values: dict[str, Any] = {}
     if path is not None:
@@ -285,6 +290,8 @@ def load_config(path: Path | None, method: str, overrides: dict[str, Any] | None
             raise KitError(f"config file not found: {path}") from None
         except tomllib.TOMLDecodeError as exc:
             raise KitError(f"config file {path} is not valid TOML: {exc}") from None
+        if run_config and (saved := data.pop("method", method)) != method:
+            raise KitError(f"{path} is the config of a {saved} run, not of {method}")
         values = {key: _field_value(key, value, f"config file {path}") for key, value in data.items()
                   if not isinstance(value, dict)}
         for table, fields in ((k, v) for k, v in data.items() if isinstance(v, dict)):
@@ -2036,7 +2043,29 @@ def check_meta(path: Path, meta: dict[str, Any], cfg: Config) -> None:
         have = ", ".join(f"{k}={meta.get(k)!r}" for k in diff)
         need = ", ".join(f"{k}={want[k]!r}" for k in diff)
         raise KitError(f"{path} holds a {meta.get('method')} network ({have}), "
-                       f"not one for {cfg.method} with this config ({need})")
+                       f"not one for {cfg.method} with this config ({need}){profile_hint(meta)}")
+
+
+def profile_hint(meta: dict[str, Any]) -> str:
+    """'; pass --config P' for the profiles in configs/ that build the network a checkpoint holds."""
+    fits = []
+    for path in sorted(CONFIG_DIR.glob("*.toml")):
+        with contextlib.suppress(KitError):
+            want = net_meta(load_config(path, str(meta.get("method"))))
+            if all(meta.get(k, META_DEFAULTS.get(k)) == want[k] for k in want if k not in META_PROVENANCE):
+                fits.append(str(path.relative_to(KIT_DIR)) if path.is_relative_to(KIT_DIR) else str(path))
+    return f"; pass --config {' or '.join(fits)}" if fits else ""
+
+
+def model_profile(checkpoint: Path) -> Path | None:
+    """The resolved config.toml a model was trained with, where the kit keeps it: its run folder
+    (DIR/model.pt, DIR/checkpoint.pt, DIR/models/uNNNNNN.pt) or, for a shipped model
+    (OUT/models/METHOD-tK.pt), OUT/training/METHOD-tK/."""
+    folder = checkpoint.parent
+    places = [folder / "config.toml"]
+    if folder.name == "models":
+        places += [folder.parent / "config.toml", folder.parent / "training" / checkpoint.stem / "config.toml"]
+    return next((p for p in places if p.is_file()), None)
 
 
 def load_qnet(path: Path, cfg: Config, device: torch.device) -> QNet:
@@ -3412,8 +3441,11 @@ def render_episode(cfg: Config, policy: Policy, seed: int, episode: int, out: Pa
             if terminated or truncated:
                 break
     frames = sink.frames + [sink.frames[-1]] * 8  # hold the last frame
+    # Encoded in memory, then written as one file: a writer that failed at the disk (full, quota)
+    # would raise again from its finaliser, long after the one-line error.
+    gif = iio.imwrite("<bytes>", np.stack(frames), extension=".gif", duration=frame_ms, loop=0)
     with atomic_output(out) as tmp:
-        iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=frame_ms, loop=0)
+        tmp.write_bytes(gif)
     return {"frames": len(frames), "record": info["episode_record"], "bytes": out.stat().st_size}
 
 
@@ -3611,8 +3643,6 @@ from rich.console import Console  # noqa: E402
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn  # noqa: E402
 from rich.table import Table  # noqa: E402
 
-KIT_DIR = Path(__file__).resolve().parent  # on PYTHONPATH of every Ray worker: the kit at the same path on each node
-CONFIG_DIR = KIT_DIR / "configs"
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="VFM exploration kit: spatial action maps with visit frequency maps (PyBullet).")
 err = Console(stderr=True, soft_wrap=True)
@@ -3632,8 +3662,29 @@ SetOpt = typer.Option([], "--set", help="override a config field, KEY=VALUE (rep
 
 
 def _config(config: Path | None, method: str, budget: int | None = None, device: str | None = None,
-            sets: list[str] = (), **more: Any) -> Config:
-    return load_config(config, method, {"command_budget": budget, "device": device, **more, **parse_sets(list(sets))})
+            sets: list[str] = (), run_config: bool = False, **more: Any) -> Config:
+    overrides = {"command_budget": budget, "device": device, **more, **parse_sets(list(sets))}
+    return load_config(config, method, overrides, run_config)
+
+
+RUN_PROVENANCE = ("train_seed",)  # fields in which the runs of one profile differ
+
+
+def _model_config(config: Path | None, method: str, models: list[Path], budget: int | None = None,
+                  device: str | None = None, sets: list[str] = ()) -> Config:
+    """--config when given; else the profile the models were trained with (model_profile), said in
+    one line; else the paper's defaults (a model that does not fit them names the profile that does)."""
+    profiles = [model_profile(m) for m in models]
+    if config is not None or not models or profiles[0] is None:
+        return _config(config, method, budget, device, sets)
+    cfg = _config(profiles[0], method, budget, device, sets, run_config=True)
+    for model, profile in zip(models[1:], profiles[1:]):
+        other = None if profile is None else _config(profile, method, budget, device, sets, run_config=True)
+        if other is None or dataclasses.replace(other, **{k: getattr(cfg, k) for k in RUN_PROVENANCE}) != cfg:
+            raise KitError(f"{model} was not trained with the profile of {models[0]} ({profiles[0]}); "
+                           "pass --config")
+    err.print(f"no --config: using {profiles[0]}, the config {models[0]} was trained with")
+    return cfg
 
 
 def _summary_table(summary: dict[str, Any]) -> Table:
@@ -3701,8 +3752,9 @@ def eval_cmd(
     workers: int = typer.Option(1, "--workers", "-w", min=1, help="episodes in parallel processes"),
     sets: list[str] = SetOpt,
 ) -> None:
-    """Evaluate a method on seeded rooms: DIR/episodes.jsonl, DIR/summary.json, a summary table."""
-    cfg = _config(config, method, budget, device, sets)
+    """Evaluate a method on seeded rooms: DIR/episodes.jsonl, DIR/summary.json, a summary table.
+    Without --config, a model is played with the config it was trained with."""
+    cfg = _model_config(config, method, checkpoints, budget, device, sets)
     records = _evaluate_with_progress(model_factories(cfg, checkpoints), seed, episodes, out, workers)
     out_console.print(_summary_table(summarize(records)))
     out_console.print(f"wrote {out / 'episodes.jsonl'} and {out / 'summary.json'}")
@@ -3721,10 +3773,11 @@ def render_cmd(
     device: str | None = DeviceOpt,
     sets: list[str] = SetOpt,
 ) -> None:
-    """Render one episode off-screen as a GIF (room, VFM, state channels, Q-map for learned methods)."""
+    """Render one episode off-screen as a GIF (room, VFM, state channels, Q-map for learned methods).
+    Without --config, a model is played with the config it was trained with."""
     if out.suffix.lower() != ".gif":
         raise KitError(f"--out must name a .gif file, got '{out}'")
-    cfg = _config(config, method, budget, device, sets)
+    cfg = _model_config(config, method, [checkpoint] if checkpoint else [], budget, device, sets)
     policy = policy_for(cfg, checkpoint)
     with err.status(f"rendering {cfg.label} seed {seed} room {episode}"):
         result = render_episode(cfg, policy, seed, episode, out, max_frames)
@@ -3809,8 +3862,13 @@ def train_cmd(
     sets: list[str] = SetOpt,
 ) -> None:
     """Train a learned method (double DQN) into DIR: checkpoints, a model per checkpoint, train.jsonl
-    (episodes and health), TensorBoard; then validate on seed 1 and ship the chosen DIR/model.pt."""
-    cfg = _config(config, method, device=device, sets=sets, total_updates=updates, train_seed=train_seed)
+    (episodes and health), TensorBoard; then validate on seed 1 and ship the chosen DIR/model.pt.
+    Rerun to resume; without --config, a resumed run keeps its own DIR/config.toml."""
+    resumed = config is None and (out / "config.toml").is_file()
+    if resumed:
+        err.print(f"no --config: resuming with {out / 'config.toml'}, the config the run was started with")
+    cfg = _config(out / "config.toml" if resumed else config, method, device=device, sets=sets,
+                  total_updates=updates, train_seed=train_seed, run_config=resumed)
     result = _train_with_progress(cfg, out, workers)
     out_console.print(f"trained {cfg.label}: {result['updates']} updates, {result['episodes']} episodes; "
                       f"wrote {out / 'model.pt'} (chosen: {out / 'selected.json'}), {out / 'checkpoint.pt'}, "

@@ -109,17 +109,24 @@ def test_a_full_disk_while_appending_a_record_is_one_line_and_leaves_no_torn_lin
     assert (out / "episodes.jsonl").read_text() == (clean / "episodes.jsonl").read_text()
 
 
-def test_a_full_disk_while_writing_a_gif_is_one_line_and_leaves_no_file(tmp_path, monkeypatch, capsys):
-    import imageio.v3 as iio
+def test_a_write_the_disk_refuses_while_writing_a_gif_is_one_line_with_no_traceback_and_no_file(tmp_path):
+    """The fault is the kernel's, at the file's own write (a 20 kB file-size limit: EFBIG, as a full disk
+    gives ENOSPC), in a process of its own, so a GIF writer left open would speak from its finaliser."""
+    import resource
 
-    def full(*args, **kwargs):
-        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    def limit_file_size() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (20_000, 20_000))
 
-    monkeypatch.setattr(iio, "imwrite", full)
     gif = tmp_path / "room.gif"
-    assert vfm.main(["render", "-m", "rand", "-o", str(gif), "--budget", "5", "--max-frames", "4"]) == 1
-    assert capsys.readouterr().err.strip().splitlines() == [f"vfm.py: error: {gif}: No space left on device"]
+    p = subprocess.run([sys.executable, str(ROOT / "vfm.py"), "render", "-m", "rand", "-o", str(gif),
+                        "--budget", "5", "--max-frames", "4"], cwd=ROOT, text=True, capture_output=True,
+                       preexec_fn=limit_file_size, timeout=300)
+    assert p.returncode == 1
+    assert p.stderr.strip().splitlines() == [f"vfm.py: error: {gif}: File too large"]
     assert list(tmp_path.iterdir()) == []  # neither the GIF nor its temp file
+    p = subprocess.run([sys.executable, str(ROOT / "vfm.py"), "render", "-m", "rand", "-o", str(gif),
+                        "--budget", "5", "--max-frames", "4"], cwd=ROOT, text=True, capture_output=True, timeout=300)
+    assert p.returncode == 0 and gif.stat().st_size > 20_000  # the limit was what stopped it
 
 
 def test_tables_into_a_folder_that_cannot_exist_is_one_line(tmp_path, capsys):
