@@ -1,0 +1,70 @@
+"""The README is true to the kit: its ablation example runs as written (at smoke scale), its paths stay
+inside the repository, and it stays a page a newcomer can read."""
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = ROOT / "configs" / "smoke.toml"
+README = (ROOT / "README.md").read_text()
+
+
+def bash_commands(heading: str) -> list[str]:
+    """The commands of the first bash block after a heading (backslash continuations joined)."""
+    section = README.split(heading, 1)[1]
+    block = re.search(r"```bash\n(.*?)```", section, re.S).group(1)
+    return [line.strip() for line in block.replace("\\\n", " ").splitlines() if line.strip()]
+
+
+def at_smoke_scale(command: str, folder: Path) -> list[str]:
+    """A README command with the smoke profile for the cpu one, 2 rooms for 20, runs/ under `folder`."""
+    args = shlex.split(command)
+    assert args[:2] == [".venv/bin/python", "vfm.py"], command
+    out = [sys.executable, str(ROOT / "vfm.py")]
+    for before, arg in zip(args[1:], args[2:]):
+        if arg == "configs/cpu.toml":
+            arg = str(SMOKE)
+        elif arg.startswith("runs/"):
+            arg = str(folder / arg)
+        elif before == "-n":
+            arg = "2"
+        out.append(arg)
+    return out
+
+
+def test_the_ablation_example_runs_as_written_at_smoke_scale(tmp_path):
+    commands = bash_commands("### Ablations")
+    assert len(commands) == 5
+    for command in commands:
+        p = subprocess.run(at_smoke_scale(command, tmp_path), cwd=ROOT, capture_output=True, text=True, timeout=600)
+        assert p.returncode == 0, (command, p.stderr)
+    runs = tmp_path / "runs"
+    # each eval had no --config: it played its model with that run's own profile (smoke, and the ablation)
+    assert 'penalty = "none"' in (runs / "sig-no-penalty-seed1" / "config.toml").read_text()
+    assert 'penalty = "sigmoid"' in (runs / "sig-seed1" / "config.toml").read_text()
+    assert (runs / "sig-seed1" / "config.toml").read_text() == (runs / "sig" / "config.toml").read_text()
+    tables = (runs / "ablation" / "tables.md").read_text()
+    assert re.search(r"^\| SIG-NO-PENALTY \| 1 \| 2 \|", tables, re.M)
+    assert re.search(r"^\| SAM-VFM-SIG \| 1 \| 2 \|", tables, re.M)
+
+
+def test_no_project_file_names_a_path_outside_the_repository():
+    tracked = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True).stdout.split()
+    if not tracked:  # not a git checkout (an unpacked copy): the files on disk
+        tracked = [str(p.relative_to(ROOT)) for p in ROOT.rglob("*") if p.is_file() and ".venv" not in p.parts]
+    texts = [p for p in tracked if p.endswith((".py", ".md", ".toml", ".txt", "Makefile", "Dockerfile", "run"))]
+    outside = [p for p in texts if re.search(r"\.\./shared|/work/|/tmp/", (ROOT / p).read_text(errors="replace"))
+               and p != "tests/test_readme.py"]
+    assert outside == []
+
+
+def test_the_readme_is_a_page_that_leads_with_the_kit_and_links_the_record():
+    lines = README.splitlines()
+    assert len(lines) <= 300
+    headings = [l for l in lines if l.startswith("## ")]
+    assert headings[:3] == ["## Set up and run", "## Results", "## Commands"]
+    assert "](artifacts/README.md)" in README and (ROOT / "artifacts" / "README.md").is_file()
+    for target in re.findall(r"\]\(([^)#]+)\)", README):  # every picture and link resolves
+        assert (ROOT / target).exists(), target
