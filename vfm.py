@@ -4,7 +4,7 @@
 Reproduces "Spatial Action Maps Augmented with Visit Frequency Maps for Exploration Tasks": a robot
 in a PyBullet room explores until it sees a target cube. Sections, in data-flow order:
 
-  config                        Config (defaults: the paper), TOML and --set loading, validation,
+  config                        Config (defaults: the paper), shifted worlds, TOML and --set loading, validation,
                                 files (atomic writes, whole-line appends, one process per run folder)
   world                         seeded rooms; the PyBullet scene, contacts and sensor rays
   sensing and maps              scans -> overhead map, configuration space, VFM; planner; local state
@@ -14,13 +14,14 @@ in a PyBullet room explores until it sees a target cube. Sections, in data-flow 
   network                       the input encoding, the ResNet-18 Q-network and its checkpoints
   replay and training           replay of encoded states, double DQN, health checks, the training
                                 loop, selection
-  evaluation and tables         seeded evaluation, records, Tables 4.1-4.4 and Figure 4.1
+  evaluation and tables         seeded evaluation, records, Tables 4.1-4.4 and Figure 4.1, the
+                                shifted-world tables
   rendering                     GIFs of episodes, training curves
   benchmark                     env step, update and whole training-step timings (one run alone and
                                 runs side by side)
-  CLI                           train, eval, render, tables, paper-tables, reproduce (its stages, one at
-                                a time here, side by side in child processes or as Ray tasks, and its
-                                ledger), curves, bench
+  CLI                           train, eval, render, tables, shifts, paper-tables, reproduce (its stages,
+                                one at a time here, side by side in child processes or as Ray tasks, and
+                                its ledger), curves, bench
 
 `python vfm.py --help` lists the commands.
 """
@@ -78,9 +79,19 @@ DEVICES = ("auto", "cpu", "cuda")
 SELECT_CRITERIA = ("grer-clean", "grer-no-failures", "last")
 SELECT_MAX_STREAK = 20  # a validated model with a stuck run this long (commands that went nowhere) is not clean
 DISCOUNTS = ("command", "distance")
+# Shifted worlds: named changes of the world laid over a profile, to evaluate models one step outside
+# the rooms they trained in (fixed before any run, issue 26). shift_values() scales the command budget
+# with the room's area, so "failed" keeps its meaning.
+SHIFTS: dict[str, dict[str, Any]] = {
+    "room-4.5m": {"room_size_m": 4.5, "obstacles_min": 1, "obstacles_max": 45},  # obstacles scale with area
+    "room-6m": {"room_size_m": 6.0, "obstacles_min": 1, "obstacles_max": 80},
+    "dense": {"obstacles_min": 21, "obstacles_max": 40},  # the 3 m room, spacing rule unchanged
+    "short-sensor": {"sensor_range_m": 0.15},
+}
+NO_SHIFT = "none"
 CHOICES = {"method": METHODS, "penalty": PENALTIES, "action": ACTIONS, "policy": POLICIES,
            "precision": PRECISIONS, "device": DEVICES, "select_criterion": SELECT_CRITERIA,
-           "discount_by": DISCOUNTS}  # str fields
+           "discount_by": DISCOUNTS, "shift": (NO_SHIFT, *SHIFTS)}  # str fields
 TEST_SEED = 9  # the paper's evaluation rooms: the test set, never used to choose anything
 LABEL_CHARS = re.compile(r"[a-z0-9._-]{1,40}")  # a label names files and table rows
 
@@ -131,6 +142,7 @@ class Config:
     mask_idle: bool = True  # no action the plan says is idle (ends < 1 cm away, can reveal < 10 new px): README
     # Deviations 23 (the paper masks nothing of the kind); false gives the masks of earlier versions
     command_budget: int = 500  # commands before an evaluation episode is truncated and counted as failed
+    shift: str = "none"  # a shifted world (SHIFTS) laid over the rest of the config; "none": the profile's own
     train_command_budget: int = 500  # commands before a training episode is cut (bootstrapped, not terminal)
     # --- policy ---
     policy: str = "learned"  # "learned" (Q-network) or "random" (uniform over valid actions)
@@ -300,10 +312,23 @@ def load_config(path: Path | None, method: str, overrides: dict[str, Any] | None
             if table == method:
                 values.update({key: _field_value(key, value, f"config file {path} [{table}]")
                                for key, value in fields.items()})
-    for key, value in (overrides or {}).items():
-        if value is not None:
-            values[key] = _field_value(key, value, "override")
-    return validate_config(dataclasses.replace(cfg, **values))
+    explicit = {key: _field_value(key, value, "override") for key, value in (overrides or {}).items()
+                if value is not None}
+    base = dataclasses.replace(cfg, **values)
+    shifted = shift_values(str(explicit.get("shift", base.shift)), base)
+    return validate_config(dataclasses.replace(base, **{**shifted, **explicit}))
+
+
+def shift_values(name: str, base: Config) -> dict[str, Any]:
+    """The fields a shifted world sets over `base` (none for "none"): SHIFTS[name], and the command
+    budget scaled by the room's area (500 commands in 9 m^2 -> 2000 in 36 m^2)."""
+    if name == NO_SHIFT:
+        return {}
+    if name not in SHIFTS:
+        raise KitError(f"unknown shift '{name}' (choose from: {', '.join(SHIFTS)})")
+    values = {"shift": name, **SHIFTS[name]}
+    area = (values.get("room_size_m", base.room_size_m) / base.room_size_m) ** 2
+    return {**values, "command_budget": round(base.command_budget * area)}
 
 
 def _field_value(key: str, value: Any, where: str) -> Any:
@@ -1363,13 +1388,14 @@ PE_MIN_DISTANCE_M = 1.0  # PE counts only episodes that travelled more than this
 # One line of episodes.jsonl per episode, fields in file order: field -> (what its value must be,
 # required when read). "method" holds the config's label (the method's name unless an ablation
 # sets one). train_seed names the training run of a learned method's model (null for RAND and
-# FRONTIER). The authors' released file has no seed, train_seed, ce, pe or stuck_streak.
+# FRONTIER); shift names a shifted world (absent in the profile's own). The authors' released file
+# has no seed, train_seed, ce, pe or stuck_streak.
 RECORD_SCHEMA: dict[str, tuple[str, bool]] = {
     "method": ("label", True), "seed": ("count", False), "train_seed": ("count", False), "episode": ("count", True),
     "found": ("flag", True), "failed": ("flag", True), "commands": ("count", True),
     "explored_px": ("count", True), "distance_m": ("amount", True), "grer": ("amount", True),
     "ce": ("number", False), "pe": ("number", False), "stuck_streak": ("count", False),
-    "mask_fallbacks": ("count", False),
+    "mask_fallbacks": ("count", False), "shift": ("label", False),
 }
 RECORD_FIELDS = tuple(RECORD_SCHEMA)
 
@@ -1613,7 +1639,9 @@ class VfmEnv(gym.Env):
                   "found": self.found, "failed": not self.found, "commands": self.commands,
                   "distance_m": self.distance_m, "stuck_streak": self.stuck_streak,
                   "mask_fallbacks": self.mask_fallbacks, **m}
-        return {k: values[k] for k in RECORD_FIELDS}
+        if self.cfg.shift != NO_SHIFT:  # records of the profile's own world stay as they were
+            values["shift"] = self.cfg.shift
+        return {k: values[k] for k in RECORD_FIELDS if k in values}
 
     def _scan(self) -> bool:
         dist, what, angles, origin = self.world.cast()
@@ -3061,6 +3089,12 @@ def combine(verdicts: list[str]) -> str:
     return "holds" if all(v == "holds" for v in verdicts) else "inconclusive"
 
 
+def row_name(rec: dict[str, Any]) -> str:
+    """The table row a record belongs to: its method (label), and its shifted world if any, so
+    records of two worlds never share a row."""
+    return rec["method"] if rec.get("shift") in (None, NO_SHIFT) else f"{rec['method']}@{rec['shift']}"
+
+
 def load_runs(inputs: list[Path]) -> tuple[dict[str, list[dict[str, Any]]], dict[str, Path]]:
     """Records per method from run directories or .jsonl files; a method may come from one input."""
     by_method: dict[str, list[dict[str, Any]]] = {}
@@ -3071,7 +3105,7 @@ def load_runs(inputs: list[Path]) -> tuple[dict[str, list[dict[str, Any]]], dict
             raise KitError(f"no episodes file at {path}")
         groups: dict[str, list[dict[str, Any]]] = {}
         for rec in parse_records(path):
-            groups.setdefault(rec["method"], []).append(rec)
+            groups.setdefault(row_name(rec), []).append(rec)
         for method, recs in groups.items():
             if method in by_method:
                 raise KitError(f"method '{method}' is in both {source[method]} and {path}")
@@ -3262,6 +3296,91 @@ def write_tables(inputs: list[Path], out: Path) -> tuple[dict[str, dict[str, Any
     atomic_write_text(out / "tables.csv", tables_csv(rows))
     plot_figure_4_1(by_method, out / "figure-4-1.png")
     return rows, [m for m in TABLE_METHODS if m not in by_method]
+
+
+BASE_WORLD = "base"  # the column of the profile's own world in the shifted-world tables
+SHIFT_METRICS = (("grer", "GRER (lower is better)", 3), ("ce", "CE, explored px per command (higher is better)", 1),
+                 ("pe_tables", "PE, explored px per metre, as the paper's tables (higher is better)", 1))
+
+
+def shift_cells(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """One method in one world: each metric's mean with its 95% interval over runs and rooms, the
+    failures and the longest stuck run."""
+    cells: dict[str, Any] = {"n": len(records), "failures": sum(bool(r["failed"]) for r in records),
+                             "max_stuck": max((r.get("stuck_streak") or 0 for r in records), default=0)}
+    for key, _, _ in SHIFT_METRICS:
+        st = metric_summary(score_matrix(records, key)[0])
+        cells[key] = {"mean": st["mean"], "low": st["ci_low"], "high": st["ci_high"]}
+    return cells
+
+
+def shift_markdown(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str], note: str) -> str:
+    """One table per metric: methods as rows, the base world and each shift as columns."""
+    methods = [m for m in TABLE_METHODS if any(m in cells[w] for w in worlds)]
+    head = ["| method | " + " | ".join(worlds) + " |", "|---|" + "---|" * len(worlds)]
+
+    def table(title: str, cell: Callable[[dict[str, Any]], str]) -> list[str]:
+        rows = [f"| {m.upper()} | " + " | ".join(cell(cells[w][m]) if m in cells[w] else "-" for w in worlds) + " |"
+                for m in methods]
+        return [f"## {title}", "", *head, *rows, ""]
+
+    out = ["# Shifted worlds", "", note, ""]
+    for key, title, d in SHIFT_METRICS:
+        out += table(title, lambda c, key=key, d=d: f"{_fmt(c[key]['mean'], d)} [{_fmt(c[key]['low'], d)}, "
+                                                    f"{_fmt(c[key]['high'], d)}]")
+    out += table("Failures (command budget reached)", lambda c: f"{c['failures']} / {c['n']}")
+    out += table("Longest stuck run (commands in a row that went nowhere)", lambda c: str(c["max_stuck"]))
+    return "\n".join(out)
+
+
+def shift_csv(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str]) -> str:
+    """Every cell of the shifted-world tables, one line per world and method."""
+    lines = ["world,method,n,failures,max_stuck," + ",".join(f"{k},{k}_low,{k}_high" for k, _, _ in SHIFT_METRICS)]
+    for w in worlds:
+        for m, c in cells[w].items():
+            nums = ",".join(f"{c[k]['mean']:.6g},{c[k]['low']:.6g},{c[k]['high']:.6g}" for k, _, _ in SHIFT_METRICS)
+            lines.append(f"{w},{m},{c['n']},{c['failures']},{c['max_stuck']},{nums}")
+    return "\n".join(lines) + "\n"
+
+
+def plot_shifts(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str], out: Path) -> None:
+    """One panel per metric: each method's mean and 95% interval in the base world and every shift."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    panels = [*SHIFT_METRICS, ("failures", "failed episodes (%)", 0), ("max_stuck", "longest stuck run", 0)]
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 4.2))
+    methods = [m for m in TABLE_METHODS if any(m in cells[w] for w in worlds)]
+    x = np.arange(len(worlds), dtype=float)
+    for j, m in enumerate(methods):
+        dx = (j - (len(methods) - 1) / 2) * 0.08
+        have = [i for i, w in enumerate(worlds) if m in cells[w]]
+        for ax, (key, title, _) in zip(axes, panels):
+            if key in ("failures", "max_stuck"):
+                y = [100 * cells[worlds[i]][m]["failures"] / cells[worlds[i]][m]["n"] if key == "failures"
+                     else cells[worlds[i]][m]["max_stuck"] for i in have]
+                ax.plot(x[have] + dx, y, "o-", ms=4, label=m.upper())
+            else:
+                c = [cells[worlds[i]][m][key] for i in have]
+                y = np.array([v["mean"] for v in c])
+                err = np.array([[v["mean"] - v["low"] for v in c], [v["high"] - v["mean"] for v in c]])
+                ax.errorbar(x[have] + dx, y, yerr=err, fmt="o-", ms=4, capsize=2, label=m.upper())
+            ax.set(title=title, xticks=x, xticklabels=worlds)
+            ax.tick_params(axis="x", labelrotation=30)
+            ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle("Shifted worlds: mean and 95% interval over training runs and rooms (the same rooms in every world)")
+    save_figure(fig, out)
+
+
+def write_shift_tables(worlds: dict[str, dict[str, list[dict[str, Any]]]], out: Path, note: str) -> None:
+    """shifts.md, shifts.csv and shifts.png from {world: {method: records}}, the base world first."""
+    names = list(worlds)
+    cells = {w: {m: shift_cells(recs) for m, recs in worlds[w].items()} for w in names}
+    make_dir(out)
+    atomic_write_text(out / "shifts.md", shift_markdown(cells, names, note))
+    atomic_write_text(out / "shifts.csv", shift_csv(cells, names))
+    plot_shifts(cells, names, out / "shifts.png")
 
 
 # =====================================================================================
@@ -3889,6 +4008,67 @@ def tables_cmd(
         err.print(f"no runs for: {', '.join(missing)} (left out)")
     out_console.print((out / "tables.md").read_text(), markup=False, highlight=False)
     out_console.print(f"wrote {out / 'tables.md'}, {out / 'tables.csv'}, {out / 'figure-4-1.png'}")
+
+
+def run_models(run: Path) -> list[Path]:
+    """The model files a finished evaluation run played (its source.json), each checked by its SHA-256."""
+    try:
+        models = json.loads((run / "source.json").read_text())["models"]
+    except (OSError, ValueError, KeyError, TypeError):
+        raise KitError(f"{run / 'source.json'} is missing or not a source.json written by eval") from None
+    paths = []
+    for m in (m for m in models if m.get("checkpoint")):
+        path = Path(m["checkpoint"])
+        path = path if path.is_file() or path.is_absolute() else KIT_DIR / path
+        if not path.is_file() or file_digest(path) != m.get("sha256"):
+            raise KitError(f"{run}: its model {m['checkpoint']} is missing or no longer the file it played "
+                           "(SHA-256 differs)")
+        paths.append(path)
+    return paths
+
+
+def base_world(runs: dict[str, Path], episodes: int) -> dict[str, list[dict[str, Any]]]:
+    """Rooms 0..episodes-1 of each method's finished run: the base world's column."""
+    worlds = {}
+    for m, run in runs.items():
+        recs = [r for r in parse_records(run / "episodes.jsonl") if r["episode"] < episodes]
+        per_run = by_training_run(recs)
+        if any(len(rs) != episodes for rs in per_run.values()) or not per_run:
+            raise KitError(f"{run / 'episodes.jsonl'} does not hold rooms 0-{episodes - 1} of every model")
+        worlds[m] = recs
+    return worlds
+
+
+@app.command("shifts")
+def shifts_cmd(
+    base: Path = typer.Option(Path("artifacts"), "--from", help="folder of a finished run's METHOD-seedS/ evaluations"),
+    out: Path = typer.Option(Path("artifacts/shifts"), "--out", "-o", help="folder for SHIFT/METHOD/ runs and the tables"),
+    names: list[str] = typer.Option([], "--shift", help=f"a shifted world (repeat; default all: {', '.join(SHIFTS)})"),
+    episodes: int = typer.Option(50, "--episodes", "-n", min=1, help="rooms 0..N-1 in every world"),
+    seed: int = typer.Option(TEST_SEED, "--seed", "-s", min=0, help="room seed of the finished run"),
+    workers: int = typer.Option(2, "--workers", "-w", min=1, help="episodes in parallel processes"),
+) -> None:
+    """Play every method of a finished run (its models, its config) in shifted worlds on the same rooms;
+    one table per metric (the base world and each shift) and a figure. Rerun to resume."""
+    names = names or list(SHIFTS)
+    for name in names:
+        shift_values(name, Config())  # an unknown name is refused before anything runs
+    runs = {m: base / f"{m}-seed{seed}" for m in METHODS if (base / f"{m}-seed{seed}" / "config.toml").is_file()}
+    if not runs:
+        raise KitError(f"{base} holds no finished METHOD-seed{seed}/ evaluation")
+    worlds = {BASE_WORLD: base_world(runs, episodes)}
+    plans = {(name, m): (load_config(run / "config.toml", m, {"shift": name}, run_config=True), run_models(run))
+             for name in names for m, run in runs.items()}  # every config and model checked before any episode
+    for (name, m), (cfg, models) in plans.items():
+        records = _evaluate_with_progress(model_factories(cfg, models), seed, episodes, out / name / m, workers)
+        worlds.setdefault(name, {})[m] = records
+    note = (f"Rooms 0-{episodes - 1} of seed {seed} in every world; the base world is those rooms of "
+            f"{base}/METHOD-seed{seed}/, each shift the same models and configs with SHIFTS[name] over them "
+            f"(the command budget scaled by the room's area). Mean [95% bootstrap interval over training runs and rooms].")
+    with hold_run_dir(out):
+        write_shift_tables(worlds, out, note)
+    out_console.print((out / "shifts.md").read_text(), markup=False, highlight=False)
+    out_console.print(f"wrote {out / 'shifts.md'}, {out / 'shifts.csv'}, {out / 'shifts.png'}")
 
 
 PROFILE_CONFIG = CONFIG_DIR / "cpu.toml"

@@ -31,7 +31,8 @@ def test_eval_writes_records_and_resumes(tmp_path, tiny, capsys):
     lines = (out / "episodes.jsonl").read_text().splitlines()
     assert len(lines) == 2
     rec = json.loads(lines[0])
-    assert set(rec) == set(vfm.RECORD_FIELDS) and rec["method"] == "rand" and rec["seed"] == 9
+    # every field but "shift", which only a shifted world's records carry (tests/test_shifts.py)
+    assert set(rec) == set(vfm.RECORD_FIELDS) - {"shift"} and rec["method"] == "rand" and rec["seed"] == 9
     summary = json.loads((out / "summary.json").read_text())
     assert summary["episodes"] == 2 and "grer" in summary and "mean" in summary["grer"]
     assert "command_budget = 25" in (out / "config.toml").read_text()
