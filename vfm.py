@@ -3348,7 +3348,9 @@ def plot_shifts(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str], 
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    panels = [*SHIFT_METRICS, ("failures", "failed episodes (%)", 0), ("max_stuck", "longest stuck run", 0)]
+    short = {"grer": "GRER (lower is better)", "ce": "CE: px per command", "pe_tables": "PE: px per metre"}
+    panels = [(k, short[k], d) for k, _, d in SHIFT_METRICS] + [("failures", "failed episodes (%)", 0),
+                                                                ("max_stuck", "longest stuck run (commands)", 0)]
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 4.2))
     methods = [m for m in TABLE_METHODS if any(m in cells[w] for w in worlds)]
     x = np.arange(len(worlds), dtype=float)
