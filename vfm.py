@@ -2063,10 +2063,16 @@ def load_checkpoint_file(path: Path) -> dict[str, Any]:
     return data
 
 
+def meta_mismatch(meta: dict[str, Any], cfg: Config) -> list[str]:
+    """The fields of net_meta in which a checkpoint's network differs from the one a config builds."""
+    want = net_meta(cfg)
+    return [k for k in want if k not in META_PROVENANCE and meta.get(k, META_DEFAULTS.get(k)) != want[k]]
+
+
 def check_meta(path: Path, meta: dict[str, Any], cfg: Config) -> None:
     """Refuse a checkpoint made for another method or network."""
     want = net_meta(cfg)
-    diff = [k for k in want if k not in META_PROVENANCE and meta.get(k, META_DEFAULTS.get(k)) != want[k]]
+    diff = meta_mismatch(meta, cfg)
     if diff:
         have = ", ".join(f"{k}={meta.get(k)!r}" for k in diff)
         need = ", ".join(f"{k}={want[k]!r}" for k in diff)
@@ -2079,8 +2085,7 @@ def profile_hint(meta: dict[str, Any]) -> str:
     fits = []
     for path in sorted(CONFIG_DIR.glob("*.toml")):
         with contextlib.suppress(KitError):
-            want = net_meta(load_config(path, str(meta.get("method"))))
-            if all(meta.get(k, META_DEFAULTS.get(k)) == want[k] for k in want if k not in META_PROVENANCE):
+            if not meta_mismatch(meta, load_config(path, str(meta.get("method")))):
                 fits.append(str(path.relative_to(KIT_DIR)) if path.is_relative_to(KIT_DIR) else str(path))
     return f"; pass --config {' or '.join(fits)}" if fits else ""
 
@@ -2092,7 +2097,7 @@ def model_profile(checkpoint: Path) -> Path | None:
     folder = checkpoint.parent
     places = [folder / "config.toml"]
     if folder.name == "models":
-        places += [folder.parent / "config.toml", folder.parent / "training" / checkpoint.stem / "config.toml"]
+        places += [folder.parent / "config.toml", training_records(folder.parent, checkpoint) / "config.toml"]
     return next((p for p in places if p.is_file()), None)
 
 
@@ -2805,11 +2810,15 @@ def _stats(values: Any, missing: float | None = None) -> dict[str, float | int |
     return {"mean": float(arr.mean()), "std": float(arr.std()), "n": int(arr.size)}
 
 
+def longest_stuck(records: list[dict[str, Any]]) -> int | None:
+    """The longest run of commands that went nowhere in any of these episodes (None: none recorded)."""
+    return max((r["stuck_streak"] for r in records if r.get("stuck_streak") is not None), default=None)
+
+
 def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
     """Mean and (population) std of every metric; PE also as the paper's sum over valid / N."""
     n = len(records)
     pe_valid = [r["pe"] for r in records if r.get("pe") is not None]
-    streaks = [r["stuck_streak"] for r in records if r.get("stuck_streak") is not None]
     return {
         "method": records[0]["method"] if records else None,
         "seed": records[0].get("seed") if records else None,
@@ -2823,13 +2832,23 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
         "commands": _stats([r["commands"] for r in records]),
         "explored_px": _stats([r["explored_px"] for r in records]),
         "distance_m": _stats([r["distance_m"] for r in records]),
-        "max_stuck_streak": max(streaks) if streaks else None,  # longest run of commands that went nowhere
+        "max_stuck_streak": longest_stuck(records),  # longest run of commands that went nowhere
     }
 
 
 def model_file(models: Path, method: str, train_seed: int) -> Path:
     """Where a learned method's model of one training seed ships: MODELS/METHOD-tK.pt."""
     return models / f"{method}-t{train_seed}.pt"
+
+
+def training_records(out: Path, model: Path) -> Path:
+    """Where the training records of a model shipped in OUT/models/ live: OUT/training/METHOD-tK."""
+    return out / "training" / model.stem
+
+
+def eval_run_dir(out: Path, method: str, seed: int) -> Path:
+    """A method's evaluation on the rooms of one seed: OUT/METHOD-seedS (every training seed in it)."""
+    return out / f"{method}-seed{seed}"
 
 
 def shipped_models(models: Path, method: str) -> list[Path]:
@@ -3307,16 +3326,21 @@ def shift_cells(records: list[dict[str, Any]]) -> dict[str, Any]:
     """One method in one world: each metric's mean with its 95% interval over runs and rooms, the
     failures and the longest stuck run."""
     cells: dict[str, Any] = {"n": len(records), "failures": sum(bool(r["failed"]) for r in records),
-                             "max_stuck": max((r.get("stuck_streak") or 0 for r in records), default=0)}
+                             "max_stuck": longest_stuck(records) or 0}
     for key, _, _ in SHIFT_METRICS:
         st = metric_summary(score_matrix(records, key)[0])
         cells[key] = {"mean": st["mean"], "low": st["ci_low"], "high": st["ci_high"]}
     return cells
 
 
+def shift_methods(cells: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
+    """The rows of the shifted-world tables: every method some world holds, in the tables' order."""
+    return [m for m in TABLE_METHODS if any(m in by_method for by_method in cells.values())]
+
+
 def shift_markdown(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str], note: str) -> str:
     """One table per metric: methods as rows, the base world and each shift as columns."""
-    methods = [m for m in TABLE_METHODS if any(m in cells[w] for w in worlds)]
+    methods = shift_methods(cells)
     head = ["| method | " + " | ".join(worlds) + " |", "|---|" + "---|" * len(worlds)]
 
     def table(title: str, cell: Callable[[dict[str, Any]], str]) -> list[str]:
@@ -3352,7 +3376,7 @@ def plot_shifts(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str], 
     panels = [(k, short[k], d) for k, _, d in SHIFT_METRICS] + [("failures", "failed episodes (%)", 0),
                                                                 ("max_stuck", "longest stuck run (commands)", 0)]
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 4.2))
-    methods = [m for m in TABLE_METHODS if any(m in cells[w] for w in worlds)]
+    methods = shift_methods(cells)
     x = np.arange(len(worlds), dtype=float)
     for j, m in enumerate(methods):
         dx = (j - (len(methods) - 1) / 2) * 0.08
@@ -4055,7 +4079,7 @@ def shifts_cmd(
     names = names or list(SHIFTS)
     for name in names:
         shift_values(name, Config())  # an unknown name is refused before anything runs
-    runs = {m: base / f"{m}-seed{seed}" for m in METHODS if (base / f"{m}-seed{seed}" / "config.toml").is_file()}
+    runs = {m: eval_run_dir(base, m, seed) for m in METHODS if (eval_run_dir(base, m, seed) / "config.toml").is_file()}
     if not runs:
         raise KitError(f"{base} holds no finished METHOD-seed{seed}/ evaluation")
     worlds = {BASE_WORLD: base_world(runs, episodes)}
@@ -4132,7 +4156,7 @@ def gate_verdicts(cfg: Config, checkpoints: list[Path], records: list[dict[str, 
         with torch_threads(EVAL_THREADS):
             plateau = network_health(net, f.cfg, torch.device("cpu"), health_probes(f.cfg))["plateau"]
         fails = sum(bool(r["failed"]) for r in recs)
-        stuck = max((r.get("stuck_streak") or 0 for r in recs), default=0)
+        stuck = longest_stuck(recs) or 0
         out.append({"model": str(f.checkpoint), "train_seed": f.cfg.train_seed, "rooms": len(recs), "failures": fails,
                     "max_stuck_streak": stuck, "plateau": plateau,
                     "passed": bool(recs) and fails == 0 and stuck < GATE_MAX_STREAK and plateau <= GATE_PLATEAU_MAX})
@@ -4211,7 +4235,7 @@ def eval_stages(config: Path, out: Path, seed: int, episodes: int, workers: int,
                       f"runs/{method}-t{k}` and copy runs/{method}-t{k}/model.pt to {model_file(models, method, k)}")
             continue
         args = dict(config=str(config), method=method, overrides=overrides, seed=seed, episodes=episodes,
-                    workers=workers, checkpoints=[str(p) for p in checkpoints], run_dir=str(out / f"{method}-seed{seed}"))
+                    workers=workers, checkpoints=[str(p) for p in checkpoints], run_dir=str(eval_run_dir(out, method, seed)))
         needs = tuple(train_stage_name(p) for p in checkpoints) if chosen else ()  # reproduce trains them
         stages.append(Stage(f"eval {method}", "eval", args, needs, cpus=workers))
     return stages
@@ -4228,7 +4252,7 @@ def gate_stages(config: Path, out: Path, workers: int, overrides: dict[str, Any]
             continue
         args = dict(config=str(config), method=method, overrides=overrides, seed=cfg.select_seed,
                     episodes=cfg.gate_episodes, workers=workers, checkpoints=[str(p) for p in models],
-                    run_dir=str(out / "gate" / f"{method}-seed{cfg.select_seed}"))
+                    run_dir=str(eval_run_dir(out / "gate", method, cfg.select_seed)))
         stages.append(Stage(f"gate {method}", "gate", args, tuple(train_stage_name(p) for p in models), cpus=workers))
     return stages
 
@@ -4253,7 +4277,7 @@ def reproduce_stages(config: Path, out: Path, work: Path, seed: int, episodes: i
             model = model_file(out / "models", method, k)
             chosen.setdefault(method, []).append(model)
             args = dict(config=str(config), method=method, overrides={**overrides, "train_seed": k},
-                        run=str(work / model.stem), model=str(model), logs=str(out / "training" / model.stem),
+                        run=str(work / model.stem), model=str(model), logs=str(training_records(out, model)),
                         workers=cfg.train_threads)
             stages.append(Stage(train_stage_name(model), "train", args, cpus=cfg.train_threads, gpus=train_gpus))
     trains = list(stages)
