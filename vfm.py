@@ -4,8 +4,9 @@
 Reproduces "Spatial Action Maps Augmented with Visit Frequency Maps for Exploration Tasks": a robot
 in a PyBullet room explores until it sees a target cube. Sections, in data-flow order:
 
-  config                        Config (defaults: the paper), shifted worlds, TOML and --set loading, validation,
-                                files (atomic writes, whole-line appends, one process per run folder)
+  config                        Config (defaults: the paper), shifted worlds, TOML profiles (a `base` line
+                                names the profile they change) and --set loading, validation, files
+                                (atomic writes, whole-line appends, one process per run folder)
   world                         seeded rooms; the PyBullet scene, contacts and sensor rays
   sensing and maps              scans -> overhead map, configuration space, VFM; planner; local state
   actions, rewards and metrics  spatial goals, revisit penalties, GRER / CE / PE, the record schema
@@ -15,11 +16,11 @@ in a PyBullet room explores until it sees a target cube. Sections, in data-flow 
   replay and training           replay of encoded states, double DQN, health checks, the training
                                 loop, selection
   evaluation and tables         seeded evaluation, records, Tables 4.1-4.4 and Figure 4.1, the
-                                shifted-world tables
+                                shifted-world tables, the scale study's tables and figure
   rendering                     GIFs of episodes, training curves
   benchmark                     env step, update and whole training-step timings (one run alone and
-                                runs side by side)
-  CLI                           train, eval, render, tables, shifts, paper-tables, reproduce (its stages,
+                                runs side by side); FLOPs per update
+  CLI                           train, eval, render, tables, shifts, scale, paper-tables, reproduce (its stages,
                                 one at a time here, side by side in child processes or as Ray tasks, and
                                 its ledger), curves, bench
 
@@ -290,33 +291,55 @@ def _coerce(name: str, value: Any) -> Any:
 
 def load_config(path: Path | None, method: str, overrides: dict[str, Any] | None = None,
                 run_config: bool = False) -> Config:
-    """Defaults <- method preset <- TOML file (its [METHOD] table last) <- explicit overrides, validated.
-    run_config: the file is a resolved config.toml saved beside a run, whose method must be `method`."""
+    """Defaults <- method preset <- TOML file (its base profile first, its [METHOD] table last) <-
+    explicit overrides, validated. run_config: the file is a resolved config.toml saved beside a run,
+    whose method must be `method`."""
     cfg = Config().with_method(method)
     values: dict[str, Any] = {}
     if path is not None:
-        try:
-            with open(path, "rb") as fh:
-                data = tomllib.load(fh)
-        except FileNotFoundError:
-            raise KitError(f"config file not found: {path}") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise KitError(f"config file {path} is not valid TOML: {exc}") from None
-        if run_config and (saved := data.pop("method", method)) != method:
-            raise KitError(f"{path} is the config of a {saved} run, not of {method}")
-        values = {key: _field_value(key, value, f"config file {path}") for key, value in data.items()
-                  if not isinstance(value, dict)}
-        for table, fields in ((k, v) for k, v in data.items() if isinstance(v, dict)):
-            if table not in METHODS:  # [METHOD] tables: fields that apply to that method only
-                raise KitError(f"config file {path}: table [{table}] is not a method ({', '.join(METHODS)})")
-            if table == method:
-                values.update({key: _field_value(key, value, f"config file {path} [{table}]")
-                               for key, value in fields.items()})
+        data = _profile_data(path, method if run_config else None)
+        values = {key: value for key, value in data.items() if not isinstance(value, dict)}
+        values.update(data.get(method, {}))
     explicit = {key: _field_value(key, value, "override") for key, value in (overrides or {}).items()
                 if value is not None}
     base = dataclasses.replace(cfg, **values)
     shifted = shift_values(str(explicit.get("shift", base.shift)), base)
     return validate_config(dataclasses.replace(base, **{**shifted, **explicit}))
+
+
+BASE_KEY = "base"  # a profile's line naming the profile it changes (a path relative to the file)
+
+
+def _profile_data(path: Path, run_method: str | None = None, chain: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """A config file's fields, type-checked, over those of the profile its `base` line names
+    (recursively), its [METHOD] tables merged the same way. run_method: a resolved run config, whose
+    method line must be that."""
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError:
+        raise KitError(f"config file not found: {path}" + (f" (the base of {chain[-1]})" if chain else "")) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise KitError(f"config file {path} is not valid TOML: {exc}") from None
+    if run_method is not None and (saved := data.pop("method", run_method)) != run_method:
+        raise KitError(f"{path} is the config of a {saved} run, not of {run_method}")
+    merged: dict[str, Any] = {}
+    if BASE_KEY in data:
+        base = data.pop(BASE_KEY)
+        if not isinstance(base, str):
+            raise KitError(f"config file {path}: {BASE_KEY} must be a path to a profile, got {base!r}")
+        if path.resolve() in chain:
+            raise KitError(f"config file {path}: its base profiles name each other in a circle")
+        merged = _profile_data(path.parent / base, None, chain + (path.resolve(),))
+    for key, value in data.items():
+        if not isinstance(value, dict):
+            merged[key] = _field_value(key, value, f"config file {path}")
+            continue
+        if key not in METHODS:  # [METHOD] tables: fields that apply to that method only
+            raise KitError(f"config file {path}: table [{key}] is not a method ({', '.join(METHODS)})")
+        merged[key] = {**merged.get(key, {}), **{k: _field_value(k, v, f"config file {path} [{key}]")
+                                                 for k, v in value.items()}}
+    return merged
 
 
 def shift_values(name: str, base: Config) -> dict[str, Any]:
@@ -3409,6 +3432,200 @@ def write_shift_tables(worlds: dict[str, dict[str, list[dict[str, Any]]]], out: 
     plot_shifts(cells, names, out / "shifts.png")
 
 
+# --- the scale study (issue 24's design): claims 1-2 at more training compute ---
+SCALE_METHODS = ("sam-vfm-sig", "sam-vfm", "sam")  # the methods of claims 1 and 2
+SCALE_PAIRS = (("sam-vfm-sig", "sam-vfm"), ("sam-vfm-sig", "sam"), ("sam-vfm", "sam"))
+SCALE_BASELINES = ("rand", "frontier")  # independent of the network: the base point's records serve every point
+SCALE_POINTS = ("S0=artifacts", "S1=artifacts/scale/S1", "S2=artifacts/scale/S2")
+NOT_DESIGN_FIELDS = ("method", "label", "train_seed", "train_seeds", "train_threads", "device")  # not what a point changes
+
+
+@dataclass
+class ScalePoint:
+    """One point of the scale study: a reproduce folder's seed-9 evaluations of SCALE_METHODS and what
+    its training cost."""
+    name: str
+    folder: Path
+    records: dict[str, list[dict[str, Any]]]  # method -> seed-9 records (the methods it holds)
+    missing: list[str]  # SCALE_METHODS it does not hold yet
+    baselines: dict[str, list[dict[str, Any]]]  # SCALE_BASELINES' seed-9 records it holds
+    train_cfg: Config | None  # the first training run's resolved config
+    report: dict[str, Any]  # its report.json ({} where there is none)
+
+
+def parse_point(text: str) -> tuple[str, Path]:
+    """--point NAME=DIR."""
+    name, sep, folder = text.partition("=")
+    if not sep or not name.strip() or not folder.strip():
+        raise KitError(f"--point '{text}' is not NAME=DIR (e.g. S1=artifacts/scale/S1)")
+    return name.strip(), Path(folder.strip())
+
+
+def load_point(name: str, folder: Path, seed: int) -> ScalePoint:
+    """A point's records, its first training config and its ledger; a method not evaluated yet is missing."""
+    records, cfg = {}, None
+    baselines = {m: parse_records(eval_run_dir(folder, m, seed) / "episodes.jsonl") for m in SCALE_BASELINES
+                 if (eval_run_dir(folder, m, seed) / "episodes.jsonl").is_file()}
+    for m in SCALE_METHODS:
+        run = eval_run_dir(folder, m, seed)
+        if not (run / "episodes.jsonl").is_file():
+            continue
+        records[m] = parse_records(run / "episodes.jsonl")
+        if cfg is None:
+            model = Path(json.loads((run / "source.json").read_text())["models"][0]["checkpoint"])
+            cfg = load_config(training_records(folder, model) / "config.toml", m, run_config=True)
+    try:
+        report = json.loads((folder / "report.json").read_text())
+    except (OSError, ValueError):
+        report = {}
+    return ScalePoint(name, folder, records, [m for m in SCALE_METHODS if m not in records], baselines, cfg, report)
+
+
+def config_changes(cfg: Config, base: Config) -> list[str]:
+    """The design fields in which a point's training config differs from the base point's."""
+    a, b = dataclasses.asdict(base), dataclasses.asdict(cfg)
+    return [f"{k} {a[k]} -> {b[k]}" for k in a if a[k] != b[k] and k not in NOT_DESIGN_FIELDS]
+
+
+def point_health(p: ScalePoint) -> list[dict[str, Any]]:
+    """Every training run of a point: its shipped model's health and seed-1 validation (selected.json)
+    and the final gate's verdict on it (where it has one)."""
+    out = []
+    for m, recs in p.records.items():
+        gate_file = eval_run_dir(p.folder / "gate", m, p.train_cfg.select_seed) / "gate.json"
+        gates = {g["train_seed"]: g for g in json.loads(gate_file.read_text())} if gate_file.is_file() else {}
+        for k in (k for k in by_training_run(recs) if k is not None):
+            chosen = training_records(p.folder, model_file(p.folder / "models", m, k)) / "selected.json"
+            out.append({"run": f"{m}-t{k}", "selected": json.loads(chosen.read_text()) if chosen.is_file() else {},
+                        "gate": gates.get(k)})
+    return out
+
+
+def scale_comparisons(p: ScalePoint) -> dict[tuple[str, str, str], dict[str, Any]]:
+    """The paired comparisons of claims 1-2 at one point, for the pairs it holds both methods of."""
+    return {(a, b, k): compare(p.records[a], p.records[b], k) for a, b in SCALE_PAIRS
+            if a in p.records and b in p.records for k in CLAIM_KEYS}
+
+
+def _share(x: float) -> str:
+    return f"1/{1 / x:,.0f}" if x < 1 else f"{x:.2f}x"
+
+
+def _point_time(report: dict[str, Any]) -> str:
+    wall, stage = report.get("wall_seconds", {}).get("total"), report.get("total_seconds")
+    if wall is not None:
+        return f"{wall / 60:.1f} min" + (f" ({stage / 60:.1f} min of stage time)" if stage is not None else "")
+    return "-" if stage is None else f"{stage / 60:.1f} min of stage time (no wall clock recorded)"
+
+
+def scale_markdown(points: list[ScalePoint], shares: dict[str, float], flops: dict[str, float],
+                   comps: dict[str, dict[tuple[str, str, str], dict[str, Any]]], note: str) -> str:
+    """The scale study's tables: the points, the paired comparisons of claims 1-2 at each, every
+    method at each, and every training run's health and gate."""
+    base, names = points[0], [p.name for p in points]
+    out = ["# Scale study: claims 1 and 2 at more training compute", "", note, "", "## Points", "",
+           "| point | folder | changes from " + base.name + " | GFLOP per update | updates | training compute, "
+           "share of the paper's | runs per method | rooms per run | time |", "|---|---|---|---|---|---|---|---|---|"]
+    for p in points:
+        if p.train_cfg is None:
+            out.append(f"| {p.name} | `{p.folder}` | not run yet | - | - | - | - | - | - |")
+            continue
+        changes = "; ".join(config_changes(p.train_cfg, base.train_cfg)) or "-"
+        runs = sorted({len(by_training_run(r)) for r in p.records.values()})
+        rooms = sorted({len(rs) for r in p.records.values() for rs in by_training_run(r).values()})
+        out.append(f"| {p.name} | `{p.folder}` | {changes}{' (missing: ' + ', '.join(p.missing) + ')' if p.missing else ''}"
+                   f" | {flops[p.name] / 1e9:.1f} | {p.train_cfg.total_updates} | {_share(shares[p.name])} | "
+                   f"{'/'.join(map(str, runs))} | {'/'.join(map(str, rooms))} | {_point_time(p.report)} |")
+    out += ["", "## Paired comparisons on the same rooms", "",
+            "A - B: the difference of the means [95% paired bootstrap interval over runs and rooms], and the verdict "
+            "on \"A is better than B\" (GRER: lower is better; CE, PE: higher).", "",
+            "| comparison | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for key, (label, d) in CLAIM_KEYS.items():
+        for a, b in SCALE_PAIRS:
+            cells = [(f"{c['diff']:+.{d}f} [{c['low']:+.{d}f}, {c['high']:+.{d}f}] {c['verdict']}"
+                      if (c := comps[n].get((a, b, key))) else "-") for n in names]
+            out.append(f"| {label}: {a.upper()} - {b.upper()} | " + " | ".join(cells) + " |")
+    out += ["", "## Each method: mean [95% interval] over training runs and rooms", "",
+            "| point | method | runs | N | GRER | CE | PE (tables) | failures | longest stuck run |",
+            "|---|---|---|---|---|---|---|---|---|"]
+    rows = [(p.name, m, recs) for p in points for m, recs in p.records.items()]
+    rows += [(f"{base.name} (every point)", m, recs) for m, recs in base.baselines.items()]
+    for name, m, recs in rows:
+        c = shift_cells(recs)
+        nums = " | ".join(f"{_fmt(c[k]['mean'], d)} [{_fmt(c[k]['low'], d)}, {_fmt(c[k]['high'], d)}]"
+                          for k, _, d in SHIFT_METRICS)
+        out.append(f"| {name} | {m.upper()} | {len(by_training_run(recs))} | {c['n']} | {nums} | {c['failures']} | "
+                   f"{c['max_stuck']} |")
+    out += ["", "## Each training run: its shipped model's health, and the final gate on seed 1", "",
+            "| point | run | model | healthy | Q spread | plateau share | gate rooms | gate failures | "
+            "gate longest stuck | gate plateau | gate passed |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for p in (p for p in points if p.train_cfg is not None):
+        for h in point_health(p):
+            s, g = h["selected"], h["gate"]
+            gate = (f"{g['rooms']} | {g['failures']} | {g['max_stuck_streak']} | {g['plateau']:.4f} | "
+                    f"{'yes' if g['passed'] else 'NO'}") if g else "- | - | - | - | no gate run"
+            out.append(f"| {p.name} | {h['run']} | {s.get('updates', '-')} updates | {s.get('healthy', '-')} | "
+                       f"{_fmt(s.get('q_spread'), 3)} | {_fmt(s.get('plateau'), 4)} | {gate} |")
+    return "\n".join(out) + "\n"
+
+
+def scale_csv(points: list[ScalePoint], shares: dict[str, float],
+              comps: dict[str, dict[tuple[str, str, str], dict[str, Any]]]) -> str:
+    """Every paired comparison of the study, one line per point, pair and metric."""
+    lines = ["point,compute_share,a,b,metric,runs,diff,low,high,p_better,verdict"]
+    for p in points:
+        for (a, b, key), c in comps[p.name].items():
+            lines.append(f"{p.name},{shares[p.name]:.6g},{a},{b},{key},{c['runs']},{c['diff']:.6g},{c['low']:.6g},"
+                         f"{c['high']:.6g},{c['p_better']:.4f},{c['verdict']}")
+    return "\n".join(lines) + "\n"
+
+
+def plot_scale(points: list[ScalePoint], shares: dict[str, float],
+               comps: dict[str, dict[tuple[str, str, str], dict[str, Any]]], out: Path) -> None:
+    """claims-vs-scale.png: per metric, each pair's paired difference with its 95% interval at every
+    point, against the point's training compute as a share of the paper's (log scale)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(CLAIM_KEYS), figsize=(5.2 * len(CLAIM_KEYS), 4.4))
+    done = [p for p in points if comps[p.name]]
+    for ax, (key, (label, _)) in zip(axes, CLAIM_KEYS.items()):
+        for j, (a, b) in enumerate(SCALE_PAIRS):
+            have = [p for p in done if (a, b, key) in comps[p.name]]
+            c = [comps[p.name][(a, b, key)] for p in have]
+            x = np.array([shares[p.name] for p in have]) * 10 ** ((j - 1) * 0.05)  # side by side, not on top
+            y = np.array([v["diff"] for v in c])
+            err = np.array([[v["diff"] - v["low"] for v in c], [v["high"] - v["diff"] for v in c]]).reshape(2, -1)
+            ax.errorbar(x, y, yerr=err, fmt="o-", ms=4, capsize=3, label=f"{a.upper()} - {b.upper()}")
+        for p in done:  # the point's name at the top of the panel, over its x
+            ax.annotate(p.name, (shares[p.name], 1.0), xycoords=("data", "axes fraction"), xytext=(0, -12),
+                        textcoords="offset points", ha="center", fontsize=8)
+        better = "below" if LOWER_IS_BETTER[key] else "above"
+        ax.axhline(0, color="k", lw=0.8)
+        ax.axvline(1.0, color="k", lw=0.8, ls=":")  # the paper's training compute: how far the study still is
+        ax.set(xscale="log", xlim=(min(shares.values()) / 3, 3.0), title=f"{label}: A - B ({better} 0: A better)",
+               xlabel="training compute, share of the paper's (dotted: the paper's)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle("Claims 1-2 against training compute: paired difference and 95% interval over runs and rooms")
+    save_figure(fig, out)
+
+
+def write_scale(points: list[ScalePoint], paper: Config, out: Path, note: str) -> None:
+    """scale.md, scale.csv and claims-vs-scale.png of the study's points (the first is the base)."""
+    flops = {p.name: update_flops(p.train_cfg) for p in points if p.train_cfg is not None}
+    paper_flops = update_flops(paper)
+    shares = {p.name: flops[p.name] * p.train_cfg.total_updates / (paper_flops * paper.total_updates)
+              for p in points if p.name in flops}
+    comps = {p.name: scale_comparisons(p) for p in points}
+    note += (f" Training compute: FLOPs per update (torch's FLOP counter, 2 per multiply-add) x updates; the paper's "
+             f"profile: {paper_flops / 1e12:.2f} TFLOP per update x {paper.total_updates} updates.")
+    make_dir(out)
+    atomic_write_text(out / "scale.md", scale_markdown(points, shares, flops, comps, note))
+    atomic_write_text(out / "scale.csv", scale_csv(points, shares, comps))
+    plot_scale(points, shares, comps, out / "claims-vs-scale.png")
+
+
 # =====================================================================================
 # rendering
 # =====================================================================================
@@ -3699,6 +3916,21 @@ def bench_update(cfg: Config, repeats: int) -> float:
             learner.update(replay, idx)
             times.append(time.perf_counter() - t)
     return float(np.median(times[1:]))
+
+
+def update_flops(cfg: Config) -> float:
+    """FLOPs of one double-DQN update at the config's network and batch size, as torch's FLOP counter
+    counts them (2 per multiply-add of the convolutions and matmuls, forward and backward). Counted
+    on a one-transition update in fp32 and scaled by batch_size: every counted op is linear in the
+    batch and its count does not depend on the precision, so a paper-size update costs seconds."""
+    from torch.utils.flop_counter import FlopCounterMode
+    one = dataclasses.replace(cfg, batch_size=1, precision="fp32", device="cpu", replay_size=8)
+    learner = Learner(one, torch.device("cpu"))
+    replay = fill_replay(one, 2, room_seed=0)
+    counter = FlopCounterMode(display=False)
+    with torch_threads(cfg.train_threads), counter:
+        learner.update(replay, np.array([0]))
+    return float(counter.get_total_flops() * cfg.batch_size)
 
 
 BENCH_WARMUP_UPDATES = 3  # first updates (allocation, kernel choice) are not steady state
@@ -4097,6 +4329,31 @@ def shifts_cmd(
     out_console.print(f"wrote {out / 'shifts.md'}, {out / 'shifts.csv'}, {out / 'shifts.png'}")
 
 
+@app.command("scale")
+def scale_cmd(
+    points: list[str] = typer.Option(list(SCALE_POINTS), "--point", "-p",
+                                     help="NAME=DIR: a point's reproduce folder (repeat; the first is the base)"),
+    seed: int = typer.Option(TEST_SEED, "--seed", "-s", min=0, help="room seed of the points' evaluations"),
+    out: Path = typer.Option(Path("artifacts/scale"), "--out", "-o", help="folder for the study's tables and figure"),
+    paper: Path = typer.Option(CONFIG_DIR / "paper.toml", "--paper", help="the profile whose training compute is 1"),
+) -> None:
+    """The scale study's tables and figure: claims 1-2 (the paired comparisons of SAM-VFM-SIG, SAM-VFM
+    and SAM) at each point, against its training compute as a share of the paper's."""
+    parsed = [parse_point(t) for t in points]
+    if len({n for n, _ in parsed}) != len(parsed):
+        raise KitError("--point: two points share a name")
+    loaded = [load_point(n, f, seed) for n, f in parsed]
+    if loaded[0].train_cfg is None:
+        raise KitError(f"the base point {loaded[0].folder} holds no {'/'.join(SCALE_METHODS)}-seed{seed}/ evaluation")
+    note = (f"The design was fixed before any run (issue 24): each point changes one axis of the base point's "
+            f"profile; every point is reported. Rooms: seed {seed}. RAND and FRONTIER do not depend on the network: "
+            f"the base point's records stand for every point.")
+    with hold_run_dir(out):
+        write_scale(loaded, load_config(paper, SCALE_METHODS[0]), out, note)
+    out_console.print((out / "scale.md").read_text(), markup=False, highlight=False)
+    out_console.print(f"wrote {out / 'scale.md'}, {out / 'scale.csv'}, {out / 'claims-vs-scale.png'}")
+
+
 PROFILE_CONFIG = CONFIG_DIR / "cpu.toml"
 
 
@@ -4218,13 +4475,14 @@ def train_stage_name(model: Path) -> str:
 
 
 def eval_stages(config: Path, out: Path, seed: int, episodes: int, workers: int, overrides: dict[str, Any],
-                models: Path | None = None, chosen: dict[str, list[Path]] | None = None) -> list[Stage]:
-    """One evaluation stage per method that can be evaluated into OUT/METHOD-seedS (learned ones need
-    MODELS/METHOD-tK.pt, MODELS = OUT/models by default, or the `chosen` models; all of a method's
-    training seeds go into one run), each under the same profile. Validates every config."""
+                models: Path | None = None, chosen: dict[str, list[Path]] | None = None,
+                methods: tuple[str, ...] = METHODS) -> list[Stage]:
+    """One evaluation stage per method (of `methods`) that can be evaluated into OUT/METHOD-seedS
+    (learned ones need MODELS/METHOD-tK.pt, MODELS = OUT/models by default, or the `chosen` models;
+    all of a method's training seeds go into one run), each under the same profile. Validates every config."""
     models = out / "models" if models is None else models
     stages = []
-    for method in METHODS:
+    for method in methods:
         cfg = load_config(config, method, overrides)
         checkpoints = [] if method not in LEARNED_METHODS else (
             chosen[method] if chosen and method in chosen else shipped_models(models, method))
@@ -4264,14 +4522,14 @@ def tables_stage(evals: list[Stage], out: Path) -> Stage:
 
 
 def reproduce_stages(config: Path, out: Path, work: Path, seed: int, episodes: int, workers: int,
-                     overrides: dict[str, Any], train_gpus: float) -> list[Stage]:
-    """reproduce's stages in the order a local run takes them: every training run of the learned
-    methods, every evaluation, the tables, a GIF per method (room 0, its first training seed's model),
-    the training curves. A training stage uses its config's train_threads cores throughout (its
-    validation runs that many workers too)."""
+                     overrides: dict[str, Any], train_gpus: float, methods: tuple[str, ...] = METHODS) -> list[Stage]:
+    """reproduce's stages in the order a local run takes them, for `methods`: every training run of
+    the learned ones, every evaluation, the tables, a GIF per method (room 0, its first training
+    seed's model), the training curves. A training stage uses its config's train_threads cores
+    throughout (its validation runs that many workers too)."""
     stages: list[Stage] = []
     chosen: dict[str, list[Path]] = {}  # each method's models, whatever else OUT/models holds
-    for method in LEARNED_METHODS:
+    for method in (m for m in LEARNED_METHODS if m in methods):
         cfg = load_config(config, method, overrides)
         for k in training_seeds(cfg):
             model = model_file(out / "models", method, k)
@@ -4282,18 +4540,29 @@ def reproduce_stages(config: Path, out: Path, work: Path, seed: int, episodes: i
             stages.append(Stage(train_stage_name(model), "train", args, cpus=cfg.train_threads, gpus=train_gpus))
     trains = list(stages)
     gates = gate_stages(config, out, workers, overrides, chosen)
-    evals = eval_stages(config, out, seed, episodes, workers, overrides, chosen=chosen)
+    evals = eval_stages(config, out, seed, episodes, workers, overrides, chosen=chosen, methods=methods)
     evals = [dataclasses.replace(s, needs=s.needs + tuple(g.name for g in gates if g.args["method"] == s.args["method"]))
              for s in evals]  # no seed-9 evaluation of a method before its models passed the gate
     stages += gates + evals + [tables_stage(evals, out)]
-    for method in METHODS:
+    for method in methods:
         first = chosen.get(method, [])[:1]
         args = dict(config=str(config), method=method, overrides=overrides, seed=seed,
                     checkpoints=[str(p) for p in first], gif=str(out / "gifs" / f"{method}.gif"))
         stages.append(Stage(f"gif {method}", "gif", args, tuple(train_stage_name(p) for p in first)))
-    stages.append(Stage("curves", "curves", dict(runs=[s.args["logs"] for s in trains],
-                                                 png=str(out / "training-curves.png")), tuple(s.name for s in trains)))
+    if trains:
+        stages.append(Stage("curves", "curves", dict(runs=[s.args["logs"] for s in trains],
+                                                     png=str(out / "training-curves.png")), tuple(s.name for s in trains)))
     return stages
+
+
+def parse_methods(text: str) -> tuple[str, ...]:
+    """--methods: comma-separated method names, kept in the kit's order; KitError on an unknown one."""
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    unknown = [n for n in names if n not in METHODS]
+    if unknown or not names:
+        raise KitError(f"--methods: unknown method '{unknown[0] if unknown else text}' "
+                       f"(choose from: {', '.join(METHODS)}, comma-separated)")
+    return tuple(m for m in METHODS if m in names)
 
 
 @app.command("paper-tables")
@@ -4658,6 +4927,9 @@ def reproduce_cmd(
     cores: int = typer.Option(available_cores(), "--cores", min=1,
                               help="cores a local run keeps busy: stages run side by side while their CPUs fit "
                                    "(a training: train_threads, an evaluation: --workers); 1: one at a time, here"),
+    methods_opt: str = typer.Option(",".join(METHODS), "--methods",
+                                    help="the methods to train and evaluate, comma-separated (a scale point: "
+                                         "sam-vfm-sig,sam-vfm,sam)"),
 ) -> None:
     """From nothing to the paper's tables: train the four learned methods (train_seeds runs each),
     evaluate all six, write tables, figure, GIFs, training curves and report.json. A rerun skips
@@ -4667,7 +4939,8 @@ def reproduce_cmd(
                  **parse_sets(sets)}
     if train_gpus and ray_address is None:
         raise KitError("--train-gpus needs --ray (a local run trains on the config's device)")
-    stages = reproduce_stages(config, out, work, seed, episodes, workers, overrides, train_gpus)
+    methods = parse_methods(methods_opt)
+    stages = reproduce_stages(config, out, work, seed, episodes, workers, overrides, train_gpus, methods)
     ray = info = None
     if ray_address is not None:  # connect and check the cluster before anything is written
         ray = ray_connect(ray_address)
@@ -4681,7 +4954,7 @@ def reproduce_cmd(
                 report.run_here(s)
         else:
             run_side_by_side(stages, report, cores, work / "logs")
-        report.finish({m: load_config(config, m, overrides) for m in METHODS})
+        report.finish({m: load_config(config, m, overrides) for m in methods})
     out_console.print((out / "tables.md").read_text(), markup=False, highlight=False)
     wall = report.report["wall_seconds"]["total"]
     out_console.print(f"reproduced in {wall / 60:.1f} min of wall-clock time ({report.total_s / 60:.1f} min of "

@@ -1,3 +1,4 @@
+import contextlib
 import json
 import sys
 from pathlib import Path
@@ -36,3 +37,24 @@ def local_action(fwd_m: float, right_m: float) -> int:
 def train_log_without_clock(path: Path) -> list[dict]:
     """A train.jsonl's lines but for their wall-clock field (steps_per_s), which no rerun repeats."""
     return [{k: v for k, v in json.loads(l).items() if k != "steps_per_s"} for l in path.read_text().splitlines()]
+
+
+SMOKE_ARGS = ["reproduce", "--config", str(ROOT / "configs" / "smoke.toml"), "--out", "art", "--work", "work",
+              "--episodes", "2", "--workers", "1", "--updates", "3", "--budget", "12", "--set", "train_seeds=2"]
+ONE_AT_A_TIME = ["--cores", "1"]  # every stage in this process, in ledger order
+
+
+def run_in(folder: Path, args: list[str]) -> int:
+    """vfm.main with `folder` as the working directory (relative --out and --work, as a user types them)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    with contextlib.chdir(folder):
+        return vfm.main(args)
+
+
+@pytest.fixture(scope="session")
+def smoke_run(tmp_path_factory) -> Path:
+    """One local smoke reproduce (every method, 2 training seeds, 3 updates, 2 rooms), one stage at a
+    time, in FOLDER/art: shared by the reproduce and scale tests, which only read it (or rerun it, a no-op)."""
+    folder = tmp_path_factory.mktemp("local")
+    assert run_in(folder, SMOKE_ARGS + ONE_AT_A_TIME) == 0
+    return folder

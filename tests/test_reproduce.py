@@ -1,5 +1,4 @@
 """The reproduce pipeline on the smoke profile, its resumption, and the Docker image's recipe."""
-import contextlib
 import json
 import re
 import shutil
@@ -9,32 +8,11 @@ from pathlib import Path
 import pytest
 
 import vfm
-from conftest import train_log_without_clock
+from conftest import ONE_AT_A_TIME, SMOKE_ARGS, run_in, train_log_without_clock
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "configs" / "smoke.toml"
-
-
-SMOKE_ARGS = ["reproduce", "--config", str(SMOKE), "--out", "art", "--work", "work", "--episodes", "2",
-              "--workers", "1", "--updates", "3", "--budget", "12", "--set", "train_seeds=2"]
-ONE_AT_A_TIME = ["--cores", "1"]  # every stage in this process, in ledger order
 RUNS = [f"{m}-t{k}" for m in vfm.LEARNED_METHODS for k in (1000, 1001)]  # two training runs per method
-
-
-def run_in(folder: Path, args: list[str]) -> int:
-    """vfm.main with `folder` as the working directory (relative --out and --work, as a user types them)."""
-    folder.mkdir(parents=True, exist_ok=True)
-    with contextlib.chdir(folder):
-        return vfm.main(args)
-
-
-@pytest.fixture(scope="module")
-def smoke_run(tmp_path_factory) -> Path:
-    """One local smoke reproduce (2 training seeds, 3 updates, 2 rooms), one stage at a time, shared
-    by the tests below."""
-    folder = tmp_path_factory.mktemp("local")
-    assert run_in(folder, SMOKE_ARGS + ONE_AT_A_TIME) == 0
-    return folder
 
 
 def test_reproduce_writes_everything_and_a_rerun_skips_finished_stages(smoke_run, capsys):
