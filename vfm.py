@@ -310,6 +310,13 @@ def load_config(path: Path | None, method: str, overrides: dict[str, Any] | None
 BASE_KEY = "base"  # a profile's line naming the profile it changes (a path relative to the file)
 
 
+def profile_base(path: Path) -> Path | None:
+    """The profile a config file's base line names, resolved (None without one)."""
+    with open(path, "rb") as fh:
+        base = tomllib.load(fh).get(BASE_KEY)
+    return (path.parent / base).resolve() if isinstance(base, str) else None
+
+
 def _profile_data(path: Path, run_method: str | None = None, chain: tuple[Path, ...] = ()) -> dict[str, Any]:
     """A config file's fields, type-checked, over those of the profile its `base` line names
     (recursively), its [METHOD] tables merged the same way. run_method: a resolved run config, whose
@@ -2104,13 +2111,16 @@ def check_meta(path: Path, meta: dict[str, Any], cfg: Config) -> None:
 
 
 def profile_hint(meta: dict[str, Any]) -> str:
-    """'; pass --config P' for the profiles in configs/ that build the network a checkpoint holds."""
+    """'; pass --config P' for the profiles in configs/ that build the network a checkpoint holds (a
+    profile whose base profile builds it too is left out: naming the base says it)."""
     fits = []
     for path in sorted(CONFIG_DIR.glob("*.toml")):
         with contextlib.suppress(KitError):
             if not meta_mismatch(meta, load_config(path, str(meta.get("method")))):
-                fits.append(str(path.relative_to(KIT_DIR)) if path.is_relative_to(KIT_DIR) else str(path))
-    return f"; pass --config {' or '.join(fits)}" if fits else ""
+                fits.append(path.resolve())
+    with_base = {p for p in fits if (base := profile_base(p)) is not None and base in fits}
+    names = [str(p.relative_to(KIT_DIR)) if p.is_relative_to(KIT_DIR) else str(p) for p in fits if p not in with_base]
+    return f"; pass --config {' or '.join(names)}" if names else ""
 
 
 def model_profile(checkpoint: Path) -> Path | None:

@@ -141,3 +141,10 @@ def test_bad_scale_points_are_one_line(points, capsys, args, message):
     assert run_in(points, ["scale", *args, "-o", "bad", "--paper", str(CPU)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and message in err and not (points / "bad").exists()
+
+
+def test_a_model_that_does_not_fit_is_pointed_to_the_profiles_that_build_its_network():
+    meta = {name: vfm.net_meta(vfm.load_config(ROOT / "configs" / f"{name}.toml", "sam")) for name in ("cpu", "scale-s1")}
+    # scale-s2 builds the cpu profile's network too, and is its base's variant: naming cpu.toml says it
+    assert vfm.profile_hint(meta["cpu"]) == "; pass --config configs/cpu.toml"
+    assert vfm.profile_hint(meta["scale-s1"]) == "; pass --config configs/cpu-w32.toml or configs/scale-s1.toml"
