@@ -3472,22 +3472,27 @@ def parse_point(text: str) -> tuple[str, Path]:
 
 
 def load_point(name: str, folder: Path, seed: int) -> ScalePoint:
-    """A point's records, its first training config and its ledger; a method not evaluated yet is missing."""
-    records, cfg = {}, None
-    baselines = {m: parse_records(eval_run_dir(folder, m, seed) / "episodes.jsonl") for m in SCALE_BASELINES
-                 if (eval_run_dir(folder, m, seed) / "episodes.jsonl").is_file()}
-    for m in SCALE_METHODS:
-        run = eval_run_dir(folder, m, seed)
-        if not (run / "episodes.jsonl").is_file():
-            continue
-        records[m] = parse_records(run / "episodes.jsonl")
-        if cfg is None:
-            model = Path(json.loads((run / "source.json").read_text())["models"][0]["checkpoint"])
-            cfg = load_config(training_records(folder, model) / "config.toml", m, run_config=True)
+    """A point's records, its first training config and its ledger; a method whose evaluation is not
+    there or, by the ledger, not finished yet is missing (a half-played run is not a result)."""
     try:
         report = json.loads((folder / "report.json").read_text())
     except (OSError, ValueError):
         report = {}
+    stages = report.get("stages", {})
+
+    def finished(m: str) -> bool:
+        run = eval_run_dir(folder, m, seed)
+        return (run / "episodes.jsonl").is_file() and (not stages or stages.get(eval_stage_name(m), {}).get("done"))
+
+    records, cfg = {}, None
+    baselines = {m: parse_records(eval_run_dir(folder, m, seed) / "episodes.jsonl") for m in SCALE_BASELINES
+                 if finished(m)}
+    for m in (m for m in SCALE_METHODS if finished(m)):
+        run = eval_run_dir(folder, m, seed)
+        records[m] = parse_records(run / "episodes.jsonl")
+        if cfg is None:
+            model = Path(json.loads((run / "source.json").read_text())["models"][0]["checkpoint"])
+            cfg = load_config(training_records(folder, model) / "config.toml", m, run_config=True)
     return ScalePoint(name, folder, records, [m for m in SCALE_METHODS if m not in records], baselines, cfg, report)
 
 
@@ -3543,7 +3548,7 @@ def scale_markdown(points: list[ScalePoint], shares: dict[str, float], flops: di
         changes = "; ".join(config_changes(p.train_cfg, base.train_cfg)) or "-"
         runs = sorted({len(by_training_run(r)) for r in p.records.values()})
         rooms = sorted({len(rs) for r in p.records.values() for rs in by_training_run(r).values()})
-        out.append(f"| {p.name} | `{p.folder}` | {changes}{' (missing: ' + ', '.join(p.missing) + ')' if p.missing else ''}"
+        out.append(f"| {p.name} | `{p.folder}` | {changes}{' (not evaluated yet: ' + ', '.join(p.missing) + ')' if p.missing else ''}"
                    f" | {flops[p.name] / 1e9:.1f} | {p.train_cfg.total_updates} | {_share(shares[p.name])} | "
                    f"{'/'.join(map(str, runs))} | {'/'.join(map(str, rooms))} | {_point_time(p.report)} |")
     out += ["", "## Paired comparisons on the same rooms", "",
@@ -4484,6 +4489,11 @@ def train_stage_name(model: Path) -> str:
     return f"train {model.stem}"
 
 
+def eval_stage_name(method: str) -> str:
+    """The ledger's name of a method's evaluation (all its training seeds)."""
+    return f"eval {method}"
+
+
 def eval_stages(config: Path, out: Path, seed: int, episodes: int, workers: int, overrides: dict[str, Any],
                 models: Path | None = None, chosen: dict[str, list[Path]] | None = None,
                 methods: tuple[str, ...] = METHODS) -> list[Stage]:
@@ -4505,7 +4515,7 @@ def eval_stages(config: Path, out: Path, seed: int, episodes: int, workers: int,
         args = dict(config=str(config), method=method, overrides=overrides, seed=seed, episodes=episodes,
                     workers=workers, checkpoints=[str(p) for p in checkpoints], run_dir=str(eval_run_dir(out, method, seed)))
         needs = tuple(train_stage_name(p) for p in checkpoints) if chosen else ()  # reproduce trains them
-        stages.append(Stage(f"eval {method}", "eval", args, needs, cpus=workers))
+        stages.append(Stage(eval_stage_name(method), "eval", args, needs, cpus=workers))
     return stages
 
 

@@ -4,6 +4,7 @@ import csv
 import dataclasses
 import io
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -129,6 +130,21 @@ def test_the_scale_study_tables_every_point_against_its_training_compute(points,
     assert share["S1"] > share["S0"]  # twice the width costs more per update
     assert md.count("no gate run") == 2 * 3 + 3  # the smoke profile has no gate; every training run is listed
     assert (out / "claims-vs-scale.png").stat().st_size > 10_000
+
+
+def test_a_point_whose_evaluation_has_not_finished_is_not_tabled_as_a_result(points, tmp_path):
+    half = tmp_path / "s1"
+    shutil.copytree(points / "s1", half)
+    report = json.loads((half / "report.json").read_text())
+    report["stages"]["eval sam"]["done"] = False  # as the ledger stands while `eval sam` plays its rooms
+    (half / "report.json").write_text(json.dumps(report))
+    p = vfm.load_point("S1", half, 9)
+    assert p.missing == ["sam"] and set(p.records) == {"sam-vfm-sig", "sam-vfm"}
+    base = vfm.load_point("S0", points / "art", 9)
+    md = vfm.scale_markdown([base, p], {"S0": 1e-4, "S1": 2e-4}, {"S0": 1e9, "S1": 2e9},
+                            {"S0": vfm.scale_comparisons(base), "S1": vfm.scale_comparisons(p)}, "note")
+    assert "(not evaluated yet: sam)" in md and "| S1 | SAM |" not in md
+    assert "| GRER: SAM-VFM-SIG - SAM | " in md and md.count("| GRER: SAM-VFM-SIG - SAM-VFM | ") == 1
 
 
 @pytest.mark.parametrize("args, message", [
