@@ -3533,28 +3533,47 @@ def _point_time(report: dict[str, Any]) -> str:
     return "-" if stage is None else f"{stage / 60:.1f} min of stage time (no wall clock recorded)"
 
 
-def scale_markdown(points: list[ScalePoint], shares: dict[str, float], flops: dict[str, float],
-                   comps: dict[str, dict[tuple[str, str, str], dict[str, Any]]], note: str) -> str:
-    """The scale study's tables: the points, the paired comparisons of claims 1-2 at each, every
-    method at each, and every training run's health and gate."""
-    base, names = points[0], [p.name for p in points]
-    out = ["# Scale study: claims 1 and 2 at more training compute", "", note, "", "## Points", "",
-           "| point | folder | changes from " + base.name + " | GFLOP per update | updates | training compute, "
+def _points_table(points: list[ScalePoint], shares: dict[str, float], flops: dict[str, float]) -> list[str]:
+    base = points[0]
+    out = ["| point | folder | changes from " + base.name + " | GFLOP per update | updates | training compute, "
            "share of the paper's | runs per method | rooms per run | time |", "|---|---|---|---|---|---|---|---|---|"]
     for p in points:
         if p.train_cfg is None:
             out.append(f"| {p.name} | `{p.folder}` | not run yet | - | - | - | - | - | - |")
             continue
         changes = "; ".join(config_changes(p.train_cfg, base.train_cfg)) or "-"
+        changes += f" (not evaluated yet: {', '.join(p.missing)})" if p.missing else ""
         runs = sorted({len(by_training_run(r)) for r in p.records.values()})
         rooms = sorted({len(rs) for r in p.records.values() for rs in by_training_run(r).values()})
-        out.append(f"| {p.name} | `{p.folder}` | {changes}{' (not evaluated yet: ' + ', '.join(p.missing) + ')' if p.missing else ''}"
-                   f" | {flops[p.name] / 1e9:.1f} | {p.train_cfg.total_updates} | {_share(shares[p.name])} | "
-                   f"{'/'.join(map(str, runs))} | {'/'.join(map(str, rooms))} | {_point_time(p.report)} |")
-    out += ["", "## Paired comparisons on the same rooms", "",
-            "A - B: the difference of the means [95% paired bootstrap interval over runs and rooms], and the verdict "
-            "on \"A is better than B\" (GRER: lower is better; CE, PE: higher).", "",
-            "| comparison | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+        out.append(f"| {p.name} | `{p.folder}` | {changes} | {flops[p.name] / 1e9:.1f} | {p.train_cfg.total_updates} | "
+                   f"{_share(shares[p.name])} | {'/'.join(map(str, runs))} | {'/'.join(map(str, rooms))} | "
+                   f"{_point_time(p.report)} |")
+    return out
+
+
+def _health_table(points: list[ScalePoint]) -> list[str]:
+    out = ["| point | run | model | healthy | Q spread | plateau share | gate rooms | gate failures | "
+           "gate longest stuck | gate plateau | gate passed |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for p in (p for p in points if p.train_cfg is not None):
+        for h in point_health(p):
+            s, g = h["selected"], h["gate"]
+            gate = (f"{g['rooms']} | {g['failures']} | {g['max_stuck_streak']} | {g['plateau']:.4f} | "
+                    f"{'yes' if g['passed'] else 'NO'}") if g else "- | - | - | - | no gate run"
+            out.append(f"| {p.name} | {h['run']} | {s.get('updates', '-')} updates | {s.get('healthy', '-')} | "
+                       f"{_fmt(s.get('q_spread'), 3)} | {_fmt(s.get('plateau'), 4)} | {gate} |")
+    return out
+
+
+def scale_markdown(points: list[ScalePoint], shares: dict[str, float], flops: dict[str, float],
+                   comps: dict[str, dict[tuple[str, str, str], dict[str, Any]]], note: str) -> str:
+    """The scale study's tables: the points, the paired comparisons of claims 1-2 at each, every
+    method at each, and every training run's health and gate."""
+    base, names = points[0], [p.name for p in points]
+    out = ["# Scale study: claims 1 and 2 at more training compute", "", note, "", "## Points", "",
+           *_points_table(points, shares, flops), "", "## Paired comparisons on the same rooms", "",
+           "A - B: the difference of the means [95% paired bootstrap interval over runs and rooms], and the verdict "
+           "on \"A is better than B\" (GRER: lower is better; CE, PE: higher).", "",
+           "| comparison | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
     for key, (label, d) in CLAIM_KEYS.items():
         for a, b in SCALE_PAIRS:
             cells = [(f"{c['diff']:+.{d}f} [{c['low']:+.{d}f}, {c['high']:+.{d}f}] {c['verdict']}"
@@ -3572,15 +3591,7 @@ def scale_markdown(points: list[ScalePoint], shares: dict[str, float], flops: di
         out.append(f"| {name} | {m.upper()} | {len(by_training_run(recs))} | {c['n']} | {nums} | {c['failures']} | "
                    f"{c['max_stuck']} |")
     out += ["", "## Each training run: its shipped model's health, and the final gate on seed 1", "",
-            "| point | run | model | healthy | Q spread | plateau share | gate rooms | gate failures | "
-            "gate longest stuck | gate plateau | gate passed |", "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for p in (p for p in points if p.train_cfg is not None):
-        for h in point_health(p):
-            s, g = h["selected"], h["gate"]
-            gate = (f"{g['rooms']} | {g['failures']} | {g['max_stuck_streak']} | {g['plateau']:.4f} | "
-                    f"{'yes' if g['passed'] else 'NO'}") if g else "- | - | - | - | no gate run"
-            out.append(f"| {p.name} | {h['run']} | {s.get('updates', '-')} updates | {s.get('healthy', '-')} | "
-                       f"{_fmt(s.get('q_spread'), 3)} | {_fmt(s.get('plateau'), 4)} | {gate} |")
+            *_health_table(points)]
     return "\n".join(out) + "\n"
 
 
