@@ -3488,11 +3488,11 @@ def load_point(name: str, folder: Path, seed: int) -> ScalePoint:
     baselines = {m: parse_records(eval_run_dir(folder, m, seed) / "episodes.jsonl") for m in SCALE_BASELINES
                  if finished(m)}
     for m in (m for m in SCALE_METHODS if finished(m)):
-        run = eval_run_dir(folder, m, seed)
-        records[m] = parse_records(run / "episodes.jsonl")
-        if cfg is None:
-            model = Path(json.loads((run / "source.json").read_text())["models"][0]["checkpoint"])
-            cfg = load_config(training_records(folder, model) / "config.toml", m, run_config=True)
+        records[m] = parse_records(eval_run_dir(folder, m, seed) / "episodes.jsonl")
+        if cfg is None:  # the training records of its first model
+            k = next(iter(by_training_run(records[m])))
+            cfg = load_config(training_records(folder, model_file(folder / "models", m, k)) / "config.toml", m,
+                              run_config=True)
     return ScalePoint(name, folder, records, [m for m in SCALE_METHODS if m not in records], baselines, cfg, report)
 
 
@@ -4588,11 +4588,12 @@ def reproduce_stages(config: Path, out: Path, work: Path, seed: int, episodes: i
 
 def parse_methods(text: str) -> tuple[str, ...]:
     """--methods: comma-separated method names, kept in the kit's order; KitError on an unknown one."""
-    names = [t.strip() for t in text.split(",") if t.strip()]
-    unknown = [n for n in names if n not in METHODS]
-    if unknown or not names:
-        raise KitError(f"--methods: unknown method '{unknown[0] if unknown else text}' "
-                       f"(choose from: {', '.join(METHODS)}, comma-separated)")
+    names = [t.strip() for t in text.split(",") if t.strip()] or [text]
+    for name in names:
+        try:
+            Config().with_method(name)  # the one check (and message) of a method's name
+        except KitError as exc:
+            raise KitError(f"--methods: {exc}") from None
     return tuple(m for m in METHODS if m in names)
 
 
@@ -4937,6 +4938,19 @@ def run_on_ray(ray: Any, stages: list[Stage], report: Reproduction, info: dict[s
     report.report["ray"] = {**info, "wall_seconds": round(time.perf_counter() - t0, 2)}
 
 
+def run_stages(stages: list[Stage], report: Reproduction, cores: int, logs: Path, ray: Any = None,
+               info: dict[str, Any] | None = None) -> None:
+    """Run the stages reproduce still needs: as Ray tasks (a connected `ray`), one at a time here
+    (cores 1), or side by side in child processes (their logs in `logs`)."""
+    if ray is not None:
+        run_on_ray(ray, stages, report, info)
+    elif cores == 1:
+        for s in report.pending(stages):
+            report.run_here(s)
+    else:
+        run_side_by_side(stages, report, cores, logs)
+
+
 @app.command("reproduce")
 def reproduce_cmd(
     config: Path = typer.Option(PROFILE_CONFIG, "--config", "-c", help="profile: configs/cpu.toml or paper.toml"),
@@ -4963,9 +4977,9 @@ def reproduce_cmd(
                                          "sam-vfm-sig,sam-vfm,sam)"),
 ) -> None:
     """From nothing to the paper's tables: train the four learned methods (train_seeds runs each),
-    evaluate all six, write tables, figure, GIFs, training curves and report.json. A rerun skips
-    finished stages. Stages run side by side where the cores allow (or as Ray tasks with --ray):
-    the same files whatever the parallelism."""
+    evaluate all six (or those of --methods), write tables, figure, GIFs, training curves and
+    report.json. A rerun skips finished stages. Stages run side by side where the cores allow (or
+    as Ray tasks with --ray): the same files whatever the parallelism."""
     overrides = {"device": device, "total_updates": updates, "command_budget": budget, "train_threads": train_cpus,
                  **parse_sets(sets)}
     if train_gpus and ray_address is None:
@@ -4978,13 +4992,7 @@ def reproduce_cmd(
         info = ray_capacity(ray, stages, ray_address)
     with hold_run_dir(out):
         report = Reproduction(out, config, stages, cores if ray is None else None)
-        if ray is not None:
-            run_on_ray(ray, stages, report, info)
-        elif cores == 1:
-            for s in report.pending(stages):
-                report.run_here(s)
-        else:
-            run_side_by_side(stages, report, cores, work / "logs")
+        run_stages(stages, report, cores, work / "logs", ray, info)
         report.finish({m: load_config(config, m, overrides) for m in methods})
     out_console.print((out / "tables.md").read_text(), markup=False, highlight=False)
     wall = report.report["wall_seconds"]["total"]
