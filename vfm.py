@@ -43,7 +43,7 @@ import tomllib
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 import gymnasium as gym
@@ -367,7 +367,10 @@ def _field_value(key: str, value: Any, where: str) -> Any:
         raise KitError(f"{where}: unknown field '{key}'")
     if key == "method":
         raise KitError(f"{where}: 'method' is chosen with --method, not in a config")
-    return _coerce(key, value)
+    try:
+        return _coerce(key, value)
+    except KitError as exc:  # say which file (or option) holds the bad value
+        raise KitError(f"{where}: {exc}") from None
 
 
 def parse_sets(items: list[str]) -> dict[str, Any]:
@@ -2036,6 +2039,29 @@ def pick_device(name: str) -> torch.device:
     if name == "cuda" and not torch.cuda.is_available():
         raise KitError("--device cuda: no CUDA device is available here")
     return torch.device(name)
+
+
+BF16_NATIVE_X86 = (("avx512_bw", "avx512_vl", "avx512_dq"), ("avx_ne_convert",))  # ATen's mkldnn bf16 check
+
+
+def cpu_bf16_native(caps: dict[str, Any] | None = None) -> bool:
+    """Whether torch runs bf16 convolutions natively on this CPU (oneDNN: AVX-512 BW/VL/DQ or
+    AVX-NE-CONVERT on x86); without, it takes its slow reference path. Other architectures: True
+    (not measured here, so no warning)."""
+    caps = torch.cpu.get_capabilities() if caps is None else caps
+    if caps.get("architecture", "x86_64") != "x86_64":
+        return True
+    return any(all(caps.get(k) for k in need) for need in BF16_NATIVE_X86)
+
+
+def slow_bf16_warning(cfgs: Iterable[Config], native: bool | None = None) -> str | None:
+    """One warning line when a config computes in bf16 on a CPU without native bf16 (measured on an
+    AVX2 EPYC: a cpu-profile update took 3.71 s in bf16, 0.46 s in fp32), else None."""
+    on_cpu = [c for c in cfgs if c.precision == "bf16" and pick_device(c.device).type == "cpu"]
+    if not on_cpu or (cpu_bf16_native() if native is None else native):
+        return None
+    return (f"warning: {on_cpu[0].label} computes in bf16, but this CPU has no native bf16 (AVX-512 BF16 / AMX): "
+            f"torch's slow convolutions, ~8x fp32's time; --set precision=fp32 is faster (and makes other bytes)")
 
 
 def autocast(cfg: Config, device: torch.device) -> contextlib.AbstractContextManager:
@@ -4030,7 +4056,9 @@ def bench_networks(cpu_cfg: Config, paper: Config, updates: int, slots: int, env
     # what a cpu-profile run costs: the random phase at the env's speed, then one update per step
     run_s = cpu_cfg.learning_starts * env_step_ms / 1e3 + cpu_cfg.total_updates * step_s
     result["train_run_min_cpu_predicted"] = round(run_s / 60, 1)
-    result["update_s_paper_bf16"] = round(bench_update(dataclasses.replace(paper, precision="bf16"), updates), 3)
+    # without native bf16 a paper-size bf16 update runs torch's reference convolutions: minutes, not seconds
+    result["update_s_paper_bf16"] = round(bench_update(dataclasses.replace(paper, precision="bf16"), updates), 3) \
+        if cpu_bf16_native() else None
     result["update_s_paper_fp32"] = round(bench_update(paper, updates), 3)
     return result
 
@@ -4272,6 +4300,8 @@ def train_cmd(
         err.print(f"no --config: resuming with {out / 'config.toml'}, the config the run was started with")
     cfg = _config(out / "config.toml" if resumed else config, method, device=device, sets=sets,
                   total_updates=updates, train_seed=train_seed, run_config=resumed)
+    if warning := slow_bf16_warning([cfg]):
+        err.print(warning, markup=False)
     result = _train_with_progress(cfg, out, workers)
     out_console.print(f"trained {cfg.label}: {result['updates']} updates, {result['episodes']} episodes; "
                       f"wrote {out / 'model.pt'} (chosen: {out / 'selected.json'}), {out / 'checkpoint.pt'}, "
@@ -4713,6 +4743,8 @@ class Reproduction:
         self.report["config_sha256"] = {m: hashlib.sha256(config_to_toml(c).encode()).hexdigest()
                                         for m, c in cfgs.items()}
         self.report["machine"] = {"platform": platform.platform(), "processor": platform.machine(),
+                                  "cpu_name": torch.cpu.get_capabilities().get("cpu_name"),
+                                  "bf16_native": cpu_bf16_native(),
                                   "cpu_count": os.cpu_count(), "cores_used": self.cores,
                                   "train_threads": sorted({c.train_threads for c in cfgs.values()}),
                                   "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}
@@ -4986,6 +5018,9 @@ def reproduce_cmd(
         raise KitError("--train-gpus needs --ray (a local run trains on the config's device)")
     methods = parse_methods(methods_opt)
     stages = reproduce_stages(config, out, work, seed, episodes, workers, overrides, train_gpus, methods)
+    if ray_address is None and (warning := slow_bf16_warning(load_config(config, m, overrides) for m in methods
+                                                         if m in LEARNED_METHODS)):
+        err.print(warning, markup=False)
     ray = info = None
     if ray_address is not None:  # connect and check the cluster before anything is written
         ray = ray_connect(ray_address)
@@ -5047,6 +5082,8 @@ def bench_cmd(
         "steps": sam["steps"],
         "cpu_count": os.cpu_count(),
         "cores": available_cores(),
+        "cpu_name": torch.cpu.get_capabilities().get("cpu_name"),
+        "bf16_native": cpu_bf16_native(),
     }
     paper = load_config(None, "sam-vfm-sig")
     cpu_cfg = load_config(CONFIG_DIR / "cpu.toml", "sam-vfm-sig")

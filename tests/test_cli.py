@@ -147,6 +147,27 @@ def test_bench_json_has_the_fields():
     assert "train_step_s" not in data  # --updates 0 skips every network timing
     assert data["train_threads"] == 1 and data["eval_threads"] == 1  # what the trainings and evaluations use
     assert data["train_slots"] == max(data["cores"] // data["train_threads"], 1)
+    assert data["bf16_native"] == vfm.cpu_bf16_native()  # without it, bench skips the paper's bf16 update
+
+
+@pytest.mark.parametrize("caps, native", [
+    ({"architecture": "x86_64", "avx2": True, "avx512_bw": False}, False),  # an AVX2 EPYC: reference convolutions
+    ({"architecture": "x86_64", "avx512_bw": True, "avx512_vl": True, "avx512_dq": True}, True),
+    ({"architecture": "x86_64", "avx512_bw": True, "avx512_vl": False, "avx512_dq": True}, False),
+    ({"architecture": "x86_64", "avx_ne_convert": True}, True),
+    ({"architecture": "aarch64"}, True),  # not measured: no warning
+])
+def test_bf16_native_follows_the_cpu_capabilities(caps, native):
+    assert vfm.cpu_bf16_native(caps) is native
+
+
+def test_bf16_on_a_cpu_without_it_is_warned_once_fp32_never():
+    bf16 = vfm.load_config(SMOKE, "sam", {"precision": "bf16", "device": "cpu"})
+    fp32 = vfm.load_config(SMOKE, "sam", {"precision": "fp32", "device": "cpu"})
+    warning = vfm.slow_bf16_warning([fp32, bf16], native=False)
+    assert warning is not None and len(warning.splitlines()) == 1 and "--set precision=fp32" in warning
+    assert vfm.slow_bf16_warning([bf16], native=True) is None
+    assert vfm.slow_bf16_warning([fp32], native=False) is None
 
 
 def test_bench_train_step_times_whole_training_steps(monkeypatch):

@@ -57,8 +57,11 @@ def test_a_profile_reads_its_base_first_and_its_own_lines_over_it(tmp_path):
     ({"a.toml": 'base = "b.toml"\n', "b.toml": 'base = "a.toml"\n'}, "base profiles name each other in a circle"),
     ({"a.toml": "base = 3\n"}, "base must be a path to a profile, got 3"),
     ({"a.toml": 'base = "b.toml"\n', "b.toml": "net_widht = 8\n"}, "config file {d}/b.toml: unknown field 'net_widht'"),
+    ({"a.toml": 'base = "b.toml"\n', "b.toml": 'net_width = "wide"\n'},
+     "config file {d}/b.toml: config field 'net_width' = 'wide': expected int"),
+    ({"a.toml": '[sam]\nlr = "fast"\n'}, "config file {d}/a.toml [sam]: config field 'lr' = 'fast': expected float"),
 ])
-def test_a_bad_base_line_is_one_clear_line(tmp_path, capsys, files, message):
+def test_a_bad_line_in_a_profile_or_its_base_is_one_clear_line(tmp_path, capsys, files, message):
     for name, text in files.items():
         (tmp_path / name).write_text(text)
     assert vfm.main(["train", "-m", "sam", "-c", str(tmp_path / "a.toml"), "-o", str(tmp_path / "run")]) == 2
