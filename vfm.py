@@ -2054,6 +2054,11 @@ def cpu_bf16_native(caps: dict[str, Any] | None = None) -> bool:
     return any(all(caps.get(k) for k in need) for need in BF16_NATIVE_X86)
 
 
+def cpu_facts() -> dict[str, Any]:
+    """What bench and report.json say of the CPU beyond the platform: its name and whether bf16 is native."""
+    return {"cpu_name": torch.cpu.get_capabilities().get("cpu_name"), "bf16_native": cpu_bf16_native()}
+
+
 def slow_bf16_warning(cfgs: Iterable[Config], native: bool | None = None) -> str | None:
     """One warning line when a config computes in bf16 on a CPU without native bf16 (measured on an
     AVX2 EPYC: a cpu-profile update took 3.71 s in bf16, 0.46 s in fp32), else None."""
@@ -4743,8 +4748,7 @@ class Reproduction:
         self.report["config_sha256"] = {m: hashlib.sha256(config_to_toml(c).encode()).hexdigest()
                                         for m, c in cfgs.items()}
         self.report["machine"] = {"platform": platform.platform(), "processor": platform.machine(),
-                                  "cpu_name": torch.cpu.get_capabilities().get("cpu_name"),
-                                  "bf16_native": cpu_bf16_native(),
+                                  **cpu_facts(),
                                   "cpu_count": os.cpu_count(), "cores_used": self.cores,
                                   "train_threads": sorted({c.train_threads for c in cfgs.values()}),
                                   "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}
@@ -5018,8 +5022,8 @@ def reproduce_cmd(
         raise KitError("--train-gpus needs --ray (a local run trains on the config's device)")
     methods = parse_methods(methods_opt)
     stages = reproduce_stages(config, out, work, seed, episodes, workers, overrides, train_gpus, methods)
-    if ray_address is None and (warning := slow_bf16_warning(load_config(config, m, overrides) for m in methods
-                                                         if m in LEARNED_METHODS)):
+    cfgs = {m: load_config(config, m, overrides) for m in methods}
+    if ray_address is None and (warning := slow_bf16_warning(c for m, c in cfgs.items() if m in LEARNED_METHODS)):
         err.print(warning, markup=False)
     ray = info = None
     if ray_address is not None:  # connect and check the cluster before anything is written
@@ -5028,7 +5032,7 @@ def reproduce_cmd(
     with hold_run_dir(out):
         report = Reproduction(out, config, stages, cores if ray is None else None)
         run_stages(stages, report, cores, work / "logs", ray, info)
-        report.finish({m: load_config(config, m, overrides) for m in methods})
+        report.finish(cfgs)
     out_console.print((out / "tables.md").read_text(), markup=False, highlight=False)
     wall = report.report["wall_seconds"]["total"]
     out_console.print(f"reproduced in {wall / 60:.1f} min of wall-clock time ({report.total_s / 60:.1f} min of "
@@ -5082,8 +5086,7 @@ def bench_cmd(
         "steps": sam["steps"],
         "cpu_count": os.cpu_count(),
         "cores": available_cores(),
-        "cpu_name": torch.cpu.get_capabilities().get("cpu_name"),
-        "bf16_native": cpu_bf16_native(),
+        **cpu_facts(),
     }
     paper = load_config(None, "sam-vfm-sig")
     cpu_cfg = load_config(CONFIG_DIR / "cpu.toml", "sam-vfm-sig")
