@@ -2361,6 +2361,15 @@ def health_probes(cfg: Config) -> tuple[np.ndarray, np.ndarray]:
     return np.stack(states), np.stack(masks)
 
 
+def plateau_share(q: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Per state, the share of the other valid actions tied exactly with the Q-map's max (where greedy
+    is a random pick among them): 0 when one action holds the max, 1 when every valid action does.
+    The argmax itself is not counted, so the share means the same for 18 headings as for 8000 pixels
+    (counting it, one steering network with no tie at all read 1/18, over the gate's 0.01)."""
+    tied = (np.where(valid, q, np.nan) == np.nanmax(np.where(valid, q, np.nan), axis=1, keepdims=True)).sum(axis=1)
+    return (tied - 1) / np.maximum(valid.sum(axis=1) - 1, 1)
+
+
 def network_health(net: "QNet", cfg: Config, device: torch.device, probes: tuple[np.ndarray, np.ndarray]) -> dict[str, Any]:
     """Is the network alive? Spread of its Q-values over valid actions (median over the probe
     states) and the share of never-active ReLU units in each watched layer; `healthy` sums it up."""
@@ -2379,8 +2388,7 @@ def network_health(net: "QNet", cfg: Config, device: torch.device, probes: tuple
             h.remove()
     q = np.where(probes[1], q, np.nan)
     spread = float(np.median(np.nanmax(q, axis=1) - np.nanmin(q, axis=1)))
-    # A plateau: valid actions tied exactly at the Q-map's max, where greedy is a random pick among them.
-    plateau = float(np.median((q == np.nanmax(q, axis=1, keepdims=True)).sum(axis=1) / probes[1].sum(axis=1)))
+    plateau = float(np.median(plateau_share(q, probes[1])))
     dead = {f"dead_{name}": float(1.0 - a.float().mean()) for name, a in active.items()}
     healthy = math.isfinite(spread) and spread >= HEALTH_SPREAD_MIN and max(dead.values()) < HEALTH_DEAD_MAX
     return {"q_spread": spread, "q_mean": float(np.nanmean(q)), "plateau": plateau, **dead, "healthy": bool(healthy)}

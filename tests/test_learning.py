@@ -386,6 +386,25 @@ def test_the_same_weights_save_to_the_same_bytes(tmp_path):
     assert torch.load(tmp_path / "a.pt", weights_only=True)["updates"] == 3
 
 
+def test_the_plateau_share_counts_ties_with_the_max_beyond_the_argmax_itself():
+    """0 where one valid action holds the max, whatever the number of actions (18 headings or a
+    pixel map), 1 where every valid action ties; masked actions never count."""
+    valid = np.ones((1, 18), bool)
+    one_max = np.arange(18, dtype=float)[None]
+    assert vfm.plateau_share(one_max, valid)[0] == 0.0  # a healthy steering map: no tie, not 1/18
+    two = one_max.copy()
+    two[0, 3] = 17.0
+    assert vfm.plateau_share(two, valid)[0] == 1 / 17
+    assert vfm.plateau_share(np.zeros((1, 18)), valid)[0] == 1.0
+    masked = valid.copy()
+    masked[0, 3] = False  # the tie is with a masked action: none
+    assert vfm.plateau_share(two, masked)[0] == 0.0
+    pixels = np.zeros((2, 4096))
+    pixels[0, :410] = 5.0  # a tenth of the map at its max
+    pixels[1, 7] = 5.0
+    assert np.allclose(vfm.plateau_share(pixels, np.ones((2, 4096), bool)), [409 / 4095, 0.0])
+
+
 def test_a_leaky_head_has_no_plateau_where_every_unit_is_off():
     """The SAM-VFM plateau of the cpu profile: where all 8 units of the head's last hidden layer are
     off, the Q-map is the last bias, one exact value over a tenth of the map and more. With
