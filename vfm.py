@@ -4622,7 +4622,8 @@ def reproduce_stages(config: Path, out: Path, work: Path, seed: int, episodes: i
         first = chosen.get(method, [])[:1]
         args = dict(config=str(config), method=method, overrides=overrides, seed=seed,
                     checkpoints=[str(p) for p in first], gif=str(out / "gifs" / f"{method}.gif"))
-        stages.append(Stage(f"gif {method}", "gif", args, tuple(train_stage_name(p) for p in first)))
+        # after the method's seed-9 evaluation, so no model plays a room of seed 9 before its gate
+        stages.append(Stage(f"gif {method}", "gif", args, (eval_stage_name(method),)))
     if trains:
         stages.append(Stage("curves", "curves", dict(runs=[s.args["logs"] for s in trains],
                                                      png=str(out / "training-curves.png")), tuple(s.name for s in trains)))

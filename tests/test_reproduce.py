@@ -200,6 +200,7 @@ def test_the_final_gate_runs_before_any_seed9_evaluation_of_its_method():
         assert gate.args["seed"] == 1 and gate.args["episodes"] == 3 and gate.args["run_dir"] == f"art/gate/{m}-seed1"
         assert set(gate.needs) == {f"train {m}-t1000", f"train {m}-t1001"}
         assert f"gate {m}" in stages[names.index(f"eval {m}")].needs
+        assert stages[names.index(f"gif {m}")].needs == (f"eval {m}",)  # a GIF plays room 0 of seed 9: after the gate too
     assert not any(n.startswith("gate") for n in (s.name for s in vfm.reproduce_stages(
         SMOKE, Path("art"), Path("work"), 9, 2, 1, {}, 0.0)))  # smoke.toml: gate_episodes = 0
 
