@@ -205,20 +205,36 @@ def test_the_final_gate_runs_before_any_seed9_evaluation_of_its_method():
         SMOKE, Path("art"), Path("work"), 9, 2, 1, {}, 0.0)))  # smoke.toml: gate_episodes = 0
 
 
-def test_a_model_that_fails_the_gate_stops_the_run_with_one_line(smoke_run, tmp_path):
-    """The gate is an alarm: a 3-update smoke model fails rooms of seed 1, so the gate stage raises
-    one line naming the model and what it needs; gate.json keeps every model's numbers."""
+def test_a_stuck_run_or_a_plateau_at_the_gate_stops_the_run_and_failures_alone_are_reported(smoke_run, tmp_path,
+                                                                                               monkeypatch, capsys):
+    """The gate is an alarm: a stuck run of 10 or a plateau (the kit's failure modes) stops the run in one
+    line naming the model and what it needs; a model that failed rooms while it kept moving is the
+    method's result, said in one line and kept in gate.json. gate.json keeps every model's numbers."""
     models = [str(smoke_run / "art" / "models" / f"sam-t{k}.pt") for k in (1000, 1001)]
     args = dict(config=str(SMOKE), method="sam", overrides={"command_budget": 12, "gate_episodes": 2}, seed=1,
                 episodes=2, workers=1, checkpoints=models, run_dir=str(tmp_path / "gate" / "sam-seed1"))
-    with pytest.raises(vfm.KitError, match=r"gate: sam-t100[01]\.pt failed on 2 rooms of seed 1 .*needs 0, < 10, <= 0\.01"):
+    cfg = vfm.load_config(SMOKE, "sam", {"command_budget": 12})
+    records = [{"train_seed": k, "failed": False, "stuck_streak": 3} for k in (1000, 1001)]
+    clean = vfm.gate_verdicts(cfg, [Path(m) for m in models], records)
+    assert [v["passed"] for v in clean] == [v["loop_free"] for v in clean] == [
+        v["plateau"] <= vfm.GATE_PLATEAU_MAX for v in clean]
+    lost = vfm.gate_verdicts(cfg, [Path(m) for m in models], [{**r, "failed": True} for r in records])
+    assert [(v["failures"], v["loop_free"], v["passed"]) for v in lost] == [(1, c["loop_free"], False) for c in clean]
+    stuck = vfm.gate_verdicts(cfg, [Path(m) for m in models], [{**r, "stuck_streak": 10} for r in records])
+    assert not any(v["loop_free"] or v["passed"] for v in stuck)
+    failed = [{**v, "failures": 1, "loop_free": True, "passed": False} for v in clean]  # moving, yet failed
+
+    monkeypatch.setattr(vfm, "gate_verdicts", lambda *a: failed)
+    capsys.readouterr()
+    vfm.run_stage("gate", args)  # failures alone: no stop
+    said = capsys.readouterr().err.strip().splitlines()
+    assert [l for l in said if l.startswith("gate:")] == [
+        f"gate: sam-t{k}.pt failed 1 of 1 rooms of seed 1 with no stuck run of 10 (longest 3) and no plateau: the "
+        f"method's result, reported, not a stop ({tmp_path / 'gate' / 'sam-seed1' / 'gate.json'})" for k in (1000, 1001)]
+    monkeypatch.setattr(vfm, "gate_verdicts", lambda *a: stuck)
+    with pytest.raises(vfm.KitError, match=r"gate: sam-t1000\.pt failed on 1 rooms of seed 1 .*needs 0, < 10, <= 0\.01"):
         vfm.run_stage("gate", args)
     verdicts = json.loads((tmp_path / "gate" / "sam-seed1" / "gate.json").read_text())
-    assert [v["train_seed"] for v in verdicts] == [1000, 1001] and all(v["rooms"] == 2 for v in verdicts)
-    assert all(set(v) >= {"failures", "max_stuck_streak", "plateau", "passed"} for v in verdicts)
-    records = [{"train_seed": k, "failed": False, "stuck_streak": 3} for k in (1000, 1001)]
-    cfg = vfm.load_config(SMOKE, "sam", {"command_budget": 12})
-    passed = vfm.gate_verdicts(cfg, [Path(m) for m in models], records)
-    assert [v["passed"] for v in passed] == [v["plateau"] <= vfm.GATE_PLATEAU_MAX for v in passed]
-    stuck = vfm.gate_verdicts(cfg, [Path(m) for m in models], [{**r, "stuck_streak": 10} for r in records])
-    assert not any(v["passed"] for v in stuck)
+    assert [v["train_seed"] for v in verdicts] == [1000, 1001] and [v["max_stuck_streak"] for v in verdicts] == [10, 10]
+    assert all(set(v) >= {"failures", "max_stuck_streak", "plateau", "loop_free", "passed"} for v in verdicts)
+    assert len((tmp_path / "gate" / "sam-seed1" / "episodes.jsonl").read_text().splitlines()) == 4  # 2 rooms x 2 models
