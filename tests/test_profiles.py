@@ -45,7 +45,7 @@ def test_with_a_config_given_a_mismatch_stays_one_line_naming_the_profile_to_pas
             "-c", "configs/paper.toml")
     lines = p.stderr.strip().splitlines()
     assert p.returncode == 2 and len(lines) == 1
-    assert "holds a sam-vfm-sig network (net_width=16, net_input_px=32)" in lines[0]
+    assert "holds a sam-vfm-sig network (net_width=16, net_input_px=32, head_leak=0.01)" in lines[0]
     assert lines[0].endswith("pass --config configs/cpu.toml")
     assert not (tmp_path / "e" / "episodes.jsonl").exists()
 

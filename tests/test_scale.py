@@ -166,4 +166,5 @@ def test_a_model_that_does_not_fit_is_pointed_to_the_profiles_that_build_its_net
     meta = {name: vfm.net_meta(vfm.load_config(ROOT / "configs" / f"{name}.toml", "sam")) for name in ("cpu", "scale-s1")}
     # scale-s2 builds the cpu profile's network too, and is its base's variant: naming cpu.toml says it
     assert vfm.profile_hint(meta["cpu"]) == "; pass --config configs/cpu.toml"
-    assert vfm.profile_hint(meta["scale-s1"]) == "; pass --config configs/cpu-w32.toml or configs/scale-s1.toml"
+    # S1 has cpu-w32's width and input but the cpu profile's leaky head (head_leak 0.01): only its own fits
+    assert vfm.profile_hint(meta["scale-s1"]) == "; pass --config configs/scale-s1.toml"
