@@ -2366,7 +2366,8 @@ def plateau_share(q: np.ndarray, valid: np.ndarray) -> np.ndarray:
     is a random pick among them): 0 when one action holds the max, 1 when every valid action does.
     The argmax itself is not counted, so the share means the same for 18 headings as for 8000 pixels
     (counting it, one steering network with no tie at all read 1/18, over the gate's 0.01)."""
-    tied = (np.where(valid, q, np.nan) == np.nanmax(np.where(valid, q, np.nan), axis=1, keepdims=True)).sum(axis=1)
+    masked = np.where(valid, q, np.nan)
+    tied = (masked == np.nanmax(masked, axis=1, keepdims=True)).sum(axis=1)
     return (tied - 1) / np.maximum(valid.sum(axis=1) - 1, 1)
 
 
@@ -4674,6 +4675,31 @@ def paper_tables_cmd(
     out_console.print(f"wrote {out / 'tables.md'}, {out / 'tables.csv'}, {out / 'figure-4-1.png'}")
 
 
+GATHERING_KINDS = ("tables", "curves")  # stages that gather other stages' outputs (the evaluations, the trainings)
+
+
+def read_ledger(out: Path) -> dict[str, Any] | None:
+    """OUT/report.json, the ledger of an earlier reproduce into OUT (None when there is none)."""
+    path = out / "report.json"
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError:
+        raise KitError(f"{path} is damaged; remove it to start the pipeline over") from None
+
+
+def with_ledger_methods(methods: tuple[str, ...], out: Path) -> tuple[str, ...]:
+    """`methods` and those an earlier reproduce into OUT took on (its ledger lists their evaluations),
+    in the kit's order: a point run a part at a time keeps its earlier parts in the run (their finished
+    stages are skipped), so its tables and curves cover them all."""
+    stages = (read_ledger(out) or {}).get("stages", {})
+    if earlier := [m for m in METHODS if eval_stage_name(m) in stages and m not in methods]:
+        err.print(f"{out}/report.json holds {', '.join(earlier)} too: kept in the run (finished stages are "
+                  "skipped), so its tables and curves cover every method of the ledger", markup=False)
+    return tuple(m for m in METHODS if m in methods or m in earlier)
+
+
 class Reproduction:
     """The reproduce pipeline's ledger: which stages are done and how long each took, in
     OUT/report.json, so a rerun skips finished stages and resumes an interrupted one."""
@@ -4681,15 +4707,15 @@ class Reproduction:
     def __init__(self, out: Path, config: Path, stages: list[Stage], cores: int | None = None):
         self.out, self.path, self.cores = out, out / "report.json", cores
         out.mkdir(parents=True, exist_ok=True)
-        self.report: dict[str, Any] = {"stages": {}}
-        if self.path.exists():
-            try:
-                self.report = json.loads(self.path.read_text())
-            except json.JSONDecodeError:
-                raise KitError(f"{self.path} is damaged; remove it to start the pipeline over") from None
+        self.report: dict[str, Any] = read_ledger(out) or {"stages": {}}
         self.report["profile"] = str(config)
-        for s in stages:  # the ledger lists the stages in the local run's order, however they run
-            self.report["stages"].setdefault(s.name, {"done": False, "seconds": 0.0})
+        earlier = self.report["stages"]  # the ledger lists the stages in the local run's order, however they run
+        self.report["stages"] = {s.name: earlier.get(s.name, {"done": False, "seconds": 0.0}) for s in stages}
+        self.report["stages"].update((n, e) for n, e in earlier.items() if n not in self.report["stages"])
+        self.gathers = {s.name: list(s.needs) for s in stages if s.kind in GATHERING_KINDS}
+        for name, needs in self.gathers.items():  # a stage that gathers others' outputs is redone when they change
+            if self.report["stages"][name].get("needs") != needs:
+                self.report["stages"][name]["done"] = False
         self.phase_of = {s.name: STAGE_PHASES[s.kind] for s in stages}
         self.wall_before = dict(self.report.get("wall_seconds", {}))  # earlier invocations' wall-clock
         self.started = time.perf_counter()
@@ -4704,6 +4730,8 @@ class Reproduction:
         wall-clock time (it ended now); saved at once."""
         entry = self.report["stages"][name]
         entry["done"] = done
+        if done and name in self.gathers:
+            entry["needs"] = self.gathers[name]  # what it gathered, so a run with more redoes it
         entry["seconds"] = round(entry["seconds"] + seconds, 2)
         now = time.perf_counter()
         self.spans.append((self.phase_of[name], now - seconds, now))
@@ -5028,7 +5056,7 @@ def reproduce_cmd(
                                    "(a training: train_threads, an evaluation: --workers); 1: one at a time, here"),
     methods_opt: str = typer.Option(",".join(METHODS), "--methods",
                                     help="the methods to train and evaluate, comma-separated (a scale point: "
-                                         "sam-vfm-sig,sam-vfm,sam)"),
+                                         "sam-vfm-sig,sam-vfm,sam), with those OUT's ledger already holds"),
 ) -> None:
     """From nothing to the paper's tables: train the four learned methods (train_seeds runs each),
     evaluate all six (or those of --methods), write tables, figure, GIFs, training curves and
@@ -5038,7 +5066,7 @@ def reproduce_cmd(
                  **parse_sets(sets)}
     if train_gpus and ray_address is None:
         raise KitError("--train-gpus needs --ray (a local run trains on the config's device)")
-    methods = parse_methods(methods_opt)
+    methods = with_ledger_methods(parse_methods(methods_opt), out)
     stages = reproduce_stages(config, out, work, seed, episodes, workers, overrides, train_gpus, methods)
     cfgs = {m: load_config(config, m, overrides) for m in methods}
     if ray_address is None and (warning := slow_bf16_warning(c for m, c in cfgs.items() if m in LEARNED_METHODS)):

@@ -87,9 +87,12 @@ def test_update_flops_counts_a_whole_batch_update():
 @pytest.fixture(scope="module")
 def points(smoke_run) -> Path:
     """Two smoke points in one folder: S0, the shared smoke reproduce (every method, 2 training runs each),
-    and S1, the three methods at twice the width (1 run each), as `reproduce --methods` makes it."""
-    assert run_in(smoke_run, ["reproduce", *SCALE_ARGS, "--out", "s1", "--work", "w1", "--set", "train_seeds=1",
-                              "--set", "net_width=16", "--methods", "sam,sam-vfm-sig,sam-vfm"]) == 0
+    and S1, the three methods at twice the width (1 run each), as `reproduce --methods` makes it: two
+    methods first, the third later into the same folder (a point that takes more than one session)."""
+    s1 = ["reproduce", *SCALE_ARGS, "--out", "s1", "--work", "w1", "--set", "train_seeds=1", "--set", "net_width=16"]
+    assert run_in(smoke_run, [*s1, "--methods", "sam,sam-vfm-sig"]) == 0
+    (smoke_run / "s1-first-tables.md").write_text((smoke_run / "s1" / "tables.md").read_text())
+    assert run_in(smoke_run, [*s1, "--methods", "sam-vfm"]) == 0
     return smoke_run
 
 
@@ -103,6 +106,17 @@ def test_reproduce_with_methods_trains_and_evaluates_only_those(points):
     assert set(json.loads((s1 / "report.json").read_text())["config_sha256"]) == set(vfm.SCALE_METHODS)
     tables = (s1 / "tables.md").read_text()
     assert "| ST-COM |" not in tables and "not checked: no runs for ST-COM" in tables
+
+
+def test_a_method_added_to_a_point_later_is_tabled_with_those_before_it(points):
+    s1 = points / "s1"
+    first = (points / "s1-first-tables.md").read_text()
+    assert "| SAM-VFM |" not in first and "| SAM |" in first and "| SAM-VFM-SIG |" in first
+    tables = (s1 / "tables.md").read_text()
+    assert all(f"| {row} |" in tables for row in ("SAM-VFM-SIG", "SAM-VFM", "SAM"))
+    stages = json.loads((s1 / "report.json").read_text())["stages"]
+    assert stages["tables"]["needs"] == ["eval sam-vfm-sig", "eval sam-vfm", "eval sam"]
+    assert stages["curves"]["needs"] == ["train sam-vfm-sig-t1000", "train sam-vfm-t1000", "train sam-t1000"]
 
 
 def test_an_unknown_method_is_refused_before_anything_is_written(tmp_path, capsys):
