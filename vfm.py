@@ -35,6 +35,7 @@ import functools
 import json
 import math
 import os
+import platform
 import re
 import sys
 import tempfile
@@ -2055,8 +2056,11 @@ def cpu_bf16_native(caps: dict[str, Any] | None = None) -> bool:
 
 
 def cpu_facts() -> dict[str, Any]:
-    """What bench and report.json say of the CPU beyond the platform: its name and whether bf16 is native."""
-    return {"cpu_name": torch.cpu.get_capabilities().get("cpu_name"), "bf16_native": cpu_bf16_native()}
+    """What bench and report.json say of the CPU beyond the platform: its name, whether bf16 is native,
+    and the instruction set torch's kernels dispatch to (AVX2 and AVX512 round floats differently,
+    so a training's bytes are those of its thread count and this capability)."""
+    return {"cpu_name": torch.cpu.get_capabilities().get("cpu_name"), "bf16_native": cpu_bf16_native(),
+            "cpu_capability": torch.backends.cpu.get_cpu_capability()}
 
 
 def slow_bf16_warning(cfgs: Iterable[Config], native: bool | None = None) -> str | None:
@@ -4720,6 +4724,9 @@ class Reproduction:
         self.wall_before = dict(self.report.get("wall_seconds", {}))  # earlier invocations' wall-clock
         self.started = time.perf_counter()
         self.spans: list[tuple[str, float, float]] = []  # (phase, start, end): this invocation's stages
+        self.machine = {"platform": platform.platform(), "processor": platform.machine(), **cpu_facts(),
+                        "cpu_count": os.cpu_count(), "cores_used": cores,
+                        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}
 
     def done(self, name: str) -> bool:
         """Whether a stage has finished (in this run or an earlier one)."""
@@ -4735,7 +4742,21 @@ class Reproduction:
         entry["seconds"] = round(entry["seconds"] + seconds, 2)
         now = time.perf_counter()
         self.spans.append((self.phase_of[name], now - seconds, now))
+        if done:
+            self._credit_machine(name)
         self._save()
+
+    def _credit_machine(self, name: str) -> None:
+        """List the stage under the machine that finished it (a stage redone, as the tables are, under
+        the last): a run resumed or run in parts may cross machines, and a training's bytes depend on
+        the CPU (`cpu_facts`)."""
+        machines = self.report.get("machines", [])
+        for m in machines:
+            m["stages"] = [n for n in m["stages"] if n != name]
+        if (here := next((m for m in machines if m["machine"] == self.machine), None)) is None:
+            machines.append(here := {"machine": self.machine, "stages": []})
+        here["stages"].append(name)
+        self.report["machines"] = [m for m in machines if m["stages"]]
 
     def wall_seconds(self) -> dict[str, float]:
         """Wall-clock seconds of the whole run and of each phase (the time in which at least one of
@@ -4783,21 +4804,17 @@ class Reproduction:
         return float(sum(e["seconds"] for e in self.report["stages"].values()))
 
     def finish(self, cfgs: dict[str, Config]) -> None:
-        """Record package versions, config hashes and the machine."""
+        """Record package versions, config hashes and the machine (this invocation's; `machines` says
+        which machine finished which stage)."""
         import hashlib
         import importlib.metadata as md
-        import platform
         self.report["total_seconds"] = round(self.total_s, 2)
         self.report["packages"] = {p: md.version(p) for p in ("torch", "numpy", "pybullet", "scikit-image",
                                                               "gymnasium", "typer", "rich", "imageio", "matplotlib")}
         self.report["python"] = platform.python_version()
         self.report["config_sha256"] = {m: hashlib.sha256(config_to_toml(c).encode()).hexdigest()
                                         for m, c in cfgs.items()}
-        self.report["machine"] = {"platform": platform.platform(), "processor": platform.machine(),
-                                  **cpu_facts(),
-                                  "cpu_count": os.cpu_count(), "cores_used": self.cores,
-                                  "train_threads": sorted({c.train_threads for c in cfgs.values()}),
-                                  "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}
+        self.report["machine"] = {**self.machine, "train_threads": sorted({c.train_threads for c in cfgs.values()})}
         self._save()
 
     def _save(self) -> None:

@@ -35,6 +35,9 @@ def test_reproduce_writes_everything_and_a_rerun_skips_finished_stages(smoke_run
     wall = report["wall_seconds"]  # the run's wall-clock time and each phase's
     assert set(wall) == {"total", "train", "eval", "outputs"} and 0 < wall["train"] < wall["total"]
     assert report["machine"]["train_threads"] == [1] and report["machine"]["cores_used"] == 1
+    assert report["machine"]["cpu_capability"] == vfm.torch.backends.cpu.get_cpu_capability()
+    [machine] = report["machines"]  # one machine finished every stage
+    assert sorted(machine["stages"]) == sorted(report["stages"]) and machine["machine"]["cores_used"] == 1
     tables = (out / "tables.md").read_bytes()
     capsys.readouterr()
     t = time.perf_counter()
@@ -73,6 +76,29 @@ def same_files_but_clocks(a: Path, b: Path) -> None:
     assert ({k: v["done"] for k, v in ours["stages"].items()}.items()
             == {k: v["done"] for k, v in theirs["stages"].items()}.items())
     assert list(ours["stages"]) == list(theirs["stages"])
+
+
+def test_the_ledger_says_which_machine_finished_which_stage(tmp_path, monkeypatch):
+    """A run resumed on another CPU lists each stage under the machine that finished it; a stage
+    redone there (the tables) moves to it, and a machine left with no stage leaves the list."""
+    stages = [vfm.Stage("train a-t1000", "train", {}), vfm.Stage("eval a", "eval", {}, ("train a-t1000",)),
+              vfm.Stage("tables", "tables", {}, ("eval a",))]
+    first = vfm.Reproduction(tmp_path, Path("p.toml"), stages, cores=2)
+    first.record("train a-t1000", 1.0)
+    first.record("tables", 1.0)
+    other = {"cpu_name": "another", "bf16_native": False, "cpu_capability": "AVX2"}
+    monkeypatch.setattr(vfm, "cpu_facts", lambda: other)
+    second = vfm.Reproduction(tmp_path, Path("p.toml"), stages, cores=2)
+    second.record("eval a", 1.0, done=False)  # interrupted: nobody has finished it
+    second.record("eval a", 1.0)
+    second.record("tables", 1.0)
+    machines = json.loads((tmp_path / "report.json").read_text())["machines"]
+    assert [m["stages"] for m in machines] == [["train a-t1000"], ["eval a", "tables"]]
+    assert machines[0]["machine"] == first.machine != machines[1]["machine"]
+    assert machines[1]["machine"]["cpu_name"] == "another" and machines[1]["machine"]["cpu_capability"] == "AVX2"
+    vfm.Reproduction(tmp_path, Path("p.toml"), stages, cores=2).record("train a-t1000", 1.0)
+    machines = json.loads((tmp_path / "report.json").read_text())["machines"]
+    assert [m["stages"] for m in machines] == [["eval a", "tables", "train a-t1000"]]
 
 
 def test_stages_side_by_side_write_what_one_at_a_time_writes(smoke_run, tmp_path, capsys):
