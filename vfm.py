@@ -3518,10 +3518,7 @@ def parse_point(text: str) -> tuple[str, Path]:
 def load_point(name: str, folder: Path, seed: int) -> ScalePoint:
     """A point's records, its first training config and its ledger; a method whose evaluation is not
     there or, by the ledger, not finished yet is missing (a half-played run is not a result)."""
-    try:
-        report = json.loads((folder / "report.json").read_text())
-    except (OSError, ValueError):
-        report = {}
+    report = read_ledger(folder) or {}
     stages = report.get("stages", {})
 
     def finished(m: str) -> bool:

@@ -182,3 +182,10 @@ def test_a_model_that_does_not_fit_is_pointed_to_the_profiles_that_build_its_net
     assert vfm.profile_hint(meta["cpu"]) == "; pass --config configs/cpu.toml"
     # S1 has cpu-w32's width and input but the cpu profile's leaky head (head_leak 0.01): only its own fits
     assert vfm.profile_hint(meta["scale-s1"]) == "; pass --config configs/scale-s1.toml"
+
+
+def test_a_damaged_ledger_of_a_point_is_one_clear_error(tmp_path):
+    """`scale` reads each point's ledger as `reproduce` does: a damaged one is named, not taken for none."""
+    (tmp_path / "report.json").write_text("{not json")
+    with pytest.raises(vfm.KitError, match="report.json is damaged"):
+        vfm.load_point("S1", tmp_path, 9)
