@@ -2,27 +2,34 @@
 """VFM exploration kit: spatial action maps + visit frequency maps, in one file.
 
 Reproduces "Spatial Action Maps Augmented with Visit Frequency Maps for Exploration Tasks": a robot
-in a PyBullet room explores until it sees a target cube. Sections, in data-flow order:
+in a PyBullet room explores until it sees a target cube. The file has two halves.
 
-  config                        Config (defaults: the paper), shifted worlds, TOML profiles (a `base` line
-                                names the profile they change) and --set loading, validation, files
-                                (atomic writes, whole-line appends, one process per run folder)
+The paper's system, in data-flow order (a reader who wants the algorithm stops at the divider):
+  config                        Config (defaults: the paper), the named shifted worlds, TOML profiles (a
+                                `base` line names the profile they change) and --set loading, validation,
+                                files (atomic writes, whole-line appends, one process per run folder)
   world                         seeded rooms; the PyBullet scene, contacts and sensor rays
   sensing and maps              scans -> overhead map, configuration space, VFM; planner; local state
-  actions, rewards and metrics  spatial goals, revisit penalties, GRER / CE / PE, the record schema
+  actions, rewards and metrics  spatial goals, idle commands, revisit penalties, GRER / CE / PE, the record
+                                schema
   environment                   VfmEnv (gymnasium, registered as vfm/Explore-v0): one command per step
   policies                      RAND, epsilon-greedy over a Q-network, FRONTIER
   network                       the input encoding, the ResNet-18 Q-network and its checkpoints
   replay and training           replay of encoded states, double DQN, health checks, the training
                                 loop, selection
-  evaluation and tables         seeded evaluation, records, Tables 4.1-4.4 and Figure 4.1, the
-                                shifted-world tables, the scale study's tables and figure
+  evaluation and tables         seeded evaluation, records, Tables 4.1-4.4 and Figure 4.1
   rendering                     GIFs of episodes, training curves
-  benchmark                     env step, update and whole training-step timings (one run alone and
-                                runs side by side); FLOPs per update
-  CLI                           train, eval, render, tables, shifts, scale, paper-tables, reproduce (its stages,
-                                one at a time here, side by side in child processes or as Ray tasks, and
-                                its ledger), curves, bench
+  CLI                           train, eval, render, tables, curves; main()
+
+THE MACHINERY, after the divider (it runs the system at scale and names the half above, never the
+reverse; tests/test_layout.py checks that):
+  reproduce                     paper-tables and reproduce: stages, the final gate, the ledger
+                                (report.json, the machines that ran it) and the executors (this process,
+                                child processes side by side, Ray tasks)
+  shifted worlds                the shifts command, its tables and figure
+  scale study                   the scale command, its tables and figure
+  benchmark                     env step, update and training-step timings (one run alone and runs side
+                                by side), FLOPs per update; the bench command
 
 `python vfm.py --help` lists the commands.
 """
@@ -1208,7 +1215,6 @@ def planned_turns(xy: np.ndarray, yaw: float, waypoints: list[np.ndarray], face:
     return travel, turns
 
 
-
 HIT_SLACK_M = math.sqrt(0.5) / PIXELS_PER_M  # a hit pixel's centre lies within this of the point its ray marks
 VIEW_RHO_STEP_M = 0.0005  # radial resolution of the view tables (view_table)
 VIEW_BETA_STEP_RAD = math.radians(0.1)  # their angular resolution
@@ -2053,14 +2059,6 @@ def cpu_bf16_native(caps: dict[str, Any] | None = None) -> bool:
     if caps.get("architecture", "x86_64") != "x86_64":
         return True
     return any(all(caps.get(k) for k in need) for need in BF16_NATIVE_X86)
-
-
-def cpu_facts() -> dict[str, Any]:
-    """What bench and report.json say of the CPU beyond the platform: its name, whether bf16 is native,
-    and the instruction set torch's kernels dispatch to (AVX2 and AVX512 round floats differently,
-    so a training's bytes are those of its thread count and this capability)."""
-    return {"cpu_name": torch.cpu.get_capabilities().get("cpu_name"), "bf16_native": cpu_bf16_native(),
-            "cpu_capability": torch.backends.cpu.get_cpu_capability()}
 
 
 def slow_bf16_warning(cfgs: Iterable[Config], native: bool | None = None) -> str | None:
@@ -3394,305 +3392,6 @@ def write_tables(inputs: list[Path], out: Path) -> tuple[dict[str, dict[str, Any
     return rows, [m for m in TABLE_METHODS if m not in by_method]
 
 
-BASE_WORLD = "base"  # the column of the profile's own world in the shifted-world tables
-SHIFT_METRICS = (("grer", "GRER (lower is better)", 3), ("ce", "CE, explored px per command (higher is better)", 1),
-                 ("pe_tables", "PE, explored px per metre, as the paper's tables (higher is better)", 1))
-
-
-def shift_cells(records: list[dict[str, Any]]) -> dict[str, Any]:
-    """One method in one world: each metric's mean with its 95% interval over runs and rooms, the
-    failures and the longest stuck run."""
-    cells: dict[str, Any] = {"n": len(records), "failures": sum(bool(r["failed"]) for r in records),
-                             "max_stuck": longest_stuck(records) or 0}
-    for key, _, _ in SHIFT_METRICS:
-        st = metric_summary(score_matrix(records, key)[0])
-        cells[key] = {"mean": st["mean"], "low": st["ci_low"], "high": st["ci_high"]}
-    return cells
-
-
-def shift_methods(cells: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
-    """The rows of the shifted-world tables: every method some world holds, in the tables' order."""
-    return [m for m in TABLE_METHODS if any(m in by_method for by_method in cells.values())]
-
-
-def shift_markdown(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str], note: str) -> str:
-    """One table per metric: methods as rows, the base world and each shift as columns."""
-    methods = shift_methods(cells)
-    head = ["| method | " + " | ".join(worlds) + " |", "|---|" + "---|" * len(worlds)]
-
-    def table(title: str, cell: Callable[[dict[str, Any]], str]) -> list[str]:
-        rows = [f"| {m.upper()} | " + " | ".join(cell(cells[w][m]) if m in cells[w] else "-" for w in worlds) + " |"
-                for m in methods]
-        return [f"## {title}", "", *head, *rows, ""]
-
-    out = ["# Shifted worlds", "", note, ""]
-    for key, title, d in SHIFT_METRICS:
-        out += table(title, lambda c, key=key, d=d: f"{_fmt(c[key]['mean'], d)} [{_fmt(c[key]['low'], d)}, "
-                                                    f"{_fmt(c[key]['high'], d)}]")
-    out += table("Failures (command budget reached)", lambda c: f"{c['failures']} / {c['n']}")
-    out += table("Longest stuck run (commands in a row that went nowhere)", lambda c: str(c["max_stuck"]))
-    return "\n".join(out)
-
-
-def shift_csv(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str]) -> str:
-    """Every cell of the shifted-world tables, one line per world and method."""
-    lines = ["world,method,n,failures,max_stuck," + ",".join(f"{k},{k}_low,{k}_high" for k, _, _ in SHIFT_METRICS)]
-    for w in worlds:
-        for m, c in cells[w].items():
-            nums = ",".join(f"{c[k]['mean']:.6g},{c[k]['low']:.6g},{c[k]['high']:.6g}" for k, _, _ in SHIFT_METRICS)
-            lines.append(f"{w},{m},{c['n']},{c['failures']},{c['max_stuck']},{nums}")
-    return "\n".join(lines) + "\n"
-
-
-def plot_shifts(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str], out: Path) -> None:
-    """One panel per metric: each method's mean and 95% interval in the base world and every shift."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    short = {"grer": "GRER (lower is better)", "ce": "CE: px per command", "pe_tables": "PE: px per metre"}
-    panels = [(k, short[k], d) for k, _, d in SHIFT_METRICS] + [("failures", "failed episodes (%)", 0),
-                                                                ("max_stuck", "longest stuck run (commands)", 0)]
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 4.2))
-    methods = shift_methods(cells)
-    x = np.arange(len(worlds), dtype=float)
-    for j, m in enumerate(methods):
-        dx = (j - (len(methods) - 1) / 2) * 0.08
-        have = [i for i, w in enumerate(worlds) if m in cells[w]]
-        for ax, (key, title, _) in zip(axes, panels):
-            if key in ("failures", "max_stuck"):
-                y = [100 * cells[worlds[i]][m]["failures"] / cells[worlds[i]][m]["n"] if key == "failures"
-                     else cells[worlds[i]][m]["max_stuck"] for i in have]
-                ax.plot(x[have] + dx, y, "o-", ms=4, label=m.upper())
-            else:
-                c = [cells[worlds[i]][m][key] for i in have]
-                y = np.array([v["mean"] for v in c])
-                err = np.array([[v["mean"] - v["low"] for v in c], [v["high"] - v["mean"] for v in c]])
-                ax.errorbar(x[have] + dx, y, yerr=err, fmt="o-", ms=4, capsize=2, label=m.upper())
-            ax.set(title=title, xticks=x, xticklabels=worlds)
-            ax.tick_params(axis="x", labelrotation=30)
-            ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
-    fig.suptitle("Shifted worlds: mean and 95% interval over training runs and rooms (the same rooms in every world)")
-    save_figure(fig, out)
-
-
-def write_shift_tables(worlds: dict[str, dict[str, list[dict[str, Any]]]], out: Path, note: str) -> None:
-    """shifts.md, shifts.csv and shifts.png from {world: {method: records}}, the base world first."""
-    names = list(worlds)
-    cells = {w: {m: shift_cells(recs) for m, recs in worlds[w].items()} for w in names}
-    make_dir(out)
-    atomic_write_text(out / "shifts.md", shift_markdown(cells, names, note))
-    atomic_write_text(out / "shifts.csv", shift_csv(cells, names))
-    plot_shifts(cells, names, out / "shifts.png")
-
-
-# --- the scale study (issue 24's design): claims 1-2 at more training compute ---
-SCALE_METHODS = ("sam-vfm-sig", "sam-vfm", "sam")  # the methods of claims 1 and 2
-SCALE_PAIRS = (("sam-vfm-sig", "sam-vfm"), ("sam-vfm-sig", "sam"), ("sam-vfm", "sam"))
-SCALE_BASELINES = ("rand", "frontier")  # independent of the network: the base point's records serve every point
-SCALE_POINTS = ("S0=artifacts", "S1=artifacts/scale/S1", "S2=artifacts/scale/S2")
-NOT_DESIGN_FIELDS = ("method", "label", "train_seed", "train_seeds", "train_threads", "device")  # not what a point changes
-
-
-@dataclass
-class ScalePoint:
-    """One point of the scale study: a reproduce folder's seed-9 evaluations of SCALE_METHODS and what
-    its training cost."""
-    name: str
-    folder: Path
-    records: dict[str, list[dict[str, Any]]]  # method -> seed-9 records (the methods it holds)
-    missing: list[str]  # SCALE_METHODS it does not hold yet
-    baselines: dict[str, list[dict[str, Any]]]  # SCALE_BASELINES' seed-9 records it holds
-    train_cfg: Config | None  # the first training run's resolved config
-    report: dict[str, Any]  # its report.json ({} where there is none)
-
-
-def parse_point(text: str) -> tuple[str, Path]:
-    """--point NAME=DIR."""
-    name, sep, folder = text.partition("=")
-    if not sep or not name.strip() or not folder.strip():
-        raise KitError(f"--point '{text}' is not NAME=DIR (e.g. S1=artifacts/scale/S1)")
-    return name.strip(), Path(folder.strip())
-
-
-def load_point(name: str, folder: Path, seed: int) -> ScalePoint:
-    """A point's records, its first training config and its ledger; a method whose evaluation is not
-    there or, by the ledger, not finished yet is missing (a half-played run is not a result)."""
-    report = read_ledger(folder) or {}
-    stages = report.get("stages", {})
-
-    def finished(m: str) -> bool:
-        run = eval_run_dir(folder, m, seed)
-        return (run / "episodes.jsonl").is_file() and (not stages or stages.get(eval_stage_name(m), {}).get("done"))
-
-    records, cfg = {}, None
-    baselines = {m: parse_records(eval_run_dir(folder, m, seed) / "episodes.jsonl") for m in SCALE_BASELINES
-                 if finished(m)}
-    for m in (m for m in SCALE_METHODS if finished(m)):
-        records[m] = parse_records(eval_run_dir(folder, m, seed) / "episodes.jsonl")
-        if cfg is None:  # the training records of its first model
-            k = next(iter(by_training_run(records[m])))
-            cfg = load_config(training_records(folder, model_file(folder / "models", m, k)) / "config.toml", m,
-                              run_config=True)
-    return ScalePoint(name, folder, records, [m for m in SCALE_METHODS if m not in records], baselines, cfg, report)
-
-
-def config_changes(cfg: Config, base: Config) -> list[str]:
-    """The design fields in which a point's training config differs from the base point's."""
-    a, b = dataclasses.asdict(base), dataclasses.asdict(cfg)
-    return [f"{k} {a[k]} -> {b[k]}" for k in a if a[k] != b[k] and k not in NOT_DESIGN_FIELDS]
-
-
-def point_health(p: ScalePoint) -> list[dict[str, Any]]:
-    """Every training run of a point: its shipped model's health and seed-1 validation (selected.json)
-    and the final gate's verdict on it (where it has one)."""
-    out = []
-    for m, recs in p.records.items():
-        gate_file = eval_run_dir(p.folder / "gate", m, p.train_cfg.select_seed) / "gate.json"
-        gates = {g["train_seed"]: g for g in json.loads(gate_file.read_text())} if gate_file.is_file() else {}
-        for k in (k for k in by_training_run(recs) if k is not None):
-            chosen = training_records(p.folder, model_file(p.folder / "models", m, k)) / "selected.json"
-            out.append({"run": f"{m}-t{k}", "selected": json.loads(chosen.read_text()) if chosen.is_file() else {},
-                        "gate": gates.get(k)})
-    return out
-
-
-def scale_comparisons(p: ScalePoint) -> dict[tuple[str, str, str], dict[str, Any]]:
-    """The paired comparisons of claims 1-2 at one point, for the pairs it holds both methods of."""
-    return {(a, b, k): compare(p.records[a], p.records[b], k) for a, b in SCALE_PAIRS
-            if a in p.records and b in p.records for k in CLAIM_KEYS}
-
-
-def _share(x: float) -> str:
-    return f"1/{1 / x:,.0f}" if x < 1 else f"{x:.2f}x"
-
-
-def _point_time(report: dict[str, Any]) -> str:
-    wall, stage = report.get("wall_seconds", {}).get("total"), report.get("total_seconds")
-    if wall is not None:
-        return f"{wall / 60:.1f} min" + (f" ({stage / 60:.1f} min of stage time)" if stage is not None else "")
-    return "-" if stage is None else f"{stage / 60:.1f} min of stage time (no wall clock recorded)"
-
-
-def _points_table(points: list[ScalePoint], shares: dict[str, float], flops: dict[str, float]) -> list[str]:
-    base = points[0]
-    out = ["| point | folder | changes from " + base.name + " | GFLOP per update | updates | training compute, "
-           "share of the paper's | runs per method | rooms per run | time |", "|---|---|---|---|---|---|---|---|---|"]
-    for p in points:
-        if p.train_cfg is None:
-            out.append(f"| {p.name} | `{p.folder}` | not run yet | - | - | - | - | - | - |")
-            continue
-        changes = "; ".join(config_changes(p.train_cfg, base.train_cfg)) or "-"
-        changes += f" (not evaluated yet: {', '.join(p.missing)})" if p.missing else ""
-        runs = sorted({len(by_training_run(r)) for r in p.records.values()})
-        rooms = sorted({len(rs) for r in p.records.values() for rs in by_training_run(r).values()})
-        out.append(f"| {p.name} | `{p.folder}` | {changes} | {flops[p.name] / 1e9:.1f} | {p.train_cfg.total_updates} | "
-                   f"{_share(shares[p.name])} | {'/'.join(map(str, runs))} | {'/'.join(map(str, rooms))} | "
-                   f"{_point_time(p.report)} |")
-    return out
-
-
-def _health_table(points: list[ScalePoint]) -> list[str]:
-    out = ["| point | run | model | healthy | Q spread | plateau share | gate rooms | gate failures | "
-           "gate longest stuck | gate plateau | gate passed |", "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for p in (p for p in points if p.train_cfg is not None):
-        for h in point_health(p):
-            s, g = h["selected"], h["gate"]
-            gate = (f"{g['rooms']} | {g['failures']} | {g['max_stuck_streak']} | {g['plateau']:.4f} | "
-                    f"{'yes' if g['passed'] else 'NO'}") if g else "- | - | - | - | no gate run"
-            out.append(f"| {p.name} | {h['run']} | {s.get('updates', '-')} updates | {s.get('healthy', '-')} | "
-                       f"{_fmt(s.get('q_spread'), 3)} | {_fmt(s.get('plateau'), 4)} | {gate} |")
-    return out
-
-
-def scale_markdown(points: list[ScalePoint], shares: dict[str, float], flops: dict[str, float],
-                   comps: dict[str, dict[tuple[str, str, str], dict[str, Any]]], note: str) -> str:
-    """The scale study's tables: the points, the paired comparisons of claims 1-2 at each, every
-    method at each, and every training run's health and gate."""
-    base, names = points[0], [p.name for p in points]
-    out = ["# Scale study: claims 1 and 2 at more training compute", "", note, "", "## Points", "",
-           *_points_table(points, shares, flops), "", "## Paired comparisons on the same rooms", "",
-           "A - B: the difference of the means [95% paired bootstrap interval over runs and rooms], and the verdict "
-           "on \"A is better than B\" (GRER: lower is better; CE, PE: higher).", "",
-           "| comparison | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
-    for key, (label, d) in CLAIM_KEYS.items():
-        for a, b in SCALE_PAIRS:
-            cells = [(f"{c['diff']:+.{d}f} [{c['low']:+.{d}f}, {c['high']:+.{d}f}] {c['verdict']}"
-                      if (c := comps[n].get((a, b, key))) else "-") for n in names]
-            out.append(f"| {label}: {a.upper()} - {b.upper()} | " + " | ".join(cells) + " |")
-    out += ["", "## Each method: mean [95% interval] over training runs and rooms", "",
-            "| point | method | runs | N | GRER | CE | PE (tables) | failures | longest stuck run |",
-            "|---|---|---|---|---|---|---|---|---|"]
-    rows = [(p.name, m, recs) for p in points for m, recs in p.records.items()]
-    rows += [(f"{base.name} (every point)", m, recs) for m, recs in base.baselines.items()]
-    for name, m, recs in rows:
-        c = shift_cells(recs)
-        nums = " | ".join(f"{_fmt(c[k]['mean'], d)} [{_fmt(c[k]['low'], d)}, {_fmt(c[k]['high'], d)}]"
-                          for k, _, d in SHIFT_METRICS)
-        out.append(f"| {name} | {m.upper()} | {len(by_training_run(recs))} | {c['n']} | {nums} | {c['failures']} | "
-                   f"{c['max_stuck']} |")
-    out += ["", "## Each training run: its shipped model's health, and the final gate on seed 1", "",
-            *_health_table(points)]
-    return "\n".join(out) + "\n"
-
-
-def scale_csv(points: list[ScalePoint], shares: dict[str, float],
-              comps: dict[str, dict[tuple[str, str, str], dict[str, Any]]]) -> str:
-    """Every paired comparison of the study, one line per point, pair and metric."""
-    lines = ["point,compute_share,a,b,metric,runs,diff,low,high,p_better,verdict"]
-    for p in points:
-        for (a, b, key), c in comps[p.name].items():
-            lines.append(f"{p.name},{shares[p.name]:.6g},{a},{b},{key},{c['runs']},{c['diff']:.6g},{c['low']:.6g},"
-                         f"{c['high']:.6g},{c['p_better']:.4f},{c['verdict']}")
-    return "\n".join(lines) + "\n"
-
-
-def plot_scale(points: list[ScalePoint], shares: dict[str, float],
-               comps: dict[str, dict[tuple[str, str, str], dict[str, Any]]], out: Path) -> None:
-    """claims-vs-scale.png: per metric, each pair's paired difference with its 95% interval at every
-    point, against the point's training compute as a share of the paper's (log scale)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, len(CLAIM_KEYS), figsize=(5.2 * len(CLAIM_KEYS), 4.4))
-    done = [p for p in points if comps[p.name]]
-    for ax, (key, (label, _)) in zip(axes, CLAIM_KEYS.items()):
-        for j, (a, b) in enumerate(SCALE_PAIRS):
-            have = [p for p in done if (a, b, key) in comps[p.name]]
-            c = [comps[p.name][(a, b, key)] for p in have]
-            x = np.array([shares[p.name] for p in have]) * 10 ** ((j - 1) * 0.05)  # side by side, not on top
-            y = np.array([v["diff"] for v in c])
-            err = np.array([[v["diff"] - v["low"] for v in c], [v["high"] - v["diff"] for v in c]]).reshape(2, -1)
-            ax.errorbar(x, y, yerr=err, fmt="o-", ms=4, capsize=3, label=f"{a.upper()} - {b.upper()}")
-        for p in done:  # the point's name at the top of the panel, over its x
-            ax.annotate(p.name, (shares[p.name], 1.0), xycoords=("data", "axes fraction"), xytext=(0, -12),
-                        textcoords="offset points", ha="center", fontsize=8)
-        better = "below" if LOWER_IS_BETTER[key] else "above"
-        ax.axhline(0, color="k", lw=0.8)
-        ax.axvline(1.0, color="k", lw=0.8, ls=":")  # the paper's training compute: how far the study still is
-        ax.set(xscale="log", xlim=(min(shares.values()) / 3, 3.0), title=f"{label}: A - B ({better} 0: A better)",
-               xlabel="training compute, share of the paper's (dotted: the paper's)")
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
-    fig.suptitle("Claims 1-2 against training compute: paired difference and 95% interval over runs and rooms")
-    save_figure(fig, out)
-
-
-def write_scale(points: list[ScalePoint], paper: Config, out: Path, note: str) -> None:
-    """scale.md, scale.csv and claims-vs-scale.png of the study's points (the first is the base)."""
-    flops = {p.name: update_flops(p.train_cfg) for p in points if p.train_cfg is not None}
-    paper_flops = update_flops(paper)
-    shares = {p.name: flops[p.name] * p.train_cfg.total_updates / (paper_flops * paper.total_updates)
-              for p in points if p.name in flops}
-    comps = {p.name: scale_comparisons(p) for p in points}
-    note += (f" Training compute: FLOPs per update (torch's FLOP counter, 2 per multiply-add) x updates; the paper's "
-             f"profile: {paper_flops / 1e12:.2f} TFLOP per update x {paper.total_updates} updates.")
-    make_dir(out)
-    atomic_write_text(out / "scale.md", scale_markdown(points, shares, flops, comps, note))
-    atomic_write_text(out / "scale.csv", scale_csv(points, shares, comps))
-    plot_scale(points, shares, comps, out / "claims-vs-scale.png")
-
-
 # =====================================================================================
 # rendering
 # =====================================================================================
@@ -3935,147 +3634,6 @@ def plot_training(runs: list[Path], out: Path, window: int = 20) -> None:
         ax.grid(alpha=0.3)
         ax.legend(fontsize="small", ncol=2 if len(runs) > 6 else 1)
     save_figure(fig, out)
-
-
-# =====================================================================================
-# benchmark
-# =====================================================================================
-
-
-def bench_env(cfg: Config, steps: int, seed: int = 0) -> dict[str, float]:
-    """Median step and reset times of the env under the random policy, in one process."""
-    env = VfmEnv(cfg)
-    step_s, reset_s = [], []
-    scans, n_steps, episode = 0, 0, 0
-    rng = np.random.default_rng(seed)
-    try:
-        while n_steps < steps:
-            t = time.perf_counter()
-            env.reset(seed=seed, options={"episode": episode})
-            reset_s.append(time.perf_counter() - t)
-            done = False
-            while not done and n_steps < steps:
-                action = random_policy(env, rng)
-                t = time.perf_counter()
-                _, _, terminated, truncated, _ = env.step(action)
-                step_s.append(time.perf_counter() - t)
-                done = terminated or truncated
-                n_steps += 1
-            scans += env.maps.scans - 1  # the reset's own scan belongs to no step
-            episode += 1
-    finally:
-        env.close()
-    return {"step_ms": 1e3 * float(np.median(step_s)), "reset_ms": 1e3 * float(np.median(reset_s)),
-            "scans_per_step": scans / max(n_steps, 1), "steps": n_steps, "episodes": episode}
-
-
-def bench_update(cfg: Config, repeats: int) -> float:
-    """Median seconds of one double-DQN update (batch and train_threads from the config) after a warm-up update."""
-    device = pick_device(cfg.device)
-    learner = Learner(cfg, device)
-    replay = fill_replay(cfg, max(2 * cfg.batch_size, 64), room_seed=0)
-    rng = np.random.default_rng(0)
-    times = []
-    with torch_threads(cfg.train_threads):
-        for _ in range(repeats + 1):
-            idx = replay.sample(rng, cfg.batch_size)
-            t = time.perf_counter()
-            learner.update(replay, idx)
-            times.append(time.perf_counter() - t)
-    return float(np.median(times[1:]))
-
-
-def update_flops(cfg: Config) -> float:
-    """FLOPs of one double-DQN update at the config's network and batch size, as torch's FLOP counter
-    counts them (2 per multiply-add of the convolutions and matmuls, forward and backward). Counted
-    on a one-transition update in fp32 and scaled by batch_size: every counted op is linear in the
-    batch and its count does not depend on the precision, so a paper-size update costs seconds."""
-    from torch.utils.flop_counter import FlopCounterMode
-    one = dataclasses.replace(cfg, batch_size=1, precision="fp32", device="cpu", replay_size=8)
-    learner = Learner(one, torch.device("cpu"))
-    replay = fill_replay(one, 2, room_seed=0)
-    counter = FlopCounterMode(display=False)
-    with torch_threads(cfg.train_threads), counter:
-        learner.update(replay, np.array([0]))
-    return float(counter.get_total_flops() * cfg.batch_size)
-
-
-BENCH_WARMUP_UPDATES = 3  # first updates (allocation, kernel choice) are not steady state
-
-
-def bench_train_step(cfg: Config, steps: int, ready: Callable[[], Any] = lambda: None) -> float:
-    """Median wall time of one steady-state training step of a profile: train() itself (act at the
-    final epsilon, env step, store, sample, update, and its share of target syncs and health
-    logging), timed between its loop iterations in a scratch run directory. `ready` is called
-    once, just before the timed steps (runs side by side wait there for each other)."""
-    cfg = dataclasses.replace(cfg, learning_starts=max(2 * cfg.batch_size, 64), eps_steps=1,
-                              total_updates=steps + BENCH_WARMUP_UPDATES + 1)
-    times: list[float] = []
-    last = [time.perf_counter()]
-
-    def tick(updates: int) -> bool:  # train() calls this once per loop iteration
-        if updates == BENCH_WARMUP_UPDATES and not times:
-            ready()
-        now = time.perf_counter()
-        if updates > BENCH_WARMUP_UPDATES:
-            times.append(now - last[0])
-        last[0] = now
-        return len(times) >= steps  # stop before the run finishes: no model selection
-
-    with tempfile.TemporaryDirectory(prefix="vfm-bench-") as tmp:
-        train(cfg, Path(tmp) / "run", stop=tick)
-    return float(np.median(times))
-
-
-def _bench_train_worker(cfg: Config, steps: int, barrier: Any, results: Any) -> None:
-    results.put(bench_train_step(cfg, steps, barrier.wait))
-
-
-def bench_train_side_by_side(cfg: Config, steps: int, runs: int) -> list[float]:
-    """bench_train_step of `runs` trainings of a profile at once, one process each, their timed
-    steps started together (what reproduce's training slots do): each run's median seconds."""
-    import multiprocessing
-    import queue
-    ctx = multiprocessing.get_context("spawn")
-    barrier, results = ctx.Barrier(runs), ctx.Queue()
-    procs = [ctx.Process(target=_bench_train_worker, args=(cfg, steps, barrier, results)) for _ in range(runs)]
-    for p in procs:
-        p.start()
-    medians: list[float] = []
-    try:
-        while len(medians) < runs:
-            try:
-                medians.append(results.get(timeout=1.0))
-            except queue.Empty:
-                if any(p.exitcode not in (None, 0) for p in procs):
-                    raise KitError("bench: a training run side by side failed") from None
-    finally:
-        for p in procs:
-            p.join(timeout=10)
-            if p.is_alive():
-                p.kill()
-    return sorted(medians)
-
-
-def bench_networks(cpu_cfg: Config, paper: Config, updates: int, slots: int, env_step_ms: float) -> dict[str, Any]:
-    """bench's network timings: the cpu profile's update, its training step alone and `slots` runs
-    side by side (what reproduce runs), the predicted run length, and the paper network's update."""
-    result: dict[str, Any] = {"update_s_cpu": round(bench_update(cpu_cfg, 5 * updates), 4)}
-    step_s = bench_train_step(cpu_cfg, 10 * updates)
-    result.update(train_step_s=round(step_s, 4), train_updates_per_s_alone=round(1 / step_s, 3))
-    if slots > 1:
-        side = bench_train_side_by_side(cpu_cfg, 10 * updates, slots)
-        result["train_step_s_side_by_side"] = [round(v, 4) for v in side]
-        step_s = float(np.median(side))
-    result["train_updates_per_s_machine"] = round(slots / step_s, 3)  # all slots busy
-    # what a cpu-profile run costs: the random phase at the env's speed, then one update per step
-    run_s = cpu_cfg.learning_starts * env_step_ms / 1e3 + cpu_cfg.total_updates * step_s
-    result["train_run_min_cpu_predicted"] = round(run_s / 60, 1)
-    # without native bf16 a paper-size bf16 update runs torch's reference convolutions: minutes, not seconds
-    result["update_s_paper_bf16"] = round(bench_update(dataclasses.replace(paper, precision="bf16"), updates), 3) \
-        if cpu_bf16_native() else None
-    result["update_s_paper_fp32"] = round(bench_update(paper, updates), 3)
-    return result
 
 
 # =====================================================================================
@@ -4339,90 +3897,73 @@ def tables_cmd(
     out_console.print(f"wrote {out / 'tables.md'}, {out / 'tables.csv'}, {out / 'figure-4-1.png'}")
 
 
-def run_models(run: Path) -> list[Path]:
-    """The model files a finished evaluation run played (its source.json), each checked by its SHA-256."""
+@app.command("curves")
+def curves_cmd(
+    runs: list[Path] = typer.Option(..., "--runs", help="training run directories (repeat the option)"),
+    out: Path = typer.Option(..., "--out", "-o", help="PNG file to write"),
+    window: int = typer.Option(20, "--window", min=1, help="episodes in the moving average"),
+) -> None:
+    """Plot training curves (episode reward and length) of one or more runs to a PNG."""
+    if out.suffix.lower() != ".png":
+        raise KitError(f"--out must name a .png file, got '{out}'")
+    plot_training(runs, out, window)
+    out_console.print(f"wrote {out}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the CLI; user errors become one line on stderr and exit code 2, never a traceback."""
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
-        models = json.loads((run / "source.json").read_text())["models"]
-    except (OSError, ValueError, KeyError, TypeError):
-        raise KitError(f"{run / 'source.json'} is missing or not a source.json written by eval") from None
-    paths = []
-    for m in (m for m in models if m.get("checkpoint")):
-        path = Path(m["checkpoint"])
-        path = path if path.is_file() or path.is_absolute() else KIT_DIR / path
-        if not path.is_file() or file_digest(path) != m.get("sha256"):
-            raise KitError(f"{run}: its model {m['checkpoint']} is missing or no longer the file it played "
-                           "(SHA-256 differs)")
-        paths.append(path)
-    return paths
+        return _main(argv)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
-def base_world(runs: dict[str, Path], episodes: int) -> dict[str, list[dict[str, Any]]]:
-    """Rooms 0..episodes-1 of each method's finished run: the base world's column."""
-    worlds = {}
-    for m, run in runs.items():
-        recs = [r for r in parse_records(run / "episodes.jsonl") if r["episode"] < episodes]
-        per_run = by_training_run(recs)
-        if any(len(rs) != episodes for rs in per_run.values()) or not per_run:
-            raise KitError(f"{run / 'episodes.jsonl'} does not hold rooms 0-{episodes - 1} of every model")
-        worlds[m] = recs
-    return worlds
+def _main(argv: list[str] | None) -> int:
+    try:
+        rv = app(args=argv, prog_name="vfm.py", standalone_mode=False)
+        return rv if isinstance(rv, int) else 0
+    except click.exceptions.Exit as exc:
+        return exc.exit_code
+    except click.exceptions.Abort:
+        err.print("vfm.py: interrupted")
+        return 130
+    except click.ClickException as exc:
+        print(f"vfm.py: error: {exc.format_message()}", file=sys.stderr)
+        return 2
+    except KitError as exc:
+        print(f"vfm.py: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("vfm.py: interrupted", file=sys.stderr)
+        return 130
+    except Terminated:
+        print("vfm.py: terminated (SIGTERM); finished records are kept, rerun to resume", file=sys.stderr)
+        return 143
+    except OSError as exc:  # the machine's fault (disk full, read-only, permissions): one line
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"vfm.py: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 1
 
 
-@app.command("shifts")
-def shifts_cmd(
-    base: Path = typer.Option(Path("artifacts"), "--from", help="folder of a finished run's METHOD-seedS/ evaluations"),
-    out: Path = typer.Option(Path("artifacts/shifts"), "--out", "-o", help="folder for SHIFT/METHOD/ runs and the tables"),
-    names: list[str] = typer.Option([], "--shift", help=f"a shifted world (repeat; default all: {', '.join(SHIFTS)})"),
-    episodes: int = typer.Option(50, "--episodes", "-n", min=1, help="rooms 0..N-1 in every world"),
-    seed: int = typer.Option(TEST_SEED, "--seed", "-s", min=0, help="room seed of the finished run"),
-    workers: int = typer.Option(2, "--workers", "-w", min=1, help="episodes in parallel processes"),
-) -> None:
-    """Play every method of a finished run (its models, its config) in shifted worlds on the same rooms;
-    one table per metric (the base world and each shift) and a figure. Rerun to resume."""
-    names = names or list(SHIFTS)
-    for name in names:
-        shift_values(name, Config())  # an unknown name is refused before anything runs
-    runs = {m: eval_run_dir(base, m, seed) for m in METHODS if (eval_run_dir(base, m, seed) / "config.toml").is_file()}
-    if not runs:
-        raise KitError(f"{base} holds no finished METHOD-seed{seed}/ evaluation")
-    worlds = {BASE_WORLD: base_world(runs, episodes)}
-    plans = {(name, m): (load_config(run / "config.toml", m, {"shift": name}, run_config=True), run_models(run))
-             for name in names for m, run in runs.items()}  # every config and model checked before any episode
-    for (name, m), (cfg, models) in plans.items():
-        records = _evaluate_with_progress(model_factories(cfg, models), seed, episodes, out / name / m, workers)
-        worlds.setdefault(name, {})[m] = records
-    note = (f"Rooms 0-{episodes - 1} of seed {seed} in every world; the base world is those rooms of "
-            f"{base}/METHOD-seed{seed}/, each shift the same models and configs with SHIFTS[name] over them "
-            f"(the command budget scaled by the room's area). Mean [95% bootstrap interval over training runs and rooms].")
-    with hold_run_dir(out):
-        write_shift_tables(worlds, out, note)
-    out_console.print((out / "shifts.md").read_text(), markup=False, highlight=False)
-    out_console.print(f"wrote {out / 'shifts.md'}, {out / 'shifts.csv'}, {out / 'shifts.png'}")
+# #####################################################################################
+# THE MACHINERY: everything above is the paper's system and its core commands; everything below
+# runs it at scale (reproduce and its stages, ledger and executors, Ray, the gate, shifted worlds,
+# the scale study, bench). Nothing above this line names anything below it (tests/test_layout.py).
+# #####################################################################################
 
 
-@app.command("scale")
-def scale_cmd(
-    points: list[str] = typer.Option(list(SCALE_POINTS), "--point", "-p",
-                                     help="NAME=DIR: a point's reproduce folder (repeat; the first is the base)"),
-    seed: int = typer.Option(TEST_SEED, "--seed", "-s", min=0, help="room seed of the points' evaluations"),
-    out: Path = typer.Option(Path("artifacts/scale"), "--out", "-o", help="folder for the study's tables and figure"),
-    paper: Path = typer.Option(CONFIG_DIR / "paper.toml", "--paper", help="the profile whose training compute is 1"),
-) -> None:
-    """The scale study's tables and figure: claims 1-2 (the paired comparisons of SAM-VFM-SIG, SAM-VFM
-    and SAM) at each point, against its training compute as a share of the paper's."""
-    parsed = [parse_point(t) for t in points]
-    if len({n for n, _ in parsed}) != len(parsed):
-        raise KitError("--point: two points share a name")
-    loaded = [load_point(n, f, seed) for n, f in parsed]
-    if loaded[0].train_cfg is None:
-        raise KitError(f"the base point {loaded[0].folder} holds no {'/'.join(SCALE_METHODS)}-seed{seed}/ evaluation")
-    note = (f"The design was fixed before any run (issue 24): each point changes one axis of the base point's "
-            f"profile; every point is reported. Rooms: seed {seed}. RAND and FRONTIER do not depend on the network: "
-            f"the base point's records stand for every point.")
-    with hold_run_dir(out):
-        write_scale(loaded, load_config(paper, SCALE_METHODS[0]), out, note)
-    out_console.print((out / "scale.md").read_text(), markup=False, highlight=False)
-    out_console.print(f"wrote {out / 'scale.md'}, {out / 'scale.csv'}, {out / 'claims-vs-scale.png'}")
+# =====================================================================================
+# reproduce: its stages, the gate, the ledger and the executors (this process, child processes, Ray)
+# =====================================================================================
+
+
+def cpu_facts() -> dict[str, Any]:
+    """What bench and report.json say of the CPU beyond the platform: its name, whether bf16 is native,
+    and the instruction set torch's kernels dispatch to (AVX2 and AVX512 round floats differently,
+    so a training's bytes are those of its thread count and this capability)."""
+    return {"cpu_name": torch.cpu.get_capabilities().get("cpu_name"), "bf16_native": cpu_bf16_native(),
+            "cpu_capability": torch.backends.cpu.get_cpu_capability()}
 
 
 PROFILE_CONFIG = CONFIG_DIR / "cpu.toml"
@@ -4983,7 +4524,6 @@ def ray_connect(address: str) -> Any:
     return ray
 
 
-
 def _error_lines(exc: BaseException) -> list[str]:
     """An exception's message as lines (its type's name when it has none)."""
     return str(exc).strip().splitlines() or [type(exc).__name__]
@@ -5112,17 +4652,538 @@ def stage_cmd(kind: str = typer.Argument(..., help="a stage kind"),
     run_stage(kind, parsed)
 
 
-@app.command("curves")
-def curves_cmd(
-    runs: list[Path] = typer.Option(..., "--runs", help="training run directories (repeat the option)"),
-    out: Path = typer.Option(..., "--out", "-o", help="PNG file to write"),
-    window: int = typer.Option(20, "--window", min=1, help="episodes in the moving average"),
+# =====================================================================================
+# shifted worlds: the shipped models one step outside their rooms
+# =====================================================================================
+
+
+BASE_WORLD = "base"  # the column of the profile's own world in the shifted-world tables
+SHIFT_METRICS = (("grer", "GRER (lower is better)", 3), ("ce", "CE, explored px per command (higher is better)", 1),
+                 ("pe_tables", "PE, explored px per metre, as the paper's tables (higher is better)", 1))
+
+
+def shift_cells(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """One method in one world: each metric's mean with its 95% interval over runs and rooms, the
+    failures and the longest stuck run."""
+    cells: dict[str, Any] = {"n": len(records), "failures": sum(bool(r["failed"]) for r in records),
+                             "max_stuck": longest_stuck(records) or 0}
+    for key, _, _ in SHIFT_METRICS:
+        st = metric_summary(score_matrix(records, key)[0])
+        cells[key] = {"mean": st["mean"], "low": st["ci_low"], "high": st["ci_high"]}
+    return cells
+
+
+def shift_methods(cells: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
+    """The rows of the shifted-world tables: every method some world holds, in the tables' order."""
+    return [m for m in TABLE_METHODS if any(m in by_method for by_method in cells.values())]
+
+
+def shift_markdown(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str], note: str) -> str:
+    """One table per metric: methods as rows, the base world and each shift as columns."""
+    methods = shift_methods(cells)
+    head = ["| method | " + " | ".join(worlds) + " |", "|---|" + "---|" * len(worlds)]
+
+    def table(title: str, cell: Callable[[dict[str, Any]], str]) -> list[str]:
+        rows = [f"| {m.upper()} | " + " | ".join(cell(cells[w][m]) if m in cells[w] else "-" for w in worlds) + " |"
+                for m in methods]
+        return [f"## {title}", "", *head, *rows, ""]
+
+    out = ["# Shifted worlds", "", note, ""]
+    for key, title, d in SHIFT_METRICS:
+        out += table(title, lambda c, key=key, d=d: f"{_fmt(c[key]['mean'], d)} [{_fmt(c[key]['low'], d)}, "
+                                                    f"{_fmt(c[key]['high'], d)}]")
+    out += table("Failures (command budget reached)", lambda c: f"{c['failures']} / {c['n']}")
+    out += table("Longest stuck run (commands in a row that went nowhere)", lambda c: str(c["max_stuck"]))
+    return "\n".join(out)
+
+
+def shift_csv(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str]) -> str:
+    """Every cell of the shifted-world tables, one line per world and method."""
+    lines = ["world,method,n,failures,max_stuck," + ",".join(f"{k},{k}_low,{k}_high" for k, _, _ in SHIFT_METRICS)]
+    for w in worlds:
+        for m, c in cells[w].items():
+            nums = ",".join(f"{c[k]['mean']:.6g},{c[k]['low']:.6g},{c[k]['high']:.6g}" for k, _, _ in SHIFT_METRICS)
+            lines.append(f"{w},{m},{c['n']},{c['failures']},{c['max_stuck']},{nums}")
+    return "\n".join(lines) + "\n"
+
+
+def plot_shifts(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str], out: Path) -> None:
+    """One panel per metric: each method's mean and 95% interval in the base world and every shift."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    short = {"grer": "GRER (lower is better)", "ce": "CE: px per command", "pe_tables": "PE: px per metre"}
+    panels = [(k, short[k], d) for k, _, d in SHIFT_METRICS] + [("failures", "failed episodes (%)", 0),
+                                                                ("max_stuck", "longest stuck run (commands)", 0)]
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 4.2))
+    methods = shift_methods(cells)
+    x = np.arange(len(worlds), dtype=float)
+    for j, m in enumerate(methods):
+        dx = (j - (len(methods) - 1) / 2) * 0.08
+        have = [i for i, w in enumerate(worlds) if m in cells[w]]
+        for ax, (key, title, _) in zip(axes, panels):
+            if key in ("failures", "max_stuck"):
+                y = [100 * cells[worlds[i]][m]["failures"] / cells[worlds[i]][m]["n"] if key == "failures"
+                     else cells[worlds[i]][m]["max_stuck"] for i in have]
+                ax.plot(x[have] + dx, y, "o-", ms=4, label=m.upper())
+            else:
+                c = [cells[worlds[i]][m][key] for i in have]
+                y = np.array([v["mean"] for v in c])
+                err = np.array([[v["mean"] - v["low"] for v in c], [v["high"] - v["mean"] for v in c]])
+                ax.errorbar(x[have] + dx, y, yerr=err, fmt="o-", ms=4, capsize=2, label=m.upper())
+            ax.set(title=title, xticks=x, xticklabels=worlds)
+            ax.tick_params(axis="x", labelrotation=30)
+            ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle("Shifted worlds: mean and 95% interval over training runs and rooms (the same rooms in every world)")
+    save_figure(fig, out)
+
+
+def write_shift_tables(worlds: dict[str, dict[str, list[dict[str, Any]]]], out: Path, note: str) -> None:
+    """shifts.md, shifts.csv and shifts.png from {world: {method: records}}, the base world first."""
+    names = list(worlds)
+    cells = {w: {m: shift_cells(recs) for m, recs in worlds[w].items()} for w in names}
+    make_dir(out)
+    atomic_write_text(out / "shifts.md", shift_markdown(cells, names, note))
+    atomic_write_text(out / "shifts.csv", shift_csv(cells, names))
+    plot_shifts(cells, names, out / "shifts.png")
+
+
+def run_models(run: Path) -> list[Path]:
+    """The model files a finished evaluation run played (its source.json), each checked by its SHA-256."""
+    try:
+        models = json.loads((run / "source.json").read_text())["models"]
+    except (OSError, ValueError, KeyError, TypeError):
+        raise KitError(f"{run / 'source.json'} is missing or not a source.json written by eval") from None
+    paths = []
+    for m in (m for m in models if m.get("checkpoint")):
+        path = Path(m["checkpoint"])
+        path = path if path.is_file() or path.is_absolute() else KIT_DIR / path
+        if not path.is_file() or file_digest(path) != m.get("sha256"):
+            raise KitError(f"{run}: its model {m['checkpoint']} is missing or no longer the file it played "
+                           "(SHA-256 differs)")
+        paths.append(path)
+    return paths
+
+
+def base_world(runs: dict[str, Path], episodes: int) -> dict[str, list[dict[str, Any]]]:
+    """Rooms 0..episodes-1 of each method's finished run: the base world's column."""
+    worlds = {}
+    for m, run in runs.items():
+        recs = [r for r in parse_records(run / "episodes.jsonl") if r["episode"] < episodes]
+        per_run = by_training_run(recs)
+        if any(len(rs) != episodes for rs in per_run.values()) or not per_run:
+            raise KitError(f"{run / 'episodes.jsonl'} does not hold rooms 0-{episodes - 1} of every model")
+        worlds[m] = recs
+    return worlds
+
+
+@app.command("shifts")
+def shifts_cmd(
+    base: Path = typer.Option(Path("artifacts"), "--from", help="folder of a finished run's METHOD-seedS/ evaluations"),
+    out: Path = typer.Option(Path("artifacts/shifts"), "--out", "-o", help="folder for SHIFT/METHOD/ runs and the tables"),
+    names: list[str] = typer.Option([], "--shift", help=f"a shifted world (repeat; default all: {', '.join(SHIFTS)})"),
+    episodes: int = typer.Option(50, "--episodes", "-n", min=1, help="rooms 0..N-1 in every world"),
+    seed: int = typer.Option(TEST_SEED, "--seed", "-s", min=0, help="room seed of the finished run"),
+    workers: int = typer.Option(2, "--workers", "-w", min=1, help="episodes in parallel processes"),
 ) -> None:
-    """Plot training curves (episode reward and length) of one or more runs to a PNG."""
-    if out.suffix.lower() != ".png":
-        raise KitError(f"--out must name a .png file, got '{out}'")
-    plot_training(runs, out, window)
-    out_console.print(f"wrote {out}")
+    """Play every method of a finished run (its models, its config) in shifted worlds on the same rooms;
+    one table per metric (the base world and each shift) and a figure. Rerun to resume."""
+    names = names or list(SHIFTS)
+    for name in names:
+        shift_values(name, Config())  # an unknown name is refused before anything runs
+    runs = {m: eval_run_dir(base, m, seed) for m in METHODS if (eval_run_dir(base, m, seed) / "config.toml").is_file()}
+    if not runs:
+        raise KitError(f"{base} holds no finished METHOD-seed{seed}/ evaluation")
+    worlds = {BASE_WORLD: base_world(runs, episodes)}
+    plans = {(name, m): (load_config(run / "config.toml", m, {"shift": name}, run_config=True), run_models(run))
+             for name in names for m, run in runs.items()}  # every config and model checked before any episode
+    for (name, m), (cfg, models) in plans.items():
+        records = _evaluate_with_progress(model_factories(cfg, models), seed, episodes, out / name / m, workers)
+        worlds.setdefault(name, {})[m] = records
+    note = (f"Rooms 0-{episodes - 1} of seed {seed} in every world; the base world is those rooms of "
+            f"{base}/METHOD-seed{seed}/, each shift the same models and configs with SHIFTS[name] over them "
+            f"(the command budget scaled by the room's area). Mean [95% bootstrap interval over training runs and rooms].")
+    with hold_run_dir(out):
+        write_shift_tables(worlds, out, note)
+    out_console.print((out / "shifts.md").read_text(), markup=False, highlight=False)
+    out_console.print(f"wrote {out / 'shifts.md'}, {out / 'shifts.csv'}, {out / 'shifts.png'}")
+
+
+# =====================================================================================
+# the scale study: claims 1-2 at more training compute (the design: artifacts/README.md)
+# =====================================================================================
+
+SCALE_METHODS = ("sam-vfm-sig", "sam-vfm", "sam")  # the methods of claims 1 and 2
+SCALE_PAIRS = (("sam-vfm-sig", "sam-vfm"), ("sam-vfm-sig", "sam"), ("sam-vfm", "sam"))
+SCALE_BASELINES = ("rand", "frontier")  # independent of the network: the base point's records serve every point
+SCALE_POINTS = ("S0=artifacts", "S1=artifacts/scale/S1", "S2=artifacts/scale/S2")
+NOT_DESIGN_FIELDS = ("method", "label", "train_seed", "train_seeds", "train_threads", "device")  # not what a point changes
+
+
+@dataclass
+class ScalePoint:
+    """One point of the scale study: a reproduce folder's seed-9 evaluations of SCALE_METHODS and what
+    its training cost."""
+    name: str
+    folder: Path
+    records: dict[str, list[dict[str, Any]]]  # method -> seed-9 records (the methods it holds)
+    missing: list[str]  # SCALE_METHODS it does not hold yet
+    baselines: dict[str, list[dict[str, Any]]]  # SCALE_BASELINES' seed-9 records it holds
+    train_cfg: Config | None  # the first training run's resolved config
+    report: dict[str, Any]  # its report.json ({} where there is none)
+
+
+def parse_point(text: str) -> tuple[str, Path]:
+    """--point NAME=DIR."""
+    name, sep, folder = text.partition("=")
+    if not sep or not name.strip() or not folder.strip():
+        raise KitError(f"--point '{text}' is not NAME=DIR (e.g. S1=artifacts/scale/S1)")
+    return name.strip(), Path(folder.strip())
+
+
+def load_point(name: str, folder: Path, seed: int) -> ScalePoint:
+    """A point's records, its first training config and its ledger; a method whose evaluation is not
+    there or, by the ledger, not finished yet is missing (a half-played run is not a result)."""
+    report = read_ledger(folder) or {}
+    stages = report.get("stages", {})
+
+    def finished(m: str) -> bool:
+        run = eval_run_dir(folder, m, seed)
+        return (run / "episodes.jsonl").is_file() and (not stages or stages.get(eval_stage_name(m), {}).get("done"))
+
+    records, cfg = {}, None
+    baselines = {m: parse_records(eval_run_dir(folder, m, seed) / "episodes.jsonl") for m in SCALE_BASELINES
+                 if finished(m)}
+    for m in (m for m in SCALE_METHODS if finished(m)):
+        records[m] = parse_records(eval_run_dir(folder, m, seed) / "episodes.jsonl")
+        if cfg is None:  # the training records of its first model
+            k = next(iter(by_training_run(records[m])))
+            cfg = load_config(training_records(folder, model_file(folder / "models", m, k)) / "config.toml", m,
+                              run_config=True)
+    return ScalePoint(name, folder, records, [m for m in SCALE_METHODS if m not in records], baselines, cfg, report)
+
+
+def config_changes(cfg: Config, base: Config) -> list[str]:
+    """The design fields in which a point's training config differs from the base point's."""
+    a, b = dataclasses.asdict(base), dataclasses.asdict(cfg)
+    return [f"{k} {a[k]} -> {b[k]}" for k in a if a[k] != b[k] and k not in NOT_DESIGN_FIELDS]
+
+
+def point_health(p: ScalePoint) -> list[dict[str, Any]]:
+    """Every training run of a point: its shipped model's health and seed-1 validation (selected.json)
+    and the final gate's verdict on it (where it has one)."""
+    out = []
+    for m, recs in p.records.items():
+        gate_file = eval_run_dir(p.folder / "gate", m, p.train_cfg.select_seed) / "gate.json"
+        gates = {g["train_seed"]: g for g in json.loads(gate_file.read_text())} if gate_file.is_file() else {}
+        for k in (k for k in by_training_run(recs) if k is not None):
+            chosen = training_records(p.folder, model_file(p.folder / "models", m, k)) / "selected.json"
+            out.append({"run": f"{m}-t{k}", "selected": json.loads(chosen.read_text()) if chosen.is_file() else {},
+                        "gate": gates.get(k)})
+    return out
+
+
+def scale_comparisons(p: ScalePoint) -> dict[tuple[str, str, str], dict[str, Any]]:
+    """The paired comparisons of claims 1-2 at one point, for the pairs it holds both methods of."""
+    return {(a, b, k): compare(p.records[a], p.records[b], k) for a, b in SCALE_PAIRS
+            if a in p.records and b in p.records for k in CLAIM_KEYS}
+
+
+def _share(x: float) -> str:
+    return f"1/{1 / x:,.0f}" if x < 1 else f"{x:.2f}x"
+
+
+def _point_time(report: dict[str, Any]) -> str:
+    wall, stage = report.get("wall_seconds", {}).get("total"), report.get("total_seconds")
+    if wall is not None:
+        return f"{wall / 60:.1f} min" + (f" ({stage / 60:.1f} min of stage time)" if stage is not None else "")
+    return "-" if stage is None else f"{stage / 60:.1f} min of stage time (no wall clock recorded)"
+
+
+def _points_table(points: list[ScalePoint], shares: dict[str, float], flops: dict[str, float]) -> list[str]:
+    base = points[0]
+    out = ["| point | folder | changes from " + base.name + " | GFLOP per update | updates | training compute, "
+           "share of the paper's | runs per method | rooms per run | time |", "|---|---|---|---|---|---|---|---|---|"]
+    for p in points:
+        if p.train_cfg is None:
+            out.append(f"| {p.name} | `{p.folder}` | not run yet | - | - | - | - | - | - |")
+            continue
+        changes = "; ".join(config_changes(p.train_cfg, base.train_cfg)) or "-"
+        changes += f" (not evaluated yet: {', '.join(p.missing)})" if p.missing else ""
+        runs = sorted({len(by_training_run(r)) for r in p.records.values()})
+        rooms = sorted({len(rs) for r in p.records.values() for rs in by_training_run(r).values()})
+        out.append(f"| {p.name} | `{p.folder}` | {changes} | {flops[p.name] / 1e9:.1f} | {p.train_cfg.total_updates} | "
+                   f"{_share(shares[p.name])} | {'/'.join(map(str, runs))} | {'/'.join(map(str, rooms))} | "
+                   f"{_point_time(p.report)} |")
+    return out
+
+
+def _health_table(points: list[ScalePoint]) -> list[str]:
+    out = ["| point | run | model | healthy | Q spread | plateau share | gate rooms | gate failures | "
+           "gate longest stuck | gate plateau | gate passed |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for p in (p for p in points if p.train_cfg is not None):
+        for h in point_health(p):
+            s, g = h["selected"], h["gate"]
+            gate = (f"{g['rooms']} | {g['failures']} | {g['max_stuck_streak']} | {g['plateau']:.4f} | "
+                    f"{'yes' if g['passed'] else 'NO'}") if g else "- | - | - | - | no gate run"
+            out.append(f"| {p.name} | {h['run']} | {s.get('updates', '-')} updates | {s.get('healthy', '-')} | "
+                       f"{_fmt(s.get('q_spread'), 3)} | {_fmt(s.get('plateau'), 4)} | {gate} |")
+    return out
+
+
+def scale_markdown(points: list[ScalePoint], shares: dict[str, float], flops: dict[str, float],
+                   comps: dict[str, dict[tuple[str, str, str], dict[str, Any]]], note: str) -> str:
+    """The scale study's tables: the points, the paired comparisons of claims 1-2 at each, every
+    method at each, and every training run's health and gate."""
+    base, names = points[0], [p.name for p in points]
+    out = ["# Scale study: claims 1 and 2 at more training compute", "", note, "", "## Points", "",
+           *_points_table(points, shares, flops), "", "## Paired comparisons on the same rooms", "",
+           "A - B: the difference of the means [95% paired bootstrap interval over runs and rooms], and the verdict "
+           "on \"A is better than B\" (GRER: lower is better; CE, PE: higher).", "",
+           "| comparison | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for key, (label, d) in CLAIM_KEYS.items():
+        for a, b in SCALE_PAIRS:
+            cells = [(f"{c['diff']:+.{d}f} [{c['low']:+.{d}f}, {c['high']:+.{d}f}] {c['verdict']}"
+                      if (c := comps[n].get((a, b, key))) else "-") for n in names]
+            out.append(f"| {label}: {a.upper()} - {b.upper()} | " + " | ".join(cells) + " |")
+    out += ["", "## Each method: mean [95% interval] over training runs and rooms", "",
+            "| point | method | runs | N | GRER | CE | PE (tables) | failures | longest stuck run |",
+            "|---|---|---|---|---|---|---|---|---|"]
+    rows = [(p.name, m, recs) for p in points for m, recs in p.records.items()]
+    rows += [(f"{base.name} (every point)", m, recs) for m, recs in base.baselines.items()]
+    for name, m, recs in rows:
+        c = shift_cells(recs)
+        nums = " | ".join(f"{_fmt(c[k]['mean'], d)} [{_fmt(c[k]['low'], d)}, {_fmt(c[k]['high'], d)}]"
+                          for k, _, d in SHIFT_METRICS)
+        out.append(f"| {name} | {m.upper()} | {len(by_training_run(recs))} | {c['n']} | {nums} | {c['failures']} | "
+                   f"{c['max_stuck']} |")
+    out += ["", "## Each training run: its shipped model's health, and the final gate on seed 1", "",
+            *_health_table(points)]
+    return "\n".join(out) + "\n"
+
+
+def scale_csv(points: list[ScalePoint], shares: dict[str, float],
+              comps: dict[str, dict[tuple[str, str, str], dict[str, Any]]]) -> str:
+    """Every paired comparison of the study, one line per point, pair and metric."""
+    lines = ["point,compute_share,a,b,metric,runs,diff,low,high,p_better,verdict"]
+    for p in points:
+        for (a, b, key), c in comps[p.name].items():
+            lines.append(f"{p.name},{shares[p.name]:.6g},{a},{b},{key},{c['runs']},{c['diff']:.6g},{c['low']:.6g},"
+                         f"{c['high']:.6g},{c['p_better']:.4f},{c['verdict']}")
+    return "\n".join(lines) + "\n"
+
+
+def plot_scale(points: list[ScalePoint], shares: dict[str, float],
+               comps: dict[str, dict[tuple[str, str, str], dict[str, Any]]], out: Path) -> None:
+    """claims-vs-scale.png: per metric, each pair's paired difference with its 95% interval at every
+    point, against the point's training compute as a share of the paper's (log scale)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(CLAIM_KEYS), figsize=(5.2 * len(CLAIM_KEYS), 4.4))
+    done = [p for p in points if comps[p.name]]
+    for ax, (key, (label, _)) in zip(axes, CLAIM_KEYS.items()):
+        for j, (a, b) in enumerate(SCALE_PAIRS):
+            have = [p for p in done if (a, b, key) in comps[p.name]]
+            c = [comps[p.name][(a, b, key)] for p in have]
+            x = np.array([shares[p.name] for p in have]) * 10 ** ((j - 1) * 0.05)  # side by side, not on top
+            y = np.array([v["diff"] for v in c])
+            err = np.array([[v["diff"] - v["low"] for v in c], [v["high"] - v["diff"] for v in c]]).reshape(2, -1)
+            ax.errorbar(x, y, yerr=err, fmt="o-", ms=4, capsize=3, label=f"{a.upper()} - {b.upper()}")
+        for p in done:  # the point's name at the top of the panel, over its x
+            ax.annotate(p.name, (shares[p.name], 1.0), xycoords=("data", "axes fraction"), xytext=(0, -12),
+                        textcoords="offset points", ha="center", fontsize=8)
+        better = "below" if LOWER_IS_BETTER[key] else "above"
+        ax.axhline(0, color="k", lw=0.8)
+        ax.axvline(1.0, color="k", lw=0.8, ls=":")  # the paper's training compute: how far the study still is
+        ax.set(xscale="log", xlim=(min(shares.values()) / 3, 3.0), title=f"{label}: A - B ({better} 0: A better)",
+               xlabel="training compute, share of the paper's (dotted: the paper's)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle("Claims 1-2 against training compute: paired difference and 95% interval over runs and rooms")
+    save_figure(fig, out)
+
+
+def write_scale(points: list[ScalePoint], paper: Config, out: Path, note: str) -> None:
+    """scale.md, scale.csv and claims-vs-scale.png of the study's points (the first is the base)."""
+    flops = {p.name: update_flops(p.train_cfg) for p in points if p.train_cfg is not None}
+    paper_flops = update_flops(paper)
+    shares = {p.name: flops[p.name] * p.train_cfg.total_updates / (paper_flops * paper.total_updates)
+              for p in points if p.name in flops}
+    comps = {p.name: scale_comparisons(p) for p in points}
+    note += (f" Training compute: FLOPs per update (torch's FLOP counter, 2 per multiply-add) x updates; the paper's "
+             f"profile: {paper_flops / 1e12:.2f} TFLOP per update x {paper.total_updates} updates.")
+    make_dir(out)
+    atomic_write_text(out / "scale.md", scale_markdown(points, shares, flops, comps, note))
+    atomic_write_text(out / "scale.csv", scale_csv(points, shares, comps))
+    plot_scale(points, shares, comps, out / "claims-vs-scale.png")
+
+
+@app.command("scale")
+def scale_cmd(
+    points: list[str] = typer.Option(list(SCALE_POINTS), "--point", "-p",
+                                     help="NAME=DIR: a point's reproduce folder (repeat; the first is the base)"),
+    seed: int = typer.Option(TEST_SEED, "--seed", "-s", min=0, help="room seed of the points' evaluations"),
+    out: Path = typer.Option(Path("artifacts/scale"), "--out", "-o", help="folder for the study's tables and figure"),
+    paper: Path = typer.Option(CONFIG_DIR / "paper.toml", "--paper", help="the profile whose training compute is 1"),
+) -> None:
+    """The scale study's tables and figure: claims 1-2 (the paired comparisons of SAM-VFM-SIG, SAM-VFM
+    and SAM) at each point, against its training compute as a share of the paper's."""
+    parsed = [parse_point(t) for t in points]
+    if len({n for n, _ in parsed}) != len(parsed):
+        raise KitError("--point: two points share a name")
+    loaded = [load_point(n, f, seed) for n, f in parsed]
+    if loaded[0].train_cfg is None:
+        raise KitError(f"the base point {loaded[0].folder} holds no {'/'.join(SCALE_METHODS)}-seed{seed}/ evaluation")
+    note = (f"The design was fixed before any run (issue 24): each point changes one axis of the base point's "
+            f"profile; every point is reported. Rooms: seed {seed}. RAND and FRONTIER do not depend on the network: "
+            f"the base point's records stand for every point.")
+    with hold_run_dir(out):
+        write_scale(loaded, load_config(paper, SCALE_METHODS[0]), out, note)
+    out_console.print((out / "scale.md").read_text(), markup=False, highlight=False)
+    out_console.print(f"wrote {out / 'scale.md'}, {out / 'scale.csv'}, {out / 'claims-vs-scale.png'}")
+
+
+# =====================================================================================
+# benchmark
+# =====================================================================================
+
+
+def bench_env(cfg: Config, steps: int, seed: int = 0) -> dict[str, float]:
+    """Median step and reset times of the env under the random policy, in one process."""
+    env = VfmEnv(cfg)
+    step_s, reset_s = [], []
+    scans, n_steps, episode = 0, 0, 0
+    rng = np.random.default_rng(seed)
+    try:
+        while n_steps < steps:
+            t = time.perf_counter()
+            env.reset(seed=seed, options={"episode": episode})
+            reset_s.append(time.perf_counter() - t)
+            done = False
+            while not done and n_steps < steps:
+                action = random_policy(env, rng)
+                t = time.perf_counter()
+                _, _, terminated, truncated, _ = env.step(action)
+                step_s.append(time.perf_counter() - t)
+                done = terminated or truncated
+                n_steps += 1
+            scans += env.maps.scans - 1  # the reset's own scan belongs to no step
+            episode += 1
+    finally:
+        env.close()
+    return {"step_ms": 1e3 * float(np.median(step_s)), "reset_ms": 1e3 * float(np.median(reset_s)),
+            "scans_per_step": scans / max(n_steps, 1), "steps": n_steps, "episodes": episode}
+
+
+def bench_update(cfg: Config, repeats: int) -> float:
+    """Median seconds of one double-DQN update (batch and train_threads from the config) after a warm-up update."""
+    device = pick_device(cfg.device)
+    learner = Learner(cfg, device)
+    replay = fill_replay(cfg, max(2 * cfg.batch_size, 64), room_seed=0)
+    rng = np.random.default_rng(0)
+    times = []
+    with torch_threads(cfg.train_threads):
+        for _ in range(repeats + 1):
+            idx = replay.sample(rng, cfg.batch_size)
+            t = time.perf_counter()
+            learner.update(replay, idx)
+            times.append(time.perf_counter() - t)
+    return float(np.median(times[1:]))
+
+
+def update_flops(cfg: Config) -> float:
+    """FLOPs of one double-DQN update at the config's network and batch size, as torch's FLOP counter
+    counts them (2 per multiply-add of the convolutions and matmuls, forward and backward). Counted
+    on a one-transition update in fp32 and scaled by batch_size: every counted op is linear in the
+    batch and its count does not depend on the precision, so a paper-size update costs seconds."""
+    from torch.utils.flop_counter import FlopCounterMode
+    one = dataclasses.replace(cfg, batch_size=1, precision="fp32", device="cpu", replay_size=8)
+    learner = Learner(one, torch.device("cpu"))
+    replay = fill_replay(one, 2, room_seed=0)
+    counter = FlopCounterMode(display=False)
+    with torch_threads(cfg.train_threads), counter:
+        learner.update(replay, np.array([0]))
+    return float(counter.get_total_flops() * cfg.batch_size)
+
+
+BENCH_WARMUP_UPDATES = 3  # first updates (allocation, kernel choice) are not steady state
+
+
+def bench_train_step(cfg: Config, steps: int, ready: Callable[[], Any] = lambda: None) -> float:
+    """Median wall time of one steady-state training step of a profile: train() itself (act at the
+    final epsilon, env step, store, sample, update, and its share of target syncs and health
+    logging), timed between its loop iterations in a scratch run directory. `ready` is called
+    once, just before the timed steps (runs side by side wait there for each other)."""
+    cfg = dataclasses.replace(cfg, learning_starts=max(2 * cfg.batch_size, 64), eps_steps=1,
+                              total_updates=steps + BENCH_WARMUP_UPDATES + 1)
+    times: list[float] = []
+    last = [time.perf_counter()]
+
+    def tick(updates: int) -> bool:  # train() calls this once per loop iteration
+        if updates == BENCH_WARMUP_UPDATES and not times:
+            ready()
+        now = time.perf_counter()
+        if updates > BENCH_WARMUP_UPDATES:
+            times.append(now - last[0])
+        last[0] = now
+        return len(times) >= steps  # stop before the run finishes: no model selection
+
+    with tempfile.TemporaryDirectory(prefix="vfm-bench-") as tmp:
+        train(cfg, Path(tmp) / "run", stop=tick)
+    return float(np.median(times))
+
+
+def _bench_train_worker(cfg: Config, steps: int, barrier: Any, results: Any) -> None:
+    results.put(bench_train_step(cfg, steps, barrier.wait))
+
+
+def bench_train_side_by_side(cfg: Config, steps: int, runs: int) -> list[float]:
+    """bench_train_step of `runs` trainings of a profile at once, one process each, their timed
+    steps started together (what reproduce's training slots do): each run's median seconds."""
+    import multiprocessing
+    import queue
+    ctx = multiprocessing.get_context("spawn")
+    barrier, results = ctx.Barrier(runs), ctx.Queue()
+    procs = [ctx.Process(target=_bench_train_worker, args=(cfg, steps, barrier, results)) for _ in range(runs)]
+    for p in procs:
+        p.start()
+    medians: list[float] = []
+    try:
+        while len(medians) < runs:
+            try:
+                medians.append(results.get(timeout=1.0))
+            except queue.Empty:
+                if any(p.exitcode not in (None, 0) for p in procs):
+                    raise KitError("bench: a training run side by side failed") from None
+    finally:
+        for p in procs:
+            p.join(timeout=10)
+            if p.is_alive():
+                p.kill()
+    return sorted(medians)
+
+
+def bench_networks(cpu_cfg: Config, paper: Config, updates: int, slots: int, env_step_ms: float) -> dict[str, Any]:
+    """bench's network timings: the cpu profile's update, its training step alone and `slots` runs
+    side by side (what reproduce runs), the predicted run length, and the paper network's update."""
+    result: dict[str, Any] = {"update_s_cpu": round(bench_update(cpu_cfg, 5 * updates), 4)}
+    step_s = bench_train_step(cpu_cfg, 10 * updates)
+    result.update(train_step_s=round(step_s, 4), train_updates_per_s_alone=round(1 / step_s, 3))
+    if slots > 1:
+        side = bench_train_side_by_side(cpu_cfg, 10 * updates, slots)
+        result["train_step_s_side_by_side"] = [round(v, 4) for v in side]
+        step_s = float(np.median(side))
+    result["train_updates_per_s_machine"] = round(slots / step_s, 3)  # all slots busy
+    # what a cpu-profile run costs: the random phase at the env's speed, then one update per step
+    run_s = cpu_cfg.learning_starts * env_step_ms / 1e3 + cpu_cfg.total_updates * step_s
+    result["train_run_min_cpu_predicted"] = round(run_s / 60, 1)
+    # without native bf16 a paper-size bf16 update runs torch's reference convolutions: minutes, not seconds
+    result["update_s_paper_bf16"] = round(bench_update(dataclasses.replace(paper, precision="bf16"), updates), 3) \
+        if cpu_bf16_native() else None
+    result["update_s_paper_fp32"] = round(bench_update(paper, updates), 3)
+    return result
 
 
 @app.command("bench")
@@ -5165,42 +5226,6 @@ def bench_cmd(
     for k, v in result.items():
         table.add_row(k, str(v))
     out_console.print(table)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Run the CLI; user errors become one line on stderr and exit code 2, never a traceback."""
-    previous = signal.signal(signal.SIGTERM, _raise_terminated)
-    try:
-        return _main(argv)
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
-def _main(argv: list[str] | None) -> int:
-    try:
-        rv = app(args=argv, prog_name="vfm.py", standalone_mode=False)
-        return rv if isinstance(rv, int) else 0
-    except click.exceptions.Exit as exc:
-        return exc.exit_code
-    except click.exceptions.Abort:
-        err.print("vfm.py: interrupted")
-        return 130
-    except click.ClickException as exc:
-        print(f"vfm.py: error: {exc.format_message()}", file=sys.stderr)
-        return 2
-    except KitError as exc:
-        print(f"vfm.py: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("vfm.py: interrupted", file=sys.stderr)
-        return 130
-    except Terminated:
-        print("vfm.py: terminated (SIGTERM); finished records are kept, rerun to resume", file=sys.stderr)
-        return 143
-    except OSError as exc:  # the machine's fault (disk full, read-only, permissions): one line
-        where = f"{exc.filename}: " if exc.filename else ""
-        print(f"vfm.py: error: {where}{exc.strerror or exc}", file=sys.stderr)
-        return 1
 
 
 if __name__ == "__main__":
