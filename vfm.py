@@ -4286,14 +4286,15 @@ class Reproduction:
 
     def _credit_machine(self, name: str) -> None:
         """List the stage under the machine that finished it (a stage redone, as the tables are, under
-        the last): a run resumed or run in parts may cross machines, and a training's bytes depend on
-        the CPU (`cpu_facts`)."""
+        the last), in the ledger's order: a run resumed or run in parts may cross machines, and a
+        training's bytes depend on the CPU (`cpu_facts`); stages side by side finish in any order."""
         machines = self.report.get("machines", [])
         for m in machines:
             m["stages"] = [n for n in m["stages"] if n != name]
         if (here := next((m for m in machines if m["machine"] == self.machine), None)) is None:
             machines.append(here := {"machine": self.machine, "stages": []})
-        here["stages"].append(name)
+        order = list(self.report["stages"])
+        here["stages"] = sorted([*here["stages"], name], key=order.index)
         self.report["machines"] = [m for m in machines if m["stages"]]
 
     def wall_seconds(self) -> dict[str, float]:

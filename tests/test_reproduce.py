@@ -76,6 +76,7 @@ def same_files_but_clocks(a: Path, b: Path) -> None:
     assert ({k: v["done"] for k, v in ours["stages"].items()}.items()
             == {k: v["done"] for k, v in theirs["stages"].items()}.items())
     assert list(ours["stages"]) == list(theirs["stages"])
+    assert [m["stages"] for m in ours["machines"]] == [m["stages"] for m in theirs["machines"]]
 
 
 def test_the_ledger_says_which_machine_finished_which_stage(tmp_path, monkeypatch):
@@ -98,7 +99,21 @@ def test_the_ledger_says_which_machine_finished_which_stage(tmp_path, monkeypatc
     assert machines[1]["machine"]["cpu_name"] == "another" and machines[1]["machine"]["cpu_capability"] == "AVX2"
     vfm.Reproduction(tmp_path, Path("p.toml"), stages, cores=2).record("train a-t1000", 1.0)
     machines = json.loads((tmp_path / "report.json").read_text())["machines"]
-    assert [m["stages"] for m in machines] == [["eval a", "tables", "train a-t1000"]]
+    assert [m["stages"] for m in machines] == [["train a-t1000", "eval a", "tables"]]  # the ledger's order
+
+
+def test_the_ledger_lists_a_machines_stages_in_its_own_order_whatever_order_they_finished_in(tmp_path):
+    """Stages side by side (or a run resumed after kill -9) finish in any order: report.json is the same."""
+    stages = [vfm.Stage(f"eval {m}", "eval", {}) for m in ("a", "b", "c")] + [vfm.Stage("tables", "tables", {})]
+    reports = []
+    for order in (["eval c", "tables", "eval a", "eval b"], ["eval a", "eval b", "eval c", "tables"]):
+        folder = tmp_path / str(len(reports))
+        ledger = vfm.Reproduction(folder, Path("p.toml"), stages, cores=2)
+        for name in order:
+            ledger.record(name, 1.0)
+        reports.append(json.loads((folder / "report.json").read_text()))
+    assert reports[0]["machines"] == reports[1]["machines"]
+    assert reports[0]["machines"][0]["stages"] == ["eval a", "eval b", "eval c", "tables"]
 
 
 def test_stages_side_by_side_write_what_one_at_a_time_writes(smoke_run, tmp_path, capsys):
