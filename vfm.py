@@ -805,6 +805,11 @@ LOCAL_ROBOT_DISK = np.hypot(LOCAL_FWD_M, LOCAL_RIGHT_M) <= ROBOT_RADIUS_M
 LOCAL_ROBOT_BOX = (np.abs(LOCAL_FWD_M) <= ROBOT_LENGTH_M / 2) & (np.abs(LOCAL_RIGHT_M) <= ROBOT_WIDTH_M / 2)
 
 
+def wrap_angle(rad: Any) -> Any:
+    """Angles (a float or an array) wrapped into [-pi, pi): the signed way round, the shorter one."""
+    return (rad + math.pi) % (2 * math.pi) - math.pi
+
+
 def local_to_world(xy: np.ndarray, yaw: float, fwd: Any, right: Any) -> np.ndarray:
     """World (x, y) (..., 2) of points `fwd` metres ahead of and `right` metres right of a pose."""
     cy, sy = math.cos(yaw), math.sin(yaw)
@@ -890,7 +895,7 @@ class Maps:
         dy = self.row_y[r0:r1, None] - origin[1]
         dx = self.col_x[None, c0:c1] - origin[0]
         rho = np.hypot(dx, dy)
-        bearing = (np.arctan2(dy, dx) - yaw + math.pi) % (2 * math.pi) - math.pi
+        bearing = wrap_angle(np.arctan2(dy, dx) - yaw)
         half_fov = math.radians(cfg.sensor_fov_deg) / 2
         step = 2 * half_fov / (len(dist) - 1)
         ray = np.clip(np.rint((bearing + half_fov) / step).astype(np.int64), 0, len(dist) - 1)
@@ -1184,7 +1189,7 @@ def plan_command(maps: "Maps", xy: np.ndarray, yaw: float, action: int, cfg: Con
     return waypoints, (goal if not waypoints else None)
 
 
-POSE_KEY_DIGITS = 9  # poses and plans equal to 1e-9 m (and rad) count as the same (VfmEnv._seen_idle)
+POSE_KEY_DIGITS = 9  # poses and plans equal to 1e-9 m (and rad) count as the same (IdleMask.seen_idle)
 
 
 def plan_signature(waypoints: list[np.ndarray], face: np.ndarray | None) -> bytes:
@@ -1195,7 +1200,7 @@ def plan_signature(waypoints: list[np.ndarray], face: np.ndarray | None) -> byte
 
 def turn_angle(start: float, target: float) -> float:
     """The signed turn (radians, the shorter way) from one heading to another, as the robot turns."""
-    return (target - start + math.pi) % (2 * math.pi) - math.pi
+    return wrap_angle(target - start)
 
 
 def planned_turns(xy: np.ndarray, yaw: float, waypoints: list[np.ndarray], face: np.ndarray | None) -> tuple[float, list[tuple[float, float]]]:
@@ -1316,7 +1321,7 @@ def unseen_near(maps: "Maps", xy: np.ndarray, yaw: float, cfg: Config, moved: bo
     if orow.size and keep.any():
         obstacles = maps.to_world(orow + r0, ocol + c0)
         keep[keep] = ~hidden_everywhere(d[keep] + xy, obstacles, xy, yaw)
-    alpha = (np.arctan2(d[keep, 1], d[keep, 0]) - yaw + math.pi) % (2 * math.pi) - math.pi
+    alpha = wrap_angle(np.arctan2(d[keep, 1], d[keep, 0]) - yaw)
     return Unseen(alpha=alpha, rho=rho[keep], by_hit=by_hit[keep], half=half[keep])
 
 
@@ -1351,8 +1356,107 @@ def reveal_bound(u: Unseen, turns: list[tuple[float, float]]) -> int:
     hit = np.abs(u.alpha) <= u.half
     for start, delta in turns:
         centre, width = start + delta / 2, abs(delta) / 2
-        hit |= np.abs((u.alpha - centre + math.pi) % (2 * math.pi) - math.pi) - width <= u.half
+        hit |= np.abs(wrap_angle(u.alpha - centre)) - width <= u.half
     return int(hit.sum())
+
+
+class IdleMask:
+    """The idle commands of one episode (README Deviations 23) off the valid ones: those the plan says
+    are idle (idle_pixels; a heading with no free drive, for steering), and those that were idle
+    before from the very pose with the same plan (the world is fixed). Where every valid action is
+    idle they are all kept, and counted (fallbacks)."""
+
+    def __init__(self) -> None:
+        self.seen: dict[tuple[float, float, float], dict[int, bytes]] = {}  # pose -> idle command -> its plan
+        self.fallbacks = 0
+
+    def remember(self, pose: tuple[float, float, float], action: int, plan: tuple[list[np.ndarray], Any]) -> None:
+        """A command that turned out idle from this pose with this plan."""
+        self.seen.setdefault(pose, {})[action] = plan_signature(*plan)
+
+    def seen_idle(self, maps: "Maps", xy: np.ndarray, yaw: float, allowed: np.ndarray, cfg: Config) -> np.ndarray:
+        """Allowed commands that were idle before from this very pose with the same plan as now."""
+        idle = np.zeros_like(allowed)
+        for action, sig in self.seen.get(pose_key(xy, yaw), {}).items():
+            if allowed[action] and plan_signature(*plan_command(maps, xy, yaw, action, cfg)) == sig:
+                idle[action] = True
+        return idle
+
+    def spatial(self, maps: "Maps", state: "LocalState", xy: np.ndarray, yaw: float, cfg: Config) -> np.ndarray:
+        """The spatial action mask: valid pixels, less the idle ones."""
+        valid = valid_actions(state.overhead, state.reachable).reshape(-1)
+        if not cfg.mask_idle:
+            return valid
+        idle = idle_pixels(maps, xy, yaw, valid, cfg)
+        idle |= self.seen_idle(maps, xy, yaw, valid & ~idle, cfg)
+        if idle.any() and not (valid & ~idle).any():
+            self.fallbacks += 1
+            return valid
+        return valid & ~idle
+
+    def steering(self, maps: "Maps", xy: np.ndarray, yaw: float, cfg: Config) -> np.ndarray:
+        """The steering mask: headings whose drive is free, less the idle ones."""
+        n = cfg.steering_directions
+        free = steering_free(maps, xy, yaw, n, cfg.steering_step_m)
+        if not cfg.mask_idle:
+            return free if free.any() else np.ones(n, bool)
+        free &= ~self.seen_idle(maps, xy, yaw, free, cfg)
+        if free.any():
+            return free
+        # No full drive is free: keep the headings that can still move STUCK_MOVE_M (checked a step
+        # beyond it) before the configuration space, and those whose turn could reveal enough.
+        moving = steering_free(maps, xy, yaw, n, STUCK_MOVE_M + STEER_CHECK_M)
+        turns = np.array([turn_angle(0.0, 2 * math.pi * a / n) for a in range(n)])
+        revealing = reveal_bounds(unseen_near(maps, xy, yaw, cfg), turns, np.zeros(n), cfg) >= IDLE_NEW_PX
+        keep = moving | revealing
+        keep &= ~self.seen_idle(maps, xy, yaw, keep, cfg)
+        if keep.any():
+            return keep
+        self.fallbacks += 1
+        return np.ones(n, bool)
+
+
+def idle_pixels(maps: "Maps", xy: np.ndarray, yaw: float, valid: np.ndarray, cfg: Config) -> np.ndarray:
+    """Valid spatial actions (flat) the plan says are idle: they travel under STUCK_MOVE_M and no
+    heading they pass can bring IDLE_NEW_PX never-seen room pixels into the sensor's reach."""
+    idle = np.zeros_like(valid)
+    cand = np.flatnonzero(valid & LOCAL_NEAR.reshape(-1))
+    if cand.size == 0:
+        return idle
+    # Goals the planner drives to straight: a turn to face them, then their distance less a radius.
+    travel = np.maximum(LOCAL_GOAL_M.reshape(-1)[cand] - ROBOT_RADIUS_M, 0.0)
+    turn = LOCAL_TURN_RAD.reshape(-1)[cand]
+    i, j = np.divmod(cand, LOCAL_PX)
+    goals = local_to_world(xy, yaw, LOCAL_FWD_M[i, j], LOCAL_RIGHT_M[i, j])
+    around = np.flatnonzero(~maps.lines_clear(goals))
+    legs: dict[int, list[tuple[float, float]]] = {}  # plans of several turns (rare): the looser bound
+    if around.size:
+        travel[around], plans = maps.short_plans(xy, yaw, goals[around])
+        for k, leg in zip(around, plans):
+            if len(leg) > 1 or (leg and leg[0][0] != 0.0):
+                legs[int(k)] = leg
+            else:
+                turn[k] = leg[0][1] if leg else 0.0
+    still = travel < STUCK_MOVE_M - 1e-6
+    quiet = still.copy()
+    single = still.copy()
+    single[list(legs)] = False
+    if single.any():
+        quiet[single] = reveal_bounds(unseen_near(maps, xy, yaw, cfg), turn[single], travel[single], cfg) < IDLE_NEW_PX
+    if still[list(legs)].any():
+        u = unseen_near(maps, xy, yaw, cfg, moved=True)
+        for k, leg in legs.items():
+            if still[k]:
+                quiet[k] = reveal_bound(u, leg) < IDLE_NEW_PX
+    idle[cand[quiet]] = True
+    return idle
+
+
+def pose_key(xy: np.ndarray, yaw: float) -> tuple[float, float, float]:
+    """A pose to POSE_KEY_DIGITS, the heading in [0, 2 pi) (a turn there and back lands within float
+    rounding of it)."""
+    return tuple(round(float(v), POSE_KEY_DIGITS) for v in (*xy, yaw % (2 * math.pi)))  # type: ignore[return-value]
+
 
 def revisit_penalty(penalty: str, counts: np.ndarray, room_px: int, new_px: int = 0) -> float:
     """Penalty of one action from the updated visit counts f of its re-seen pixels (and its new ones).
@@ -1422,7 +1526,6 @@ class Motion:
     scanned_here: bool = False  # the latest pose has been scanned (skip a duplicate final scan)
 
 
-METRICS = ("grer", "ce", "pe")
 PE_MIN_DISTANCE_M = 1.0  # PE counts only episodes that travelled more than this (Section 4.2)
 
 # One line of episodes.jsonl per episode, fields in file order: field -> (what its value must be,
@@ -1492,9 +1595,8 @@ class VfmEnv(gym.Env):
         self.distance_m = 0.0
         self.stuck_now = 0  # consecutive commands so far that went nowhere
         self.stuck_streak = 0  # the longest such run this episode
-        self.mask_fallbacks = 0  # states where every valid action was idle (action_mask kept them all)
+        self.idle = IdleMask()
         self._mask: np.ndarray | None = None  # action_mask() of the current state
-        self._idle_seen: dict[tuple[float, float, float], dict[int, bytes]] = {}  # pose -> idle command -> its plan
         self.found = False
         self.done = False
         self.state: LocalState | None = None
@@ -1516,8 +1618,7 @@ class VfmEnv(gym.Env):
         self.trail.append(self.world.xy.copy())
         self.found = self._scan()
         self.maps.end_action()
-        self.maps.plan_from(self.world.xy)
-        self.state = self.maps.local_state(self.world.xy, self.world.yaw)
+        self.refresh()
         return self.observation(), {"episode": self.episode, "found": self.found}
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict]:
@@ -1526,7 +1627,7 @@ class VfmEnv(gym.Env):
             raise RuntimeError("step() called on a finished episode; call reset()")
         if not self.action_space.contains(int(action)):
             raise ValueError(f"action {action!r} outside {self.action_space}")
-        start_xy, pose = self.world.xy.copy(), self._pose_key()
+        start_xy, pose = self.world.xy.copy(), pose_key(self.world.xy, self.world.yaw)
         plan = plan_command(self.maps, self.world.xy, self.world.yaw, int(action), self.cfg)
         motion = self._execute(*plan)
         new_px, reseen = self.maps.end_action()
@@ -1541,12 +1642,10 @@ class VfmEnv(gym.Env):
         # the revisit penalties, README Deviations 22), but only the paper's reward is the default.
         idle = went_nowhere and new_px < IDLE_NEW_PX
         if idle:  # the same plan from the same pose is idle again (the world is fixed; fewer pixels are new)
-            self._idle_seen.setdefault(pose, {})[int(action)] = plan_signature(*plan)
+            self.idle.remember(pose, int(action), plan)
         failed_move = motion.collided or no_move or (self.cfg.idle_is_no_movement and idle)
         reward = step_reward(self.cfg, new_px, reseen, self.maps.room_px, failed_move)
-        self.maps.plan_from(self.world.xy)
-        self.state = self.maps.local_state(self.world.xy, self.world.yaw)
-        self._mask = None
+        self.refresh()
         terminated = self.found
         truncated = not terminated and self.commands >= self.cfg.command_budget
         self.done = terminated or truncated
@@ -1584,92 +1683,24 @@ class VfmEnv(gym.Env):
         obstacle or wall, or steering commands that do not drive into one; with mask_idle, none the
         plan says is idle, unless no other is left (counted in mask_fallbacks)."""
         if self._mask is None:
-            mask = self._steering_mask() if self.cfg.action == "steering" else self._spatial_mask()
+            xy, yaw = self.world.xy, self.world.yaw
+            mask = (self.idle.steering(self.maps, xy, yaw, self.cfg) if self.cfg.action == "steering"
+                    else self.idle.spatial(self.maps, self.state, xy, yaw, self.cfg))
             mask.setflags(write=False)
             self._mask = mask
         return self._mask
 
-    def _pose_key(self) -> tuple[float, float, float]:
-        """The pose, to POSE_KEY_DIGITS (a turn there and back lands within float rounding of it)."""
-        yaw = self.world.yaw % (2 * math.pi)
-        return tuple(round(float(v), POSE_KEY_DIGITS) for v in (*self.world.xy, yaw))  # type: ignore[return-value]
+    @property
+    def mask_fallbacks(self) -> int:
+        """States of this episode where every valid action was idle (action_mask kept them all)."""
+        return self.idle.fallbacks
 
-    def _seen_idle(self, allowed: np.ndarray) -> np.ndarray:
-        """Allowed commands that were idle before from this very pose with the same plan as now."""
-        idle = np.zeros_like(allowed)
-        xy, yaw = self.world.xy, self.world.yaw
-        for action, sig in self._idle_seen.get(self._pose_key(), {}).items():
-            if allowed[action] and plan_signature(*plan_command(self.maps, xy, yaw, action, self.cfg)) == sig:
-                idle[action] = True
-        return idle
+    def refresh(self) -> None:
+        """Where the robot now stands: plan from here, the local state, and a mask still to compute."""
+        self.maps.plan_from(self.world.xy)
+        self.state = self.maps.local_state(self.world.xy, self.world.yaw)
+        self._mask = None
 
-    def _spatial_mask(self) -> np.ndarray:
-        valid = valid_actions(self.state.overhead, self.state.reachable).reshape(-1)
-        if not self.cfg.mask_idle:
-            return valid
-        idle = self.idle_pixels(valid)
-        idle |= self._seen_idle(valid & ~idle)
-        if idle.any() and not (valid & ~idle).any():
-            self.mask_fallbacks += 1
-            return valid
-        return valid & ~idle
-
-    def _steering_mask(self) -> np.ndarray:
-        cfg, xy, yaw, n = self.cfg, self.world.xy, self.world.yaw, self.cfg.steering_directions
-        free = steering_free(self.maps, xy, yaw, n, cfg.steering_step_m)
-        if not cfg.mask_idle:
-            return free if free.any() else np.ones(n, bool)
-        free &= ~self._seen_idle(free)
-        if free.any():
-            return free
-        # No full drive is free: keep the headings that can still move STUCK_MOVE_M (checked a step
-        # beyond it) before the configuration space, and those whose turn could reveal enough.
-        moving = steering_free(self.maps, xy, yaw, n, STUCK_MOVE_M + STEER_CHECK_M)
-        turns = np.array([turn_angle(0.0, 2 * math.pi * a / n) for a in range(n)])
-        revealing = reveal_bounds(unseen_near(self.maps, xy, yaw, cfg), turns, np.zeros(n), cfg) >= IDLE_NEW_PX
-        keep = moving | revealing
-        keep &= ~self._seen_idle(keep)
-        if keep.any():
-            return keep
-        self.mask_fallbacks += 1
-        return np.ones(n, bool)
-
-    def idle_pixels(self, valid: np.ndarray) -> np.ndarray:
-        """Valid spatial actions (flat) the plan says are idle: they travel under STUCK_MOVE_M and no
-        heading they pass can bring IDLE_NEW_PX never-seen room pixels into the sensor's reach."""
-        idle = np.zeros_like(valid)
-        cand = np.flatnonzero(valid & LOCAL_NEAR.reshape(-1))
-        if cand.size == 0:
-            return idle
-        xy, yaw = self.world.xy, self.world.yaw
-        # Goals the planner drives to straight: a turn to face them, then their distance less a radius.
-        travel = np.maximum(LOCAL_GOAL_M.reshape(-1)[cand] - ROBOT_RADIUS_M, 0.0)
-        turn = LOCAL_TURN_RAD.reshape(-1)[cand]
-        i, j = np.divmod(cand, LOCAL_PX)
-        goals = local_to_world(xy, yaw, LOCAL_FWD_M[i, j], LOCAL_RIGHT_M[i, j])
-        around = np.flatnonzero(~self.maps.lines_clear(goals))
-        legs: dict[int, list[tuple[float, float]]] = {}  # plans of several turns (rare): the looser bound
-        if around.size:
-            travel[around], plans = self.maps.short_plans(xy, yaw, goals[around])
-            for k, leg in zip(around, plans):
-                if len(leg) > 1 or (leg and leg[0][0] != 0.0):
-                    legs[int(k)] = leg
-                else:
-                    turn[k] = leg[0][1] if leg else 0.0
-        still = travel < STUCK_MOVE_M - 1e-6
-        quiet = still.copy()
-        single = still.copy()
-        single[list(legs)] = False
-        if single.any():
-            quiet[single] = reveal_bounds(unseen_near(self.maps, xy, yaw, self.cfg), turn[single], travel[single],
-                                          self.cfg) < IDLE_NEW_PX
-        if still[list(legs)].any():
-            u = unseen_near(self.maps, xy, yaw, self.cfg, moved=True)
-            for k, leg in legs.items():
-                if still[k]:
-                    quiet[k] = reveal_bound(u, leg) < IDLE_NEW_PX
-        idle[cand[quiet]] = True
-        return idle
 
     def record(self) -> dict[str, Any]:
         """This episode's metrics so far, as one episodes.jsonl record."""
@@ -1711,7 +1742,7 @@ class VfmEnv(gym.Env):
     def _turn_to(self, target_yaw: float, m: Motion) -> bool:
         """Turn on the spot in checked increments; False when it collided or found the target."""
         xy, start = self.world.xy, self.world.yaw
-        delta = (target_yaw - start + math.pi) % (2 * math.pi) - math.pi
+        delta = turn_angle(start, target_yaw)
         n = int(math.ceil(abs(math.degrees(delta)) / TURN_STEP_DEG))
         poses = [(xy, start + delta * k / n) for k in range(1, n + 1)]
         return self._advance(poses, math.degrees(abs(delta) / n) if n else 0.0, m, away=None)
@@ -2221,7 +2252,7 @@ class Replay:
     @property
     def nbytes(self) -> int:
         """Bytes held by the buffer's arrays."""
-        return sum(getattr(self, name).nbytes for name in REPLAY_ARRAYS if getattr(self, name) is not None)
+        return sum(getattr(self, name).nbytes for name in REPLAY_ARRAYS)
 
     def add_state(self, observation: np.ndarray, mask: np.ndarray) -> int:
         """Store a decoded state (C, 128, 128) and its action mask; returns its absolute state number."""
@@ -2265,11 +2296,7 @@ class Replay:
         """Everything, as tensors and ints (loadable with weights_only=True)."""
         d: dict[str, Any] = {"states_written": self.states_written, "written": self.written,
                              "capacity": self.capacity}
-        for name in REPLAY_ARRAYS:
-            arr = getattr(self, name)
-            if arr is not None:
-                d[name] = torch.from_numpy(arr)
-        return d
+        return d | {name: torch.from_numpy(getattr(self, name)) for name in REPLAY_ARRAYS}
 
     def load_state_dict(self, d: dict[str, Any]) -> None:
         """Restore from state_dict()."""
@@ -2277,8 +2304,7 @@ class Replay:
             raise KitError(f"replay capacity {d['capacity']} in the checkpoint, {self.capacity} in the config")
         self.states_written, self.written = int(d["states_written"]), int(d["written"])
         for name in REPLAY_ARRAYS:
-            if getattr(self, name) is not None:
-                getattr(self, name)[...] = d[name].numpy()
+            getattr(self, name)[...] = d[name].numpy()
 
 
 def q_of_inputs(net: nn.Module, x: torch.Tensor, cfg: Config) -> torch.Tensor:
@@ -2885,6 +2911,11 @@ def _stats(values: Any, missing: float | None = None) -> dict[str, float | int |
     return {"mean": float(arr.mean()), "std": float(arr.std()), "n": int(arr.size)}
 
 
+def count_failures(records: list[dict[str, Any]]) -> int:
+    """Episodes that reached the command budget without seeing the target."""
+    return sum(bool(r["failed"]) for r in records)
+
+
 def longest_stuck(records: list[dict[str, Any]]) -> int | None:
     """The longest run of commands that went nowhere in any of these episodes (None: none recorded)."""
     return max((r["stuck_streak"] for r in records if r.get("stuck_streak") is not None), default=None)
@@ -2899,7 +2930,7 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
         "seed": records[0].get("seed") if records else None,
         "train_seeds": sorted({r["train_seed"] for r in records if r.get("train_seed") is not None}),
         "episodes": n,
-        "failures": sum(bool(r["failed"]) for r in records),
+        "failures": count_failures(records),
         "grer": _stats([r["grer"] for r in records]),
         "ce": _stats([r["ce"] for r in records if r.get("ce") is not None]),
         "pe": _stats(pe_valid),
@@ -3044,15 +3075,44 @@ PAPER_TABLES: dict[str, dict[str, Any]] = {
     "st-com": {"grer": (1.151, 1.421), "ce": (1437.152, 406.720), "pe": (5480.642, 2281.578), "failures": 4},
     "rand": {"grer": (3.420, 2.603), "ce": (834.312, 576.124), "pe": (3083.404, 1763.122), "failures": 7},
 }
-TABLE_METHODS = METHODS
 BOOTSTRAP_RESAMPLES = 10000
-
-
 BOOTSTRAP_SEED = 0  # every interval is seeded: the same records give the same tables
 BOOTSTRAP_BLOCK = 500  # resamples drawn at once (bounded memory)
 IQM_TRIM = 0.25  # the interquartile mean drops the lowest and highest quarter (Agarwal et al. 2021)
-TABLE_KEYS = ("grer", "ce", "pe_tables", "pe_text")  # a table row's metrics (pe both ways, Section 4.2)
-LOWER_IS_BETTER = {"grer": True, "ce": False, "pe_tables": False, "pe_text": False}
+
+
+@dataclass(frozen=True)
+class Metric:
+    """One row of the metric table: how a score is read from the records and how every table, claim
+    and figure prints it."""
+
+    field: str  # the record field it reads
+    null_as: float  # an episode whose field is null (PE of one of 1 m or less): NaN leaves it out
+    name: str  # short name: claims, axes, run tables
+    title: str  # heading of its table (Table 4.x, shifted worlds)
+    panel: str  # panel title in Figure 4.1 and the shifted-world figure
+    digits: int  # decimals printed
+    lower_is_better: bool
+    paper_table: str | None = None  # the paper's table it is (its printed values sit beside ours)
+    note: str = ""  # what Table 4.x adds to the title
+
+
+# A table row's metrics; PE both ways (Section 4.2): the paper's tables count an episode of 1 m or
+# less as 0, its text leaves it out. A new metric is one row.
+METRIC_TABLE: dict[str, Metric] = {
+    "grer": Metric("grer", math.nan, "GRER", "GRER (lower is better)", "GRER (lower is better)", 3, True, "4.1"),
+    "ce": Metric("ce", math.nan, "CE", "CE, explored px per command (higher is better)", "CE: px per command", 1,
+                 False, "4.2"),
+    "pe_tables": Metric("pe", 0.0, "PE", "PE, explored px per metre, as the paper's tables (higher is better)",
+                        "PE: px per metre", 1, False, "4.3",
+                        "PE, explored px per metre (higher is better), as the paper's tables compute it: sum over "
+                        "episodes longer than 1 m / N (std counts the others as 0)"),
+    "pe_text": Metric("pe", math.nan, "PE", "PE as the paper's text defines it: mean over episodes longer than 1 m",
+                      "PE, episodes > 1 m (higher is better)", 1, False),
+}
+TABLE_KEYS = tuple(METRIC_TABLE)
+HEADLINE_KEYS = ("grer", "ce", "pe_tables")  # what the claims, the shifted worlds and the scale study compare
+FIGURE_KEYS = ("grer", "ce", "pe_text")  # Figure 4.1's panels
 
 
 def by_training_run(records: list[dict[str, Any]]) -> dict[Any, list[dict[str, Any]]]:
@@ -3067,7 +3127,7 @@ def score_matrix(records: list[dict[str, Any]], key: str) -> tuple[np.ndarray, l
     """A metric as a (training runs, rooms) matrix, with the runs' training seeds and the rooms: one
     row for RAND and FRONTIER. PE: 'pe_tables' counts an episode of 1 m or less as 0 (the paper's
     tables), 'pe_text' leaves it out (NaN; the paper's text)."""
-    field, missing = key.split("_")[0], (0.0 if key == "pe_tables" else math.nan)
+    field, missing = METRIC_TABLE[key].field, METRIC_TABLE[key].null_as
     runs = {k: {r["episode"]: missing if r[field] is None else r[field] for r in rs}
             for k, rs in by_training_run(records).items()}
     seeds = list(runs)
@@ -3132,7 +3192,7 @@ def metric_summary(m: np.ndarray) -> dict[str, Any]:
 
 def method_table_row(records: list[dict[str, Any]]) -> dict[str, Any]:
     """One method's numbers for Tables 4.1-4.4 over all its training runs and rooms."""
-    row: dict[str, Any] = {"n": len(records), "failures": sum(bool(r["failed"]) for r in records)}
+    row: dict[str, Any] = {"n": len(records), "failures": count_failures(records)}
     for key in TABLE_KEYS:
         m, seeds, _ = score_matrix(records, key)
         row[key] = metric_summary(m)
@@ -3151,7 +3211,7 @@ def compare(a: list[dict[str, Any]], b: list[dict[str, Any]], key: str) -> dict[
         raise KitError(f"{a[0]['method']} and {b[0]['method']} played different rooms; a paired comparison needs the same")
     reps = bootstrap([ma, mb], _nanmean_rows)
     lo, hi = _interval(reps[:, 0] - reps[:, 1])
-    sign = -1.0 if LOWER_IS_BETTER[key] else 1.0
+    sign = -1.0 if METRIC_TABLE[key].lower_is_better else 1.0
     x, y = sign * ma[:, None, :], sign * mb[None, :, :]  # higher is better now; (runs a, runs b, rooms)
     with np.errstate(invalid="ignore"):
         wins = np.where(np.isnan(x) | np.isnan(y), np.nan, (x > y) + 0.5 * (x == y))
@@ -3211,11 +3271,8 @@ def _fmt(v: float, digits: int) -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
 
 
-CLAIM_KEYS = {"grer": ("GRER", 3), "ce": ("CE", 1), "pe_tables": ("PE", 1)}  # what the claims compare
-
-
 def _comparison_line(a: str, b: str, c: dict[str, Any]) -> str:
-    name, d = CLAIM_KEYS[c["key"]]
+    name, d = METRIC_TABLE[c["key"]].name, METRIC_TABLE[c["key"]].digits
     line = (f"{name}: {a.upper()} - {b.upper()} = {c['diff']:+.{d}f} [{c['low']:+.{d}f}, {c['high']:+.{d}f}], "
             f"P({a.upper()} better) = {c['p_better']:.2f}: {c['verdict']}")
     if c["verdict"] != "inconclusive":
@@ -3231,7 +3288,7 @@ def paper_claims(by_method: dict[str, list[dict[str, Any]]]) -> list[tuple[str, 
     sig, others = LEARNED_METHODS[0], LEARNED_METHODS[1:]
     specs = [
         ("SAM-VFM-SIG has the lowest GRER and the highest CE and PE of the four learned methods",
-         [(sig, m, k) for k in CLAIM_KEYS for m in others]),
+         [(sig, m, k) for k in HEADLINE_KEYS for m in others]),
         ("SAM-VFM and SAM-VFM-SIG have lower GRER than SAM", [(sig, "sam", "grer"), ("sam-vfm", "sam", "grer")]),
         ("every learned method beats RAND on GRER and CE",
          [(m, "rand", k) for m in LEARNED_METHODS for k in ("grer", "ce")]),
@@ -3248,8 +3305,8 @@ def paper_claims(by_method: dict[str, list[dict[str, Any]]]) -> list[tuple[str, 
     if sig not in by_method:
         return out + [(text, None, ["not checked: no runs for SAM-VFM-SIG"])]
     recs = by_method[sig]
-    fails = sum(bool(r["failed"]) for r in recs)
-    runs = ", ".join(f"t{k}: {sum(bool(r['failed']) for r in rs)}" for k, rs in by_training_run(recs).items()
+    fails = count_failures(recs)
+    runs = ", ".join(f"t{k}: {count_failures(rs)}" for k, rs in by_training_run(recs).items()
                      if k is not None)
     return out + [(text, "holds" if fails == 0 else "does not hold",
                    [f"{fails} of {len(recs)} episodes failed" + (f" ({runs})" if runs else "")])]
@@ -3280,23 +3337,20 @@ def tables_markdown(rows: dict[str, dict[str, Any]], by_method: dict[str, list[d
            "Ours, over every training run and room of a method: mean, population std (as the paper), interquartile "
            f"mean (IQM), each with a 95% bootstrap interval ({BOOTSTRAP_RESAMPLES} resamples of rooms and of "
            f"training runs, seed {BOOTSTRAP_SEED}). Paper: the printed values.", ""]
-    specs = [("4.1", "GRER (lower is better)", "grer", 3),
-             ("4.2", "CE, explored px per command (higher is better)", "ce", 1),
-             ("4.3", "PE, explored px per metre (higher is better), as the paper's tables compute it: "
-                     "sum over episodes longer than 1 m / N (std counts the others as 0)", "pe_tables", 1)]
-    for no, title, key, d in specs:
-        out += [f"## Table {no}: {title}", "",
+    for key, metric in ((k, m) for k, m in METRIC_TABLE.items() if m.paper_table):
+        d = metric.digits
+        out += [f"## Table {metric.paper_table}: {metric.note or metric.title}", "",
                 "| method | runs | N | mean | std | 95% CI | IQM | IQM 95% CI | paper mean | paper std |",
                 "|---|---|---|---|---|---|---|---|---|---|"]
         for m, row in rows.items():
             s = row[key]
-            paper = PAPER_TABLES.get(m, {}).get(key.split("_")[0])
+            paper = PAPER_TABLES.get(m, {}).get(metric.field)
             pm, ps = (paper if paper else (None, None))
             out.append(f"| {m.upper()} | {s['runs']} | {s['n']} | {_fmt(s['mean'], d)} | {_fmt(s['std'], d)} | "
                        f"{_ci(s, d)} | {_fmt(s['iqm'], d)} | {_ci(s, d, 'iqm_low', 'iqm_high')} | "
                        f"{_fmt(pm, d)} | {_fmt(ps, d)} |")
         out.append("")
-    out += ["## Table 4.3b: PE as the paper's text defines it: mean over episodes longer than 1 m", "",
+    out += [f"## Table 4.3b: {METRIC_TABLE['pe_text'].title}", "",
             "| method | episodes > 1 m | mean | std | 95% CI |", "|---|---|---|---|---|"]
     for m, row in rows.items():
         s = row["pe_text"]
@@ -3330,7 +3384,7 @@ def tables_csv(rows: dict[str, dict[str, Any]]) -> str:
     for m, row in rows.items():
         for key in TABLE_KEYS:
             s = row[key]
-            paper = PAPER_TABLES.get(m, {}).get(key.split("_")[0]) if key != "pe_text" else None
+            paper = PAPER_TABLES.get(m, {}).get(METRIC_TABLE[key].field) if METRIC_TABLE[key].paper_table else None
             w.writerow([m, key, s["runs"], s["n"], s["mean"], s["std"], s["ci_low"], s["ci_high"], s["iqm"],
                         s["iqm_low"], s["iqm_high"], paper[0] if paper else "", paper[1] if paper else ""])
         paper_f = PAPER_TABLES.get(m, {}).get("failures")
@@ -3359,7 +3413,7 @@ def plot_figure_4_1(by_method: dict[str, list[dict[str, Any]]], out: Path) -> No
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
     share = np.linspace(0.0, 1.0, 201)
     for m, recs in by_method.items():
-        for ax, key in zip(axes, ("grer", "ce", "pe_text")):
+        for ax, key in zip(axes, FIGURE_KEYS):
             mat, _, _ = score_matrix(recs, key)
             curves = np.array([np.quantile(row[~np.isnan(row)], share) for row in mat if (~np.isnan(row)).any()])
             if not len(curves):
@@ -3368,10 +3422,8 @@ def plot_figure_4_1(by_method: dict[str, list[dict[str, Any]]], out: Path) -> No
             line, = ax.plot(share, curves.mean(axis=0), label=m.upper() + runs, lw=1.5)
             if len(curves) > 1:
                 ax.fill_between(share, curves.min(axis=0), curves.max(axis=0), color=line.get_color(), alpha=0.2)
-    titles = {"grer": "GRER (lower is better)", "ce": "CE (higher is better)",
-              "pe_text": "PE, episodes > 1 m (higher is better)"}
-    for ax, key in zip(axes, ("grer", "ce", "pe_text")):
-        ax.set(title=titles[key], xlabel="share of episodes (sorted by score)", ylabel=key.split("_")[0].upper())
+    for ax, key in zip(axes, FIGURE_KEYS):
+        ax.set(title=METRIC_TABLE[key].panel, xlabel="share of episodes (sorted by score)", ylabel=METRIC_TABLE[key].name)
         ax.grid(alpha=0.3)
     axes[0].legend()
     fig.suptitle("Figure 4.1: per-episode scores, each method sorted low to high; bands: lowest to highest "
@@ -3382,14 +3434,14 @@ def plot_figure_4_1(by_method: dict[str, list[dict[str, Any]]], out: Path) -> No
 def write_tables(inputs: list[Path], out: Path) -> tuple[dict[str, dict[str, Any]], list[str]]:
     """tables.md, tables.csv and figure-4-1.png from episode files; returns rows and missing methods."""
     by_method, source = load_runs(inputs)
-    order = [m for m in TABLE_METHODS if m in by_method] + sorted(set(by_method) - set(TABLE_METHODS))
+    order = [m for m in METHODS if m in by_method] + sorted(set(by_method) - set(METHODS))
     by_method = {m: by_method[m] for m in order}
     rows = {m: method_table_row(recs) for m, recs in by_method.items()}
     make_dir(out)
     atomic_write_text(out / "tables.md", tables_markdown(rows, by_method, {m: source[m] for m in order}))
     atomic_write_text(out / "tables.csv", tables_csv(rows))
     plot_figure_4_1(by_method, out / "figure-4-1.png")
-    return rows, [m for m in TABLE_METHODS if m not in by_method]
+    return rows, [m for m in METHODS if m not in by_method]
 
 
 # =====================================================================================
@@ -4027,7 +4079,7 @@ def gate_verdicts(cfg: Config, checkpoints: list[Path], records: list[dict[str, 
         net = load_qnet(f.checkpoint, f.cfg, torch.device("cpu"))
         with torch_threads(EVAL_THREADS):
             plateau = network_health(net, f.cfg, torch.device("cpu"), health_probes(f.cfg))["plateau"]
-        fails = sum(bool(r["failed"]) for r in recs)
+        fails = count_failures(recs)
         stuck = longest_stuck(recs) or 0
         loop_free = bool(recs) and stuck < GATE_MAX_STREAK and plateau <= GATE_PLATEAU_MAX
         out.append({"model": str(f.checkpoint), "train_seed": f.cfg.train_seed, "rooms": len(recs), "failures": fails,
@@ -4659,16 +4711,14 @@ def stage_cmd(kind: str = typer.Argument(..., help="a stage kind"),
 
 
 BASE_WORLD = "base"  # the column of the profile's own world in the shifted-world tables
-SHIFT_METRICS = (("grer", "GRER (lower is better)", 3), ("ce", "CE, explored px per command (higher is better)", 1),
-                 ("pe_tables", "PE, explored px per metre, as the paper's tables (higher is better)", 1))
 
 
 def shift_cells(records: list[dict[str, Any]]) -> dict[str, Any]:
     """One method in one world: each metric's mean with its 95% interval over runs and rooms, the
     failures and the longest stuck run."""
-    cells: dict[str, Any] = {"n": len(records), "failures": sum(bool(r["failed"]) for r in records),
+    cells: dict[str, Any] = {"n": len(records), "failures": count_failures(records),
                              "max_stuck": longest_stuck(records) or 0}
-    for key, _, _ in SHIFT_METRICS:
+    for key in HEADLINE_KEYS:
         st = metric_summary(score_matrix(records, key)[0])
         cells[key] = {"mean": st["mean"], "low": st["ci_low"], "high": st["ci_high"]}
     return cells
@@ -4676,7 +4726,7 @@ def shift_cells(records: list[dict[str, Any]]) -> dict[str, Any]:
 
 def shift_methods(cells: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
     """The rows of the shifted-world tables: every method some world holds, in the tables' order."""
-    return [m for m in TABLE_METHODS if any(m in by_method for by_method in cells.values())]
+    return [m for m in METHODS if any(m in by_method for by_method in cells.values())]
 
 
 def shift_markdown(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str], note: str) -> str:
@@ -4690,8 +4740,8 @@ def shift_markdown(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str
         return [f"## {title}", "", *head, *rows, ""]
 
     out = ["# Shifted worlds", "", note, ""]
-    for key, title, d in SHIFT_METRICS:
-        out += table(title, lambda c, key=key, d=d: f"{_fmt(c[key]['mean'], d)} [{_fmt(c[key]['low'], d)}, "
+    for key, d in ((k, METRIC_TABLE[k].digits) for k in HEADLINE_KEYS):
+        out += table(METRIC_TABLE[key].title, lambda c, key=key, d=d: f"{_fmt(c[key]['mean'], d)} [{_fmt(c[key]['low'], d)}, "
                                                     f"{_fmt(c[key]['high'], d)}]")
     out += table("Failures (command budget reached)", lambda c: f"{c['failures']} / {c['n']}")
     out += table("Longest stuck run (commands in a row that went nowhere)", lambda c: str(c["max_stuck"]))
@@ -4700,10 +4750,10 @@ def shift_markdown(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str
 
 def shift_csv(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str]) -> str:
     """Every cell of the shifted-world tables, one line per world and method."""
-    lines = ["world,method,n,failures,max_stuck," + ",".join(f"{k},{k}_low,{k}_high" for k, _, _ in SHIFT_METRICS)]
+    lines = ["world,method,n,failures,max_stuck," + ",".join(f"{k},{k}_low,{k}_high" for k in HEADLINE_KEYS)]
     for w in worlds:
         for m, c in cells[w].items():
-            nums = ",".join(f"{c[k]['mean']:.6g},{c[k]['low']:.6g},{c[k]['high']:.6g}" for k, _, _ in SHIFT_METRICS)
+            nums = ",".join(f"{c[k]['mean']:.6g},{c[k]['low']:.6g},{c[k]['high']:.6g}" for k in HEADLINE_KEYS)
             lines.append(f"{w},{m},{c['n']},{c['failures']},{c['max_stuck']},{nums}")
     return "\n".join(lines) + "\n"
 
@@ -4713,8 +4763,7 @@ def plot_shifts(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str], 
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    short = {"grer": "GRER (lower is better)", "ce": "CE: px per command", "pe_tables": "PE: px per metre"}
-    panels = [(k, short[k], d) for k, _, d in SHIFT_METRICS] + [("failures", "failed episodes (%)", 0),
+    panels = [(k, METRIC_TABLE[k].panel, 0) for k in HEADLINE_KEYS] + [("failures", "failed episodes (%)", 0),
                                                                 ("max_stuck", "longest stuck run (commands)", 0)]
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 4.2))
     methods = shift_methods(cells)
@@ -4888,7 +4937,7 @@ def point_health(p: ScalePoint) -> list[dict[str, Any]]:
 def scale_comparisons(p: ScalePoint) -> dict[tuple[str, str, str], dict[str, Any]]:
     """The paired comparisons of claims 1-2 at one point, for the pairs it holds both methods of."""
     return {(a, b, k): compare(p.records[a], p.records[b], k) for a, b in SCALE_PAIRS
-            if a in p.records and b in p.records for k in CLAIM_KEYS}
+            if a in p.records and b in p.records for k in HEADLINE_KEYS}
 
 
 def _share(x: float) -> str:
@@ -4943,7 +4992,7 @@ def scale_markdown(points: list[ScalePoint], shares: dict[str, float], flops: di
            "A - B: the difference of the means [95% paired bootstrap interval over runs and rooms], and the verdict "
            "on \"A is better than B\" (GRER: lower is better; CE, PE: higher).", "",
            "| comparison | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
-    for key, (label, d) in CLAIM_KEYS.items():
+    for key, label, d in ((k, METRIC_TABLE[k].name, METRIC_TABLE[k].digits) for k in HEADLINE_KEYS):
         for a, b in SCALE_PAIRS:
             cells = [(f"{c['diff']:+.{d}f} [{c['low']:+.{d}f}, {c['high']:+.{d}f}] {c['verdict']}"
                       if (c := comps[n].get((a, b, key))) else "-") for n in names]
@@ -4956,7 +5005,7 @@ def scale_markdown(points: list[ScalePoint], shares: dict[str, float], flops: di
     for name, m, recs in rows:
         c = shift_cells(recs)
         nums = " | ".join(f"{_fmt(c[k]['mean'], d)} [{_fmt(c[k]['low'], d)}, {_fmt(c[k]['high'], d)}]"
-                          for k, _, d in SHIFT_METRICS)
+                          for k, d in ((k, METRIC_TABLE[k].digits) for k in HEADLINE_KEYS))
         out.append(f"| {name} | {m.upper()} | {len(by_training_run(recs))} | {c['n']} | {nums} | {c['failures']} | "
                    f"{c['max_stuck']} |")
     out += ["", "## Each training run: its shipped model's health, and the final gate on seed 1", "",
@@ -4982,9 +5031,9 @@ def plot_scale(points: list[ScalePoint], shares: dict[str, float],
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, len(CLAIM_KEYS), figsize=(5.2 * len(CLAIM_KEYS), 4.4))
+    fig, axes = plt.subplots(1, len(HEADLINE_KEYS), figsize=(5.2 * len(HEADLINE_KEYS), 4.4))
     done = [p for p in points if comps[p.name]]
-    for ax, (key, (label, _)) in zip(axes, CLAIM_KEYS.items()):
+    for ax, key, label in ((ax, k, METRIC_TABLE[k].name) for ax, k in zip(axes, HEADLINE_KEYS)):
         for j, (a, b) in enumerate(SCALE_PAIRS):
             have = [p for p in done if (a, b, key) in comps[p.name]]
             c = [comps[p.name][(a, b, key)] for p in have]
@@ -4995,7 +5044,7 @@ def plot_scale(points: list[ScalePoint], shares: dict[str, float],
         for p in done:  # the point's name at the top of the panel, over its x
             ax.annotate(p.name, (shares[p.name], 1.0), xycoords=("data", "axes fraction"), xytext=(0, -12),
                         textcoords="offset points", ha="center", fontsize=8)
-        better = "below" if LOWER_IS_BETTER[key] else "above"
+        better = "below" if METRIC_TABLE[key].lower_is_better else "above"
         ax.axhline(0, color="k", lw=0.8)
         ax.axvline(1.0, color="k", lw=0.8, ls=":")  # the paper's training compute: how far the study still is
         ax.set(xscale="log", xlim=(min(shares.values()) / 3, 3.0), title=f"{label}: A - B ({better} 0: A better)",

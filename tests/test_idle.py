@@ -17,9 +17,7 @@ def clone(env: vfm.VfmEnv) -> vfm.VfmEnv:
     for name in ("seg", "cspace", "vfm"):
         getattr(twin.maps, name)[...] = getattr(env.maps, name)
     twin.world.set_pose(env.world.xy, env.world.yaw)
-    twin.maps.plan_from(twin.world.xy)
-    twin.state = twin.maps.local_state(twin.world.xy, twin.world.yaw)
-    twin._mask = None
+    twin.refresh()
     return twin
 
 
@@ -32,9 +30,7 @@ def explored_corner(cfg: vfm.Config, xy=(-1.434, 1.434), yaw=math.radians(-45)) 
                                           np.stack([along, np.full_like(along, half)], 1)]))
     env.maps.seg[env.maps.room & (env.maps.seg == vfm.UNKNOWN)] = vfm.FLOOR
     env.maps.vfm[env.maps.room] = np.maximum(env.maps.vfm[env.maps.room], 1)
-    env.maps.plan_from(env.world.xy)
-    env.state = env.maps.local_state(env.world.xy, env.world.yaw)
-    env._mask = None
+    env.refresh()
     return env
 
 
@@ -76,25 +72,21 @@ def test_an_idle_command_is_masked_once_it_was_idle_from_the_same_pose(empty_cfg
     command is masked even where the bound alone would allow it."""
     action, yaw = corner_loop_cases(empty_cfg)[0]
     env = explored_corner(vfm.Config(**{**vars(empty_cfg), "mask_idle": False}), yaw=yaw)
-    start, xy = env._pose_key(), env.world.xy.copy()
+    start, xy = vfm.pose_key(env.world.xy, env.world.yaw), env.world.xy.copy()
     env.step(action)
-    assert action in env._idle_seen[start]
+    assert action in env.idle.seen[start]
     env.cfg = vfm.Config(**{**vars(env.cfg), "mask_idle": True})
     env.world.set_pose(xy, yaw + 1e-12)  # where a turn there and back lands
-    env.maps.plan_from(env.world.xy)
-    env.state = env.maps.local_state(env.world.xy, env.world.yaw)
-    env._mask = None
+    env.refresh()
     valid = vfm.valid_actions(env.state.overhead, env.state.reachable).reshape(-1)
-    assert env._seen_idle(valid)[action]
+    assert env.idle.seen_idle(env.maps, env.world.xy, env.world.yaw, valid, env.cfg)[action]
     env.close()
 
 
 def place(env: vfm.VfmEnv, xy: np.ndarray, yaw: float) -> None:
     """Put the robot at a pose with the maps it has (replanned), as if it had arrived there."""
     env.world.set_pose(xy, yaw)
-    env.maps.plan_from(env.world.xy)
-    env.state = env.maps.local_state(env.world.xy, env.world.yaw)
-    env._mask = None
+    env.refresh()
 
 
 def random_poses(cfg: vfm.Config, rooms: int, walk: int, rng: np.random.Generator):
