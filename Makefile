@@ -19,7 +19,7 @@ $(STAMP): requirements.txt
 	touch $(STAMP)
 
 test: $(STAMP)
-	$(PY) -m pytest -q -p no:cacheprovider -W ignore::DeprecationWarning --durations=10 tests
+	$(PY) -m pytest -q -p no:cacheprovider -W ignore::DeprecationWarning -n 2 --dist loadgroup --durations=15 tests
 
 bench: $(STAMP)
 	$(PY) vfm.py bench --json

@@ -1,10 +1,12 @@
 import contextlib
 import json
+import os
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -58,3 +60,24 @@ def smoke_run(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("local")
     assert run_in(folder, SMOKE_ARGS + ONE_AT_A_TIME) == 0
     return folder
+
+
+SHARED_FIXTURES = ("smoke_run", "ray_instance")  # built once per worker: their tests share one worker
+
+
+@pytest.hookimpl(tryfirst=True)  # before xdist reads the marks
+def pytest_collection_modifyitems(items):
+    """Under pytest-xdist (`-n 2 --dist loadgroup`), the tests that read the shared smoke run or the
+    local Ray instance go to one worker, so each is built once, as in a run on one process."""
+    for item in items:
+        if any(name in getattr(item, "fixturenames", ()) for name in SHARED_FIXTURES):
+            item.add_marker(pytest.mark.xdist_group("shared-runs"))
+
+
+@pytest.fixture(scope="session", autouse=True)
+def one_torch_thread_per_worker():
+    """Two xdist workers on two cores: one torch thread each, so neither waits on the other's threads.
+    (The kit sets its own threads wherever they change numbers: trainings, evaluations.)"""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        torch.set_num_threads(1)
+    yield

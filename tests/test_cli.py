@@ -14,8 +14,17 @@ SMOKE = ROOT / "configs" / "smoke.toml"
 
 
 def run(*args: str) -> subprocess.CompletedProcess:
+    """`python vfm.py ARGS` as its own process (where the process itself is what a test checks)."""
     return subprocess.run([sys.executable, str(ROOT / "vfm.py"), *args], capture_output=True, text=True,
                           cwd=ROOT, timeout=300)
+
+
+def run_here(capfd, *args: str) -> tuple[int, str, str]:
+    """vfm.main(ARGS) in this process, as `python vfm.py` calls it: exit code, stdout, stderr."""
+    capfd.readouterr()
+    code = vfm.main(list(args))
+    out, err = capfd.readouterr()
+    return code, out, err
 
 
 @pytest.fixture
@@ -64,7 +73,7 @@ def test_eval_is_byte_identical_across_processes(tmp_path, tiny):
     assert (a / "episodes.jsonl").read_bytes() == (b / "episodes.jsonl").read_bytes()
 
 
-def test_bad_inputs_give_one_line_and_exit_2(tmp_path, tiny):
+def test_bad_inputs_give_one_line_and_exit_2(tmp_path, tiny, capfd):
     bad_cfg = tmp_path / "bad.toml"
     bad_cfg.write_text("sensor_range_m = -1\n")
     typo_cfg = tmp_path / "typo.toml"
@@ -81,11 +90,13 @@ def test_bad_inputs_give_one_line_and_exit_2(tmp_path, tiny):
         (["eval", "--method", "rand", "--out", str(tmp_path / "x"), "--frobnicate"], "--frobnicate"),
         (["render", "--method", "rand", "--out", str(tmp_path / "x.png")], ".gif"),
     ]
-    for args, needle in cases:
-        p = run(*args)
-        assert p.returncode == 2, (args, p.stderr)
-        lines = [l for l in p.stderr.splitlines() if l.strip()]
-        assert len(lines) == 1 and needle in lines[0] and "Traceback" not in p.stderr, (args, p.stderr)
+    p = run(*cases[1][0])  # one as its own process: exit status and stderr as a shell sees them
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and cases[1][1] in p.stderr, p.stderr
+    for args, needle in cases:  # the rest through vfm.main, as `python vfm.py` calls it
+        code, _, stderr = run_here(capfd, *args)
+        assert code == 2, args
+        lines = [l for l in stderr.splitlines() if l.strip()]
+        assert len(lines) == 1 and needle in lines[0] and "Traceback" not in stderr, (args, stderr)
 
 
 def test_resume_refuses_another_method_or_config(tmp_path, tiny, capsys):
@@ -191,16 +202,20 @@ def test_bench_update_measures_a_real_update():
     assert vfm.bench_update(vfm.load_config(SMOKE, "sam-vfm-sig"), 1) > 0
 
 
-def test_help_on_every_command():
-    for args in ([], ["eval"], ["render"], ["bench"]):
-        p = run(*args, "--help")
-        assert p.returncode == 0 and "Usage" in p.stdout
+def test_help_on_every_command(capfd):
+    p = run("--help")
+    assert p.returncode == 0 and "Usage" in p.stdout
+    for command in vfm.app.registered_commands:
+        if not command.hidden:
+            code, out, _ = run_here(capfd, command.name, "--help")
+            assert code == 0 and "Usage" in out, command.name
 
 
-def test_train_smoke_then_eval_and_render_its_checkpoint(tmp_path):
+def test_train_smoke_then_eval_and_render_its_checkpoint(tmp_path, capfd):
+    """Train, eval (in this process and as its own with two workers: the same records) and render."""
     out = tmp_path / "train"
-    p = run("train", "--method", "sam-vfm-sig", "--config", str(SMOKE), "--out", str(out), "--train-seed", "1001")
-    assert p.returncode == 0, p.stderr
+    assert vfm.main(["train", "--method", "sam-vfm-sig", "--config", str(SMOKE), "--out", str(out),
+                     "--train-seed", "1001"]) == 0
     for name in ("model.pt", "checkpoint.pt", "config.toml", "train.jsonl", "validation.jsonl", "selected.json"):
         assert (out / name).is_file()
     assert "train_seed = 1001" in (out / "config.toml").read_text()
@@ -212,11 +227,10 @@ def test_train_smoke_then_eval_and_render_its_checkpoint(tmp_path):
     assert episodes[-1]["updates"] <= 200 and episodes[-1]["epsilon"] == pytest.approx(0.1)
     assert health and {"q_spread", "dead_head1", "dead_head2", "healthy"} <= set(health[-1])
     assert sorted(p.name for p in (out / "models").glob("u*.pt")) == ["u000100.pt", "u000200.pt"]
-    assert "shipped the model at" in p.stderr  # the choice is said, with its seed-1 scores
+    assert "shipped the model at" in capfd.readouterr().err  # the choice is said, with its seed-1 scores
     ev = tmp_path / "eval"
-    p = run("eval", "--method", "sam-vfm-sig", "--config", str(SMOKE), "--checkpoint", str(out / "model.pt"),
-            "--episodes", "2", "--out", str(ev))
-    assert p.returncode == 0, p.stderr
+    assert vfm.main(["eval", "--method", "sam-vfm-sig", "--config", str(SMOKE), "--checkpoint", str(out / "model.pt"),
+                     "--episodes", "2", "--out", str(ev)]) == 0
     assert len((ev / "episodes.jsonl").read_text().splitlines()) == 2
     # the records name the model's own training run (from the model file; the config says 1000)
     assert json.loads((ev / "source.json").read_text())["models"] == [
@@ -228,26 +242,24 @@ def test_train_smoke_then_eval_and_render_its_checkpoint(tmp_path):
     assert p.returncode == 0, p.stderr
     assert (ev / "episodes.jsonl").read_bytes() == (ev2 / "episodes.jsonl").read_bytes()
     gif = tmp_path / "q.gif"
-    p = run("render", "--method", "sam-vfm-sig", "--config", str(SMOKE), "--checkpoint", str(out / "model.pt"),
-            "--episode", "0", "--out", str(gif), "--max-frames", "12")
-    assert p.returncode == 0, p.stderr
+    assert vfm.main(["render", "--method", "sam-vfm-sig", "--config", str(SMOKE), "--checkpoint", str(out / "model.pt"),
+                     "--episode", "0", "--out", str(gif), "--max-frames", "12"]) == 0
     frames = iio.imread(gif, index=None)
     assert frames.shape[2] == 5 * vfm.CHANNEL_PX  # overhead, robot, VFM, distance and the Q-map
     # A checkpoint of another method is refused with one line.
-    p = run("eval", "--method", "st-com", "--config", str(SMOKE), "--checkpoint", str(out / "model.pt"),
-            "--episodes", "1", "--out", str(tmp_path / "x"))
-    assert p.returncode == 2 and "holds a sam-vfm-sig network" in p.stderr
-    assert len(p.stderr.strip().splitlines()) == 1
+    code, _, err = run_here(capfd, "eval", "--method", "st-com", "--config", str(SMOKE), "--checkpoint",
+                            str(out / "model.pt"), "--episodes", "1", "--out", str(tmp_path / "x"))
+    assert code == 2 and "holds a sam-vfm-sig network" in err and len(err.strip().splitlines()) == 1
 
 
-def test_checkpoint_option_errors(tmp_path):
-    p = run("eval", "--method", "sam", "--episodes", "1", "--out", str(tmp_path / "a"))
-    assert p.returncode == 2 and "needs --checkpoint" in p.stderr
-    p = run("eval", "--method", "rand", "--episodes", "1", "--out", str(tmp_path / "b"),
-            "--checkpoint", str(tmp_path / "m.pt"))
-    assert p.returncode == 2 and "takes none" in p.stderr
-    p = run("train", "--method", "rand", "--config", str(SMOKE), "--out", str(tmp_path / "c"))
-    assert p.returncode == 2 and "nothing to train" in p.stderr
+def test_checkpoint_option_errors(tmp_path, capfd):
+    code, _, err = run_here(capfd, "eval", "--method", "sam", "--episodes", "1", "--out", str(tmp_path / "a"))
+    assert code == 2 and "needs --checkpoint" in err
+    code, _, err = run_here(capfd, "eval", "--method", "rand", "--episodes", "1", "--out", str(tmp_path / "b"),
+                            "--checkpoint", str(tmp_path / "m.pt"))
+    assert code == 2 and "takes none" in err
+    code, _, err = run_here(capfd, "train", "--method", "rand", "--config", str(SMOKE), "--out", str(tmp_path / "c"))
+    assert code == 2 and "nothing to train" in err
 
 
 def test_ctrl_c_saves_a_checkpoint_and_exits_cleanly(tmp_path):

@@ -151,8 +151,7 @@ def test_sigterm_during_training_saves_the_current_update_and_resume_matches_a_s
     profile.write_text(SMOKE.read_text().replace("total_updates = 200", "total_updates = 80")
                        .replace("checkpoint_every = 100", "checkpoint_every = 1000"))
     straight, stopped = tmp_path / "straight", tmp_path / "stopped"
-    rc, stderr = finish(cli("train", "-m", "sam-vfm-sig", "-c", str(profile), "-o", str(straight), "-w", "1"))
-    assert rc == 0, stderr
+    assert vfm.main(["train", "-m", "sam-vfm-sig", "-c", str(profile), "-o", str(straight), "-w", "1"]) == 0
     p = cli("train", "-m", "sam-vfm-sig", "-c", str(profile), "-o", str(stopped), "-w", "1")
     log = stopped / "train.jsonl"
     deadline = time.monotonic() + 240

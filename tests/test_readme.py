@@ -1,10 +1,13 @@
 """The README is true to the kit: its ablation example runs as written (at smoke scale), its paths stay
 inside the repository, and it stays a page a newcomer can read."""
+import contextlib
 import re
 import shlex
 import subprocess
 import sys
 from pathlib import Path
+
+import vfm
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "configs" / "smoke.toml"
@@ -37,9 +40,9 @@ def at_smoke_scale(command: str, folder: Path) -> list[str]:
 def test_the_ablation_example_runs_as_written_at_smoke_scale(tmp_path):
     commands = bash_commands("### Ablations")
     assert len(commands) == 5
-    for command in commands:
-        p = subprocess.run(at_smoke_scale(command, tmp_path), cwd=ROOT, capture_output=True, text=True, timeout=600)
-        assert p.returncode == 0, (command, p.stderr)
+    for command in commands:  # through vfm.main, as `python vfm.py` runs it (tests/test_cli.py runs the process)
+        with contextlib.chdir(ROOT):
+            assert vfm.main(at_smoke_scale(command, tmp_path)[2:]) == 0, command
     runs = tmp_path / "runs"
     # each eval had no --config: it played its model with that run's own profile (smoke, and the ablation)
     assert 'penalty = "none"' in (runs / "sig-no-penalty-seed1" / "config.toml").read_text()

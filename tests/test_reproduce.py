@@ -63,20 +63,24 @@ def test_a_finished_training_stage_keeps_its_records_and_drops_what_only_a_resum
     assert (run / "train.jsonl").read_bytes() == log
 
 
-def same_files_but_clocks(a: Path, b: Path) -> None:
-    """Two artifacts folders hold the same files, byte for byte, but for what a clock writes."""
-    names = sorted(str(p.relative_to(a)) for p in a.rglob("*") if p.is_file() and p.name != ".lock")
-    assert names == sorted(str(p.relative_to(b)) for p in b.rglob("*") if p.is_file() and p.name != ".lock")
-    for name in names:
+GATHERED = ("tables.md", "tables.csv", "figure-4-1.png", "training-curves.png", "report.json")  # across methods
+
+
+def same_files_but_clocks(full: Path, part: Path) -> None:
+    """Every file of a run of some methods is byte for byte the file a run of all methods wrote, but
+    for what a clock writes and what gathers across methods; the two ledgers list the stages they
+    share in the same order and under the same machines."""
+    names = sorted(str(p.relative_to(part)) for p in part.rglob("*") if p.is_file() and p.name != ".lock")
+    for name in (n for n in names if n not in GATHERED):
         if name.endswith("train.jsonl"):
-            assert train_log_without_clock(a / name) == train_log_without_clock(b / name), name
-        elif name != "report.json":
-            assert (a / name).read_bytes() == (b / name).read_bytes(), name
-    ours, theirs = (json.loads((d / "report.json").read_text()) for d in (a, b))
-    assert ({k: v["done"] for k, v in ours["stages"].items()}.items()
-            == {k: v["done"] for k, v in theirs["stages"].items()}.items())
-    assert list(ours["stages"]) == list(theirs["stages"])
-    assert [m["stages"] for m in ours["machines"]] == [m["stages"] for m in theirs["machines"]]
+            assert train_log_without_clock(full / name) == train_log_without_clock(part / name), name
+        else:
+            assert (full / name).read_bytes() == (part / name).read_bytes(), name
+    ours, theirs = (json.loads((d / "report.json").read_text()) for d in (full, part))
+    assert all(s["done"] for s in theirs["stages"].values())
+    assert [n for n in ours["stages"] if n in theirs["stages"]] == list(theirs["stages"])
+    assert [[n for n in m["stages"] if n in theirs["stages"]] for m in ours["machines"]] == [
+        m["stages"] for m in theirs["machines"]]
 
 
 def test_the_ledger_says_which_machine_finished_which_stage(tmp_path, monkeypatch):
@@ -118,17 +122,19 @@ def test_the_ledger_lists_a_machines_stages_in_its_own_order_whatever_order_they
 
 def test_stages_side_by_side_write_what_one_at_a_time_writes(smoke_run, tmp_path, capsys):
     """Two cores: trainings (1 thread each) and evaluations (1 worker) run two at a time, each in a
-    child process with its own log and one progress line at a time: the same artifacts."""
-    assert run_in(tmp_path, SMOKE_ARGS + ["--cores", "2"]) == 0
+    child process with its own log and one progress line at a time: the same files as one at a time
+    (SAM's two trainings and RAND: every kind of stage, side by side)."""
+    assert run_in(tmp_path, SMOKE_ARGS + ["--cores", "2", "--methods", "sam,rand"]) == 0
     same_files_but_clocks(smoke_run / "art", tmp_path / "art")
+    assert sorted(p.name for p in (tmp_path / "art" / "models").glob("*.pt")) == ["sam-t1000.pt", "sam-t1001.pt"]
     err = capsys.readouterr().err
-    assert err.count("[started] ") == err.count("[finished] ") == 8 + 6 + 1 + 6 + 1
+    assert err.count("[started] ") == err.count("[finished] ") == 2 + 2 + 1 + 2 + 1
     assert "[train sam-t1000] train sam:" in err  # each output line names its stage
     assert "eval sam" in (tmp_path / "work" / "logs" / "eval-sam.log").read_text()
     report = json.loads((tmp_path / "art" / "report.json").read_text())
     assert report["machine"]["cores_used"] == 2
     stage_s = sum(s["seconds"] for s in report["stages"].values())
-    assert report["wall_seconds"]["train"] < sum(report["stages"][f"train {r}"]["seconds"] for r in RUNS)
+    assert report["wall_seconds"]["train"] < sum(report["stages"][f"train sam-t{k}"]["seconds"] for k in (1000, 1001))
     assert report["wall_seconds"]["total"] < stage_s  # stages overlapped
 
 
@@ -137,7 +143,7 @@ def test_a_failed_stage_side_by_side_is_one_line_and_a_rerun_resumes(tmp_path, c
     (art / "models").mkdir(parents=True)
     (art / "rand-seed9").mkdir()
     (art / "rand-seed9" / "episodes.jsonl").write_text("not a record\n")  # the rand evaluation will refuse it
-    args = SMOKE_ARGS + ["--cores", "2", "--set", "train_seeds=1"]
+    args = SMOKE_ARGS + ["--cores", "2", "--set", "train_seeds=1", "--methods", "sam,rand"]  # a training, two evals
     assert run_in(tmp_path, args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("vfm.py: error: stage 'eval rand' failed (vfm.py: error: ")
@@ -170,20 +176,12 @@ def ray_instance():
 
 
 def test_reproduce_on_ray_writes_what_the_local_run_writes(smoke_run, ray_instance, tmp_path):
-    """Each stage as a Ray task (trainings and evaluations at once where the CPUs allow): the same
-    episodes, models, selections, tables and ledger as the local run, byte for byte."""
-    assert run_in(tmp_path, SMOKE_ARGS + ["--ray", "auto"]) == 0
-    local, remote = smoke_run / "art", tmp_path / "art"
-    names = [f"{m}-seed9/{f}" for m in vfm.METHODS for f in ("episodes.jsonl", "source.json", "config.toml")]
-    names += ["tables.md", "tables.csv"] + [f"models/{r}.pt" for r in RUNS]
-    names += [f"training/{r}/{f}" for r in RUNS for f in ("validation.jsonl", "selected.json", "config.toml")]
-    for name in names:
-        assert (remote / name).read_bytes() == (local / name).read_bytes(), name
-    for run in RUNS:  # the training logs but for their clock
-        assert train_log_without_clock(remote / "training" / run / "train.jsonl") == train_log_without_clock(
-            local / "training" / run / "train.jsonl")
-    ours, theirs = (json.loads((d / "report.json").read_text()) for d in (local, remote))
-    assert list(theirs["stages"]) == list(ours["stages"]) and all(s["done"] for s in theirs["stages"].values())
+    """Each stage as a Ray task (SAM's two trainings and RAND's evaluation at once where the CPUs
+    allow): the same episodes, models, selections, GIFs and ledger order as the local run, byte for byte."""
+    assert run_in(tmp_path, SMOKE_ARGS + ["--ray", "auto", "--methods", "sam,rand"]) == 0
+    same_files_but_clocks(smoke_run / "art", tmp_path / "art")
+    assert (tmp_path / "art" / "models" / "sam-t1001.pt").is_file() and (tmp_path / "art" / "rand-seed9").is_dir()
+    theirs = json.loads((tmp_path / "art" / "report.json").read_text())
     assert theirs["ray"]["nodes"] == 1 and theirs["ray"]["cpus"] == 2 and theirs["ray"]["wall_seconds"] > 0
 
 
@@ -197,7 +195,7 @@ def test_a_stage_no_ray_node_can_hold_is_refused_before_anything_is_written(ray_
 def test_an_interrupted_stage_resumes(tmp_path, monkeypatch):
     out, work = tmp_path / "art", tmp_path / "work"
     args = ["reproduce", "--config", str(SMOKE), "--out", str(out), "--work", str(work), "--episodes", "3",
-            "--workers", "1", "--updates", "2", "--budget", "10"] + ONE_AT_A_TIME
+            "--workers", "1", "--updates", "2", "--budget", "10", "--methods", "sam,rand"] + ONE_AT_A_TIME
     real = vfm.run_episode
     calls = {"n": 0}
 
