@@ -3090,7 +3090,8 @@ class Metric:
     null_as: float  # an episode whose field is null (PE of one of 1 m or less): NaN leaves it out
     name: str  # short name: claims, axes, run tables
     title: str  # heading of its table (Table 4.x, shifted worlds)
-    panel: str  # panel title in Figure 4.1 and the shifted-world figure
+    panel: str  # panel title in the shifted-world figure
+    figure: str  # panel title in Figure 4.1
     digits: int  # decimals printed
     lower_is_better: bool
     paper_table: str | None = None  # the paper's table it is (its printed values sit beside ours)
@@ -3100,15 +3101,16 @@ class Metric:
 # A table row's metrics; PE both ways (Section 4.2): the paper's tables count an episode of 1 m or
 # less as 0, its text leaves it out. A new metric is one row.
 METRIC_TABLE: dict[str, Metric] = {
-    "grer": Metric("grer", math.nan, "GRER", "GRER (lower is better)", "GRER (lower is better)", 3, True, "4.1"),
-    "ce": Metric("ce", math.nan, "CE", "CE, explored px per command (higher is better)", "CE: px per command", 1,
-                 False, "4.2"),
+    "grer": Metric("grer", math.nan, "GRER", "GRER (lower is better)", "GRER (lower is better)",
+                   "GRER (lower is better)", 3, True, "4.1"),
+    "ce": Metric("ce", math.nan, "CE", "CE, explored px per command (higher is better)", "CE: px per command",
+                 "CE (higher is better)", 1, False, "4.2"),
     "pe_tables": Metric("pe", 0.0, "PE", "PE, explored px per metre, as the paper's tables (higher is better)",
-                        "PE: px per metre", 1, False, "4.3",
+                        "PE: px per metre", "PE (higher is better)", 1, False, "4.3",
                         "PE, explored px per metre (higher is better), as the paper's tables compute it: sum over "
                         "episodes longer than 1 m / N (std counts the others as 0)"),
     "pe_text": Metric("pe", math.nan, "PE", "PE as the paper's text defines it: mean over episodes longer than 1 m",
-                      "PE, episodes > 1 m (higher is better)", 1, False),
+                      "PE: px per metre, episodes > 1 m", "PE, episodes > 1 m (higher is better)", 1, False),
 }
 TABLE_KEYS = tuple(METRIC_TABLE)
 HEADLINE_KEYS = ("grer", "ce", "pe_tables")  # what the claims, the shifted worlds and the scale study compare
@@ -3423,7 +3425,7 @@ def plot_figure_4_1(by_method: dict[str, list[dict[str, Any]]], out: Path) -> No
             if len(curves) > 1:
                 ax.fill_between(share, curves.min(axis=0), curves.max(axis=0), color=line.get_color(), alpha=0.2)
     for ax, key in zip(axes, FIGURE_KEYS):
-        ax.set(title=METRIC_TABLE[key].panel, xlabel="share of episodes (sorted by score)", ylabel=METRIC_TABLE[key].name)
+        ax.set(title=METRIC_TABLE[key].figure, xlabel="share of episodes (sorted by score)", ylabel=METRIC_TABLE[key].name)
         ax.grid(alpha=0.3)
     axes[0].legend()
     fig.suptitle("Figure 4.1: per-episode scores, each method sorted low to high; bands: lowest to highest "
