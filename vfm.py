@@ -4116,19 +4116,30 @@ def _run_gif(a: dict[str, Any]) -> None:
     render_episode(f.cfg, f(), a["seed"], 0, Path(a["gif"]))
 
 
-STAGE_KINDS: dict[str, Callable[[dict[str, Any]], Any]] = {
-    "train": _run_train,
-    "eval": _run_eval,
-    "gate": _run_gate,
-    "tables": lambda a: write_tables(_paths(a["runs"]), Path(a["out"])),
-    "gif": _run_gif,
-    "curves": lambda a: plot_training(_paths(a["runs"]), Path(a["png"])),
+@dataclass(frozen=True)
+class StageKind:
+    """What a kind of stage runs, the phase of the run its time counts in (wall_seconds), and whether
+    it gathers other stages' outputs (then it is redone when the stages it gathers change)."""
+
+    run: Callable[[dict[str, Any]], Any]
+    phase: str
+    gathers: bool = False
+
+
+STAGE_KINDS: dict[str, StageKind] = {
+    "train": StageKind(_run_train, "train"),
+    "eval": StageKind(_run_eval, "eval"),
+    "gate": StageKind(_run_gate, "eval"),
+    "tables": StageKind(lambda a: write_tables(_paths(a["runs"]), Path(a["out"])), "outputs", gathers=True),
+    "gif": StageKind(_run_gif, "outputs"),
+    "curves": StageKind(lambda a: plot_training(_paths(a["runs"]), Path(a["png"])), "outputs", gathers=True),
 }
+PHASES = ("train", "eval", "outputs")  # wall_seconds's phases, in the order a run goes through them
 
 
 def run_stage(kind: str, args: dict[str, Any]) -> None:
     """Run one stage of `reproduce` (or `paper-tables`) here."""
-    STAGE_KINDS[kind](args)
+    STAGE_KINDS[kind].run(args)
 
 
 def ray_stage_task(kind: str, args: dict[str, Any], cwd: str) -> float:
@@ -4140,7 +4151,6 @@ def ray_stage_task(kind: str, args: dict[str, Any], cwd: str) -> float:
     return time.perf_counter() - t
 
 
-STAGE_PHASES = {"train": "train", "gate": "eval", "eval": "eval", "tables": "outputs", "gif": "outputs", "curves": "outputs"}
 TRAINING_RECORDS = ("train.jsonl", "config.toml", "validation.jsonl", "selected.json")  # what ships of a run
 
 
@@ -4271,7 +4281,6 @@ def paper_tables_cmd(
     out_console.print(f"wrote {out / 'tables.md'}, {out / 'tables.csv'}, {out / 'figure-4-1.png'}")
 
 
-GATHERING_KINDS = ("tables", "curves")  # stages that gather other stages' outputs (the evaluations, the trainings)
 
 
 def read_ledger(out: Path) -> dict[str, Any] | None:
@@ -4308,11 +4317,11 @@ class Reproduction:
         earlier = self.report["stages"]  # the ledger lists the stages in the local run's order, however they run
         self.report["stages"] = {s.name: earlier.get(s.name, {"done": False, "seconds": 0.0}) for s in stages}
         self.report["stages"].update((n, e) for n, e in earlier.items() if n not in self.report["stages"])
-        self.gathers = {s.name: list(s.needs) for s in stages if s.kind in GATHERING_KINDS}
+        self.gathers = {s.name: list(s.needs) for s in stages if STAGE_KINDS[s.kind].gathers}
         for name, needs in self.gathers.items():  # a stage that gathers others' outputs is redone when they change
             if self.report["stages"][name].get("needs") != needs:
                 self.report["stages"][name]["done"] = False
-        self.phase_of = {s.name: STAGE_PHASES[s.kind] for s in stages}
+        self.phase_of = {s.name: STAGE_KINDS[s.kind].phase for s in stages}
         self.wall_before = dict(self.report.get("wall_seconds", {}))  # earlier invocations' wall-clock
         self.started = time.perf_counter()
         self.spans: list[tuple[str, float, float]] = []  # (phase, start, end): this invocation's stages
@@ -4357,7 +4366,7 @@ class Reproduction:
         not the stages' own seconds."""
         now = time.perf_counter()
         wall = {"total": now - self.started}
-        for phase in dict.fromkeys(STAGE_PHASES.values()):
+        for phase in PHASES:
             spans = sorted((a, b) for p, a, b in self.spans if p == phase)
             covered, reach = 0.0, -math.inf
             for a, b in spans:  # the union of the phase's stage spans
@@ -4380,16 +4389,6 @@ class Reproduction:
             if self.done(s.name):
                 err.print(f"[done] {s.name}", markup=False)
         return [s for s in stages if not self.done(s.name)]
-
-    def run_here(self, s: Stage) -> None:
-        """Run a stage in this process."""
-        err.rule(s.name)
-        t, finished = time.perf_counter(), False
-        try:
-            run_stage(s.kind, s.args)
-            finished = True
-        finally:
-            self.record(s.name, time.perf_counter() - t, finished)
 
     @property
     def total_s(self) -> float:
@@ -4505,44 +4504,6 @@ class StageBoard:
         return table
 
 
-def run_side_by_side(stages: list[Stage], report: Reproduction, cores: int, logs: Path) -> None:
-    """Run the stages not done, each in a child process once the stages it needs are done, as many
-    at once as their CPUs fit in `cores` (first in ledger order, then any later one that fits; one
-    that needs more than `cores` runs alone). Each stage's files depend only on its arguments, so
-    the artifacts are those of a one-at-a-time run. A failed stage stops the others (they keep
-    what they finished) and the run, with its error."""
-    import queue
-    todo, running, lines = report.pending(stages), [], queue.Queue()
-    takes = lambda s: min(s.cpus, cores)  # noqa: E731  (a stage bigger than the machine runs alone)
-    with StageBoard() as board:
-        try:
-            while todo or running:
-                free = cores - sum(takes(p.stage) for p in running)
-                for s in report.ready(todo, running):
-                    if takes(s) <= free:
-                        running.append(StageProcess(s, logs / f"{s.name.replace(' ', '-')}.log", lines))
-                        todo.remove(s)
-                        free -= takes(s)
-                        board.started(s.name)
-                _show_lines(board, lines, wait_s=0.25)
-                for p in [p for p in running if p.proc.poll() is not None]:
-                    p.reader.join()
-                    _show_lines(board, lines)
-                    running.remove(p)
-                    ok = p.proc.returncode == 0
-                    report.record(p.stage.name, p.seconds, ok)
-                    board.ended(p.stage.name, p.seconds, ok)
-                    if not ok:
-                        raise KitError(f"stage '{p.stage.name}' failed ({p.last or f'exit code {p.proc.returncode}'}); "
-                                       f"its output: {p.log}; rerun to resume")
-        except BaseException as exc:  # Ctrl-C, SIGTERM or a failed stage: the others stop cleanly
-            sig = signal.SIGINT if isinstance(exc, KeyboardInterrupt) else signal.SIGTERM
-            for p in running:
-                p.stop(sig)
-                report.record(p.stage.name, p.seconds, False)
-            raise
-
-
 def _show_lines(board: StageBoard, lines: Any, wait_s: float = 0.0) -> None:
     """Show the stages' output lines queued so far (waiting up to wait_s for the first one)."""
     import queue
@@ -4598,48 +4559,152 @@ def ray_capacity(ray: Any, stages: list[Stage], address: str) -> dict[str, Any]:
             "gpus": sum(n["Resources"].get("GPU", 0.0) for n in nodes)}
 
 
-def run_on_ray(ray: Any, stages: list[Stage], report: Reproduction, info: dict[str, Any]) -> None:
-    """Submit every stage not done as a Ray task once the stages it needs are done; record each in
-    the ledger as it finishes. A failed task cancels the rest and stops the run with its error."""
-    import vfm as kit  # the kit as an importable module (this may be __main__): tasks go by reference
-    task = ray.remote(kit.ray_stage_task)
-    env = {"env_vars": {"PYTHONPATH": os.pathsep.join(filter(None, [str(KIT_DIR), os.environ.get("PYTHONPATH")]))}}
-    t0, cwd = time.perf_counter(), os.getcwd()
-    todo = report.pending(stages)
-    running: dict[Any, Stage] = {}
-    while todo or running:
-        for s in report.ready(todo, running):
-            ref = task.options(num_cpus=s.cpus, num_gpus=s.gpus, runtime_env=env).remote(s.kind, s.args, cwd)
-            running[ref] = s
-            todo.remove(s)
-            err.print(f"[ray] started {s.name} ({s.cpus} CPUs, {s.gpus:g} GPUs)", markup=False)
-        (ref,), _ = ray.wait(list(running), num_returns=1)
-        s = running.pop(ref)
+class Executor:
+    """Where run_stages runs stages: has_room (for one more beside those running), start, finished
+    (the stages that ended since: stage, seconds, why it failed) and stop (on an error: the stages
+    cut short, with their seconds)."""
+
+    def __enter__(self) -> "Executor":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        pass
+
+    def has_room(self, s: Stage, running: list[Stage]) -> bool:
+        return True
+
+
+class InProcess(Executor):
+    """The executor of `--cores 1`: one stage at a time, in this process (a stage's own error
+    propagates as it is)."""
+
+    def __init__(self) -> None:
+        self.ended: list[tuple[Stage, float | None, str | None]] = []
+        self.current: tuple[Stage, float] | None = None
+
+    def has_room(self, s: Stage, running: list[Stage]) -> bool:
+        return not running
+
+    def start(self, s: Stage) -> None:
+        err.rule(s.name)
+        self.current = (s, time.perf_counter())
+        run_stage(s.kind, s.args)
+        self.ended.append((s, time.perf_counter() - self.current[1], None))
+        self.current = None
+
+    def finished(self) -> list[tuple[Stage, float | None, str | None]]:
+        ended, self.ended = self.ended, []
+        return ended
+
+    def stop(self, exc: BaseException) -> list[tuple[Stage, float]]:
+        """The stage that raised, with its seconds, to be recorded as not done."""
+        return [(self.current[0], time.perf_counter() - self.current[1])] if self.current else []
+
+
+class ChildProcesses(Executor):
+    """The executor of `--cores N`: each stage in a child process (StageProcess), as many at once
+    as their CPUs fit in the cores (a stage bigger than the machine runs alone), their output on a
+    StageBoard and in LOGS/NAME.log."""
+
+    def __init__(self, cores: int, logs: Path):
+        import queue
+        self.cores, self.logs, self.lines, self.procs = cores, logs, queue.Queue(), []
+        self.board = StageBoard()
+
+    def __enter__(self) -> "ChildProcesses":
+        self.board.__enter__()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.board.__exit__(*exc)
+
+    def has_room(self, s: Stage, running: list[Stage]) -> bool:
+        return sum(min(r.cpus, self.cores) for r in running) + min(s.cpus, self.cores) <= self.cores
+
+    def start(self, s: Stage) -> None:
+        self.procs.append(StageProcess(s, self.logs / f"{s.name.replace(' ', '-')}.log", self.lines))
+        self.board.started(s.name)
+
+    def finished(self) -> list[tuple[Stage, float | None, str | None]]:
+        _show_lines(self.board, self.lines, wait_s=0.25)
+        ended = []
+        for p in [p for p in self.procs if p.proc.poll() is not None]:
+            p.reader.join()
+            _show_lines(self.board, self.lines)
+            self.procs.remove(p)
+            ok = p.proc.returncode == 0
+            self.board.ended(p.stage.name, p.seconds, ok)
+            why = f" ({p.last or f'exit code {p.proc.returncode}'}); its output: {p.log}"
+            ended.append((p.stage, p.seconds, None if ok else why))
+        return ended
+
+    def stop(self, exc: BaseException) -> list[tuple[Stage, float]]:
+        """Ctrl-C, SIGTERM or a failed stage: the others stop cleanly, keeping what they finished."""
+        sig = signal.SIGINT if isinstance(exc, KeyboardInterrupt) else signal.SIGTERM
+        for p in self.procs:
+            p.stop(sig)
+        return [(p.stage, p.seconds) for p in self.procs]
+
+
+class RayTasks(Executor):
+    """The executor of `--ray`: each stage a Ray task on the CPUs and GPUs it declares, started as
+    soon as its needs are done (Ray places it); a failed task cancels the rest."""
+
+    def __init__(self, ray: Any):
+        import vfm as kit  # the kit as an importable module (this may be __main__): tasks go by reference
+        self.ray, self.task, self.running = ray, ray.remote(kit.ray_stage_task), {}
+        pythonpath = os.pathsep.join(filter(None, [str(KIT_DIR), os.environ.get("PYTHONPATH")]))
+        self.env, self.cwd = {"env_vars": {"PYTHONPATH": pythonpath}}, os.getcwd()
+
+    def start(self, s: Stage) -> None:
+        ref = self.task.options(num_cpus=s.cpus, num_gpus=s.gpus, runtime_env=self.env).remote(s.kind, s.args, self.cwd)
+        self.running[ref] = s
+        err.print(f"[ray] started {s.name} ({s.cpus} CPUs, {s.gpus:g} GPUs)", markup=False)
+
+    def finished(self) -> list[tuple[Stage, float | None, str | None]]:
+        (ref,), _ = self.ray.wait(list(self.running), num_returns=1)
+        s = self.running.pop(ref)
         try:
-            seconds = ray.get(ref)
+            seconds = self.ray.get(ref)
         except Exception as exc:
-            for other in running:
-                ray.cancel(other, force=True)
             cause = getattr(exc, "cause", None)  # the task's own exception, when Ray has it
             lines = _error_lines(cause if cause is not None else exc)
-            first = lines[0] if cause is not None else lines[-1]  # (else a traceback ends with the error)
-            raise KitError(f"stage '{s.name}' failed on Ray: {first}; rerun to resume") from None
-        report.record(s.name, seconds)
+            return [(s, None, f" on Ray: {lines[0] if cause is not None else lines[-1]}")]  # (a traceback ends with it)
         err.print(f"[ray] done {s.name} in {seconds:.1f} s", markup=False)
-    report.report["ray"] = {**info, "wall_seconds": round(time.perf_counter() - t0, 2)}
+        return [(s, seconds, None)]
+
+    def stop(self, exc: BaseException) -> list[tuple[Stage, float]]:
+        """Cancel the tasks still running (Ray keeps no state of theirs to record)."""
+        for ref in self.running:
+            self.ray.cancel(ref, force=True)
+        return []
 
 
-def run_stages(stages: list[Stage], report: Reproduction, cores: int, logs: Path, ray: Any = None,
-               info: dict[str, Any] | None = None) -> None:
-    """Run the stages reproduce still needs: as Ray tasks (a connected `ray`), one at a time here
-    (cores 1), or side by side in child processes (their logs in `logs`)."""
-    if ray is not None:
-        run_on_ray(ray, stages, report, info)
-    elif cores == 1:
-        for s in report.pending(stages):
-            report.run_here(s)
-    else:
-        run_side_by_side(stages, report, cores, logs)
+def run_stages(stages: list[Stage], report: Reproduction, executor: Executor) -> None:
+    """The one scheduler: start each stage not done once the stages it needs are done and the
+    executor has room for it (first in ledger order), and record each in the ledger as it ends.
+    Each stage's files depend only on its arguments, so the artifacts are those of a one-at-a-time
+    run whatever the executor. A failed stage stops the others (they keep what they finished) and
+    the run, with its error."""
+    todo, running = report.pending(stages), []
+    with executor:
+        try:
+            while todo or running:
+                for s in report.ready(todo, running):
+                    if executor.has_room(s, running):
+                        todo.remove(s)
+                        running.append(s)
+                        executor.start(s)
+                for s, seconds, failure in executor.finished():  # (seconds None: nothing to record)
+                    running.remove(s)
+                    if seconds is not None:
+                        report.record(s.name, seconds, failure is None)
+                    if failure is not None:
+                        raise KitError(f"stage '{s.name}' failed{failure}; rerun to resume")
+        except BaseException as exc:
+            for s, seconds in executor.stop(exc):
+                report.record(s.name, seconds, False)
+            raise
 
 
 @app.command("reproduce")
@@ -4686,7 +4751,11 @@ def reproduce_cmd(
         info = ray_capacity(ray, stages, ray_address)
     with hold_run_dir(out):
         report = Reproduction(out, config, stages, cores if ray is None else None)
-        run_stages(stages, report, cores, work / "logs", ray, info)
+        t0 = time.perf_counter()
+        run_stages(stages, report, RayTasks(ray) if ray else InProcess() if cores == 1 else
+                   ChildProcesses(cores, work / "logs"))
+        if ray is not None:
+            report.report["ray"] = {**info, "wall_seconds": round(time.perf_counter() - t0, 2)}
         report.finish(cfgs)
     out_console.print((out / "tables.md").read_text(), markup=False, highlight=False)
     wall = report.report["wall_seconds"]["total"]
