@@ -214,6 +214,34 @@ class Config:
         return LOCAL_PX * LOCAL_PX if self.action == "spatial" else self.steering_directions
 
 
+# Each field's role, so that the checks of provenance and of a checkpoint's fit derive from it:
+# "name" says what records and tables call a run; "run" tells apart the runs of one profile; "network"
+# shapes the Q-network a checkpoint holds; "world" the rooms and the sensor; "method" what the agent
+# does and is rewarded for; "training" how a model is learned and chosen; "pipeline" only which runs
+# are made, where and how they are checked (never what a run learns or plays, but for the float bytes
+# that the thread count and the device give).
+FIELD_ROLES: dict[str, tuple[str, ...]] = {
+    "name": ("method", "label"),
+    "run": ("train_seed",),
+    "network": ("use_vfm", "action", "net_width", "net_input_px", "head_leak"),
+    "world": ("room_size_m", "obstacles_min", "obstacles_max", "obstacle_size_m", "obstacle_gap_m", "target_size_m",
+              "min_target_distance_m", "sensor_range_m", "sensor_fov_deg", "sensor_rays", "scan_every_m",
+              "scan_every_deg"),
+    "method": ("steering_directions", "steering_step_m", "penalty", "collision_penalty", "idle_is_no_movement",
+               "mask_idle", "command_budget", "train_command_budget", "policy", "eval_epsilon"),
+    "training": ("precision", "total_updates", "learning_starts", "replay_size", "batch_size", "lr", "momentum",
+                 "weight_decay", "grad_clip", "gamma", "discount_by", "gamma_distance_m", "target_update", "eps_start",
+                 "eps_end", "eps_steps", "reward_scale", "checkpoint_every", "log_every", "qmap_every", "select_every",
+                 "select_seed", "select_episodes", "select_criterion"),
+    "pipeline": ("shift", "device", "train_threads", "train_seeds", "gate_episodes"),
+}
+
+
+def fields_of(*roles: str) -> tuple[str, ...]:
+    """The config fields of these roles (FIELD_ROLES)."""
+    return tuple(k for r in roles for k in FIELD_ROLES[r])
+
+
 def _finite_number(v: Any) -> bool:
     """A real number (not a bool), finite."""
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
@@ -2058,15 +2086,17 @@ def build_qnet(cfg: Config) -> QNet:
     return QNet(cfg.channels, cfg.n_actions, cfg.net_width, cfg.head_leak)
 
 
+# What a checkpoint's meta says beside its method and training run (provenance: said, not matched): the
+# network fields (FIELD_ROLES) and the sizes they give, which must match; in the order always saved.
+META_NETWORK = ("use_vfm", "action", "channels", "n_actions", "net_width", "net_input_px", "head_leak")
+
+
 def net_meta(cfg: Config) -> dict[str, Any]:
     """What a checkpoint must match to be loaded into a config's network."""
-    return {"kit": "vfm", "format": QNET_FORMAT, "method": cfg.method, "use_vfm": cfg.use_vfm,
-            "action": cfg.action, "channels": cfg.channels, "n_actions": cfg.n_actions,
-            "net_width": cfg.net_width, "net_input_px": cfg.net_input_px, "head_leak": cfg.head_leak,
-            "train_seed": cfg.train_seed}
+    return {"kit": "vfm", "format": QNET_FORMAT, "method": cfg.method,
+            **{k: getattr(cfg, k) for k in META_NETWORK}, "train_seed": cfg.train_seed}
 
 
-META_PROVENANCE = ("method", "train_seed")  # said by a checkpoint's meta, not required to match
 META_DEFAULTS = {"head_leak": 0.0}  # what a checkpoint saved before the field existed was made with
 
 
@@ -2160,7 +2190,7 @@ def load_checkpoint_file(path: Path) -> dict[str, Any]:
 def meta_mismatch(meta: dict[str, Any], cfg: Config) -> list[str]:
     """The fields of net_meta in which a checkpoint's network differs from the one a config builds."""
     want = net_meta(cfg)
-    return [k for k in want if k not in META_PROVENANCE and meta.get(k, META_DEFAULTS.get(k)) != want[k]]
+    return [k for k in META_NETWORK if meta.get(k, META_DEFAULTS.get(k)) != want[k]]
 
 
 def check_meta(path: Path, meta: dict[str, Any], cfg: Config) -> None:
@@ -3725,9 +3755,6 @@ def _config(config: Path | None, method: str, budget: int | None = None, device:
     return load_config(config, method, overrides, run_config)
 
 
-RUN_PROVENANCE = ("train_seed",)  # fields in which the runs of one profile differ
-
-
 def _model_config(config: Path | None, method: str, models: list[Path], budget: int | None = None,
                   device: str | None = None, sets: list[str] = ()) -> Config:
     """--config when given; else the profile the models were trained with (model_profile), said in
@@ -3738,7 +3765,7 @@ def _model_config(config: Path | None, method: str, models: list[Path], budget: 
     cfg = _config(profiles[0], method, budget, device, sets, run_config=True)
     for model, profile in zip(models[1:], profiles[1:]):
         other = None if profile is None else _config(profile, method, budget, device, sets, run_config=True)
-        if other is None or dataclasses.replace(other, **{k: getattr(cfg, k) for k in RUN_PROVENANCE}) != cfg:
+        if other is None or dataclasses.replace(other, **{k: getattr(cfg, k) for k in fields_of("run")}) != cfg:
             raise KitError(f"{model} was not trained with the profile of {models[0]} ({profiles[0]}); "
                            "pass --config")
     err.print(f"no --config: using {profiles[0]}, the config {models[0]} was trained with")
@@ -4939,7 +4966,6 @@ SCALE_METHODS = ("sam-vfm-sig", "sam-vfm", "sam")  # the methods of claims 1 and
 SCALE_PAIRS = (("sam-vfm-sig", "sam-vfm"), ("sam-vfm-sig", "sam"), ("sam-vfm", "sam"))
 SCALE_BASELINES = ("rand", "frontier")  # independent of the network: the base point's records serve every point
 SCALE_POINTS = ("S0=artifacts", "S1=artifacts/scale/S1", "S2=artifacts/scale/S2")
-NOT_DESIGN_FIELDS = ("method", "label", "train_seed", "train_seeds", "train_threads", "device")  # not what a point changes
 
 
 @dataclass
@@ -4988,7 +5014,8 @@ def load_point(name: str, folder: Path, seed: int) -> ScalePoint:
 def config_changes(cfg: Config, base: Config) -> list[str]:
     """The design fields in which a point's training config differs from the base point's."""
     a, b = dataclasses.asdict(base), dataclasses.asdict(cfg)
-    return [f"{k} {a[k]} -> {b[k]}" for k in a if a[k] != b[k] and k not in NOT_DESIGN_FIELDS]
+    same = fields_of("name", "run", "pipeline")  # not what a point changes
+    return [f"{k} {a[k]} -> {b[k]}" for k in a if a[k] != b[k] and k not in same]
 
 
 def point_health(p: ScalePoint) -> list[dict[str, Any]]:

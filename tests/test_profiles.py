@@ -113,3 +113,24 @@ def test_the_model_profile_is_found_where_the_kit_keeps_it(tmp_path):
     (art / "training" / "sam-t1003" / "config.toml").write_text("x")
     assert vfm.model_profile(art / "models" / "sam-t1003.pt") == art / "training" / "sam-t1003" / "config.toml"
     assert vfm.model_profile(art / "models" / "sam-t1004.pt") is None
+
+
+def test_every_config_field_has_one_role_and_the_checks_follow_the_roles():
+    """Which fields name a run, shape its network, its world, its method, its training or only the
+    pipeline: a checkpoint fits a config that differs from its own in anything but the network, and a
+    scale point's design lists no name, run or pipeline field."""
+    roles = [k for fields in vfm.FIELD_ROLES.values() for k in fields]
+    assert sorted(roles) == sorted(f.name for f in vfm.dataclasses.fields(vfm.Config))  # each field once
+    assert set(vfm.META_NETWORK) == set(vfm.fields_of("network")) | {"channels", "n_actions"}
+    base = vfm.load_config(ROOT / "configs" / "cpu.toml", "sam")
+    meta = vfm.net_meta(base)
+    for name in vfm.fields_of("name", "run", "world", "method", "training", "pipeline"):
+        value = getattr(base, name)
+        change = {bool: lambda v: not v, int: lambda v: v + 1, float: lambda v: v * 2}.get(type(value))
+        if change is not None:  # (the str fields have choices; the network's are checked below)
+            assert vfm.meta_mismatch(meta, vfm.dataclasses.replace(base, **{name: change(value)})) == [], name
+    assert vfm.meta_mismatch(meta, vfm.dataclasses.replace(base, net_width=32)) == ["net_width"]
+    assert vfm.meta_mismatch(meta, vfm.dataclasses.replace(base, use_vfm=True)) == ["use_vfm", "channels"]
+    moved = vfm.dataclasses.replace(base, train_seeds=5, gate_episodes=7, train_threads=2, shift="dense",
+                                    train_seed=1003, label="x", total_updates=9)
+    assert vfm.config_changes(moved, base) == ["total_updates 2000 -> 9"]
