@@ -3058,12 +3058,14 @@ def _worker_episode(job: tuple[int, int]) -> dict[str, Any]:
 
 def evaluate(factories: list["PolicyFactory"], seed: int, episodes: int, out: Path,
              on_episode: Callable[[dict[str, Any]], None] | None = None, workers: int = 1,
-             done: list[dict[str, Any]] | None = None) -> list[dict[str, Any]]:
+             on_start: Callable[[int], None] | None = None) -> list[dict[str, Any]]:
     """Evaluate rooms 0..episodes-1 of `seed` for each model in turn into out/episodes.jsonl (one line
     per episode, flushed), resumable. With workers > 1 episodes run in parallel processes and are
-    written in order: the same file. `done`: what prepare_run_dir() already returned for `out`."""
+    written in order: the same file. on_start(n): the records already there, before the first room."""
     with hold_run_dir(out):
-        records = list(done) if done is not None else prepare_run_dir(out, factories, seed, episodes)
+        records = prepare_run_dir(out, factories, seed, episodes)
+        if on_start is not None:
+            on_start(len(records))
         for part, factory in enumerate(factories):
             have = sum(expected_room(i, len(factories), episodes)[0] == part for i in range(len(records)))
             _play_rooms(factory, [(seed, i) for i in range(have, episodes)], out, records, on_episode, workers)
@@ -3795,22 +3797,19 @@ def _progress_bar() -> Progress:
 def _evaluate_with_progress(factories: list[PolicyFactory], seed: int, episodes: int, out: Path,
                             workers: int) -> list[dict[str, Any]]:
     """evaluate() with a rich progress bar, or plain lines every 10% when stderr is no terminal."""
-    with hold_run_dir(out):
-        return _evaluate_held(factories, seed, episodes, out, workers)
-
-
-def _evaluate_held(factories: list[PolicyFactory], seed: int, episodes: int, out: Path,
-                   workers: int) -> list[dict[str, Any]]:
     interactive, cfg = err.is_terminal, factories[0].cfg
-    prior = prepare_run_dir(out, factories, seed, episodes)
     total = episodes * len(factories)
-    done = min(len(prior), total)
-    if done:
-        err.print(f"resuming {out}: {done} of {total} episode(s) already done")
     with _progress_bar() as progress:
         task = progress.add_task(f"eval {cfg.label} ({workers} worker(s), {EVAL_THREADS} torch thread each)",
-                                 total=total, completed=done, note="")
-        t0, count = time.perf_counter(), [done, done]  # started at, done now
+                                 total=total, note="")
+        t0, count = [time.perf_counter()], [0, 0]  # started at; done at the start, done now
+
+        def on_start(prior: int) -> None:
+            done = min(prior, total)
+            if done:
+                err.print(f"resuming {out}: {done} of {total} episode(s) already done")
+            progress.update(task, completed=done)
+            t0[0], count[:] = time.perf_counter(), [done, done]
 
         def on_episode(rec: dict[str, Any]) -> None:
             model = "" if rec.get("train_seed") is None else f" (t{rec['train_seed']})"
@@ -3818,10 +3817,10 @@ def _evaluate_held(factories: list[PolicyFactory], seed: int, episodes: int, out
             progress.update(task, advance=1, note=last)
             count[1] += 1
             if not interactive and (count[1] == total or count[1] % max(total // 10, 1) == 0):
-                rate = (count[1] - count[0]) / max(time.perf_counter() - t0, 1e-9)
+                rate = (count[1] - count[0]) / max(time.perf_counter() - t0[0], 1e-9)
                 err.print(f"eval {cfg.label}: {count[1]}/{total} episodes, {rate:.2f} episodes/s, {last}")
 
-        return evaluate(factories, seed, episodes, out, on_episode, workers, prior)
+        return evaluate(factories, seed, episodes, out, on_episode, workers, on_start)
 
 
 @app.command("eval")
@@ -3883,55 +3882,54 @@ def _raise_terminated(signum: int, frame: Any) -> None:
     raise Terminated
 
 
+def _train_log(cfg: Config, progress: Progress, task: Any) -> Callable[[dict[str, Any]], None]:
+    """A training's on_log: its progress bar (a plain line per log when stderr is no terminal)."""
+    total_steps, interactive = cfg.learning_starts + cfg.total_updates, err.is_terminal
+
+    def on_log(info: dict[str, Any]) -> None:
+        loss = "-" if info["loss"] is None else f"{info['loss']:.4g}"
+        health = info.get("health")
+        alive = "" if health is None else (f"  Q spread {health['q_spread']:.3g}"
+                                           + ("" if health["healthy"] else " [bold red]UNHEALTHY[/]"))
+        text = (f"eps {info['epsilon']:.2f}  loss {loss}{alive}  episodes {info['episode']}  "
+                f"{info['steps_per_s']:.2f} steps/s")
+        progress.update(task, completed=info["step"], note=text)
+        if not interactive:
+            err.print(f"train {cfg.label}: step {info['step']}/{total_steps}, updates {info['updates']}, {text}")
+    return on_log
+
+
 def _train_with_progress(cfg: Config, out: Path, workers: int = 2) -> dict[str, Any]:
-    """train() with a rich progress bar (plain lines when stderr is no terminal); Ctrl-C or SIGTERM
-    during the loop saves a checkpoint at the current update and exits 130 or 143."""
-    with hold_run_dir(out):
-        return _train_held(cfg, out, workers)
+    """train() with a rich progress bar; Ctrl-C or SIGTERM during the loop saves a checkpoint at the
+    current update and exits 130 or 143; then the model to ship is chosen (select_model)."""
+    with hold_run_dir(out):  # the loop and the choice after it, under one holder
+        if (out / "checkpoint.pt").exists():
+            err.print(f"resuming {out} from its checkpoint")
+        stop: dict[str, int | None] = {"signal": None}
 
+        def on_signal(signum: int, frame: Any) -> None:  # the loop sees it between steps, then saves
+            stop["signal"] = signum
 
-def _train_held(cfg: Config, out: Path, workers: int) -> dict[str, Any]:
-    if (out / "checkpoint.pt").exists():
-        err.print(f"resuming {out} from its checkpoint")
-    stop: dict[str, int | None] = {"signal": None}
-
-    def on_signal(signum: int, frame: Any) -> None:  # the loop sees it between steps, then saves
-        stop["signal"] = signum
-
-    previous = {sig: signal.signal(sig, on_signal) for sig in STOP_SIGNALS}
-    total_steps = cfg.learning_starts + cfg.total_updates
-    interactive = err.is_terminal
-    try:
-        with _progress_bar() as progress:
-            task = progress.add_task(f"train {cfg.label} ({pick_device(cfg.device).type}, {cfg.train_threads} threads)",
-                                     total=total_steps, note="")
-
-            def on_log(info: dict[str, Any]) -> None:
-                loss = "-" if info["loss"] is None else f"{info['loss']:.4g}"
-                health = info.get("health")
-                alive = "" if health is None else (f"  Q spread {health['q_spread']:.3g}"
-                                                   + ("" if health["healthy"] else " [bold red]UNHEALTHY[/]"))
-                text = (f"eps {info['epsilon']:.2f}  loss {loss}{alive}  episodes {info['episode']}  "
-                        f"{info['steps_per_s']:.2f} steps/s")
-                progress.update(task, completed=info["step"], note=text)
-                if not interactive:
-                    err.print(f"train {cfg.label}: step {info['step']}/{total_steps}, "
-                              f"updates {info['updates']}, {text}")
-
-            result = train(cfg, out, on_log, stop=lambda updates: stop["signal"] is not None, select=False)
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    if result["status"] == "interrupted":
-        err.print(f"interrupted at update {result['updates']}: checkpoint saved in {out}; "
-                  "rerun the same command to resume")
-        raise typer.Exit(128 + stop["signal"])  # 130 or 143, as a shell reports a death by that signal
-    # validation: its records are whole lines, so a signal here may simply unwind (rerun resumes it)
-    sel = result["selected"] = select_model(cfg, out, workers)
-    err.print(f"shipped the model at {sel['updates']} updates ({cfg.select_criterion} on {sel['episodes']} rooms "
-              f"of seed {sel['seed']}): GRER {sel['grer']:.3f}, {sel['failures']} failed, "
-              f"Q spread {sel['q_spread']:.3g}; see {out / 'validation.jsonl'}")
-    return result
+        previous = {sig: signal.signal(sig, on_signal) for sig in STOP_SIGNALS}
+        try:
+            with _progress_bar() as progress:
+                task = progress.add_task(f"train {cfg.label} ({pick_device(cfg.device).type}, {cfg.train_threads} "
+                                         "threads)", total=cfg.learning_starts + cfg.total_updates, note="")
+                result = train(cfg, out, _train_log(cfg, progress, task),
+                               stop=lambda updates: stop["signal"] is not None, select=False)
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+        if result["status"] == "interrupted":
+            err.print(f"interrupted at update {result['updates']}: checkpoint saved in {out}; "
+                      "rerun the same command to resume")
+            raise typer.Exit(128 + stop["signal"])  # 130 or 143, as a shell reports a death by that signal
+        # validation: its records are whole lines, so a signal here may simply unwind (rerun resumes it)
+        sel = result["selected"] = select_model(cfg, out, workers)
+        err.print(f"shipped the model at {sel['updates']} updates ({cfg.select_criterion} on {sel['episodes']} rooms "
+                  f"of seed {sel['seed']}): GRER {sel['grer']:.3f}, {sel['failures']} failed, "
+                  f"Q spread {sel['q_spread']:.3g}; see {out / 'validation.jsonl'}")
+        return result
 
 
 @app.command("train")

@@ -22,7 +22,8 @@ def bash_commands(heading: str) -> list[str]:
 
 
 def at_smoke_scale(command: str, folder: Path) -> list[str]:
-    """A README command with the smoke profile for the cpu one, 2 rooms for 20, runs/ under `folder`."""
+    """A README command with the smoke profile for the cpu one, 2 rooms for 20, 20 updates for a
+    training's 200, runs/ under `folder`."""
     args = shlex.split(command)
     assert args[:2] == [".venv/bin/python", "vfm.py"], command
     out = [sys.executable, str(ROOT / "vfm.py")]
@@ -34,7 +35,7 @@ def at_smoke_scale(command: str, folder: Path) -> list[str]:
         elif before == "-n":
             arg = "2"
         out.append(arg)
-    return out
+    return out + (["--updates", "20"] if args[2] == "train" else [])
 
 
 def test_the_ablation_example_runs_as_written_at_smoke_scale(tmp_path):
