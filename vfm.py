@@ -1596,6 +1596,100 @@ ENV_ID = "vfm/Explore-v0"  # gym.make(ENV_ID, method=..., config=..., overrides=
 RENDER_FPS = 8  # rgb_array frames per second (the GIFs show a frame for 120 ms)
 
 
+class Drive:
+    """One command's motion in an env's world: turn on the spot to face each waypoint, then drive to
+    it, in checked increments, scanning on the way (env.scan); it stops at a contact (backing off a
+    bump) or when the target is seen."""
+
+    def __init__(self, env: "VfmEnv"):
+        self.env, self.world, self.maps, self.cfg = env, env.world, env.maps, env.cfg
+
+    def __call__(self, waypoints: list[np.ndarray], face: np.ndarray | None) -> Motion:
+        """Turn-then-drive along a command's waypoints, scanning on the way, stopping on contact."""
+        m = Motion()
+        for wp in waypoints:
+            delta = wp - self.world.xy
+            if np.hypot(*delta) < 1e-9:
+                continue
+            if not self._turn_to(math.atan2(delta[1], delta[0]), m) or not self._drive_to(wp, m):
+                break
+        else:
+            if face is not None and np.hypot(*(face - self.world.xy)) > 1e-9:
+                d = face - self.world.xy
+                self._turn_to(math.atan2(d[1], d[0]), m)
+        if not m.found and not m.scanned_here:
+            m.found = self.env.scan()  # every action ends with a scan
+        return m
+
+    def _turn_to(self, target_yaw: float, m: Motion) -> bool:
+        """Turn on the spot in checked increments; False when it collided or found the target."""
+        xy, start = self.world.xy, self.world.yaw
+        delta = turn_angle(start, target_yaw)
+        n = int(math.ceil(abs(math.degrees(delta)) / TURN_STEP_DEG))
+        poses = [(xy, start + delta * k / n) for k in range(1, n + 1)]
+        return self._advance(poses, math.degrees(abs(delta) / n) if n else 0.0, m, away=None)
+
+    def _drive_to(self, goal: np.ndarray, m: Motion) -> bool:
+        """Drive straight in checked increments; False when it collided or found the target."""
+        start, yaw = self.world.xy.copy(), self.world.yaw
+        length = float(np.hypot(*(goal - start)))
+        n = max(int(math.ceil(length / MOVE_STEP_M)), 1)
+        poses = [(start + (goal - start) * k / n, yaw) for k in range(1, n + 1)]
+        return self._advance(poses, length / n, m, away=start - goal)
+
+    def _advance(self, poses: list[tuple[np.ndarray, float]], step: float, m: Motion,
+                 away: np.ndarray | None) -> bool:
+        """Move through poses, each `step` (degrees when turning, `away` None; metres when driving)
+        past the last, checking every one for contact and scanning before the travel since the last
+        scan exceeds its spacing. A bump while driving is perceived and backed off from (`away`).
+        False when it collided or found the target."""
+        turning = away is None
+        for xy, yaw in poses:
+            prev_xy, prev_yaw = self.world.xy.copy(), self.world.yaw
+            self.world.set_pose(xy, yaw)
+            if self.world.collides():
+                touched = None if turning else self.world.contact_points()
+                self.world.set_pose(prev_xy, prev_yaw)
+                if touched is not None:
+                    self.maps.mark_contact(touched)
+                    self._back_off(away, m)
+                m.collided = True
+                return False
+            m.scanned_here = False
+            if turning:
+                m.turned_deg += step
+                m.since_scan_deg += step
+                due = m.since_scan_deg + step > self.cfg.scan_every_deg + 1e-9  # never exceed the spacing
+            else:
+                m.moved_m += step
+                m.since_scan_m += step
+                due = m.since_scan_m + step > self.cfg.scan_every_m + 1e-9
+            if due:
+                m.since_scan_deg = 0.0
+                if not turning:
+                    m.since_scan_m = 0.0
+                m.scanned_here = True
+                if self.env.scan():
+                    m.found = True
+                    return False
+        return True
+
+    def _back_off(self, away: np.ndarray, m: Motion) -> None:
+        """After a bump, reverse (no turning) in checked steps until the robot stands outside the
+        configuration space, so the next plan starts from a pose the planner accepts."""
+        u = away / max(float(np.hypot(*away)), 1e-12)
+        backed = 0.0
+        while self.maps.blocked_at(self.world.xy) and backed < BACKOFF_MAX_M - 1e-9:
+            prev = self.world.xy.copy()
+            self.world.set_pose(prev + BACKOFF_STEP_M * u, self.world.yaw)
+            if self.world.collides():
+                self.world.set_pose(prev, self.world.yaw)
+                return
+            backed += BACKOFF_STEP_M
+            m.moved_m += BACKOFF_STEP_M
+            m.scanned_here = False
+
+
 class VfmEnv(gym.Env):
     """Gymnasium env: reset(seed=S, options={'episode': i}) gives room i of seed S."""
 
@@ -1644,7 +1738,7 @@ class VfmEnv(gym.Env):
         self.maps.reset()
         self._reset_state()
         self.trail.append(self.world.xy.copy())
-        self.found = self._scan()
+        self.found = self.scan()
         self.maps.end_action()
         self.refresh()
         return self.observation(), {"episode": self.episode, "found": self.found}
@@ -1657,7 +1751,7 @@ class VfmEnv(gym.Env):
             raise ValueError(f"action {action!r} outside {self.action_space}")
         start_xy, pose = self.world.xy.copy(), pose_key(self.world.xy, self.world.yaw)
         plan = plan_command(self.maps, self.world.xy, self.world.yaw, int(action), self.cfg)
-        motion = self._execute(*plan)
+        motion = Drive(self)(*plan)
         new_px, reseen = self.maps.end_action()
         self.commands += 1
         went_nowhere = float(np.hypot(*(self.world.xy - start_xy))) < STUCK_MOVE_M
@@ -1742,98 +1836,14 @@ class VfmEnv(gym.Env):
             values["shift"] = self.cfg.shift
         return {k: values[k] for k in RECORD_FIELDS if k in values}
 
-    def _scan(self) -> bool:
+    def scan(self) -> bool:
+        """One depth scan from the current pose into the maps; True when it saw the target."""
         dist, what, angles, origin = self.world.cast()
         self.maps.integrate_scan(dist, what, angles, origin, self.world.yaw)
         self.trail.append(self.world.xy.copy())
         if self.on_scan is not None:
             self.on_scan(self)
         return bool((what == HIT_TARGET).any())
-
-    def _execute(self, waypoints: list[np.ndarray], face: np.ndarray | None) -> Motion:
-        """Turn-then-drive along a command's waypoints, scanning on the way, stopping on contact."""
-        m = Motion()
-        for wp in waypoints:
-            delta = wp - self.world.xy
-            if np.hypot(*delta) < 1e-9:
-                continue
-            if not self._turn_to(math.atan2(delta[1], delta[0]), m) or not self._drive_to(wp, m):
-                break
-        else:
-            if face is not None and np.hypot(*(face - self.world.xy)) > 1e-9:
-                d = face - self.world.xy
-                self._turn_to(math.atan2(d[1], d[0]), m)
-        if not m.found and not m.scanned_here:
-            m.found = self._scan()  # every action ends with a scan
-        return m
-
-    def _turn_to(self, target_yaw: float, m: Motion) -> bool:
-        """Turn on the spot in checked increments; False when it collided or found the target."""
-        xy, start = self.world.xy, self.world.yaw
-        delta = turn_angle(start, target_yaw)
-        n = int(math.ceil(abs(math.degrees(delta)) / TURN_STEP_DEG))
-        poses = [(xy, start + delta * k / n) for k in range(1, n + 1)]
-        return self._advance(poses, math.degrees(abs(delta) / n) if n else 0.0, m, away=None)
-
-    def _drive_to(self, goal: np.ndarray, m: Motion) -> bool:
-        """Drive straight in checked increments; False when it collided or found the target."""
-        start, yaw = self.world.xy.copy(), self.world.yaw
-        length = float(np.hypot(*(goal - start)))
-        n = max(int(math.ceil(length / MOVE_STEP_M)), 1)
-        poses = [(start + (goal - start) * k / n, yaw) for k in range(1, n + 1)]
-        return self._advance(poses, length / n, m, away=start - goal)
-
-    def _advance(self, poses: list[tuple[np.ndarray, float]], step: float, m: Motion,
-                 away: np.ndarray | None) -> bool:
-        """Move through poses, each `step` (degrees when turning, `away` None; metres when driving)
-        past the last, checking every one for contact and scanning before the travel since the last
-        scan exceeds its spacing. A bump while driving is perceived and backed off from (`away`).
-        False when it collided or found the target."""
-        turning = away is None
-        for xy, yaw in poses:
-            prev_xy, prev_yaw = self.world.xy.copy(), self.world.yaw
-            self.world.set_pose(xy, yaw)
-            if self.world.collides():
-                touched = None if turning else self.world.contact_points()
-                self.world.set_pose(prev_xy, prev_yaw)
-                if touched is not None:
-                    self.maps.mark_contact(touched)
-                    self._back_off(away, m)
-                m.collided = True
-                return False
-            m.scanned_here = False
-            if turning:
-                m.turned_deg += step
-                m.since_scan_deg += step
-                due = m.since_scan_deg + step > self.cfg.scan_every_deg + 1e-9  # never exceed the spacing
-            else:
-                m.moved_m += step
-                m.since_scan_m += step
-                due = m.since_scan_m + step > self.cfg.scan_every_m + 1e-9
-            if due:
-                m.since_scan_deg = 0.0
-                if not turning:
-                    m.since_scan_m = 0.0
-                m.scanned_here = True
-                if self._scan():
-                    m.found = True
-                    return False
-        return True
-
-    def _back_off(self, away: np.ndarray, m: Motion) -> None:
-        """After a bump, reverse (no turning) in checked steps until the robot stands outside the
-        configuration space, so the next plan starts from a pose the planner accepts."""
-        u = away / max(float(np.hypot(*away)), 1e-12)
-        backed = 0.0
-        while self.maps.blocked_at(self.world.xy) and backed < BACKOFF_MAX_M - 1e-9:
-            prev = self.world.xy.copy()
-            self.world.set_pose(prev + BACKOFF_STEP_M * u, self.world.yaw)
-            if self.world.collides():
-                self.world.set_pose(prev, self.world.yaw)
-                return
-            backed += BACKOFF_STEP_M
-            m.moved_m += BACKOFF_STEP_M
-            m.scanned_here = False
 
 
 def make_gym_env(method: str = "sam-vfm-sig", config: str | Path | None = None,
@@ -3457,7 +3467,8 @@ def plot_figure_4_1(by_method: dict[str, list[dict[str, Any]]], out: Path) -> No
             if len(curves) > 1:
                 ax.fill_between(share, curves.min(axis=0), curves.max(axis=0), color=line.get_color(), alpha=0.2)
     for ax, key in zip(axes, FIGURE_KEYS):
-        ax.set(title=METRIC_TABLE[key].figure, xlabel="share of episodes (sorted by score)", ylabel=METRIC_TABLE[key].name)
+        metric = METRIC_TABLE[key]
+        ax.set(title=metric.figure, xlabel="share of episodes (sorted by score)", ylabel=metric.name)
         ax.grid(alpha=0.3)
     axes[0].legend()
     fig.suptitle("Figure 4.1: per-episode scores, each method sorted low to high; bands: lowest to highest "
@@ -4598,6 +4609,9 @@ class Executor:
     def has_room(self, s: Stage, running: list[Stage]) -> bool:
         return True
 
+    def finish(self, report: Reproduction) -> None:
+        """What the executor adds to the ledger once every stage is done."""
+
 
 class InProcess(Executor):
     """The executor of `--cores 1`: one stage at a time, in this process (a stage's own error
@@ -4675,9 +4689,10 @@ class RayTasks(Executor):
     """The executor of `--ray`: each stage a Ray task on the CPUs and GPUs it declares, started as
     soon as its needs are done (Ray places it); a failed task cancels the rest."""
 
-    def __init__(self, ray: Any):
+    def __init__(self, ray: Any, info: dict[str, Any]):
         import vfm as kit  # the kit as an importable module (this may be __main__): tasks go by reference
         self.ray, self.task, self.running = ray, ray.remote(kit.ray_stage_task), {}
+        self.info, self.started = info, time.perf_counter()
         pythonpath = os.pathsep.join(filter(None, [str(KIT_DIR), os.environ.get("PYTHONPATH")]))
         self.env, self.cwd = {"env_vars": {"PYTHONPATH": pythonpath}}, os.getcwd()
 
@@ -4703,6 +4718,10 @@ class RayTasks(Executor):
         for ref in self.running:
             self.ray.cancel(ref, force=True)
         return []
+
+    def finish(self, report: Reproduction) -> None:
+        """The cluster (ray_capacity) and the wall-clock time of the stages on it."""
+        report.report["ray"] = {**self.info, "wall_seconds": round(time.perf_counter() - self.started, 2)}
 
 
 def run_stages(stages: list[Stage], report: Reproduction, executor: Executor) -> None:
@@ -4730,6 +4749,7 @@ def run_stages(stages: list[Stage], report: Reproduction, executor: Executor) ->
             for s, seconds in executor.stop(exc):
                 report.record(s.name, seconds, False)
             raise
+    executor.finish(report)
 
 
 @app.command("reproduce")
@@ -4776,11 +4796,8 @@ def reproduce_cmd(
         info = ray_capacity(ray, stages, ray_address)
     with hold_run_dir(out):
         report = Reproduction(out, config, stages, cores if ray is None else None)
-        t0 = time.perf_counter()
-        run_stages(stages, report, RayTasks(ray) if ray else InProcess() if cores == 1 else
+        run_stages(stages, report, RayTasks(ray, info) if ray else InProcess() if cores == 1 else
                    ChildProcesses(cores, work / "logs"))
-        if ray is not None:
-            report.report["ray"] = {**info, "wall_seconds": round(time.perf_counter() - t0, 2)}
         report.finish(cfgs)
     out_console.print((out / "tables.md").read_text(), markup=False, highlight=False)
     wall = report.report["wall_seconds"]["total"]

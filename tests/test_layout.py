@@ -46,8 +46,8 @@ def test_the_machinery_holds_reproduce_the_gate_shifts_scale_and_bench_and_the_p
     source = (ROOT / "vfm.py").read_text()
     line = next(i for i, text in enumerate(source.splitlines(), 1) if text.startswith(DIVIDER))
     where = {name: n.lineno > line for n in ast.parse(source).body for name in defined_names(n)}
-    for name in ("reproduce_cmd", "run_stages", "ChildProcesses", "RayTasks", "gate_verdicts", "shifts_cmd", "scale_cmd",
-                 "bench_cmd", "Reproduction", "cpu_facts"):
+    for name in ("reproduce_cmd", "run_stages", "ChildProcesses", "RayTasks", "gate_verdicts", "shifts_cmd",
+                 "scale_cmd", "bench_cmd", "Reproduction", "cpu_facts"):
         assert where[name], f"{name} is machinery"
     for name in ("Config", "World", "Maps", "VfmEnv", "QNet", "Trainer", "evaluate", "write_tables",
                  "render_episode", "train_cmd", "eval_cmd", "render_cmd", "tables_cmd", "curves_cmd", "main"):

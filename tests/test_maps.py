@@ -82,7 +82,7 @@ def test_vfm_counts_action_steps_not_scans(empty_cfg):
     assert env.maps.vfm.max() == 1
     # Several scans within one action count once.
     for _ in range(3):
-        env._scan()
+        env.scan()
     new, reseen = env.maps.end_action()
     assert new == 0 and reseen.size > 700 and (reseen == 2).all()
     assert env.maps.vfm.max() == 2
