@@ -4739,12 +4739,14 @@ def run_stages(stages: list[Stage], report: Reproduction, executor: Executor) ->
                         todo.remove(s)
                         running.append(s)
                         executor.start(s)
+                failed = []
                 for s, seconds, failure in executor.finished():  # (seconds None: nothing to record)
                     running.remove(s)
-                    if seconds is not None:
+                    if seconds is not None:  # every stage that ended is recorded, done or not
                         report.record(s.name, seconds, failure is None)
-                    if failure is not None:
-                        raise KitError(f"stage '{s.name}' failed{failure}; rerun to resume")
+                    failed += [(s, failure)] if failure is not None else []
+                if failed:
+                    raise KitError(f"stage '{failed[0][0].name}' failed{failed[0][1]}; rerun to resume")
         except BaseException as exc:
             for s, seconds in executor.stop(exc):
                 report.record(s.name, seconds, False)

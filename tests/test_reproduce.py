@@ -277,3 +277,30 @@ def test_a_stuck_run_or_a_plateau_at_the_gate_stops_the_run_and_failures_alone_a
     assert [v["train_seed"] for v in verdicts] == [1000, 1001] and [v["max_stuck_streak"] for v in verdicts] == [10, 10]
     assert all(set(v) >= {"failures", "max_stuck_streak", "plateau", "loop_free", "passed"} for v in verdicts)
     assert len((tmp_path / "gate" / "sam-seed1" / "episodes.jsonl").read_text().splitlines()) == 4  # 2 rooms x 2 models
+
+class TwoAtOnce(vfm.Executor):
+    """An executor whose two stages end in the same poll, the first of them failed."""
+
+    def __init__(self):
+        self.started = []
+
+    def start(self, s):
+        self.started.append(s)
+
+    def finished(self):
+        ended = [(s, 1.0, " (boom)" if s.name == "eval a" else None) for s in self.started]
+        self.started = []
+        return ended
+
+    def stop(self, exc):
+        return []
+
+
+def test_a_stage_that_ends_beside_a_failed_one_is_recorded_done(tmp_path):
+    """The scheduler records every stage that ended before it stops the run on the failed one."""
+    stages = [vfm.Stage("eval a", "eval", {}), vfm.Stage("eval b", "eval", {})]
+    ledger = vfm.Reproduction(tmp_path, Path("p.toml"), stages, cores=2)
+    with pytest.raises(vfm.KitError, match=r"stage 'eval a' failed \(boom\); rerun to resume"):
+        vfm.run_stages(stages, ledger, TwoAtOnce())
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["stages"]["eval a"]["done"] is False and report["stages"]["eval b"]["done"] is True
