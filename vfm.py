@@ -4694,10 +4694,11 @@ class RayTasks(Executor):
         self.ray, self.task, self.running = ray, ray.remote(kit.ray_stage_task), {}
         self.info, self.started = info, time.perf_counter()
         pythonpath = os.pathsep.join(filter(None, [str(KIT_DIR), os.environ.get("PYTHONPATH")]))
-        self.env, self.cwd = {"env_vars": {"PYTHONPATH": pythonpath}}, os.getcwd()
+        self.runtime_env, self.cwd = {"env_vars": {"PYTHONPATH": pythonpath}}, os.getcwd()
 
     def start(self, s: Stage) -> None:
-        ref = self.task.options(num_cpus=s.cpus, num_gpus=s.gpus, runtime_env=self.env).remote(s.kind, s.args, self.cwd)
+        options = dict(num_cpus=s.cpus, num_gpus=s.gpus, runtime_env=self.runtime_env)
+        ref = self.task.options(**options).remote(s.kind, s.args, self.cwd)
         self.running[ref] = s
         err.print(f"[ray] started {s.name} ({s.cpus} CPUs, {s.gpus:g} GPUs)", markup=False)
 
@@ -4744,7 +4745,8 @@ def run_stages(stages: list[Stage], report: Reproduction, executor: Executor) ->
                     running.remove(s)
                     if seconds is not None:  # every stage that ended is recorded, done or not
                         report.record(s.name, seconds, failure is None)
-                    failed += [(s, failure)] if failure is not None else []
+                    if failure is not None:
+                        failed.append((s, failure))
                 if failed:
                     raise KitError(f"stage '{failed[0][0].name}' failed{failed[0][1]}; rerun to resume")
         except BaseException as exc:
@@ -4855,7 +4857,8 @@ def shift_markdown(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str
         return [f"## {title}", "", *head, *rows, ""]
 
     out = ["# Shifted worlds", "", note, ""]
-    for key, d in ((k, METRIC_TABLE[k].digits) for k in HEADLINE_KEYS):
+    for key in HEADLINE_KEYS:
+        d = METRIC_TABLE[key].digits
         out += table(METRIC_TABLE[key].title, lambda c, key=key, d=d: f"{_fmt(c[key]['mean'], d)} [{_fmt(c[key]['low'], d)}, "
                                                     f"{_fmt(c[key]['high'], d)}]")
     out += table("Failures (command budget reached)", lambda c: f"{c['failures']} / {c['n']}")
@@ -5107,7 +5110,8 @@ def scale_markdown(points: list[ScalePoint], shares: dict[str, float], flops: di
            "A - B: the difference of the means [95% paired bootstrap interval over runs and rooms], and the verdict "
            "on \"A is better than B\" (GRER: lower is better; CE, PE: higher).", "",
            "| comparison | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
-    for key, label, d in ((k, METRIC_TABLE[k].name, METRIC_TABLE[k].digits) for k in HEADLINE_KEYS):
+    for key in HEADLINE_KEYS:
+        label, d = METRIC_TABLE[key].name, METRIC_TABLE[key].digits
         for a, b in SCALE_PAIRS:
             cells = [(f"{c['diff']:+.{d}f} [{c['low']:+.{d}f}, {c['high']:+.{d}f}] {c['verdict']}"
                       if (c := comps[n].get((a, b, key))) else "-") for n in names]
@@ -5120,7 +5124,7 @@ def scale_markdown(points: list[ScalePoint], shares: dict[str, float], flops: di
     for name, m, recs in rows:
         c = shift_cells(recs)
         nums = " | ".join(f"{_fmt(c[k]['mean'], d)} [{_fmt(c[k]['low'], d)}, {_fmt(c[k]['high'], d)}]"
-                          for k, d in ((k, METRIC_TABLE[k].digits) for k in HEADLINE_KEYS))
+                          for k in HEADLINE_KEYS for d in [METRIC_TABLE[k].digits])
         out.append(f"| {name} | {m.upper()} | {len(by_training_run(recs))} | {c['n']} | {nums} | {c['failures']} | "
                    f"{c['max_stuck']} |")
     out += ["", "## Each training run: its shipped model's health, and the final gate on seed 1", "",
@@ -5148,7 +5152,8 @@ def plot_scale(points: list[ScalePoint], shares: dict[str, float],
     import matplotlib.pyplot as plt
     fig, axes = plt.subplots(1, len(HEADLINE_KEYS), figsize=(5.2 * len(HEADLINE_KEYS), 4.4))
     done = [p for p in points if comps[p.name]]
-    for ax, key, label in ((ax, k, METRIC_TABLE[k].name) for ax, k in zip(axes, HEADLINE_KEYS)):
+    for ax, key in zip(axes, HEADLINE_KEYS):
+        label = METRIC_TABLE[key].name
         for j, (a, b) in enumerate(SCALE_PAIRS):
             have = [p for p in done if (a, b, key) in comps[p.name]]
             c = [comps[p.name][(a, b, key)] for p in have]
