@@ -7,7 +7,8 @@ in a PyBullet room explores until it sees a target cube. The file has two halves
 The paper's system, in data-flow order (a reader who wants the algorithm stops at the divider):
   config                        Config (defaults: the paper), the named shifted worlds, TOML profiles (a
                                 `base` line names the profile they change) and --set loading, validation,
-                                files (atomic writes, whole-line appends, one process per run folder)
+                                files (atomic writes, whole-line appends, one process per run folder) and
+                                the run layout (TrainingRun, EvalRun, Artifacts: every path of a run)
   world                         seeded rooms; the PyBullet scene, contacts and sensor rays
   sensing and maps              scans -> overhead map, configuration space, VFM; planner; local state
   actions, rewards and metrics  spatial goals, idle commands, revisit penalties, GRER / CE / PE, the record
@@ -44,8 +45,10 @@ import math
 import os
 import platform
 import re
+import signal
 import sys
 import tempfile
+import threading
 import time
 import tomllib
 import warnings
@@ -89,7 +92,7 @@ SELECT_CRITERIA = ("grer-clean", "grer-no-failures", "last")
 SELECT_MAX_STREAK = 20  # a validated model with a stuck run this long (commands that went nowhere) is not clean
 DISCOUNTS = ("command", "distance")
 # Shifted worlds: named changes of the world laid over a profile, to evaluate models one step outside
-# the rooms they trained in (fixed before any run, issue 26). shift_values() scales the command budget
+# the rooms they trained in (the design: artifacts/README.md). shift_values() scales the command budget
 # with the room's area, so "failed" keeps its meaning.
 SHIFTS: dict[str, dict[str, Any]] = {
     "room-4.5m": {"room_size_m": 4.5, "obstacles_min": 1, "obstacles_max": 45},  # obstacles scale with area
@@ -149,7 +152,7 @@ class Config:
     idle_is_no_movement: bool = False  # a command that goes nowhere and sees almost nothing new (a turn in a
     # corner) also gets collision_penalty, as the stuck metric counts it (the paper: only no movement does)
     mask_idle: bool = True  # no action the plan says is idle (ends < 1 cm away, can reveal < 10 new px): README
-    # Deviations 23 (the paper masks nothing of the kind); false gives the masks of earlier versions
+    # Deviations 23 (the paper masks nothing of the kind); false: the paper's valid actions only
     command_budget: int = 500  # commands before an evaluation episode is truncated and counted as failed
     shift: str = "none"  # a shifted world (SHIFTS) laid over the rest of the config; "none": the profile's own
     train_command_budget: int = 500  # commands before a training episode is cut (bootstrapped, not terminal)
@@ -440,6 +443,17 @@ def config_to_toml(cfg: Config) -> str:
     return "\n".join(lines) + "\n"
 
 
+def config_from_toml(text: str, where: str) -> Config:
+    """A resolved config back from config_to_toml's text (what a stage carries), validated."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise KitError(f"{where} is not valid TOML: {exc}") from None
+    method = str(data.pop("method", ""))
+    fields = {key: _field_value(key, value, where) for key, value in data.items()}
+    return validate_config(dataclasses.replace(Config().with_method(method), **fields))
+
+
 def _naming(exc: OSError, path: Path) -> OSError:
     """The OSError with the path being written, when it names none (a writer's "no space left")."""
     return exc if exc.filename is not None else OSError(exc.errno, exc.strerror, str(path))
@@ -508,18 +522,11 @@ def copy_atomic(src: Path, dst: Path) -> None:
         shutil.copyfile(src, tmp)
 
 
-_HELD: set[Path] = set()  # run folders this process holds
-
-
 @contextlib.contextmanager
 def hold_run_dir(out: Path) -> Iterator[None]:
     """Hold a run folder for this process: flock on OUT/.lock, which the OS releases when the holder
-    dies (a crash leaves no stale lock). Another process holding it: KitError naming its pid.
-    Re-entrant, so a pipeline that holds a folder may call a step that holds it too."""
-    key = out.resolve()
-    if key in _HELD:  # held already by an outer step of this process
-        yield
-        return
+    dies (a crash leaves no stale lock). Another holder: KitError naming its pid. A folder is held
+    once, by the one function that writes it (train, evaluate, a command writing tables)."""
     make_dir(out)
     try:
         fd = os.open(out / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
@@ -534,22 +541,102 @@ def hold_run_dir(out: Path) -> Iterator[None]:
                        "wait for it to end or choose another --out") from None
     os.ftruncate(fd, 0)
     os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-    _HELD.add(key)
     try:
         yield
     finally:
-        _HELD.discard(key)
         os.close(fd)  # releases the lock
 
 
-def claim_run_dir(out: Path, cfg: Config) -> Path:
-    """Create a run directory, or accept one made with this very config; returns the path of its
-    config.toml (the caller writes it once the rest of the directory checks out)."""
-    make_dir(out)
-    cfg_path = out / "config.toml"
-    if cfg_path.exists() and cfg_path.read_text() != config_to_toml(cfg):
-        raise KitError(f"{out} holds a run with a different config ({cfg_path}); use another --out")
-    return cfg_path
+# The run layout: every file name of a training run, an evaluation and an artifacts folder, in one place.
+class RunFolder:
+    """A folder that one run writes (a training or an evaluation), its resolved config beside the rest."""
+
+    def __init__(self, root: Path):
+        self.root, self.config = root, root / "config.toml"
+
+    def claim(self, cfg: Config) -> None:
+        """Create it, or accept one made with this very config (the caller writes config.toml once the
+        rest of the folder checks out)."""
+        make_dir(self.root)
+        if self.config.exists() and self.config.read_text() != config_to_toml(cfg):
+            raise KitError(f"{self.root} holds a run with a different config ({self.config}); use another --out")
+
+
+class TrainingRun(RunFolder):
+    """The files of a training run's folder: what `train` writes, what a resume reads back, and what
+    ships of it (SHIPPED: reproduce copies them to OUT/training/METHOD-tK, a TrainingRun too)."""
+
+    SHIPPED = ("train.jsonl", "config.toml", "validation.jsonl", "selected.json")
+
+    def __init__(self, root: Path):
+        super().__init__(root)
+        self.log, self.tb = root / "train.jsonl", root / "tb"
+        self.checkpoint, self.model, self.models = root / "checkpoint.pt", root / "model.pt", root / "models"
+        self.validation, self.selected = root / "validation.jsonl", root / "selected.json"
+        self.finished = root / "finished.json"  # a finished run that kept its model and records, not its checkpoint
+
+    def saved_model(self, updates: int) -> Path:
+        """The weights it had after `updates` updates (a candidate to ship): models/uNNNNNN.pt."""
+        return self.models / f"u{updates:06d}.pt"
+
+    def validation_run(self, model: Path) -> Path:
+        """The folder of a saved model's validation episodes: validation/uNNNNNN."""
+        return self.root / "validation" / model.stem
+
+
+class EvalRun(RunFolder):
+    """The files of an evaluation's folder: one method's models on the rooms of one seed."""
+
+    def __init__(self, root: Path):
+        super().__init__(root)
+        self.records = root / "episodes.jsonl"
+        self.source, self.summary, self.gate = root / "source.json", root / "summary.json", root / "gate.json"
+
+
+class Artifacts:
+    """The files of an artifacts folder (reproduce and paper-tables write it; eval, shifts and scale read
+    it), of a tables folder (its tables.md, tables.csv, figure-4-1.png) and of reproduce's work folder
+    (the training runs with their checkpoints, and the stages' logs)."""
+
+    def __init__(self, root: Path, work: Path | None = None, models: Path | None = None):
+        self.root, self.work, self.ledger = root, work, root / "report.json"
+        self.models = root / "models" if models is None else models  # METHOD-tK.pt, each trained with seed K
+        self.tables, self.tables_csv, self.figure = root / "tables.md", root / "tables.csv", root / "figure-4-1.png"
+        self.curves = root / "training-curves.png"
+
+    def model(self, method: str, train_seed: int) -> Path:
+        """Where a learned method's model of one training seed ships: MODELS/METHOD-tK.pt."""
+        return self.models / f"{method}-t{train_seed}.pt"
+
+    def shipped(self, method: str) -> list[Path]:
+        """A learned method's models in the models folder, by training seed."""
+        name = re.compile(rf"{re.escape(method)}-t(\d+)\.pt")
+        found = [(int(m.group(1)), p) for p in self.models.glob(f"{method}-t*.pt") if (m := name.fullmatch(p.name))]
+        return [p for _, p in sorted(found)]
+
+    def training(self, model: Path) -> TrainingRun:
+        """The training records of a shipped model (TrainingRun.SHIPPED): OUT/training/METHOD-tK."""
+        return TrainingRun(self.root / "training" / model.stem)
+
+    def work_run(self, model: Path) -> TrainingRun:
+        """The training run that makes a model, checkpoints and all: WORK/METHOD-tK."""
+        return TrainingRun(self.work / model.stem)
+
+    def log(self, stage: str) -> Path:
+        """A stage's output, when it runs in a child process: WORK/logs/NAME.log."""
+        return self.work / "logs" / f"{stage.replace(' ', '-')}.log"
+
+    def evaluation(self, method: str, seed: int) -> EvalRun:
+        """A method's evaluation on the rooms of one seed, every training seed in it: OUT/METHOD-seedS."""
+        return EvalRun(self.root / f"{method}-seed{seed}")
+
+    def gate(self, method: str, seed: int) -> EvalRun:
+        """The final gate's evaluation of a method's models: OUT/gate/METHOD-seedS."""
+        return EvalRun(self.root / "gate" / f"{method}-seed{seed}")
+
+    def gif(self, method: str) -> Path:
+        """A method's GIF of room 0: OUT/gifs/METHOD.gif."""
+        return self.root / "gifs" / f"{method}.gif"
 
 
 # =====================================================================================
@@ -2232,9 +2319,9 @@ def model_profile(checkpoint: Path) -> Path | None:
     (DIR/model.pt, DIR/checkpoint.pt, DIR/models/uNNNNNN.pt) or, for a shipped model
     (OUT/models/METHOD-tK.pt), OUT/training/METHOD-tK/."""
     folder = checkpoint.parent
-    places = [folder / "config.toml"]
+    places = [TrainingRun(folder).config]
     if folder.name == "models":
-        places += [folder.parent / "config.toml", training_records(folder.parent, checkpoint) / "config.toml"]
+        places += [TrainingRun(folder.parent).config, Artifacts(folder.parent).training(checkpoint).config]
     return next((p for p in places if p.is_file()), None)
 
 
@@ -2525,7 +2612,7 @@ class Trainer:
     """The training run's whole state, so a checkpoint can resume it exactly."""
 
     def __init__(self, cfg: Config, out: Path, device: torch.device):
-        self.cfg, self.out, self.device = cfg, out, device
+        self.cfg, self.out, self.run, self.device = cfg, out, TrainingRun(out), device
         torch.manual_seed(cfg.train_seed)
         self.learner = Learner(cfg, device)
         self.replay = Replay(cfg.replay_size, cfg)
@@ -2609,8 +2696,8 @@ class Trainer:
         (everything, to resume), each atomically."""
         state = self.state_dict()
         atomic_torch_save({"meta": state["meta"], "model": state["model"], "updates": self.updates,
-                           "health": self.health()}, saved_model_path(self.out, self.updates))
-        atomic_torch_save(state, self.out / "checkpoint.pt")
+                           "health": self.health()}, self.run.saved_model(self.updates))
+        atomic_torch_save(state, self.run.checkpoint)
         self.last_good = self.updates
 
     def load(self, path: Path) -> None:
@@ -2640,11 +2727,6 @@ class Trainer:
         self.last_good = self.updates
 
 
-def saved_model_path(out: Path, updates: int) -> Path:
-    """Where a run keeps the weights it had after `updates` updates."""
-    return out / "models" / f"u{updates:06d}.pt"
-
-
 def atomic_torch_save(obj: Any, path: Path) -> None:
     """torch.save atomically: a crash never leaves a half-written checkpoint. Saved through a file
     object: given a path, torch names the archive inside after the temp file (pid included), and the
@@ -2665,22 +2747,19 @@ def _rewrite_log_upto(path: Path, step: int) -> None:
     atomic_write_text(path, "".join(k + "\n" for k in keep))
 
 
-FINISHED_MARK = "finished.json"  # a finished run that kept its model and records but not its resume checkpoint
-
-
-def drop_checkpoint(out: Path) -> None:
+def drop_checkpoint(run: TrainingRun) -> None:
     """A finished run keeps what its artifacts need (model.pt, the validated models, the records)
     and gives up what only a resume needs: checkpoint.pt (the paper profile's is 2.1 GB, mostly the
-    replay) and the saved models validation skipped (45 MB each there). FINISHED_MARK says so first."""
-    mark = out / FINISHED_MARK
-    if not mark.exists():  # (else a drop that died half-way: finish it)
-        validated = {json.loads(line)["model"] for line in (out / "validation.jsonl").read_text().splitlines()}
-        spare = [f"models/{p.name}" for p in sorted((out / "models").glob("u*.pt")) if f"models/{p.name}" not in validated]
-        atomic_write_text(mark, json.dumps({"model_sha256": file_digest(out / "model.pt"), "kept": sorted(validated),
-                                            "dropped": ["checkpoint.pt"] + spare}, indent=2) + "\n")
-    for name in json.loads(mark.read_text())["dropped"]:
+    replay) and the saved models validation skipped (45 MB each there). run.finished says so first."""
+    if not run.finished.exists():  # (else a drop that died half-way: finish it)
+        validated = {json.loads(line)["model"] for line in run.validation.read_text().splitlines()}
+        saved = [str(p.relative_to(run.root)) for p in sorted(run.models.glob("u*.pt"))]
+        atomic_write_text(run.finished, json.dumps({
+            "model_sha256": file_digest(run.model), "kept": sorted(validated),
+            "dropped": [run.checkpoint.name] + [p for p in saved if p not in validated]}, indent=2) + "\n")
+    for name in json.loads(run.finished.read_text())["dropped"]:
         with contextlib.suppress(FileNotFoundError):
-            (out / name).unlink()
+            (run.root / name).unlink()
 
 
 def _open_run(cfg: Config, out: Path) -> tuple["Trainer", bool]:
@@ -2688,20 +2767,21 @@ def _open_run(cfg: Config, out: Path) -> tuple["Trainer", bool]:
     if cfg.policy != "learned":
         raise KitError(f"method '{cfg.method}' has nothing to train")
     device = pick_device(cfg.device)
-    cfg_path = claim_run_dir(out, cfg)
-    resumed = (out / "checkpoint.pt").exists()
-    if not resumed and (out / FINISHED_MARK).exists():
-        raise KitError(f"{out} holds a finished run whose resume checkpoint was dropped ({out / FINISHED_MARK}); "
-                       f"its model is {out / 'model.pt'}; train into another --out")
+    run = TrainingRun(out)
+    run.claim(cfg)
+    resumed = run.checkpoint.exists()
+    if not resumed and run.finished.exists():
+        raise KitError(f"{out} holds a finished run whose resume checkpoint was dropped ({run.finished}); "
+                       f"its model is {run.model}; train into another --out")
     trainer = Trainer(cfg, out, device)
     if resumed:
-        trainer.load(out / "checkpoint.pt")
+        trainer.load(run.checkpoint)
     else:
         trainer.begin_episode()
     # Lines and events written after the checkpoint (or by a run that died before its first one)
     # would be repeated: drop them.
-    _rewrite_log_upto(out / "train.jsonl", trainer.step)
-    atomic_write_text(cfg_path, config_to_toml(cfg))
+    _rewrite_log_upto(run.log, trainer.step)
+    atomic_write_text(run.config, config_to_toml(cfg))
     return trainer, resumed
 
 
@@ -2711,8 +2791,8 @@ class TrainLog:
     def __init__(self, trainer: "Trainer", on_log: Callable[[dict[str, Any]], None] | None):
         from torch.utils.tensorboard import SummaryWriter
         self.trainer, self.on_log = trainer, on_log
-        self.file = open(trainer.out / "train.jsonl", "a")
-        self.tb = SummaryWriter(str(trainer.out / "tb"), purge_step=trainer.step)
+        self.file = open(trainer.run.log, "a")
+        self.tb = SummaryWriter(str(trainer.run.tb), purge_step=trainer.step)
         self.window = (time.perf_counter(), trainer.step)  # steps/s over the last log interval
 
     def write(self, line: dict[str, Any]) -> None:
@@ -2753,16 +2833,38 @@ class TrainLog:
         self.tb.close()
 
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)  # Ctrl-C; docker stop, SLURM and Ray send SIGTERM
+
+
+@contextlib.contextmanager
+def signals_caught(caught: dict[str, int | None]) -> Iterator[None]:
+    """For the block, SIGINT and SIGTERM only set caught["signal"], so that the training loop saves a
+    checkpoint and stops between two steps; outside the main thread (no handlers there) nothing changes."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {sig: signal.signal(sig, lambda signum, frame: caught.update(signal=signum)) for sig in STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
 def train(cfg: Config, out: Path, on_log: Callable[[dict[str, Any]], None] | None = None,
-          stop: Callable[[int], bool] = lambda updates: False, workers: int = 1,
-          select: bool = True) -> dict[str, Any]:
-    """Train a method into a run directory (resuming it when it holds a checkpoint), then (select)
-    choose the model to ship on the validation rooms (select_model). The loop is the algorithm
-    (act, store, learn, sync the target); the Trainer holds the run's state, TrainLog reports it.
-    Torch runs cfg.train_threads threads, whatever the machine: the same seed gives the same bytes."""
+          stop: Callable[[int], bool] = lambda updates: False, workers: int = 1) -> dict[str, Any]:
+    """Train a method into a run directory (resuming it when it holds a checkpoint), then choose the
+    model to ship on the validation rooms (select_model). The loop is the algorithm (act, store,
+    learn, sync the target); the Trainer holds the run's state, TrainLog reports it. stop(updates),
+    Ctrl-C or SIGTERM end the loop early with a checkpoint ("interrupted"; result["signal"] names the
+    signal), and nothing is chosen. Torch runs cfg.train_threads threads, whatever the machine: the
+    same seed gives the same bytes."""
+    caught: dict[str, int | None] = {"signal": None}
     with hold_run_dir(out), torch_threads(cfg.train_threads):
-        result = _train_loop(cfg, out, on_log, stop)
-        if result["status"] == "finished" and select:
+        with signals_caught(caught):
+            result = _train_loop(cfg, out, on_log, lambda updates: caught["signal"] is not None or stop(updates))
+        result["signal"] = caught["signal"] if result["status"] == "interrupted" else None
+        if result["status"] == "finished":
             result["selected"] = select_model(cfg, out, workers)
     return result
 
@@ -2817,11 +2919,11 @@ def choose_model(entries: list[dict[str, Any]], criterion: str) -> dict[str, Any
 
 def validate_saved_model(cfg: Config, out: Path, path: Path, workers: int) -> dict[str, Any]:
     """Health (from training) and seed-1 validation scores of one saved model of a run."""
-    data = load_checkpoint_file(path)
-    entry = {"updates": int(data["updates"]), "model": f"models/{path.name}", **data["health"]}
+    data, run = load_checkpoint_file(path), TrainingRun(out)
+    entry = {"updates": int(data["updates"]), "model": str(path.relative_to(run.root)), **data["health"]}
     if entry["healthy"]:  # a dead network is not worth validating: it is never shipped
         records = evaluate([PolicyFactory(cfg, path)], cfg.select_seed, cfg.select_episodes,
-                           out / "validation" / path.stem, workers=workers)
+                           run.validation_run(path), workers=workers)
         summary = summarize(records)
         entry.update(seed=cfg.select_seed, episodes=len(records), grer=summary["grer"]["mean"],
                      ce=summary["ce"]["mean"], pe_sum_over_n=summary["pe_sum_over_n"],
@@ -2832,19 +2934,20 @@ def validate_saved_model(cfg: Config, out: Path, path: Path, workers: int) -> di
 def select_model(cfg: Config, out: Path, workers: int = 1) -> dict[str, Any]:
     """Validate the run's saved models at every select_every updates and the last; copy the one
     select_criterion picks to out/model.pt. No healthy model: nothing is shipped (KitError)."""
-    paths = sorted((out / "models").glob("u*.pt"))
+    run = TrainingRun(out)
+    paths = sorted(run.models.glob("u*.pt"))
     due = [p for p in paths if int(p.stem[1:]) % cfg.select_every == 0 or int(p.stem[1:]) == cfg.total_updates]
     entries = [validate_saved_model(cfg, out, p, workers) for p in due]
-    atomic_write_text(out / "validation.jsonl", "".join(json.dumps(e) + "\n" for e in entries))
+    atomic_write_text(run.validation, "".join(json.dumps(e) + "\n" for e in entries))
     chosen = choose_model(entries, cfg.select_criterion)
     if chosen is None:
         with contextlib.suppress(FileNotFoundError):
-            (out / "model.pt").unlink()
+            run.model.unlink()
         raise KitError(f"{out}: no healthy network among the validated models "
-                       f"({', '.join(e['model'] for e in entries)}); nothing shipped (see validation.jsonl)")
-    copy_atomic(out / chosen["model"], out / "model.pt")
+                       f"({', '.join(e['model'] for e in entries)}); nothing shipped (see {run.validation.name})")
+    copy_atomic(run.root / chosen["model"], run.model)
     selected = {"criterion": cfg.select_criterion, **chosen}
-    atomic_write_text(out / "selected.json", json.dumps(selected, indent=2) + "\n")
+    atomic_write_text(run.selected, json.dumps(selected, indent=2) + "\n")
     return selected
 
 
@@ -2982,28 +3085,6 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def model_file(models: Path, method: str, train_seed: int) -> Path:
-    """Where a learned method's model of one training seed ships: MODELS/METHOD-tK.pt."""
-    return models / f"{method}-t{train_seed}.pt"
-
-
-def training_records(out: Path, model: Path) -> Path:
-    """Where the training records of a model shipped in OUT/models/ live: OUT/training/METHOD-tK."""
-    return out / "training" / model.stem
-
-
-def eval_run_dir(out: Path, method: str, seed: int) -> Path:
-    """A method's evaluation on the rooms of one seed: OUT/METHOD-seedS (every training seed in it)."""
-    return out / f"{method}-seed{seed}"
-
-
-def shipped_models(models: Path, method: str) -> list[Path]:
-    """A learned method's models in a models folder (METHOD-tK.pt), by training seed."""
-    name = re.compile(rf"{re.escape(method)}-t(\d+)\.pt")
-    found = [(int(m.group(1)), p) for p in models.glob(f"{method}-t*.pt") if (m := name.fullmatch(p.name))]
-    return [p for _, p in sorted(found)]
-
-
 def model_factories(cfg: Config, checkpoints: list[Path]) -> list[PolicyFactory]:
     """One policy per model (each evaluated under its own training seed, read from the model), or
     the one policy of RAND and FRONTIER."""
@@ -3033,9 +3114,10 @@ def prepare_run_dir(out: Path, factories: list["PolicyFactory"], seed: int, epis
     """Create or resume a run directory for one method's models (one for RAND and FRONTIER, one per
     training seed for a learned method); refuse one that holds another method, seed, config or model."""
     cfg = factories[0].cfg  # (the models' configs differ in train_seed at most: records name each one's)
-    cfg_path, rec_path = claim_run_dir(out, cfg), out / "episodes.jsonl"
+    run = EvalRun(out)
+    run.claim(cfg)
+    cfg_path, rec_path, src_path = run.config, run.records, run.source
     sources = model_sources(factories)
-    src_path = out / "source.json"
     if src_path.exists():
         held = [m.get("sha256") for m in json.loads(src_path.read_text()).get("models", [{}])]
         if held != [m["sha256"] for m in sources][:len(held)]:
@@ -3081,7 +3163,7 @@ def evaluate(factories: list["PolicyFactory"], seed: int, episodes: int, out: Pa
             _play_rooms(factory, [(seed, i) for i in range(have, episodes)], out, records, on_episode, workers)
         if len(factories) == 1:
             records = records[:episodes]
-        atomic_write_text(out / "summary.json", json.dumps(summarize(records), indent=2) + "\n")
+        atomic_write_text(EvalRun(out).summary, json.dumps(summarize(records), indent=2) + "\n")
     return records
 
 
@@ -3101,9 +3183,10 @@ def _play_rooms(make_policy: "PolicyFactory", todo: list[tuple[int, int]], out: 
             env, policy = VfmEnv(make_policy.cfg), make_policy()
             stack.callback(env.close)
             results = (run_episode(env, policy, s, i) for s, i in todo)
-        with open(out / "episodes.jsonl", "ab", buffering=0) as fh:
+        path = EvalRun(out).records
+        with open(path, "ab", buffering=0) as fh:
             for rec in results:
-                append_line(fh, out / "episodes.jsonl", json.dumps(rec))
+                append_line(fh, path, json.dumps(rec))
                 records.append(rec)
                 if on_episode is not None:
                     on_episode(rec)
@@ -3298,7 +3381,7 @@ def load_runs(inputs: list[Path]) -> tuple[dict[str, list[dict[str, Any]]], dict
     by_method: dict[str, list[dict[str, Any]]] = {}
     source: dict[str, Path] = {}
     for item in inputs:
-        path = item / "episodes.jsonl" if item.is_dir() else item
+        path = EvalRun(item).records if item.is_dir() else item
         if not path.is_file():
             raise KitError(f"no episodes file at {path}")
         groups: dict[str, list[dict[str, Any]]] = {}
@@ -3483,9 +3566,10 @@ def write_tables(inputs: list[Path], out: Path) -> tuple[dict[str, dict[str, Any
     by_method = {m: by_method[m] for m in order}
     rows = {m: method_table_row(recs) for m, recs in by_method.items()}
     make_dir(out)
-    atomic_write_text(out / "tables.md", tables_markdown(rows, by_method, {m: source[m] for m in order}))
-    atomic_write_text(out / "tables.csv", tables_csv(rows))
-    plot_figure_4_1(by_method, out / "figure-4-1.png")
+    files = Artifacts(out)
+    atomic_write_text(files.tables, tables_markdown(rows, by_method, {m: source[m] for m in order}))
+    atomic_write_text(files.tables_csv, tables_csv(rows))
+    plot_figure_4_1(by_method, files.figure)
     return rows, [m for m in METHODS if m not in by_method]
 
 
@@ -3699,7 +3783,7 @@ def plot_training(runs: list[Path], out: Path, window: int = 20) -> None:
     seen: dict[str, list[Any]] = {}
     colors: dict[str, str] = {}
     for run in runs:
-        log = run / "train.jsonl"
+        log = TrainingRun(run).log
         if not log.is_file():
             raise KitError(f"{run} holds no train.jsonl")
         rows = read_train_log(log)
@@ -3707,7 +3791,7 @@ def plot_training(runs: list[Path], out: Path, window: int = 20) -> None:
             continue
         label, seed = run.name, None
         with contextlib.suppress(KitError, OSError, tomllib.TOMLDecodeError):
-            saved = tomllib.loads((run / "config.toml").read_text())
+            saved = tomllib.loads(TrainingRun(run).config.read_text())
             label, seed = saved.get("label", saved.get("method", run.name)), saved.get("train_seed")
         # one colour per method, one line style per training seed of it
         runs_of = seen.setdefault(label, [])
@@ -3737,7 +3821,6 @@ def plot_training(runs: list[Path], out: Path, window: int = 20) -> None:
 # CLI
 # =====================================================================================
 
-import signal  # noqa: E402
 import click  # noqa: E402  (typer's own dependency; imported here, where the CLI starts)
 import typer  # noqa: E402
 from rich.console import Console  # noqa: E402
@@ -3882,9 +3965,6 @@ def render_cmd(
                       f"GRER {rec['grer']:.3f}")
 
 
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)  # Ctrl-C; docker stop, SLURM and Ray send SIGTERM
-
-
 class Terminated(BaseException):
     """SIGTERM outside a training loop: unwinds like Ctrl-C (records stay whole), exit code 143."""
 
@@ -3911,36 +3991,23 @@ def _train_log(cfg: Config, progress: Progress, task: Any) -> Callable[[dict[str
 
 
 def _train_with_progress(cfg: Config, out: Path, workers: int = 2) -> dict[str, Any]:
-    """train() with a rich progress bar; Ctrl-C or SIGTERM during the loop saves a checkpoint at the
-    current update and exits 130 or 143; then the model to ship is chosen (select_model)."""
-    with hold_run_dir(out):  # the loop and the choice after it, under one holder
-        if (out / "checkpoint.pt").exists():
-            err.print(f"resuming {out} from its checkpoint")
-        stop: dict[str, int | None] = {"signal": None}
-
-        def on_signal(signum: int, frame: Any) -> None:  # the loop sees it between steps, then saves
-            stop["signal"] = signum
-
-        previous = {sig: signal.signal(sig, on_signal) for sig in STOP_SIGNALS}
-        try:
-            with _progress_bar() as progress:
-                task = progress.add_task(f"train {cfg.label} ({pick_device(cfg.device).type}, {cfg.train_threads} "
-                                         "threads)", total=cfg.learning_starts + cfg.total_updates, note="")
-                result = train(cfg, out, _train_log(cfg, progress, task),
-                               stop=lambda updates: stop["signal"] is not None, select=False)
-        finally:
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
-        if result["status"] == "interrupted":
-            err.print(f"interrupted at update {result['updates']}: checkpoint saved in {out}; "
-                      "rerun the same command to resume")
-            raise typer.Exit(128 + stop["signal"])  # 130 or 143, as a shell reports a death by that signal
-        # validation: its records are whole lines, so a signal here may simply unwind (rerun resumes it)
-        sel = result["selected"] = select_model(cfg, out, workers)
-        err.print(f"shipped the model at {sel['updates']} updates ({cfg.select_criterion} on {sel['episodes']} rooms "
-                  f"of seed {sel['seed']}): GRER {sel['grer']:.3f}, {sel['failures']} failed, "
-                  f"Q spread {sel['q_spread']:.3g}; see {out / 'validation.jsonl'}")
-        return result
+    """train() with a rich progress bar; a run stopped by Ctrl-C or SIGTERM (its checkpoint saved)
+    exits 130 or 143, a finished one says which model it shipped."""
+    if TrainingRun(out).checkpoint.exists():
+        err.print(f"resuming {out} from its checkpoint")
+    with _progress_bar() as progress:
+        task = progress.add_task(f"train {cfg.label} ({pick_device(cfg.device).type}, {cfg.train_threads} "
+                                 "threads)", total=cfg.learning_starts + cfg.total_updates, note="")
+        result = train(cfg, out, _train_log(cfg, progress, task), workers=workers)
+    if result["status"] == "interrupted":
+        err.print(f"interrupted at update {result['updates']}: checkpoint saved in {out}; "
+                  "rerun the same command to resume")
+        raise typer.Exit(128 + result["signal"])  # 130 or 143, as a shell reports a death by that signal
+    sel = result["selected"]
+    err.print(f"shipped the model at {sel['updates']} updates ({cfg.select_criterion} on {sel['episodes']} rooms "
+              f"of seed {sel['seed']}): GRER {sel['grer']:.3f}, {sel['failures']} failed, "
+              f"Q spread {sel['q_spread']:.3g}; see {TrainingRun(out).validation}")
+    return result
 
 
 @app.command("train")
@@ -3958,17 +4025,17 @@ def train_cmd(
     """Train a learned method (double DQN) into DIR: checkpoints, a model per checkpoint, train.jsonl
     (episodes and health), TensorBoard; then validate on seed 1 and ship the chosen DIR/model.pt.
     Rerun to resume; without --config, a resumed run keeps its own DIR/config.toml."""
-    resumed = config is None and (out / "config.toml").is_file()
+    run = TrainingRun(out)
+    resumed = config is None and run.config.is_file()
     if resumed:
-        err.print(f"no --config: resuming with {out / 'config.toml'}, the config the run was started with")
-    cfg = _config(out / "config.toml" if resumed else config, method, device=device, sets=sets,
+        err.print(f"no --config: resuming with {run.config}, the config the run was started with")
+    cfg = _config(run.config if resumed else config, method, device=device, sets=sets,
                   total_updates=updates, train_seed=train_seed, run_config=resumed)
     if warning := slow_bf16_warning([cfg]):
         err.print(warning, markup=False)
     result = _train_with_progress(cfg, out, workers)
     out_console.print(f"trained {cfg.label}: {result['updates']} updates, {result['episodes']} episodes; "
-                      f"wrote {out / 'model.pt'} (chosen: {out / 'selected.json'}), {out / 'checkpoint.pt'}, "
-                      f"{out / 'train.jsonl'}")
+                      f"wrote {run.model} (chosen: {run.selected}), {run.checkpoint}, {run.log}")
 
 
 @app.command("tables")
@@ -3983,8 +4050,14 @@ def tables_cmd(
         raise KitError("no episodes in the given runs")
     if missing:
         err.print(f"no runs for: {', '.join(missing)} (left out)")
-    out_console.print((out / "tables.md").read_text(), markup=False, highlight=False)
-    out_console.print(f"wrote {out / 'tables.md'}, {out / 'tables.csv'}, {out / 'figure-4-1.png'}")
+    print_tables(Artifacts(out))
+
+
+def print_tables(files: Artifacts, wrote: bool = True) -> None:
+    """Show the tables written into a folder (tables.md), and which files hold them."""
+    out_console.print(files.tables.read_text(), markup=False, highlight=False)
+    if wrote:
+        out_console.print(f"wrote {files.tables}, {files.tables_csv}, {files.figure}")
 
 
 @app.command("curves")
@@ -4061,20 +4134,20 @@ PROFILE_CONFIG = CONFIG_DIR / "cpu.toml"
 
 @dataclass(frozen=True)
 class Stage:
-    """One step of `reproduce` in primitives, so that a Ray worker can run it as well as this process:
-    its ledger name, what it runs (run_stage(kind, args)), the stages it needs done first, and what
-    it takes of a node."""
+    """One step of `reproduce` in primitives, so that a child process or a Ray worker can run it as well
+    as this process: its ledger name, what it runs (run_stage(kind, args)), the stages it needs done
+    first, and what it takes of a node. A stage that trains or plays carries its config, resolved."""
 
     name: str  # the ledger's name: "train METHOD-tK", "eval METHOD", "tables", "gif METHOD", "curves"
     kind: str  # a key of STAGE_KINDS
-    args: dict[str, Any]  # JSON-able: paths as strings, the profile's path and overrides for configs
+    args: dict[str, Any]  # JSON-able: paths as strings, a config as its resolved TOML (config_to_toml)
     needs: tuple[str, ...] = ()  # stages whose outputs this one reads
     cpus: int = 1  # cores it uses (a training: torch threads; an evaluation: its worker processes)
     gpus: float = 0.0  # GPUs it uses (a training on cuda)
 
 
 def _stage_config(a: dict[str, Any]) -> Config:
-    return load_config(Path(a["config"]), a["method"], a["overrides"])
+    return config_from_toml(a["config"], f"stage config of {a['method']}")
 
 
 def _paths(items: list[str]) -> list[Path]:
@@ -4082,15 +4155,15 @@ def _paths(items: list[str]) -> list[Path]:
 
 
 def _run_train(a: dict[str, Any]) -> None:
-    run, model, logs = Path(a["run"]), Path(a["model"]), Path(a["logs"])
-    if not (run / FINISHED_MARK).exists():  # (a stage that died after dropping its checkpoint: just copy)
-        _train_with_progress(_stage_config(a), run, a["workers"])
+    run, model, logs = TrainingRun(Path(a["run"])), Path(a["model"]), Path(a["logs"])
+    if not run.finished.exists():  # (a stage that died after dropping its checkpoint: just copy)
+        _train_with_progress(_stage_config(a), run.root, a["workers"])
     make_dir(model.parent)
-    copy_atomic(run / "model.pt", model)
+    copy_atomic(run.model, model)
     # The logs travel with the artifacts at once (WORK's checkpoints are too big to ship, and a
     # finished stage must not need them): `vfm.py curves --runs artifacts/training/METHOD-tK`.
-    for name in TRAINING_RECORDS:
-        copy_atomic(run / name, logs / name)
+    for name in TrainingRun.SHIPPED:
+        copy_atomic(run.root / name, logs / name)
     drop_checkpoint(run)
 
 
@@ -4101,9 +4174,9 @@ def _run_eval(a: dict[str, Any]) -> None:
 
 GATE_MAX_STREAK = 10  # the gate: a shipped model's longest run of commands that went nowhere stays under this ...
 GATE_PLATEAU_MAX = 0.01  # ... and its median share of valid actions tied at the Q-map's max at most this
-# (both fixed before the five-seed final run, issue 23; the gate also asks for 0 failures). A stuck run or a
-# plateau is the kit's fault and stops the run; a failure of a model that kept moving is the method's result
-# (the five-seed run's SAM circled in explored rooms, as the paper says a SAM without a VFM must): reported.
+# (the gate also asks for 0 failures). A stuck run or a plateau is the kit's fault and stops the run; a failure
+# of a model that kept moving is the method's result (a SAM without a VFM may circle in explored rooms, as the
+# paper says): reported.
 
 
 def gate_verdicts(cfg: Config, checkpoints: list[Path], records: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -4131,20 +4204,20 @@ def _run_gate(a: dict[str, Any]) -> None:
     of select_seed; one with a stuck run or a plateau stops reproduce, to be fixed on seed 1 and the run
     restarted; failures of a loop-free model are said in one line and kept in gate.json."""
     _run_eval(a)
-    run_dir = Path(a["run_dir"])
-    verdicts = gate_verdicts(_stage_config(a), _paths(a["checkpoints"]), parse_records(run_dir / "episodes.jsonl"))
-    atomic_write_text(run_dir / "gate.json", json.dumps(verdicts, indent=1) + "\n")
+    run_dir = EvalRun(Path(a["run_dir"]))
+    verdicts = gate_verdicts(_stage_config(a), _paths(a["checkpoints"]), parse_records(run_dir.records))
+    atomic_write_text(run_dir.gate, json.dumps(verdicts, indent=1) + "\n")
     for v in (v for v in verdicts if v["loop_free"] and not v["passed"]):
         err.print(f"gate: {Path(v['model']).name} failed {v['failures']} of {v['rooms']} rooms of seed {a['seed']} "
                   f"with no stuck run of {GATE_MAX_STREAK} (longest {v['max_stuck_streak']}) and no plateau: "
-                  f"the method's result, reported, not a stop ({run_dir / 'gate.json'})", markup=False, highlight=False)
+                  f"the method's result, reported, not a stop ({run_dir.gate})", markup=False, highlight=False)
     failed = [v for v in verdicts if not v["loop_free"]]
     if failed:
         v = failed[0]
         raise KitError(f"gate: {Path(v['model']).name} failed on {v['rooms']} rooms of seed {a['seed']} "
                        f"({v['failures']} failures, longest stuck run {v['max_stuck_streak']}, plateau {v['plateau']:.3f}; "
                        f"needs 0, < {GATE_MAX_STREAK}, <= {GATE_PLATEAU_MAX}): find the cause on seed 1, fix it, "
-                       f"and start the final run again ({run_dir / 'gate.json'})")
+                       f"and start the final run again ({run_dir.gate})")
 
 
 def _run_gif(a: dict[str, Any]) -> None:
@@ -4187,9 +4260,6 @@ def ray_stage_task(kind: str, args: dict[str, Any], cwd: str) -> float:
     return time.perf_counter() - t
 
 
-TRAINING_RECORDS = ("train.jsonl", "config.toml", "validation.jsonl", "selected.json")  # what ships of a run
-
-
 def train_stage_name(model: Path) -> str:
     """The ledger's name of the training run that makes a model (METHOD-tK.pt)."""
     return f"train {model.stem}"
@@ -4200,85 +4270,91 @@ def eval_stage_name(method: str) -> str:
     return f"eval {method}"
 
 
-def eval_stages(config: Path, out: Path, seed: int, episodes: int, workers: int, overrides: dict[str, Any],
-                models: Path | None = None, chosen: dict[str, list[Path]] | None = None,
-                methods: tuple[str, ...] = METHODS) -> list[Stage]:
-    """One evaluation stage per method (of `methods`) that can be evaluated into OUT/METHOD-seedS
-    (learned ones need MODELS/METHOD-tK.pt, MODELS = OUT/models by default, or the `chosen` models;
-    all of a method's training seeds go into one run), each under the same profile. Validates every config."""
-    models = out / "models" if models is None else models
+def method_configs(config: Path, overrides: dict[str, Any], methods: tuple[str, ...] = METHODS) -> dict[str, Config]:
+    """Each method's config under one profile and the same overrides, resolved and validated once: what
+    every stage of the method carries."""
+    return {m: load_config(config, m, overrides) for m in methods}
+
+
+def _play_args(cfg: Config, checkpoints: list[Path], **more: Any) -> dict[str, Any]:
+    """A stage's arguments to play a method's models: its resolved config and the model files."""
+    return dict(config=config_to_toml(cfg), method=cfg.method, checkpoints=[str(p) for p in checkpoints], **more)
+
+
+def eval_stages(cfgs: dict[str, Config], files: Artifacts, seed: int, episodes: int, workers: int,
+                chosen: dict[str, list[Path]] | None = None) -> list[Stage]:
+    """One evaluation stage per method of `cfgs` that can be evaluated into OUT/METHOD-seedS (learned
+    ones need MODELS/METHOD-tK.pt or the `chosen` models; all of a method's training seeds go into one
+    run); a learned method without models is left out."""
     stages = []
-    for method in methods:
-        cfg = load_config(config, method, overrides)
+    for method, cfg in cfgs.items():
         checkpoints = [] if method not in LEARNED_METHODS else (
-            chosen[method] if chosen and method in chosen else shipped_models(models, method))
+            chosen[method] if chosen and method in chosen else files.shipped(method))
         if method in LEARNED_METHODS and not checkpoints:
-            k = cfg.train_seed
-            err.print(f"left out {method}: no {model_file(models, method, k).with_name(f'{method}-tK.pt')}; make "
-                      f"one with `python vfm.py train --method {method} --config {config} --train-seed {k} --out "
-                      f"runs/{method}-t{k}` and copy runs/{method}-t{k}/model.pt to {model_file(models, method, k)}")
             continue
-        args = dict(config=str(config), method=method, overrides=overrides, seed=seed, episodes=episodes,
-                    workers=workers, checkpoints=[str(p) for p in checkpoints], run_dir=str(eval_run_dir(out, method, seed)))
+        args = _play_args(cfg, checkpoints, seed=seed, episodes=episodes, workers=workers,
+                          run_dir=str(files.evaluation(method, seed).root))
         needs = tuple(train_stage_name(p) for p in checkpoints) if chosen else ()  # reproduce trains them
         stages.append(Stage(eval_stage_name(method), "eval", args, needs, cpus=workers))
     return stages
 
 
-def gate_stages(config: Path, out: Path, workers: int, overrides: dict[str, Any],
-                chosen: dict[str, list[Path]]) -> list[Stage]:
+def gate_stages(cfgs: dict[str, Config], files: Artifacts, workers: int, chosen: dict[str, list[Path]]) -> list[Stage]:
     """One gate stage per learned method whose profile asks for one (gate_episodes > 0): all its
     models on gate_episodes rooms of select_seed, into OUT/gate/METHOD-seedS, after its trainings."""
     stages = []
     for method, models in chosen.items():
-        cfg = load_config(config, method, overrides)
+        cfg = cfgs[method]
         if cfg.gate_episodes == 0:
             continue
-        args = dict(config=str(config), method=method, overrides=overrides, seed=cfg.select_seed,
-                    episodes=cfg.gate_episodes, workers=workers, checkpoints=[str(p) for p in models],
-                    run_dir=str(eval_run_dir(out / "gate", method, cfg.select_seed)))
+        args = _play_args(cfg, models, seed=cfg.select_seed, episodes=cfg.gate_episodes, workers=workers,
+                          run_dir=str(files.gate(method, cfg.select_seed).root))
         stages.append(Stage(f"gate {method}", "gate", args, tuple(train_stage_name(p) for p in models), cpus=workers))
     return stages
 
 
-def tables_stage(evals: list[Stage], out: Path) -> Stage:
+def tables_stage(evals: list[Stage], files: Artifacts) -> Stage:
     """Tables 4.1-4.4 and Figure 4.1 from the evaluation stages' runs."""
-    return Stage("tables", "tables", dict(runs=[s.args["run_dir"] for s in evals], out=str(out)),
+    return Stage("tables", "tables", dict(runs=[s.args["run_dir"] for s in evals], out=str(files.root)),
                  tuple(s.name for s in evals))
 
 
-def reproduce_stages(config: Path, out: Path, work: Path, seed: int, episodes: int, workers: int,
-                     overrides: dict[str, Any], train_gpus: float, methods: tuple[str, ...] = METHODS) -> list[Stage]:
-    """reproduce's stages in the order a local run takes them, for `methods`: every training run of
-    the learned ones, every evaluation, the tables, a GIF per method (room 0, its first training
-    seed's model), the training curves. A training stage uses its config's train_threads cores
-    throughout (its validation runs that many workers too)."""
-    stages: list[Stage] = []
-    chosen: dict[str, list[Path]] = {}  # each method's models, whatever else OUT/models holds
-    for method in (m for m in LEARNED_METHODS if m in methods):
-        cfg = load_config(config, method, overrides)
+def train_stages(cfgs: dict[str, Config], files: Artifacts, train_gpus: float) -> list[Stage]:
+    """Every training run of the learned methods of `cfgs` (train_seeds each), into WORK/METHOD-tK,
+    its model shipped to OUT/models/ and its records to OUT/training/. A training stage uses its
+    config's train_threads cores throughout (its validation runs that many workers too)."""
+    stages = []
+    for method, cfg in ((m, c) for m, c in cfgs.items() if m in LEARNED_METHODS):
         for k in training_seeds(cfg):
-            model = model_file(out / "models", method, k)
-            chosen.setdefault(method, []).append(model)
-            args = dict(config=str(config), method=method, overrides={**overrides, "train_seed": k},
-                        run=str(work / model.stem), model=str(model), logs=str(training_records(out, model)),
+            model = files.model(method, k)
+            args = dict(config=config_to_toml(validate_config(dataclasses.replace(cfg, train_seed=k))), method=method,
+                        run=str(files.work_run(model).root), model=str(model), logs=str(files.training(model).root),
                         workers=cfg.train_threads)
             stages.append(Stage(train_stage_name(model), "train", args, cpus=cfg.train_threads, gpus=train_gpus))
-    trains = list(stages)
-    gates = gate_stages(config, out, workers, overrides, chosen)
-    evals = eval_stages(config, out, seed, episodes, workers, overrides, chosen=chosen, methods=methods)
+    return stages
+
+
+def reproduce_stages(cfgs: dict[str, Config], files: Artifacts, seed: int, episodes: int, workers: int,
+                     train_gpus: float) -> list[Stage]:
+    """reproduce's stages in the order a local run takes them, for the methods of `cfgs`: every
+    training run of the learned ones, their gates, every evaluation, the tables, a GIF per method
+    (room 0, its first training seed's model), the training curves."""
+    trains = train_stages(cfgs, files, train_gpus)
+    chosen: dict[str, list[Path]] = {}  # each method's models, whatever else OUT/models holds
+    for s in trains:
+        chosen.setdefault(s.args["method"], []).append(Path(s.args["model"]))
+    gates = gate_stages(cfgs, files, workers, chosen)
+    evals = eval_stages(cfgs, files, seed, episodes, workers, chosen=chosen)
     evals = [dataclasses.replace(s, needs=s.needs + tuple(g.name for g in gates if g.args["method"] == s.args["method"]))
              for s in evals]  # no seed-9 evaluation of a method before its models passed the gate
-    stages += gates + evals + [tables_stage(evals, out)]
-    for method in methods:
-        first = chosen.get(method, [])[:1]
-        args = dict(config=str(config), method=method, overrides=overrides, seed=seed,
-                    checkpoints=[str(p) for p in first], gif=str(out / "gifs" / f"{method}.gif"))
+    stages = trains + gates + evals + [tables_stage(evals, files)]
+    for method, cfg in cfgs.items():
+        args = _play_args(cfg, chosen.get(method, [])[:1], seed=seed, gif=str(files.gif(method)))
         # after the method's seed-9 evaluation, so no model plays a room of seed 9 before its gate
         stages.append(Stage(f"gif {method}", "gif", args, (eval_stage_name(method),)))
     if trains:
-        stages.append(Stage("curves", "curves", dict(runs=[s.args["logs"] for s in trains],
-                                                     png=str(out / "training-curves.png")), tuple(s.name for s in trains)))
+        stages.append(Stage("curves", "curves", dict(runs=[s.args["logs"] for s in trains], png=str(files.curves)),
+                            tuple(s.name for s in trains)))
     return stages
 
 
@@ -4308,20 +4384,23 @@ def paper_tables_cmd(
     then write OUT/tables.md, OUT/tables.csv and OUT/figure-4-1.png."""
     if models is not None and not models.is_dir():
         raise KitError(f"--models: no folder '{models}'")
-    overrides = {"command_budget": budget, **parse_sets(sets)}
+    cfgs = method_configs(config, {"command_budget": budget, **parse_sets(sets)})
+    files = Artifacts(out, models=models)
     with hold_run_dir(out):
-        evals = eval_stages(config, out, seed, episodes, workers, overrides, models)
-        for s in evals + [tables_stage(evals, out)]:
+        evals = eval_stages(cfgs, files, seed, episodes, workers)
+        for m in (m for m in LEARNED_METHODS if eval_stage_name(m) not in {s.name for s in evals}):
+            k = cfgs[m].train_seed
+            err.print(f"left out {m}: no {files.model(m, k).with_name(f'{m}-tK.pt')}; make one with `python vfm.py "
+                      f"train --method {m} --config {config} --train-seed {k} --out runs/{m}-t{k}` and copy "
+                      f"runs/{m}-t{k}/model.pt to {files.model(m, k)}")
+        for s in evals + [tables_stage(evals, files)]:
             run_stage(s.kind, s.args)
-    out_console.print((out / "tables.md").read_text(), markup=False, highlight=False)
-    out_console.print(f"wrote {out / 'tables.md'}, {out / 'tables.csv'}, {out / 'figure-4-1.png'}")
-
-
+    print_tables(files)
 
 
 def read_ledger(out: Path) -> dict[str, Any] | None:
     """OUT/report.json, the ledger of an earlier reproduce into OUT (None when there is none)."""
-    path = out / "report.json"
+    path = Artifacts(out).ledger
     if not path.exists():
         return None
     try:
@@ -4336,7 +4415,7 @@ def with_ledger_methods(methods: tuple[str, ...], out: Path) -> tuple[str, ...]:
     stages are skipped), so its tables and curves cover them all."""
     stages = (read_ledger(out) or {}).get("stages", {})
     if earlier := [m for m in METHODS if eval_stage_name(m) in stages and m not in methods]:
-        err.print(f"{out}/report.json holds {', '.join(earlier)} too: kept in the run (finished stages are "
+        err.print(f"{Artifacts(out).ledger} holds {', '.join(earlier)} too: kept in the run (finished stages are "
                   "skipped), so its tables and curves cover every method of the ledger", markup=False)
     return tuple(m for m in METHODS if m in methods or m in earlier)
 
@@ -4345,10 +4424,10 @@ class Reproduction:
     """The reproduce pipeline's ledger: which stages are done and how long each took, in
     OUT/report.json, so a rerun skips finished stages and resumes an interrupted one."""
 
-    def __init__(self, out: Path, config: Path, stages: list[Stage], cores: int | None = None):
-        self.out, self.path, self.cores = out, out / "report.json", cores
-        out.mkdir(parents=True, exist_ok=True)
-        self.report: dict[str, Any] = read_ledger(out) or {"stages": {}}
+    def __init__(self, files: Artifacts, config: Path, stages: list[Stage], cores: int | None = None):
+        self.path, self.cores = files.ledger, cores
+        make_dir(files.root)
+        self.report: dict[str, Any] = read_ledger(files.root) or {"stages": {}}
         self.report["profile"] = str(config)
         earlier = self.report["stages"]  # the ledger lists the stages in the local run's order, however they run
         self.report["stages"] = {s.name: earlier.get(s.name, {"done": False, "seconds": 0.0}) for s in stages}
@@ -4643,11 +4722,11 @@ class InProcess(Executor):
 class ChildProcesses(Executor):
     """The executor of `--cores N`: each stage in a child process (StageProcess), as many at once
     as their CPUs fit in the cores (a stage bigger than the machine runs alone), their output on a
-    StageBoard and in LOGS/NAME.log."""
+    StageBoard and in WORK/logs/NAME.log."""
 
-    def __init__(self, cores: int, logs: Path):
+    def __init__(self, cores: int, files: Artifacts):
         import queue
-        self.cores, self.logs, self.lines, self.procs = cores, logs, queue.Queue(), []
+        self.cores, self.files, self.lines, self.procs = cores, files, queue.Queue(), []
         self.board = StageBoard()
 
     def __enter__(self) -> "ChildProcesses":
@@ -4661,7 +4740,7 @@ class ChildProcesses(Executor):
         return sum(min(r.cpus, self.cores) for r in running) + min(s.cpus, self.cores) <= self.cores
 
     def start(self, s: Stage) -> None:
-        self.procs.append(StageProcess(s, self.logs / f"{s.name.replace(' ', '-')}.log", self.lines))
+        self.procs.append(StageProcess(s, self.files.log(s.name), self.lines))
         self.board.started(s.name)
 
     def finished(self) -> list[tuple[Stage, float | None, str | None]]:
@@ -4789,9 +4868,9 @@ def reproduce_cmd(
                  **parse_sets(sets)}
     if train_gpus and ray_address is None:
         raise KitError("--train-gpus needs --ray (a local run trains on the config's device)")
-    methods = with_ledger_methods(parse_methods(methods_opt), out)
-    stages = reproduce_stages(config, out, work, seed, episodes, workers, overrides, train_gpus, methods)
-    cfgs = {m: load_config(config, m, overrides) for m in methods}
+    cfgs = method_configs(config, overrides, with_ledger_methods(parse_methods(methods_opt), out))
+    files = Artifacts(out, work)
+    stages = reproduce_stages(cfgs, files, seed, episodes, workers, train_gpus)
     if ray_address is None and (warning := slow_bf16_warning(c for m, c in cfgs.items() if m in LEARNED_METHODS)):
         err.print(warning, markup=False)
     ray = info = None
@@ -4799,11 +4878,11 @@ def reproduce_cmd(
         ray = ray_connect(ray_address)
         info = ray_capacity(ray, stages, ray_address)
     with hold_run_dir(out):
-        report = Reproduction(out, config, stages, cores if ray is None else None)
+        report = Reproduction(files, config, stages, cores if ray is None else None)
         run_stages(stages, report, RayTasks(ray, info) if ray else InProcess() if cores == 1 else
-                   ChildProcesses(cores, work / "logs"))
+                   ChildProcesses(cores, files))
         report.finish(cfgs)
-    out_console.print((out / "tables.md").read_text(), markup=False, highlight=False)
+    print_tables(files, wrote=False)
     wall = report.report["wall_seconds"]["total"]
     out_console.print(f"reproduced in {wall / 60:.1f} min of wall-clock time ({report.total_s / 60:.1f} min of "
                       f"stage time); wrote {out}/")
@@ -4917,31 +4996,31 @@ def write_shift_tables(worlds: dict[str, dict[str, list[dict[str, Any]]]], out: 
     plot_shifts(cells, names, out / "shifts.png")
 
 
-def run_models(run: Path) -> list[Path]:
+def run_models(run: EvalRun) -> list[Path]:
     """The model files a finished evaluation run played (its source.json), each checked by its SHA-256."""
     try:
-        models = json.loads((run / "source.json").read_text())["models"]
+        models = json.loads(run.source.read_text())["models"]
     except (OSError, ValueError, KeyError, TypeError):
-        raise KitError(f"{run / 'source.json'} is missing or not a source.json written by eval") from None
+        raise KitError(f"{run.source} is missing or not a source.json written by eval") from None
     paths = []
     for m in (m for m in models if m.get("checkpoint")):
         path = Path(m["checkpoint"])
         path = path if path.is_file() or path.is_absolute() else KIT_DIR / path
         if not path.is_file() or file_digest(path) != m.get("sha256"):
-            raise KitError(f"{run}: its model {m['checkpoint']} is missing or no longer the file it played "
+            raise KitError(f"{run.root}: its model {m['checkpoint']} is missing or no longer the file it played "
                            "(SHA-256 differs)")
         paths.append(path)
     return paths
 
 
-def base_world(runs: dict[str, Path], episodes: int) -> dict[str, list[dict[str, Any]]]:
+def base_world(runs: dict[str, EvalRun], episodes: int) -> dict[str, list[dict[str, Any]]]:
     """Rooms 0..episodes-1 of each method's finished run: the base world's column."""
     worlds = {}
     for m, run in runs.items():
-        recs = [r for r in parse_records(run / "episodes.jsonl") if r["episode"] < episodes]
+        recs = [r for r in parse_records(run.records) if r["episode"] < episodes]
         per_run = by_training_run(recs)
         if any(len(rs) != episodes for rs in per_run.values()) or not per_run:
-            raise KitError(f"{run / 'episodes.jsonl'} does not hold rooms 0-{episodes - 1} of every model")
+            raise KitError(f"{run.records} does not hold rooms 0-{episodes - 1} of every model")
         worlds[m] = recs
     return worlds
 
@@ -4960,11 +5039,11 @@ def shifts_cmd(
     names = names or list(SHIFTS)
     for name in names:
         shift_values(name, Config())  # an unknown name is refused before anything runs
-    runs = {m: eval_run_dir(base, m, seed) for m in METHODS if (eval_run_dir(base, m, seed) / "config.toml").is_file()}
+    runs = {m: run for m in METHODS if (run := Artifacts(base).evaluation(m, seed)).config.is_file()}
     if not runs:
         raise KitError(f"{base} holds no finished METHOD-seed{seed}/ evaluation")
     worlds = {BASE_WORLD: base_world(runs, episodes)}
-    plans = {(name, m): (load_config(run / "config.toml", m, {"shift": name}, run_config=True), run_models(run))
+    plans = {(name, m): (load_config(run.config, m, {"shift": name}, run_config=True), run_models(run))
              for name in names for m, run in runs.items()}  # every config and model checked before any episode
     for (name, m), (cfg, models) in plans.items():
         records = _evaluate_with_progress(model_factories(cfg, models), seed, episodes, out / name / m, workers)
@@ -5015,19 +5094,19 @@ def load_point(name: str, folder: Path, seed: int) -> ScalePoint:
     report = read_ledger(folder) or {}
     stages = report.get("stages", {})
 
+    files = Artifacts(folder)
+
     def finished(m: str) -> bool:
-        run = eval_run_dir(folder, m, seed)
-        return (run / "episodes.jsonl").is_file() and (not stages or stages.get(eval_stage_name(m), {}).get("done"))
+        done = not stages or stages.get(eval_stage_name(m), {}).get("done")
+        return files.evaluation(m, seed).records.is_file() and done
 
     records, cfg = {}, None
-    baselines = {m: parse_records(eval_run_dir(folder, m, seed) / "episodes.jsonl") for m in SCALE_BASELINES
-                 if finished(m)}
+    baselines = {m: parse_records(files.evaluation(m, seed).records) for m in SCALE_BASELINES if finished(m)}
     for m in (m for m in SCALE_METHODS if finished(m)):
-        records[m] = parse_records(eval_run_dir(folder, m, seed) / "episodes.jsonl")
+        records[m] = parse_records(files.evaluation(m, seed).records)
         if cfg is None:  # the training records of its first model
             k = next(iter(by_training_run(records[m])))
-            cfg = load_config(training_records(folder, model_file(folder / "models", m, k)) / "config.toml", m,
-                              run_config=True)
+            cfg = load_config(files.training(files.model(m, k)).config, m, run_config=True)
     return ScalePoint(name, folder, records, [m for m in SCALE_METHODS if m not in records], baselines, cfg, report)
 
 
@@ -5043,10 +5122,10 @@ def point_health(p: ScalePoint) -> list[dict[str, Any]]:
     and the final gate's verdict on it (where it has one)."""
     out = []
     for m, recs in p.records.items():
-        gate_file = eval_run_dir(p.folder / "gate", m, p.train_cfg.select_seed) / "gate.json"
+        gate_file = Artifacts(p.folder).gate(m, p.train_cfg.select_seed).gate
         gates = {g["train_seed"]: g for g in json.loads(gate_file.read_text())} if gate_file.is_file() else {}
         for k in (k for k in by_training_run(recs) if k is not None):
-            chosen = training_records(p.folder, model_file(p.folder / "models", m, k)) / "selected.json"
+            chosen = Artifacts(p.folder).training(Artifacts(p.folder).model(m, k)).selected
             out.append({"run": f"{m}-t{k}", "selected": json.loads(chosen.read_text()) if chosen.is_file() else {},
                         "gate": gates.get(k)})
     return out

@@ -62,6 +62,15 @@ def test_a_held_folder_refuses_eval_train_reproduce_and_paper_tables_naming_the_
     assert rc == 0, stderr
 
 
+def test_a_folder_is_held_once_even_within_one_process(tmp_path):
+    """One lock per folder: a second hold in the same process is refused like any other holder's (so a
+    function that writes a folder never sits inside another that holds it)."""
+    with vfm.hold_run_dir(tmp_path / "run"):
+        with pytest.raises(vfm.KitError, match=f"in use by process {os.getpid()}"):
+            with vfm.hold_run_dir(tmp_path / "run"):
+                pass
+
+
 def test_a_crashed_holder_leaves_no_stale_lock(tmp_path):
     out = tmp_path / "run"
     code = f"import sys; sys.path.insert(0, {str(ROOT)!r}); import vfm, os\n" \

@@ -1,6 +1,8 @@
 """Q-networks, the double-DQN update, replay, checkpoints and exact resume."""
 import json
+import os
 import shutil
+import signal
 from pathlib import Path
 
 import numpy as np
@@ -183,6 +185,23 @@ def test_interrupt_saves_and_resumes(tmp_path):
     assert r["status"] == "interrupted" and r["updates"] == 12
     assert torch.load(out / "checkpoint.pt", weights_only=True)["updates"] == 12
     assert vfm.train(cfg, out)["updates"] == 30
+
+
+def test_a_signal_during_training_saves_a_checkpoint_and_ships_nothing(tmp_path):
+    """Ctrl-C or SIGTERM reaching train() itself (a notebook, a stage) ends the loop between two steps
+    with a checkpoint; the result names the signal, no model is chosen, and the caller's handler is back."""
+    cfg = smoke(total_updates=30, learning_starts=40, log_every=10)
+    before = signal.getsignal(signal.SIGTERM)
+
+    def on_log(info: dict) -> None:
+        if info["updates"] >= 5:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    r = vfm.train(cfg, tmp_path / "run", on_log=on_log)
+    assert r["status"] == "interrupted" and r["signal"] == signal.SIGTERM and "selected" not in r
+    assert torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)["updates"] == r["updates"] == 10
+    assert not (tmp_path / "run" / "model.pt").exists() and signal.getsignal(signal.SIGTERM) is before
+    assert vfm.train(cfg, tmp_path / "run")["updates"] == 30  # and it resumes
 
 
 def test_corrupted_and_mismatched_checkpoints_are_refused(tmp_path):

@@ -50,7 +50,7 @@ def test_reproduce_writes_everything_and_a_rerun_skips_finished_stages(smoke_run
 def test_a_finished_training_stage_keeps_its_records_and_drops_what_only_a_resume_needs(smoke_run, capsys):
     run = smoke_run / "work" / "sam-t1000"
     assert (run / "model.pt").is_file() and not (run / "checkpoint.pt").exists()
-    mark = json.loads((run / vfm.FINISHED_MARK).read_text())
+    mark = json.loads(vfm.TrainingRun(run).finished.read_text())
     assert mark["dropped"][0] == "checkpoint.pt" and mark["kept"] == ["models/u000003.pt"]
     assert sorted(p.name for p in (run / "models").glob("*.pt")) == ["u000003.pt"]  # the validated one
     # training into it again would start over and overwrite its records: refused, nothing touched
@@ -83,17 +83,54 @@ def same_files_but_clocks(full: Path, part: Path) -> None:
         m["stages"] for m in theirs["machines"]]
 
 
+def test_the_run_layout_names_every_file_reproduce_writes(smoke_run):
+    """Artifacts, TrainingRun and EvalRun own every path: each file the smoke run wrote into its artifacts
+    and work folders (but the folder locks and TensorBoard's event files) is one they name."""
+    files = vfm.Artifacts(smoke_run / "art", smoke_run / "work")
+    named = {files.ledger, files.tables, files.tables_csv, files.figure, files.curves}
+
+    def of_eval(run: vfm.EvalRun) -> set:
+        return {run.config, run.records, run.source, run.summary}
+
+    for m in vfm.METHODS:
+        named |= {files.gif(m), *of_eval(files.evaluation(m, 9))}
+        for model in files.shipped(m):
+            work, saved = files.work_run(model), files.work_run(model).saved_model(3)
+            named |= {model, *(files.training(model).root / name for name in vfm.TrainingRun.SHIPPED)}
+            named |= {work.config, work.log, work.model, work.validation, work.selected, work.finished, saved}
+            named |= of_eval(vfm.EvalRun(work.validation_run(saved)))
+    written = {p for folder in ("art", "work") for p in (smoke_run / folder).rglob("*")
+               if p.is_file() and p.name != ".lock" and p.parent.name != "tb"}
+    assert len(written) > 100 and written - named == set()
+    assert {files.training(model).root for m in vfm.LEARNED_METHODS for model in files.shipped(m)} == set(
+        (smoke_run / "art" / "training").iterdir())
+
+
+def test_a_stage_plays_the_config_it_carries_not_the_profile_as_it_is_now(tmp_path):
+    """reproduce resolves each method's config once; its stages carry it (a child process or a Ray worker
+    reads no profile), so a profile edited after the stages were made changes nothing they do."""
+    profile = tmp_path / "profile.toml"
+    shutil.copyfile(SMOKE, profile)
+    cfgs = vfm.method_configs(profile, {"command_budget": 6}, ("rand",))
+    (stage,) = vfm.eval_stages(cfgs, vfm.Artifacts(tmp_path / "art"), seed=4, episodes=1, workers=1)
+    profile.write_text("obstacles_max = 2\nobstacles_min = 2\n")  # another world, were it read again
+    vfm.run_stage(stage.kind, stage.args)
+    run = vfm.EvalRun(tmp_path / "art" / "rand-seed4")
+    assert run.config.read_text() == vfm.config_to_toml(cfgs["rand"])
+    assert vfm.parse_records(run.records)[0]["commands"] <= 6
+
+
 def test_the_ledger_says_which_machine_finished_which_stage(tmp_path, monkeypatch):
     """A run resumed on another CPU lists each stage under the machine that finished it; a stage
     redone there (the tables) moves to it, and a machine left with no stage leaves the list."""
     stages = [vfm.Stage("train a-t1000", "train", {}), vfm.Stage("eval a", "eval", {}, ("train a-t1000",)),
               vfm.Stage("tables", "tables", {}, ("eval a",))]
-    first = vfm.Reproduction(tmp_path, Path("p.toml"), stages, cores=2)
+    first = vfm.Reproduction(vfm.Artifacts(tmp_path), Path("p.toml"), stages, cores=2)
     first.record("train a-t1000", 1.0)
     first.record("tables", 1.0)
     other = {"cpu_name": "another", "bf16_native": False, "cpu_capability": "AVX2"}
     monkeypatch.setattr(vfm, "cpu_facts", lambda: other)
-    second = vfm.Reproduction(tmp_path, Path("p.toml"), stages, cores=2)
+    second = vfm.Reproduction(vfm.Artifacts(tmp_path), Path("p.toml"), stages, cores=2)
     second.record("eval a", 1.0, done=False)  # interrupted: nobody has finished it
     second.record("eval a", 1.0)
     second.record("tables", 1.0)
@@ -101,7 +138,7 @@ def test_the_ledger_says_which_machine_finished_which_stage(tmp_path, monkeypatc
     assert [m["stages"] for m in machines] == [["train a-t1000"], ["eval a", "tables"]]
     assert machines[0]["machine"] == first.machine != machines[1]["machine"]
     assert machines[1]["machine"]["cpu_name"] == "another" and machines[1]["machine"]["cpu_capability"] == "AVX2"
-    vfm.Reproduction(tmp_path, Path("p.toml"), stages, cores=2).record("train a-t1000", 1.0)
+    vfm.Reproduction(vfm.Artifacts(tmp_path), Path("p.toml"), stages, cores=2).record("train a-t1000", 1.0)
     machines = json.loads((tmp_path / "report.json").read_text())["machines"]
     assert [m["stages"] for m in machines] == [["train a-t1000", "eval a", "tables"]]  # the ledger's order
 
@@ -112,7 +149,7 @@ def test_the_ledger_lists_a_machines_stages_in_its_own_order_whatever_order_they
     reports = []
     for order in (["eval c", "tables", "eval a", "eval b"], ["eval a", "eval b", "eval c", "tables"]):
         folder = tmp_path / str(len(reports))
-        ledger = vfm.Reproduction(folder, Path("p.toml"), stages, cores=2)
+        ledger = vfm.Reproduction(vfm.Artifacts(folder), Path("p.toml"), stages, cores=2)
         for name in order:
             ledger.record(name, 1.0)
         reports.append(json.loads((folder / "report.json").read_text()))
@@ -232,7 +269,8 @@ def test_dockerfile_installs_what_the_makefile_installs_and_runs_the_kit():
 
 
 def test_the_final_gate_runs_before_any_seed9_evaluation_of_its_method():
-    stages = vfm.reproduce_stages(SMOKE, Path("art"), Path("work"), 9, 2, 1, {"gate_episodes": 3, "train_seeds": 2}, 0.0)
+    files = vfm.Artifacts(Path("art"), Path("work"))
+    stages = vfm.reproduce_stages(vfm.method_configs(SMOKE, {"gate_episodes": 3, "train_seeds": 2}), files, 9, 2, 1, 0.0)
     names = [s.name for s in stages]
     for m in vfm.LEARNED_METHODS:
         gate = stages[names.index(f"gate {m}")]
@@ -241,7 +279,7 @@ def test_the_final_gate_runs_before_any_seed9_evaluation_of_its_method():
         assert f"gate {m}" in stages[names.index(f"eval {m}")].needs
         assert stages[names.index(f"gif {m}")].needs == (f"eval {m}",)  # a GIF plays room 0 of seed 9: after the gate too
     assert not any(n.startswith("gate") for n in (s.name for s in vfm.reproduce_stages(
-        SMOKE, Path("art"), Path("work"), 9, 2, 1, {}, 0.0)))  # smoke.toml: gate_episodes = 0
+        vfm.method_configs(SMOKE, {}), files, 9, 2, 1, 0.0)))  # smoke.toml: gate_episodes = 0
 
 
 def test_a_stuck_run_or_a_plateau_at_the_gate_stops_the_run_and_failures_alone_are_reported(smoke_run, tmp_path,
@@ -250,8 +288,9 @@ def test_a_stuck_run_or_a_plateau_at_the_gate_stops_the_run_and_failures_alone_a
     line naming the model and what it needs; a model that failed rooms while it kept moving is the
     method's result, said in one line and kept in gate.json. gate.json keeps every model's numbers."""
     models = [str(smoke_run / "art" / "models" / f"sam-t{k}.pt") for k in (1000, 1001)]
-    args = dict(config=str(SMOKE), method="sam", overrides={"command_budget": 12, "gate_episodes": 2}, seed=1,
-                episodes=2, workers=1, checkpoints=models, run_dir=str(tmp_path / "gate" / "sam-seed1"))
+    gate_cfg = vfm.load_config(SMOKE, "sam", {"command_budget": 12, "gate_episodes": 2})
+    args = dict(config=vfm.config_to_toml(gate_cfg), method="sam", seed=1, episodes=2, workers=1, checkpoints=models,
+                run_dir=str(tmp_path / "gate" / "sam-seed1"))
     cfg = vfm.load_config(SMOKE, "sam", {"command_budget": 12})
     records = [{"train_seed": k, "failed": False, "stuck_streak": 3} for k in (1000, 1001)]
     clean = vfm.gate_verdicts(cfg, [Path(m) for m in models], records)
@@ -299,7 +338,7 @@ class TwoAtOnce(vfm.Executor):
 def test_a_stage_that_ends_beside_a_failed_one_is_recorded_done(tmp_path):
     """The scheduler records every stage that ended before it stops the run on the failed one."""
     stages = [vfm.Stage("eval a", "eval", {}), vfm.Stage("eval b", "eval", {})]
-    ledger = vfm.Reproduction(tmp_path, Path("p.toml"), stages, cores=2)
+    ledger = vfm.Reproduction(vfm.Artifacts(tmp_path), Path("p.toml"), stages, cores=2)
     with pytest.raises(vfm.KitError, match=r"stage 'eval a' failed \(boom\); rerun to resume"):
         vfm.run_stages(stages, ledger, TwoAtOnce())
     report = json.loads((tmp_path / "report.json").read_text())

@@ -212,7 +212,8 @@ def test_models_of_several_training_seeds_share_one_run_directory_in_order_and_r
     for k in (1000, 1001):  # two models, each saying which training run made it
         cfg = vfm.load_config(smoke, "sam", {"train_seed": k})
         models.append(_untrained_model(tmp_path / f"sam-t{k}.pt", cfg))
-    assert vfm.shipped_models(tmp_path, "sam") == models and vfm.shipped_models(tmp_path, "sam-vfm") == []
+    shelf = vfm.Artifacts(tmp_path.parent, models=tmp_path)
+    assert shelf.shipped("sam") == models and shelf.shipped("sam-vfm") == []
     base = ["eval", "-m", "sam", "-c", str(smoke), "-n", "2", "--budget", "4",
             "--checkpoint", str(models[0]), "--checkpoint", str(models[1])]
     assert vfm.main(base + ["-o", str(tmp_path / "clean")]) == 0
