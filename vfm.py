@@ -10,7 +10,8 @@ The paper's system, in data-flow order (a reader who wants the algorithm stops a
                                 files (atomic writes, whole-line appends, one process per run folder) and
                                 the run layout (TrainingRun, EvalRun, Artifacts: every path of a run)
   world                         seeded rooms; the PyBullet scene, contacts and sensor rays
-  sensing and maps              scans -> overhead map, configuration space, VFM; planner; local state
+  sensing and maps              scans -> overhead map, configuration space, VFM; planner (MCP_Geometric's
+                                search compiled with numba, bit for bit); local state
   actions, rewards and metrics  spatial goals, idle commands, revisit penalties, GRER / CE / PE, the record
                                 schema
   environment                   VfmEnv (gymnasium, registered as vfm/Explore-v0): one command per step
@@ -62,8 +63,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 from skimage.draw import line as draw_line
-from skimage.graph import MCP_Geometric
 from scipy import ndimage
+import numba
 
 
 class KitError(Exception):
@@ -938,9 +939,120 @@ def world_to_local(xy: np.ndarray, yaw: float, pts: np.ndarray) -> tuple[np.ndar
     return d[..., 0] * cy + d[..., 1] * sy, d[..., 0] * sy - d[..., 1] * cy
 
 
+# The planner: scikit-image's MCP_Geometric (fully connected, 2-D) compiled, bit for bit. Its heap
+# (skimage.graph.heap.BinaryHeap) keeps values in slots 0..n-1 under a tree of pairwise minima: a pop
+# takes the lowest slot holding the minimum and moves the last slot into it, a push appends, a cheaper
+# path lowers a held value in place. Ties follow the slots, so the same heap gives the same
+# tracebacks; a step costs length * 0.5 * (cost left + cost entered), summed in the same order.
+PLAN_OFFSETS = np.array([(r, c) for r in (-1, 0, 1) for c in (-1, 0, 1) if (r, c) != (0, 0)])  # make_offsets' order
+PLAN_STEP_LENGTHS = np.sqrt((PLAN_OFFSETS ** 2).sum(axis=1).astype(np.float64))
+PLAN_HEAP_LEVELS = 7  # BinaryHeap(initial_capacity=128); a full heap grows a level, its slots kept
+NO_ENDS = np.zeros((0, 2), np.int64)  # plan_costs over the whole window
+
+
+def _jit(fn: Callable) -> Callable:
+    """numba.njit, its machine code cached beside vfm.py (or in NUMBA_CACHE_DIR, or the user's cache)
+    so that every process on a machine compiles once; where none can be written, compiled in memory."""
+    try:
+        return numba.njit(cache=True)(fn)
+    except RuntimeError:  # numba: "cannot cache function ...: no locator available"
+        return numba.njit(fn)
+
+
+@_jit
+def _heap_fix(values: np.ndarray, levels: int, i: int, settle: bool) -> None:
+    """The pairwise minima on the path from leaf i up to the top (BinaryHeap._update_one); settle: the
+    only leaf changed was i, so the path stops at the first minimum that stays (those above it depend
+    on it alone)."""
+    if i % 2 == 0:
+        i -= 1
+    for _ in range(levels - 1):
+        up = (i - 1) // 2
+        least = values[i] if values[i] < values[i + 1] else values[i + 1]
+        if settle and values[up] == least:
+            return
+        values[up] = least
+        i = up if up % 2 else up - 1
+
+
+@_jit
+def _heap_grow(values: np.ndarray, slots: np.ndarray, levels: int, count: int) -> tuple:
+    """The heap one level deeper, every slot where it was, the minima rebuilt (_add_or_remove_level(1))."""
+    grown, grown_slots = np.full(4 << levels, np.inf), np.full(2 << levels, -1, np.int64)
+    grown[(2 << levels) - 1:(2 << levels) - 1 + count] = values[(1 << levels) - 1:(1 << levels) - 1 + count]
+    grown_slots[:count] = slots[:count]
+    for level in range(levels + 1, 1, -1):
+        for i in range((1 << level) - 1, (2 << level) - 1, 2):
+            grown[(i - 1) // 2] = grown[i] if grown[i] < grown[i + 1] else grown[i + 1]
+    return grown, grown_slots, levels + 1
+
+
+@_jit
+def plan_costs(costs: np.ndarray, start_r: int, start_c: int, ends: np.ndarray, first_end: bool) -> tuple:
+    """MCP_Geometric(costs, fully_connected=True).find_costs([start], ends, find_all_ends=not first_end)
+    (no ends: every pixel): cumulative costs (inf: not reached) and, per pixel, the index into
+    PLAN_OFFSETS of the step that reached it (-1 the start, -2 not reached)."""
+    nr, nc = costs.shape
+    size, flat, levels = nr * nc, costs.ravel(), PLAN_HEAP_LEVELS
+    values, slots = np.full(2 << levels, np.inf), np.full(1 << levels, -1, np.int64)  # the heap: see above
+    slot_of, cum, via = np.full(size, -1, np.int64), np.full(size, np.inf), np.full(size, -2, np.int64)
+    is_end, found = np.zeros(size, np.bool_), 0
+    for k in range(ends.shape[0]):
+        is_end[ends[k, 0] * nc + ends[k, 1]] = True
+    start = start_r * nc + start_c
+    via[start], slots[0], slot_of[start], count = -1, start, 0, 1
+    values[(1 << levels) - 1] = 0.0  # the start costs nothing (MCP_Geometric: use_start_cost = 0)
+    _heap_fix(values, levels, (1 << levels) - 1, True)
+    while count:  # pop: down the minima to the lowest slot holding the least value; the last slot moves there
+        leaf0, i = (1 << levels) - 1, 1
+        for _ in range(levels - 1):
+            i = 2 * i + 1 if values[i] <= values[i + 1] else 2 * i + 3
+        i += 0 if values[i] <= values[i + 1] else 1
+        here, cum[slots[i - leaf0]], last = slots[i - leaf0], values[i], leaf0 + count - 1
+        slot_of[slots[count - 1]], slot_of[here] = i - leaf0, -1
+        values[i], slots[i - leaf0], values[last], count = values[last], slots[count - 1], np.inf, count - 1
+        _heap_fix(values, levels, i, False)  # (two leaves changed: both paths in full)
+        _heap_fix(values, levels, last, False)
+        found += is_end[here]
+        if is_end[here] and (first_end or found == ends.shape[0]):
+            break
+        row, col = divmod(here, nc)
+        for k in range(PLAN_OFFSETS.shape[0]):  # push if lower, each neighbour in make_offsets' order
+            r, c = row + PLAN_OFFSETS[k, 0], col + PLAN_OFFSETS[k, 1]
+            there = r * nc + c
+            if r < 0 or r >= nr or c < 0 or c >= nc or cum[there] != np.inf or flat[there] < 0 or flat[there] == np.inf:
+                continue
+            value = cum[here] + PLAN_STEP_LENGTHS[k] * 0.5 * (flat[here] + flat[there])
+            if value == np.inf or (slot_of[there] != -1 and not values[leaf0 + slot_of[there]] > value):
+                continue  # (held: lowered only by a strictly cheaper path)
+            if slot_of[there] == -1:  # appended, the heap a level deeper when full (the same slots)
+                if count == 1 << levels:
+                    values, slots, levels = _heap_grow(values, slots, levels, count)
+                    leaf0 = (1 << levels) - 1
+                slots[count], slot_of[there], count = there, count, count + 1
+            values[leaf0 + slot_of[there]] = value
+            _heap_fix(values, levels, leaf0 + slot_of[there], True)
+            via[there] = k
+    return cum.reshape(nr, nc), via.reshape(nr, nc)
+
+
+@_jit
+def plan_path(via: np.ndarray, end_r: int, end_c: int) -> np.ndarray:
+    """MCP.traceback(end) of plan_costs' steps: the path's pixels (K, 2), from the start to `end`."""
+    path = [(end_r, end_c)]
+    r, c = end_r, end_c
+    while via[r, c] >= 0:
+        r, c = r - PLAN_OFFSETS[via[r, c], 0], c - PLAN_OFFSETS[via[r, c], 1]
+        path.append((r, c))
+    out = np.empty((len(path), 2), np.int64)
+    for j in range(len(path)):
+        out[j, 0], out[j, 1] = path[len(path) - 1 - j]
+    return out
+
+
 def octile_distance(size: int, start: tuple[int, int]) -> np.ndarray:
     """8-connected path length (px) from `start` to every pixel of an empty size x size window: the
-    closed form of MCP_Geometric's field with no obstacle (equal to it up to float rounding)."""
+    closed form of plan_costs' field with no obstacle (equal to it up to float rounding)."""
     dr = np.abs(np.arange(size) - start[0])[:, None]
     dc = np.abs(np.arange(size) - start[1])[None, :]
     lo, hi = np.minimum(dr, dc), np.maximum(dr, dc)
@@ -972,7 +1084,7 @@ class Maps:
         self.plan_costs = np.zeros((1, 1))
         self.plan_blocked = np.zeros((1, 1), bool)
         self.plan_reach = np.ones((1, 1), bool)
-        self.mcp: MCP_Geometric | None = None
+        self.plan_via: np.ndarray | None = None  # plan_costs' steps, for plan_path
         self.scans = 0
 
     def reset(self) -> None:
@@ -1114,10 +1226,9 @@ class Maps:
         self._paths: dict[tuple[int, int], np.ndarray] = {}  # _corners of this plan
         self.plan_reach = PLAN_ALL_REACHABLE
         if not blocked.any():  # nothing known blocks: every straight line is clear, no search needed
-            self.mcp, self.plan_costs = None, octile_distance(size, start)
+            self.plan_via, self.plan_costs = None, octile_distance(size, start)
             return
-        self.mcp = MCP_Geometric(np.where(blocked, np.inf, 1.0), fully_connected=True)
-        self.plan_costs, _ = self.mcp.find_costs([start])
+        self.plan_costs, self.plan_via = plan_costs(np.where(blocked, np.inf, 1.0), *start, NO_ENDS, False)
         if self.cfg.action == "spatial":  # (steering commands name no goal pixel)
             # A goal is reachable when the robot's disk can cover it from a pixel with a path: the
             # face of a known obstacle is, what lies behind a wall or inside an obstacle is not.
@@ -1162,7 +1273,7 @@ class Maps:
         """World points of the shortest path's turns to a planning pixel, its end included (kept per
         plan: the idle mask asks for the same ends many times)."""
         if end not in self._paths:
-            path = np.array(self.mcp.traceback(end))  # (K, 2), from the start to `end`
+            path = plan_path(self.plan_via, *end)  # (K, 2), from the start to `end`
             if len(path) > 2:
                 turn = np.any(np.diff(path[1:], axis=0) != np.diff(path[:-1], axis=0), axis=1)
                 path = np.vstack([path[1:-1][turn], path[-1:]])
@@ -2056,13 +2167,12 @@ class FrontierPolicy:
         if not ok.any():
             return None
         ends = np.stack([fr[ok] - r0, fc[ok] - c0], axis=1)
-        mcp = MCP_Geometric(np.where(blocked, np.inf, 1.0), fully_connected=True)
-        cost, _ = mcp.find_costs([start], ends=ends.tolist(), find_all_ends=False)
+        cost, via = plan_costs(np.where(blocked, np.inf, 1.0), *start, ends, True)
         reached = cost[ends[:, 0], ends[:, 1]]
         if not np.isfinite(reached).any():
             return None
         k = int(np.argmin(reached))
-        path = np.array(mcp.traceback((int(ends[k, 0]), int(ends[k, 1]))))
+        path = plan_path(via, int(ends[k, 0]), int(ends[k, 1]))
         goal = (int(ends[k, 0] + r0), int(ends[k, 1] + c0))
         return goal, maps.to_world(path[:, 0] + r0, path[:, 1] + c0)
 

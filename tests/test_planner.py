@@ -1,0 +1,145 @@
+"""The compiled planner is scikit-image's MCP_Geometric bit for bit: costs, tracebacks and paths."""
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from skimage.graph import MCP_Geometric
+
+import vfm
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def oracle(costs: np.ndarray, start: tuple[int, int], ends: np.ndarray, first_end: bool):
+    """What MCP_Geometric itself finds: its cumulative costs, its traceback array and the MCP object."""
+    mcp = MCP_Geometric(costs, fully_connected=True)
+    cum, traceback = mcp.find_costs([start], ends=ends.tolist() if len(ends) else None,
+                                    find_all_ends=not first_end)
+    return cum, traceback, mcp
+
+
+def assert_same_as_oracle(costs, start, ends=vfm.NO_ENDS, first_end=False, paths=12):
+    cum, via = vfm.plan_costs(costs, *start, ends, first_end)
+    want_cum, want_via, mcp = oracle(costs, start, ends, first_end)
+    assert np.array_equal(cum, want_cum)  # inf where not reached, included
+    assert np.array_equal(via, want_via)  # -1 the start, -2 not reached
+    reached = np.argwhere(np.isfinite(want_cum))
+    for end in reached[np.linspace(0, len(reached) - 1, min(paths, len(reached))).astype(int)]:
+        assert np.array_equal(vfm.plan_path(via, int(end[0]), int(end[1])), np.array(mcp.traceback(tuple(end))))
+
+
+@pytest.fixture(scope="module")
+def episode_windows(monkeypatch_module):
+    """Every planning window of seeded random-policy episodes of SAM-VFM-SIG, SAM and ST-COM (rooms of
+    seed 1), of FRONTIER's own searches (with their ends) and of a 6 m room, as they were asked."""
+    calls = []
+    real = vfm.plan_costs
+
+    def recorder(costs, sr, sc, ends, first_end):
+        calls.append((costs.copy(), (sr, sc), ends.copy(), first_end))
+        return real(costs, sr, sc, ends, first_end)
+
+    monkeypatch_module.setattr(vfm, "plan_costs", recorder)
+    plan = [("sam-vfm-sig", {}), ("sam", {}), ("st-com", {}), ("frontier", {}), ("sam-vfm-sig", {"shift": "room-6m"})]
+    for method, over in plan:
+        env = vfm.VfmEnv(vfm.load_config(None, method, over))
+        policy = vfm.FrontierPolicy() if method == "frontier" else vfm.random_policy
+        rng = np.random.default_rng(0)
+        for room in range(3):
+            env.reset(seed=1, options={"episode": room})
+            for _ in range(40):
+                _, _, terminated, truncated, _ = env.step(policy(env, rng))
+                if terminated or truncated:
+                    break
+        env.close()
+    monkeypatch_module.undo()
+    return calls
+
+
+@pytest.fixture(scope="module")
+def monkeypatch_module():
+    mp = pytest.MonkeyPatch()
+    yield mp
+    mp.undo()
+
+
+def test_every_window_of_seeded_episodes_plans_as_mcp_geometric_does(episode_windows):
+    frontier = [c for c in episode_windows if len(c[2])]
+    assert len(episode_windows) >= 450 and len(frontier) >= 40  # the whole window and FRONTIER's stop at an end
+    for costs, start, ends, first_end in episode_windows:
+        assert_same_as_oracle(costs, start, ends, first_end)
+
+
+def synthetic_windows():
+    """Hand-made windows: a blocked start, walls with one gap, sealed pockets, random clutter."""
+    rng = np.random.default_rng(7)
+    n = 2 * vfm.PLAN_HALF_PX + 1
+    out = []
+    blocked_start = np.ones((n, n))
+    blocked_start[92, 92] = np.inf
+    out.append((blocked_start, (92, 92)))
+    for gap in (0, 40, 91, 184):  # a wall across the window with one gap (at its edge, too)
+        wall = np.ones((n, n))
+        wall[:, 120] = np.inf
+        wall[gap, 120] = 1.0
+        out.append((wall, (92, 10)))
+    pocket = np.ones((n, n))
+    pocket[30:60, 30] = pocket[30:60, 60] = pocket[30, 30:61] = pocket[60, 30:61] = np.inf  # a sealed square
+    out.append((pocket, (92, 92)))
+    out.append((pocket, (45, 45)))  # from inside it
+    for density in (0.05, 0.2, 0.35, 0.5):
+        for _ in range(30):
+            costs = np.where(rng.random((n, n)) < density, np.inf, 1.0)
+            start = tuple(int(v) for v in rng.integers(0, n, 2))
+            out.append((costs, start))
+    small = np.ones((1, 2))
+    out.append((small, (0, 1)))
+    return out
+
+
+def test_hand_made_windows_plan_as_mcp_geometric_does():
+    windows = synthetic_windows()
+    assert len(windows) >= 120
+    for costs, start in windows:
+        assert_same_as_oracle(costs, start)
+    costs, start = windows[-2]
+    ends = np.argwhere(np.isfinite(costs))[::997]
+    assert_same_as_oracle(costs, start, ends, first_end=True)
+    assert_same_as_oracle(costs, start, ends, first_end=False)
+
+
+def test_a_blocked_start_reaches_nothing_and_the_start_costs_nothing():
+    costs = np.ones((5, 5))
+    costs[2, 2] = np.inf
+    cum, via = vfm.plan_costs(costs, 2, 2, vfm.NO_ENDS, False)
+    assert cum[2, 2] == 0 and np.isinf(np.delete(cum.ravel(), 12)).all()
+    assert via[2, 2] == -1 and (np.delete(via.ravel(), 12) == -2).all()
+
+
+def test_the_planner_still_runs_where_its_machine_code_cannot_be_cached(tmp_path):
+    """A read-only install (no __pycache__ beside vfm.py, no writable numba cache anywhere): the kernels
+    are compiled in memory and plan the same."""
+    kit = tmp_path / "kit"
+    kit.mkdir()
+    shutil.copy(ROOT / "vfm.py", kit / "vfm.py")
+    shutil.copytree(ROOT / "configs", kit / "configs")
+    (kit / "__pycache__").write_text("a file where the cache folder would go")
+    (tmp_path / "not-a-dir").write_text("")
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "not-a-dir" / "numba"),
+           "XDG_CACHE_HOME": str(tmp_path / "not-a-dir" / "cache"), "PYTHONDONTWRITEBYTECODE": "1"}
+    code = ("import numpy as np, vfm\n"
+            "costs = np.ones((9, 9)); costs[4, 1:8] = np.inf\n"
+            "cum, via = vfm.plan_costs(costs, 0, 4, vfm.NO_ENDS, False)\n"
+            "print(vfm.plan_costs._cache.__class__.__name__, round(float(cum[8, 4]), 6), len(vfm.plan_path(via, 8, 4)))")
+    done = subprocess.run([sys.executable, "-c", code], cwd=kit, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split()[0] == "NullCache"  # nothing written, nothing read
+    blocked = np.ones((9, 9))
+    blocked[4, 1:8] = np.inf
+    want_cum, _, mcp = oracle(blocked, (0, 4), vfm.NO_ENDS, False)
+    assert done.stdout.split()[1:] == [str(round(float(want_cum[8, 4]), 6)), str(len(mcp.traceback((8, 4))))]
+    assert (kit / "__pycache__").is_file()
