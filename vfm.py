@@ -11,7 +11,7 @@ The paper's system, in data-flow order (a reader who wants the algorithm stops a
                                 the run layout (TrainingRun, EvalRun, Artifacts: every path of a run)
   world                         seeded rooms; the PyBullet scene, contacts and sensor rays
   sensing and maps              scans -> overhead map, configuration space, VFM; planner (MCP_Geometric's
-                                search compiled with numba, bit for bit); local state
+                                search and ndimage's dilation compiled with numba, bit for bit); local state
   actions, rewards and metrics  spatial goals, idle commands, revisit penalties, GRER / CE / PE, the record
                                 schema
   environment                   VfmEnv (gymnasium, registered as vfm/Explore-v0): one command per step
@@ -862,15 +862,16 @@ class World:
         r = self.cfg.sensor_range_m
         angles = self.yaw + self.ray_offsets
         origin = self.xy + SENSOR_OFFSET_M * np.array([math.cos(self.yaw), math.sin(self.yaw)])
-        dirs = np.stack([np.cos(angles), np.sin(angles)], axis=1)
-        start = np.column_stack([np.broadcast_to(origin, dirs.shape), np.full(len(dirs), RAY_HEIGHT_M)])
+        start = np.empty((len(angles), 3))
+        start[:, 0], start[:, 1], start[:, 2] = origin[0], origin[1], RAY_HEIGHT_M
         end = start.copy()
-        end[:, :2] += r * dirs
-        hits = self.client.rayTestBatch(start.tolist(), end.tolist(), collisionFilterMask=SCENE_GROUP)
-        frac = np.array([h[2] for h in hits])
-        ids = np.array([h[0] for h in hits])
-        what = np.select([ids == self.target_id, ids == self.static_ids[0], ids >= 0],
-                         [HIT_TARGET, HIT_WALL, HIT_OBSTACLE], HIT_NONE)
+        end[:, 0] += r * np.cos(angles)
+        end[:, 1] += r * np.sin(angles)
+        hits = self.client.rayTestBatch(start, end, collisionFilterMask=SCENE_GROUP)  # (arrays: no list copies)
+        frac = np.fromiter((h[2] for h in hits), float, len(hits))
+        ids = np.fromiter((h[0] for h in hits), np.int64, len(hits))
+        what = np.where(ids == self.target_id, HIT_TARGET, np.where(
+            ids == self.static_ids[0], HIT_WALL, np.where(ids >= 0, HIT_OBSTACLE, HIT_NONE)))
         return frac * r, what, angles, origin
 
     def close(self) -> None:
@@ -895,6 +896,15 @@ OVERHEAD_LEVELS = np.array([0.0, 0.25, 0.5, 0.75, 1.0], dtype=np.float32)  # cha
 VFM_CHANNEL = 2  # decoded state channels: overhead, robot disk, [VFM], distance
 
 
+def _jit(fn: Callable) -> Callable:
+    """numba.njit, its machine code cached beside vfm.py (or in NUMBA_CACHE_DIR, or the user's cache)
+    so that every process on a machine compiles once; where none can be written, compiled in memory."""
+    try:
+        return numba.njit(cache=True)(fn)
+    except RuntimeError:  # numba: "cannot cache function ...: no locator available"
+        return numba.njit(fn)
+
+
 def _disk_offsets(radius_px: float) -> tuple[np.ndarray, np.ndarray]:
     r = int(math.ceil(radius_px))
     dr, dc = np.mgrid[-r:r + 1, -r:r + 1]
@@ -910,8 +920,45 @@ def _footprint(offsets: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
     return fp
 
 
+def run_widths(footprint: np.ndarray) -> np.ndarray:
+    """Per row of a footprint symmetric about its centre, the half-width of its one centred run of set
+    pixels (-1: none): what `dilate` takes."""
+    fp = np.asarray(footprint, bool)
+    h = fp.shape[0] // 2
+    widths = np.array([int(row.sum()) // 2 if row.any() else -1 for row in fp], np.int64)
+    centred = np.abs(np.arange(fp.shape[1]) - h)[None, :] <= widths[:, None]
+    if fp.shape != (2 * h + 1,) * 2 or not np.array_equal(centred, fp):
+        raise ValueError("dilate takes a square, odd footprint whose rows are runs about its centre")
+    return widths
+
+
+@_jit
+def dilate(mask: np.ndarray, widths: np.ndarray) -> np.ndarray:
+    """ndimage.binary_dilation(mask, footprint) for a footprint given by run_widths: a pixel is set where
+    the footprint centred on it covers a set pixel (nothing is set outside the mask). Each distinct
+    row width dilates the mask's rows once (a running count), then the rows are OR-ed into place."""
+    nr, nc = mask.shape
+    h = widths.shape[0] // 2
+    out, along = np.zeros((nr, nc), np.bool_), np.zeros((nr, nc), np.bool_)
+    for w in np.unique(widths[widths >= 0]):
+        for r in range(nr):
+            count = 0
+            for c in range(min(w, nc)):
+                count += mask[r, c]
+            for c in range(nc):
+                count += mask[r, c + w] if c + w < nc else 0
+                count -= mask[r, c - w - 1] if c - w - 1 >= 0 else 0
+                along[r, c] = count > 0
+        for i in range(widths.shape[0]):
+            if widths[i] == w:
+                for r in range(max(0, h - i), min(nr, nr + h - i)):
+                    out[r] |= along[r + i - h]
+    return out
+
+
 CSPACE_DISK = _disk_offsets(ROBOT_RADIUS_M * PIXELS_PER_M)
 ROBOT_FOOTPRINT = _footprint(CSPACE_DISK)  # the robot's disk, for dilating the reachable set
+ROBOT_DISK_WIDTHS, SQUARE_WIDTHS = run_widths(ROBOT_FOOTPRINT), run_widths(np.ones((3, 3), bool))
 
 # Local-frame coordinates of the local map's pixel centres: forward (up) and right, metres.
 _LOCAL_IDX = np.arange(LOCAL_PX)
@@ -950,15 +997,6 @@ PLAN_HEAP_LEVELS = 7  # BinaryHeap(initial_capacity=128); a full heap grows a le
 NO_ENDS = np.zeros((0, 2), np.int64)  # plan_costs over the whole window
 
 
-def _jit(fn: Callable) -> Callable:
-    """numba.njit, its machine code cached beside vfm.py (or in NUMBA_CACHE_DIR, or the user's cache)
-    so that every process on a machine compiles once; where none can be written, compiled in memory."""
-    try:
-        return numba.njit(cache=True)(fn)
-    except RuntimeError:  # numba: "cannot cache function ...: no locator available"
-        return numba.njit(fn)
-
-
 @_jit
 def _heap_fix(values: np.ndarray, levels: int, i: int, settle: bool) -> None:
     """The pairwise minima on the path from leaf i up to the top (BinaryHeap._update_one); settle: the
@@ -968,7 +1006,7 @@ def _heap_fix(values: np.ndarray, levels: int, i: int, settle: bool) -> None:
         i -= 1
     for _ in range(levels - 1):
         up = (i - 1) // 2
-        least = values[i] if values[i] < values[i + 1] else values[i + 1]
+        least = min(values[i], values[i + 1])
         if settle and values[up] == least:
             return
         values[up] = least
@@ -1006,8 +1044,8 @@ def plan_costs(costs: np.ndarray, start_r: int, start_c: int, ends: np.ndarray, 
     while count:  # pop: down the minima to the lowest slot holding the least value; the last slot moves there
         leaf0, i = (1 << levels) - 1, 1
         for _ in range(levels - 1):
-            i = 2 * i + 1 if values[i] <= values[i + 1] else 2 * i + 3
-        i += 0 if values[i] <= values[i + 1] else 1
+            i = 2 * i + 1 + 2 * np.int64(values[i] > values[i + 1])  # (left on a tie)
+        i += np.int64(values[i] > values[i + 1])
         here, cum[slots[i - leaf0]], last = slots[i - leaf0], values[i], leaf0 + count - 1
         slot_of[slots[count - 1]], slot_of[here] = i - leaf0, -1
         values[i], slots[i - leaf0], values[last], count = values[last], slots[count - 1], np.inf, count - 1
@@ -1115,16 +1153,13 @@ class Maps:
         """Mark one scan: floor up to each ray's hit, hit pixels by class (`what`: HIT_*); only the touched window."""
         cfg = self.cfg
         self.scans += 1
-        reach = int(math.ceil(cfg.sensor_range_m * PIXELS_PER_M)) + 2
-        orow, ocol = self.to_px(origin)
-        r0, r1 = max(int(orow) - reach, 0), min(int(orow) + reach + 1, self.n)
-        c0, c1 = max(int(ocol) - reach, 0), min(int(ocol) + reach + 1, self.n)
+        half_fov = math.radians(cfg.sensor_fov_deg) / 2
+        step = 2 * half_fov / (len(dist) - 1)
+        r0, r1, c0, c1 = self.sector_window(origin, yaw, half_fov + step / 2, float(dist.max()))
         dy = self.row_y[r0:r1, None] - origin[1]
         dx = self.col_x[None, c0:c1] - origin[0]
         rho = np.hypot(dx, dy)
         bearing = wrap_angle(np.arctan2(dy, dx) - yaw)
-        half_fov = math.radians(cfg.sensor_fov_deg) / 2
-        step = 2 * half_fov / (len(dist) - 1)
         ray = np.clip(np.rint((bearing + half_fov) / step).astype(np.int64), 0, len(dist) - 1)
         visible = (np.abs(bearing) <= half_fov + step / 2) & (rho <= dist[ray])
         seg = self.seg[r0:r1, c0:c1]
@@ -1146,6 +1181,20 @@ class Maps:
             c0, c1 = min(c0, int(hc.min())), max(c1, int(hc.max()) + 1)
         b = self._box
         self._box = [min(b[0], r0), max(b[1], r1), min(b[2], c0), max(b[3], c1)]
+
+    def sector_window(self, origin: np.ndarray, yaw: float, half: float, radius: float) -> tuple[int, int, int, int]:
+        """Rows r0:r1, cols c0:c1 holding every pixel centre of a circular sector (apex `origin`, axis
+        `yaw`, half-angle `half`, `radius`), with 2 px to spare: the bounding box of its apex, the ends
+        of its arc and the arc's extreme points (a pixel outside is outside the sector, whatever the
+        rounding of its bearing)."""
+        axes = [k * math.pi / 2 for k in range(4) if abs(wrap_angle(k * math.pi / 2 - yaw)) <= half]
+        rims = [yaw - half, yaw + half, *axes]
+        xs = [float(origin[0])] + [float(origin[0]) + radius * math.cos(a) for a in rims]
+        ys = [float(origin[1])] + [float(origin[1]) + radius * math.sin(a) for a in rims]
+        (ra, rb), (ca, cb) = self.to_grid(np.array([[min(xs), max(ys)], [max(xs), min(ys)]]))
+        r0, r1 = max(int(math.floor(ra)) - 2, 0), min(int(math.floor(rb)) + 3, self.n)
+        c0, c1 = max(int(math.floor(ca)) - 2, 0), min(int(math.floor(cb)) + 3, self.n)
+        return r0, max(r1, r0), c0, max(c1, c0)
 
     def _stamp_cspace(self, rows: np.ndarray, cols: np.ndarray) -> None:
         """Dilate only the newly seen obstacle pixels by the robot radius (no whole-map dilation)."""
@@ -1232,7 +1281,7 @@ class Maps:
         if self.cfg.action == "spatial":  # (steering commands name no goal pixel)
             # A goal is reachable when the robot's disk can cover it from a pixel with a path: the
             # face of a known obstacle is, what lies behind a wall or inside an obstacle is not.
-            self.plan_reach = ndimage.binary_dilation(np.isfinite(self.plan_costs), structure=ROBOT_FOOTPRINT)
+            self.plan_reach = dilate(np.isfinite(self.plan_costs), ROBOT_DISK_WIDTHS)
 
     def lines_clear(self, goals_xy: np.ndarray) -> np.ndarray:
         """For goals (G, 2): True where path_to drives straight there (no blocked pixel on the
@@ -1535,7 +1584,7 @@ def unseen_near(maps: "Maps", xy: np.ndarray, yaw: float, cfg: Config, moved: bo
     win = (slice(r0, row + reach + 1), slice(c0, col + reach + 1))
     rows, cols = np.nonzero(maps.room[win] & (maps.vfm[win] == 0))
     solid = (maps.seg[win] == OBSTACLE) | (maps.seg[win] == TARGET)
-    known = ndimage.binary_dilation(solid, np.ones((3, 3), bool))
+    known = dilate(solid, SQUARE_WIDTHS)
     d = maps.to_world(rows + r0, cols + c0) - xy
     rho = np.hypot(d[:, 0], d[:, 1])
     k = (rho / VIEW_RHO_STEP_M).astype(np.int64)

@@ -25,6 +25,30 @@ def test_sensor_footprint_in_open_space_is_the_sector(empty_cfg):
     env.close()
 
 
+@pytest.mark.parametrize("fov_deg", [90.0, 179.0])
+def test_a_scan_looks_only_where_its_sector_can_reach_and_misses_no_pixel_of_it(empty_cfg, fov_deg):
+    """integrate_scan works on the sector's bounding box (sector_window), not the square around the
+    sensor: every pixel centre of the sector, at any heading (on the axes too), lies inside it."""
+    import dataclasses
+    maps = vfm.Maps(dataclasses.replace(empty_cfg, sensor_fov_deg=fov_deg))
+    rng = np.random.default_rng(3)
+    yaws = [0.0, math.pi / 2, -math.pi / 2, math.pi, -math.pi, math.pi / 4] + list(rng.uniform(-math.pi, math.pi, 300))
+    half = math.radians(fov_deg) / 2 * (1 + 1 / 90)  # the half-angle integrate_scan asks for, a ray's half-step wider
+    reach = int(math.ceil(empty_cfg.sensor_range_m * vfm.PIXELS_PER_M)) + 2
+    for k, yaw in enumerate(yaws):
+        origin = rng.uniform(-1.4, 1.4, 2) if k % 3 else np.array([1.49, -1.49])  # (the grid's corner, too)
+        radius = empty_cfg.sensor_range_m * rng.uniform(0.05, 1.0)
+        r0, r1, c0, c1 = maps.sector_window(origin, yaw, half, radius)
+        orow, ocol = (int(v) for v in maps.to_px(origin))
+        rows, cols = np.mgrid[max(orow - reach, 0):orow + reach + 1, max(ocol - reach, 0):ocol + reach + 1]
+        d = maps.to_world(rows, cols) - origin
+        inside = (np.hypot(d[..., 0], d[..., 1]) <= radius) & (
+            np.abs(vfm.wrap_angle(np.arctan2(d[..., 1], d[..., 0]) - yaw)) <= half)
+        assert inside.any()
+        assert ((rows[inside] >= r0) & (rows[inside] < r1) & (cols[inside] >= c0) & (cols[inside] < c1)).all()
+        assert (r1 - r0) * (c1 - c0) <= rows.size  # never more than the square it replaces
+
+
 def test_obstacle_occludes_and_is_classified(empty_cfg):
     env = make_env(empty_cfg, obstacles=[(0.2, 0.0)])  # face at x = 0.15, in range
     seg = env.maps.seg

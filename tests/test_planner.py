@@ -1,4 +1,5 @@
-"""The compiled planner is scikit-image's MCP_Geometric bit for bit: costs, tracebacks and paths."""
+"""The compiled kernels are their libraries' functions bit for bit: the planner is MCP_Geometric (costs,
+tracebacks, paths), the dilation is ndimage.binary_dilation."""
 import os
 import shutil
 import subprocess
@@ -7,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy import ndimage
 from skimage.graph import MCP_Geometric
 
 import vfm
@@ -143,3 +145,14 @@ def test_the_planner_still_runs_where_its_machine_code_cannot_be_cached(tmp_path
     want_cum, _, mcp = oracle(blocked, (0, 4), vfm.NO_ENDS, False)
     assert done.stdout.split()[1:] == [str(round(float(want_cum[8, 4]), 6)), str(len(mcp.traceback((8, 4))))]
     assert (kit / "__pycache__").is_file()
+
+
+def test_the_dilations_are_ndimage_s_on_every_mask_shape_and_edge():
+    rng = np.random.default_rng(11)
+    masks = [np.zeros((5, 5), bool), np.ones((4, 9), bool), np.eye(185, dtype=bool), np.zeros((1, 1), bool)]
+    masks += [rng.random(tuple(rng.integers(1, 200, 2))) < rng.uniform(0, 0.4) for _ in range(150)]
+    for mask in masks:
+        for footprint in (vfm.ROBOT_FOOTPRINT, np.ones((3, 3), bool)):
+            assert np.array_equal(vfm.dilate(mask, vfm.run_widths(footprint)), ndimage.binary_dilation(mask, footprint))
+    with pytest.raises(ValueError, match="runs about its centre"):
+        vfm.run_widths(np.array([[1, 0, 1], [1, 1, 1], [1, 0, 1]], bool))
