@@ -5573,10 +5573,42 @@ def bench_train_side_by_side(cfg: Config, steps: int, runs: int) -> list[float]:
     return sorted(medians)
 
 
-def bench_networks(cpu_cfg: Config, paper: Config, updates: int, slots: int, env_step_ms: float) -> dict[str, Any]:
-    """bench's network timings: the cpu profile's update, its training step alone and `slots` runs
-    side by side (what reproduce runs), the predicted run length, and the paper network's update."""
-    result: dict[str, Any] = {"update_s_cpu": round(bench_update(cpu_cfg, 5 * updates), 4)}
+GEMM_N = 1024  # the matrix side of bench's GEMM: the core's own rate, to hold an update's GFLOPS against
+
+
+def gemm_gflops(dtype: torch.dtype, threads: int, n: int = GEMM_N, repeats: int = 5) -> float:
+    """The rate (GFLOPS, 2 per multiply-add) of an n x n x n matrix product in `dtype` on `threads`
+    torch threads: median of `repeats` after a warm-up."""
+    gen = torch.Generator().manual_seed(0)
+    a, b = (torch.randn(n, n, generator=gen).to(dtype) for _ in range(2))
+    times = []
+    with torch_threads(threads):
+        for _ in range(repeats + 1):
+            t = time.perf_counter()
+            torch.mm(a, b)
+            times.append(time.perf_counter() - t)
+    return 2 * n ** 3 / float(np.median(times[1:])) / 1e9
+
+
+def bench_hardware(cfg: Config, update_s: float) -> dict[str, Any]:
+    """How close the cpu profile's update comes to the machine: its GFLOPS (update_flops / time) beside
+    the fp32 GEMM rate on the same threads, and the bf16 one where bf16 is native."""
+    gflops = update_flops(cfg) / update_s / 1e9
+    fp32 = gemm_gflops(torch.float32, cfg.train_threads)
+    bf16 = gemm_gflops(torch.bfloat16, cfg.train_threads) if cpu_bf16_native() else None
+    own = bf16 if cfg.precision == "bf16" else fp32
+    return {"update_gflops_cpu": round(gflops, 1), "gemm_fp32_gflops": round(fp32, 1),
+            "gemm_bf16_gflops": None if bf16 is None else round(bf16, 1),
+            "update_share_of_gemm": None if own is None else round(gflops / own, 3)}
+
+
+def bench_networks(cpu_cfg: Config, paper: Config | None, updates: int, slots: int,
+                   env_step_ms: float) -> dict[str, Any]:
+    """bench's network timings: the cpu profile's update (and its GFLOPS beside the machine's GEMM
+    rate), its training step alone and `slots` runs side by side (what reproduce runs), the predicted
+    run length, and (paper given) the paper network's update, seconds each on one thread."""
+    update_s = bench_update(cpu_cfg, 5 * updates)
+    result: dict[str, Any] = {"update_s_cpu": round(update_s, 4), **bench_hardware(cpu_cfg, update_s)}
     step_s = bench_train_step(cpu_cfg, 10 * updates)
     result.update(train_step_s=round(step_s, 4), train_updates_per_s_alone=round(1 / step_s, 3))
     if slots > 1:
@@ -5587,6 +5619,8 @@ def bench_networks(cpu_cfg: Config, paper: Config, updates: int, slots: int, env
     # what a cpu-profile run costs: the random phase at the env's speed, then one update per step
     run_s = cpu_cfg.learning_starts * env_step_ms / 1e3 + cpu_cfg.total_updates * step_s
     result["train_run_min_cpu_predicted"] = round(run_s / 60, 1)
+    if paper is None:
+        return result
     # without native bf16 a paper-size bf16 update runs torch's reference convolutions: minutes, not seconds
     result["update_s_paper_bf16"] = round(bench_update(dataclasses.replace(paper, precision="bf16"), updates), 3) \
         if cpu_bf16_native() else None
@@ -5601,9 +5635,12 @@ def bench_cmd(
     updates: int = typer.Option(2, "--updates", min=0,
                                 help="timed updates per paper network, 5x as many for the cpu one and 10x "
                                      "as many training steps of the cpu profile (0: skip)"),
+    paper_size: bool = typer.Option(False, "--paper", help="also time the paper-size network's update (fp32, "
+                                    "and bf16 where native): minutes on a 2-core machine"),
 ) -> None:
-    """Benchmark the environment, the double-DQN update and training steps, one run alone and as
-    many side by side as reproduce would run (medians; each training on its config's train_threads)."""
+    """Benchmark the environment, the double-DQN update (its GFLOPS beside the machine's GEMM rate) and
+    training steps, one run alone and as many side by side as reproduce would run (medians; each
+    training on its config's train_threads); --paper adds the paper network's update."""
     sam = bench_env(load_config(None, "sam-vfm-sig"), steps)
     stcom = bench_env(load_config(None, "st-com"), steps)
     result: dict[str, Any] = {
@@ -5624,7 +5661,7 @@ def bench_cmd(
     for key, c in (("replay_bytes_per_transition", paper), ("replay_bytes_per_transition_cpu", cpu_cfg)):
         result[key] = round(Replay(c.replay_size, c).nbytes / c.replay_size)
     if updates:
-        result.update(bench_networks(cpu_cfg, paper, updates, slots, sam["step_ms"]))
+        result.update(bench_networks(cpu_cfg, paper if paper_size else None, updates, slots, sam["step_ms"]))
     if as_json:
         print(json.dumps(result))
         return

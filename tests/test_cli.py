@@ -193,6 +193,20 @@ def test_bench_train_step_times_whole_training_steps(monkeypatch):
     assert len(env_steps) >= len(updates)
 
 
+def test_bench_holds_the_update_against_the_machine_s_gemm_and_times_the_paper_network_only_when_asked():
+    cfg = vfm.load_config(SMOKE, "sam-vfm-sig")
+    quick = vfm.bench_networks(cfg, None, 1, 1, 10.0)
+    assert quick["update_gflops_cpu"] > 0 and quick["gemm_fp32_gflops"] > 0
+    assert quick["update_share_of_gemm"] == pytest.approx(quick["update_gflops_cpu"] / quick["gemm_fp32_gflops"],
+                                                          rel=0.01)
+    assert (quick["gemm_bf16_gflops"] is None) is not vfm.cpu_bf16_native()  # bf16's rate only where it is native
+    assert not any(k.startswith("update_s_paper") for k in quick)  # the default bench skips the paper network
+    full = vfm.bench_networks(cfg, cfg, 1, 1, 10.0)
+    assert full["update_s_paper_fp32"] > 0 and "update_s_paper_bf16" in full
+    flops = vfm.update_flops(cfg)
+    assert flops / quick["update_s_cpu"] / 1e9 == pytest.approx(quick["update_gflops_cpu"], rel=0.01)
+
+
 def test_bench_times_trainings_side_by_side():
     medians = vfm.bench_train_side_by_side(vfm.load_config(SMOKE, "sam-vfm-sig"), 3, 2)
     assert len(medians) == 2 and all(m > 0 for m in medians)
