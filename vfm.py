@@ -1026,34 +1026,44 @@ def _heap_grow(values: np.ndarray, slots: np.ndarray, levels: int, count: int) -
 
 
 @_jit
-def plan_costs(costs: np.ndarray, start_r: int, start_c: int, ends: np.ndarray, first_end: bool) -> tuple:
-    """MCP_Geometric(costs, fully_connected=True).find_costs([start], ends, find_all_ends=not first_end)
-    (no ends: every pixel): cumulative costs (inf: not reached) and, per pixel, the index into
-    PLAN_OFFSETS of the step that reached it (-1 the start, -2 not reached)."""
-    nr, nc = costs.shape
-    size, flat, levels = nr * nc, costs.ravel(), PLAN_HEAP_LEVELS
+def _plan_start(costs: np.ndarray, start_r: int, start_c: int) -> tuple:
+    """A search from the start with nothing taken out of its heap yet: (values, slots, slot_of, cum, via,
+    meta), meta = [count, levels, a pixel taken out whose neighbours wait to be pushed (-1 none)]."""
+    size, levels = costs.size, PLAN_HEAP_LEVELS
     values, slots = np.full(2 << levels, np.inf), np.full(1 << levels, -1, np.int64)  # the heap: see above
     slot_of, cum, via = np.full(size, -1, np.int64), np.full(size, np.inf), np.full(size, -2, np.int64)
-    is_end, found = np.zeros(size, np.bool_), 0
-    for k in range(ends.shape[0]):
-        is_end[ends[k, 0] * nc + ends[k, 1]] = True
-    start = start_r * nc + start_c
-    via[start], slots[0], slot_of[start], count = -1, start, 0, 1
+    start = start_r * costs.shape[1] + start_c
+    via[start], slots[0], slot_of[start] = -1, start, 0
     values[(1 << levels) - 1] = 0.0  # the start costs nothing (MCP_Geometric: use_start_cost = 0)
     _heap_fix(values, levels, (1 << levels) - 1, True)
-    while count:  # pop: down the minima to the lowest slot holding the least value; the last slot moves there
-        leaf0, i = (1 << levels) - 1, 1
-        for _ in range(levels - 1):
-            i = 2 * i + 1 + 2 * np.int64(values[i] > values[i + 1])  # (left on a tie)
-        i += np.int64(values[i] > values[i + 1])
-        here, cum[slots[i - leaf0]], last = slots[i - leaf0], values[i], leaf0 + count - 1
-        slot_of[slots[count - 1]], slot_of[here] = i - leaf0, -1
-        values[i], slots[i - leaf0], values[last], count = values[last], slots[count - 1], np.inf, count - 1
-        _heap_fix(values, levels, i, False)  # (two leaves changed: both paths in full)
-        _heap_fix(values, levels, last, False)
-        found += is_end[here]
-        if is_end[here] and (first_end or found == ends.shape[0]):
-            break
+    return values, slots, slot_of, cum, via, np.array([1, levels, -1], np.int64)
+
+
+@_jit
+def _plan_search(costs: np.ndarray, values: np.ndarray, slots: np.ndarray, slot_of: np.ndarray, cum: np.ndarray,
+                 via: np.ndarray, meta: np.ndarray, ends: np.ndarray, first_end: bool) -> tuple:
+    """Go on with _plan_start's search until the first of `ends` (first_end) or all of them not yet
+    taken out are taken out (no ends: every pixel); cum is set as a pixel is taken out. (values, slots)."""
+    nr, nc = costs.shape
+    flat, count, levels, here, leaf0 = costs.ravel(), meta[0], meta[1], meta[2], (1 << meta[1]) - 1
+    is_end, found, wanted = np.zeros(flat.size, np.bool_), 0, 0
+    for k in range(ends.shape[0]):
+        is_end[ends[k, 0] * nc + ends[k, 1]] = True
+        wanted += cum[ends[k, 0] * nc + ends[k, 1]] == np.inf
+    while here >= 0 or count:
+        if here < 0:  # pop: down the minima to the lowest slot holding the least value; the last slot moves there
+            i = 1
+            for _ in range(levels - 1):
+                i = 2 * i + 1 + 2 * np.int64(values[i] > values[i + 1])  # (left on a tie)
+            i += np.int64(values[i] > values[i + 1])
+            here, cum[slots[i - leaf0]], last = slots[i - leaf0], values[i], leaf0 + count - 1
+            slot_of[slots[count - 1]], slot_of[here] = i - leaf0, -1
+            values[i], slots[i - leaf0], values[last], count = values[last], slots[count - 1], np.inf, count - 1
+            _heap_fix(values, levels, i, False)  # (two leaves changed: both paths in full)
+            _heap_fix(values, levels, last, False)
+            found += is_end[here]
+            if is_end[here] and (first_end or found == wanted):
+                break  # (its neighbours are pushed when the search goes on)
         row, col = divmod(here, nc)
         for k in range(PLAN_OFFSETS.shape[0]):  # push if lower, each neighbour in make_offsets' order
             r, c = row + PLAN_OFFSETS[k, 0], col + PLAN_OFFSETS[k, 1]
@@ -1071,7 +1081,69 @@ def plan_costs(costs: np.ndarray, start_r: int, start_c: int, ends: np.ndarray, 
             values[leaf0 + slot_of[there]] = value
             _heap_fix(values, levels, leaf0 + slot_of[there], True)
             via[there] = k
-    return cum.reshape(nr, nc), via.reshape(nr, nc)
+        here = -1
+    meta[0], meta[1], meta[2] = count, levels, here
+    return values, slots
+
+
+@_jit
+def plan_costs(costs: np.ndarray, start_r: int, start_c: int, ends: np.ndarray, first_end: bool) -> tuple:
+    """MCP_Geometric(costs, fully_connected=True).find_costs([start], ends, find_all_ends=not first_end)
+    (no ends: every pixel): cumulative costs (inf: not reached) and, per pixel, the index into
+    PLAN_OFFSETS of the step that reached it (-1 the start, -2 not reached)."""
+    values, slots, slot_of, cum, via, meta = _plan_start(costs, start_r, start_c)
+    _plan_search(costs, values, slots, slot_of, cum, via, meta, ends, first_end)
+    return cum.reshape(costs.shape), via.reshape(costs.shape)
+
+
+class PlanSearch:
+    """plan_costs from the robot over its planning window, run only as far as the paths asked for so far
+    need (a pixel's step is final once the search has taken it out of its heap): the same paths."""
+
+    def __init__(self, blocked: np.ndarray, start: tuple[int, int]):
+        self.costs = np.where(blocked, np.inf, 1.0)
+        self.state = list(_plan_start(self.costs, *start))
+
+    def path(self, end: tuple[int, int]) -> np.ndarray:
+        """plan_path to `end` (a pixel with a path): its pixels (K, 2), from the start."""
+        self.state[:2] = _plan_search(self.costs, *self.state, np.array([end], np.int64), False)
+        return plan_path(self.state[4].reshape(self.costs.shape), *end)
+
+
+@_jit
+def plan_distances(blocked: np.ndarray, start_r: int, start_c: int) -> np.ndarray:
+    """plan_costs' cumulative costs over a whole window of unit costs (blocked: inf), bit for bit, by Dial's
+    buckets: a step adds 1 or sqrt 2, so once every pixel costing under k has stepped, those costing
+    k up to k + 1 are final (none can lower another) and the order among them changes no sum."""
+    nr, nc = blocked.shape
+    flat, cum, done = blocked.ravel(), np.full(blocked.size, np.inf), np.zeros(blocked.size, np.bool_)
+    buckets, fill = np.empty((3, 4 * (nr + nc)), np.int64), np.zeros(3, np.int64)  # floors k..k+2, cyclic
+    buckets[0, 0], fill[0], cum[start_r * nc + start_c], floor = start_r * nc + start_c, 1, 0.0, 0
+    while fill[0] or fill[1] or fill[2]:
+        b = floor % 3
+        while fill[b]:
+            fill[b] -= 1
+            here = buckets[b, fill[b]]
+            if done[here] or flat[here]:  # (a blocked start: every step from it costs inf)
+                done[here] = True
+                continue
+            done[here] = True
+            row, col = divmod(here, nc)
+            for k in range(PLAN_OFFSETS.shape[0]):
+                r, c = row + PLAN_OFFSETS[k, 0], col + PLAN_OFFSETS[k, 1]
+                there = r * nc + c
+                if r < 0 or r >= nr or c < 0 or c >= nc or done[there] or flat[there]:
+                    continue
+                value = cum[here] + PLAN_STEP_LENGTHS[k]  # (plan_costs' length * 0.5 * (1 + 1), exactly)
+                if value < cum[there]:
+                    cum[there], to = value, np.int64(value) % 3
+                    if fill[to] == buckets.shape[1]:
+                        grown = np.empty((3, 2 * buckets.shape[1]), np.int64)
+                        grown[:, :buckets.shape[1]] = buckets
+                        buckets = grown
+                    buckets[to, fill[to]], fill[to] = there, fill[to] + 1
+        floor += 1
+    return cum.reshape(nr, nc)
 
 
 @_jit
@@ -1122,7 +1194,7 @@ class Maps:
         self.plan_costs = np.zeros((1, 1))
         self.plan_blocked = np.zeros((1, 1), bool)
         self.plan_reach = np.ones((1, 1), bool)
-        self.plan_via: np.ndarray | None = None  # plan_costs' steps, for plan_path
+        self.plan_search: PlanSearch | None = None  # the paths of plan_from's plan, found as they are asked
         self.scans = 0
 
     def reset(self) -> None:
@@ -1273,11 +1345,11 @@ class Maps:
         self.plan_window, self.plan_blocked, self.plan_start = (r0, c0), blocked, start
         self._finite: np.ndarray | None = None  # pixels with a path (path_to, made when first needed)
         self._paths: dict[tuple[int, int], np.ndarray] = {}  # _corners of this plan
-        self.plan_reach = PLAN_ALL_REACHABLE
+        self.plan_reach, self.plan_search = PLAN_ALL_REACHABLE, None  # (the paths' search: when one is asked)
         if not blocked.any():  # nothing known blocks: every straight line is clear, no search needed
-            self.plan_via, self.plan_costs = None, octile_distance(size, start)
+            self.plan_costs = octile_distance(size, start)
             return
-        self.plan_costs, self.plan_via = plan_costs(np.where(blocked, np.inf, 1.0), *start, NO_ENDS, False)
+        self.plan_costs = plan_distances(blocked, *start)
         if self.cfg.action == "spatial":  # (steering commands name no goal pixel)
             # A goal is reachable when the robot's disk can cover it from a pixel with a path: the
             # face of a known obstacle is, what lies behind a wall or inside an obstacle is not.
@@ -1322,7 +1394,9 @@ class Maps:
         """World points of the shortest path's turns to a planning pixel, its end included (kept per
         plan: the idle mask asks for the same ends many times)."""
         if end not in self._paths:
-            path = plan_path(self.plan_via, *end)  # (K, 2), from the start to `end`
+            if self.plan_search is None:
+                self.plan_search = PlanSearch(self.plan_blocked, self.plan_start)
+            path = self.plan_search.path(end)  # (K, 2), from the start to `end`
             if len(path) > 2:
                 turn = np.any(np.diff(path[1:], axis=0) != np.diff(path[:-1], axis=0), axis=1)
                 path = np.vstack([path[1:-1][turn], path[-1:]])

@@ -182,7 +182,7 @@ def test_a_pixel_sealed_off_behind_known_walls_is_not_a_valid_action(empty_cfg):
 
 def test_with_nothing_known_in_reach_every_unknown_pixel_is_valid(empty_cfg):
     env = make_env(empty_cfg)
-    assert env.maps.plan_via is None and env.state.reachable.all()
+    assert not env.maps.plan_blocked.any() and env.state.reachable.all()
     assert np.array_equal(env.action_mask(), vfm.valid_actions(env.state.overhead, env.state.reachable).reshape(-1))
     env.close()
 

@@ -1,5 +1,6 @@
 """The compiled kernels are their libraries' functions bit for bit: the planner is MCP_Geometric (costs,
-tracebacks, paths), the dilation is ndimage.binary_dilation."""
+tracebacks, paths; the whole window's costs by buckets, its paths by a search that stops where they
+end), the dilation is ndimage.binary_dilation."""
 import os
 import shutil
 import subprocess
@@ -25,13 +26,21 @@ def oracle(costs: np.ndarray, start: tuple[int, int], ends: np.ndarray, first_en
 
 
 def assert_same_as_oracle(costs, start, ends=vfm.NO_ENDS, first_end=False, paths=12):
+    """plan_costs finds MCP_Geometric's arrays and paths; over a whole window, so do plan_distances (the
+    costs) and PlanSearch (the paths, asked in a shuffled order, each searched only as far as it needs)."""
     cum, via = vfm.plan_costs(costs, *start, ends, first_end)
     want_cum, want_via, mcp = oracle(costs, start, ends, first_end)
     assert np.array_equal(cum, want_cum)  # inf where not reached, included
     assert np.array_equal(via, want_via)  # -1 the start, -2 not reached
     reached = np.argwhere(np.isfinite(want_cum))
-    for end in reached[np.linspace(0, len(reached) - 1, min(paths, len(reached))).astype(int)]:
+    chosen = reached[np.linspace(0, len(reached) - 1, min(paths, len(reached))).astype(int)]
+    for end in chosen:
         assert np.array_equal(vfm.plan_path(via, int(end[0]), int(end[1])), np.array(mcp.traceback(tuple(end))))
+    if len(ends) == 0:
+        assert np.array_equal(vfm.plan_distances(np.isinf(costs), *start), want_cum)
+        search = vfm.PlanSearch(np.isinf(costs), start)
+        for end in np.random.default_rng(len(reached)).permutation(chosen):
+            assert np.array_equal(search.path((int(end[0]), int(end[1]))), np.array(mcp.traceback(tuple(end))))
 
 
 @pytest.fixture(scope="module")
@@ -39,13 +48,18 @@ def episode_windows(monkeypatch_module):
     """Every planning window of seeded random-policy episodes of SAM-VFM-SIG, SAM and ST-COM (rooms of
     seed 1), of FRONTIER's own searches (with their ends) and of a 6 m room, as they were asked."""
     calls = []
-    real = vfm.plan_costs
+    real_costs, real_distances = vfm.plan_costs, vfm.plan_distances
 
-    def recorder(costs, sr, sc, ends, first_end):
+    def frontier_search(costs, sr, sc, ends, first_end):
         calls.append((costs.copy(), (sr, sc), ends.copy(), first_end))
-        return real(costs, sr, sc, ends, first_end)
+        return real_costs(costs, sr, sc, ends, first_end)
 
-    monkeypatch_module.setattr(vfm, "plan_costs", recorder)
+    def plan(blocked, sr, sc):
+        calls.append((np.where(blocked, np.inf, 1.0), (sr, sc), vfm.NO_ENDS, False))
+        return real_distances(blocked, sr, sc)
+
+    monkeypatch_module.setattr(vfm, "plan_costs", frontier_search)
+    monkeypatch_module.setattr(vfm, "plan_distances", plan)
     plan = [("sam-vfm-sig", {}), ("sam", {}), ("st-com", {}), ("frontier", {}), ("sam-vfm-sig", {"shift": "room-6m"})]
     for method, over in plan:
         env = vfm.VfmEnv(vfm.load_config(None, method, over))
@@ -120,6 +134,15 @@ def test_a_blocked_start_reaches_nothing_and_the_start_costs_nothing():
     cum, via = vfm.plan_costs(costs, 2, 2, vfm.NO_ENDS, False)
     assert cum[2, 2] == 0 and np.isinf(np.delete(cum.ravel(), 12)).all()
     assert via[2, 2] == -1 and (np.delete(via.ravel(), 12) == -2).all()
+    assert np.array_equal(vfm.plan_distances(np.isinf(costs), 2, 2), cum)
+
+
+def test_a_path_is_searched_only_as_far_as_its_end_and_the_search_goes_on_from_there():
+    search = vfm.PlanSearch(np.zeros((41, 41), bool), (20, 20))
+    assert len(search.path((20, 23))) == 4
+    taken = np.isfinite(search.state[3]).reshape(41, 41)  # the costs of the pixels taken out of the heap so far
+    assert 9 <= taken.sum() <= 7 * 7 and taken[20, 23] and not taken[0, 0]
+    assert len(search.path((0, 0))) == 21 and np.isfinite(search.state[3]).sum() > 39 * 39
 
 
 def test_the_planner_still_runs_where_its_machine_code_cannot_be_cached(tmp_path):
