@@ -1104,9 +1104,14 @@ class PlanSearch:
         self.costs = np.where(blocked, np.inf, 1.0)
         self.state = list(_plan_start(self.costs, *start))
 
+    def take(self, ends: np.ndarray) -> None:
+        """Search on until every one of `ends` (E, 2) (pixels with a path) is taken out of the heap."""
+        if (self.state[3][ends[:, 0] * self.costs.shape[1] + ends[:, 1]] == np.inf).any():
+            self.state[:2] = _plan_search(self.costs, *self.state, ends.astype(np.int64), False)
+
     def path(self, end: tuple[int, int]) -> np.ndarray:
         """plan_path to `end` (a pixel with a path): its pixels (K, 2), from the start."""
-        self.state[:2] = _plan_search(self.costs, *self.state, np.array([end], np.int64), False)
+        self.take(np.array([end]))
         return plan_path(self.state[4].reshape(self.costs.shape), *end)
 
 
@@ -1381,6 +1386,7 @@ class Maps:
         if not reach.all():
             er[~reach], ec[~reach] = self.nearest_finite(gr[~reach], gc[~reach])
         travel, legs = np.zeros(len(goals)), []
+        self._search().take(np.stack([er, ec], axis=1))  # (one search as far as the farthest)
         for n, (g, end) in enumerate(zip(goals, zip(er.tolist(), ec.tolist()))):
             pts = self._corners(end)
             last = g if reach[n] else pts[-1]
@@ -1394,9 +1400,7 @@ class Maps:
         """World points of the shortest path's turns to a planning pixel, its end included (kept per
         plan: the idle mask asks for the same ends many times)."""
         if end not in self._paths:
-            if self.plan_search is None:
-                self.plan_search = PlanSearch(self.plan_blocked, self.plan_start)
-            path = self.plan_search.path(end)  # (K, 2), from the start to `end`
+            path = self._search().path(end)  # (K, 2), from the start to `end`
             if len(path) > 2:
                 turn = np.any(np.diff(path[1:], axis=0) != np.diff(path[:-1], axis=0), axis=1)
                 path = np.vstack([path[1:-1][turn], path[-1:]])
@@ -1405,6 +1409,12 @@ class Maps:
             r0, c0 = self.plan_window
             self._paths[end] = self.to_world(path[:, 0] + r0, path[:, 1] + c0)
         return self._paths[end]
+
+    def _search(self) -> PlanSearch:
+        """The paths' search of this plan, started when first asked."""
+        if self.plan_search is None:
+            self.plan_search = PlanSearch(self.plan_blocked, self.plan_start)
+        return self.plan_search
 
     def nearest_finite(self, gr: np.ndarray, gc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """For planning pixels (G,): the pixel with a path nearest to each, the first in row-major order
