@@ -1375,9 +1375,13 @@ class Maps:
         cols = sc + np.sign(dc)[:, None] * np.where(steep[:, None], off, i)
         return ~self.plan_blocked[rows, cols].any(axis=1)
 
-    def short_plans(self, xy: np.ndarray, yaw: float, goals: np.ndarray) -> tuple[np.ndarray, list[list[tuple[float, float]]]]:
+    def short_plans(self, xy: np.ndarray, yaw: float, goals: np.ndarray,
+                    shorter_than_m: float = math.inf) -> tuple[np.ndarray, list[list[tuple[float, float]]]]:
         """planned_turns of path_to + truncate_path (what plan_command plans) for goals (G, 2) near the
-        robot whose straight line is blocked: (travel, turns), the nearest reachable pixels found at once."""
+        robot whose straight line is blocked: (travel, turns), the nearest reachable pixels found at once.
+        A goal whose path's cost shows it travels at least `shorter_than_m` gets travel inf, no turns, and
+        no path (the path runs from the robot's pixel to its end's through pixel centres, so the
+        truncated one is shorter by at most two half-diagonals and a robot radius)."""
         r0, c0 = self.plan_window
         gr, gc = self.to_px(goals)
         gr, gc = gr - r0, gc - c0
@@ -1385,9 +1389,14 @@ class Maps:
         er, ec = gr.copy(), gc.copy()
         if not reach.all():
             er[~reach], ec[~reach] = self.nearest_finite(gr[~reach], gc[~reach])
-        travel, legs = np.zeros(len(goals)), []
-        self._search().take(np.stack([er, ec], axis=1))  # (one search as far as the farthest)
+        at_least_m = (self.plan_costs[er, ec] - SHORT_PLAN_SLACK_PX) / PIXELS_PER_M - ROBOT_RADIUS_M
+        planned = at_least_m < shorter_than_m
+        travel, legs = np.full(len(goals), math.inf), []
+        self._search().take(np.stack([er[planned], ec[planned]], axis=1))  # (one search as far as the farthest)
         for n, (g, end) in enumerate(zip(goals, zip(er.tolist(), ec.tolist()))):
+            if not planned[n]:
+                legs.append([])
+                continue
             pts = self._corners(end)
             last = g if reach[n] else pts[-1]
             short_by = float(np.hypot(*(last - g)))
@@ -1529,6 +1538,7 @@ def steering_free(maps: "Maps", xy: np.ndarray, yaw: float, directions: int, len
 # start and whose scans cannot reveal IDLE_NEW_PX new pixels changes nothing but the visit counts, so
 # it is not an action. The bound is conservative: it never masks a command that can move or reveal.
 IDLE_NEAR_M = ROBOT_RADIUS_M + STUCK_MOVE_M + 1.0 / PIXELS_PER_M  # farther goals always move the robot
+SHORT_PLAN_SLACK_PX = math.sqrt(2) + 0.5  # a path from its cost: two half-diagonals (start, goal) and rounding
 # (a plan travels at least |goal| - max(radius, its shortfall), and the shortfall of a reachable goal
 # is under a radius plus half a pixel diagonal)
 LOCAL_GOAL_M = np.hypot(LOCAL_FWD_M, LOCAL_RIGHT_M)  # distance of each local pixel's centre from the robot
@@ -1790,7 +1800,7 @@ def idle_pixels(maps: "Maps", xy: np.ndarray, yaw: float, valid: np.ndarray, cfg
     around = np.flatnonzero(~maps.lines_clear(goals))
     legs: dict[int, list[tuple[float, float]]] = {}  # plans of several turns (rare): the looser bound
     if around.size:
-        travel[around], plans = maps.short_plans(xy, yaw, goals[around])
+        travel[around], plans = maps.short_plans(xy, yaw, goals[around], STUCK_MOVE_M)  # (farther: not idle)
         for k, leg in zip(around, plans):
             if len(leg) > 1 or (leg and leg[0][0] != 0.0):
                 legs[int(k)] = leg

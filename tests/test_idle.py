@@ -141,6 +141,32 @@ def test_a_masked_idle_command_is_idle_and_the_nearest_allowed_one_rarely_is():
     assert nearest_idle <= 0.1 * nearest_runs, (nearest_idle, nearest_runs)
 
 
+def test_goals_left_unplanned_by_their_path_cost_change_no_idle_pixel(monkeypatch):
+    """short_plans skips a goal whose path cost proves it travels STUCK_MOVE_M (so it is not idle):
+    over corner and wall poses, idle_pixels is the same with every goal planned, each skipped goal's
+    full plan does travel that far, and the planned ones travel what they did."""
+    cfg = vfm.load_config(None, "sam-vfm-sig", {"obstacles_max": 12})
+    real, skipped, poses = vfm.Maps.short_plans, [], 0
+
+    def every_goal_planned(self, xy, yaw, goals, shorter_than_m=math.inf):
+        quick, _ = real(self, xy, yaw, goals, shorter_than_m)
+        travel, legs = real(self, xy, yaw, goals)
+        assert (travel[np.isinf(quick)] >= shorter_than_m).all()
+        assert np.array_equal(travel[np.isfinite(quick)], quick[np.isfinite(quick)])
+        skipped.append(int(np.isinf(quick).sum()))
+        return travel, legs
+
+    for env in random_poses(cfg, rooms=8, walk=10, rng=np.random.default_rng(1)):
+        xy, yaw = env.world.xy, env.world.yaw
+        valid = vfm.valid_actions(env.state.overhead, env.state.reachable).reshape(-1)
+        quick = vfm.idle_pixels(env.maps, xy, yaw, valid, cfg)
+        with monkeypatch.context() as m:
+            m.setattr(vfm.Maps, "short_plans", every_goal_planned)
+            assert np.array_equal(vfm.idle_pixels(env.maps, xy, yaw, valid, cfg), quick)
+        poses += 1
+    assert poses >= 150 and sum(skipped) >= 100, (poses, sum(skipped))
+
+
 def test_a_greedy_policy_cannot_loop_on_idle_commands_in_a_corner(empty_cfg):
     """The nearest allowed pixel, every time, from an explored corner: the robot leaves it."""
     env = explored_corner(vfm.load_config(None, "sam-vfm-sig", {"obstacles_min": 0, "obstacles_max": 0}))
