@@ -10,10 +10,11 @@ The paper's system, in data-flow order (a reader who wants the algorithm stops a
                                 files (atomic writes, whole-line appends, one process per run folder) and
                                 the run layout (TrainingRun, EvalRun, Artifacts: every path of a run)
   world                         seeded rooms; the PyBullet scene, contacts and sensor rays
-  sensing and maps              scans -> overhead map, configuration space, VFM; planner (MCP_Geometric's
-                                search and ndimage's dilation compiled with numba, bit for bit); local state
-  actions, rewards and metrics  spatial goals, idle commands, revisit penalties, GRER / CE / PE, the record
-                                schema
+  sensing and maps              scans -> overhead map, configuration space, VFM; planner (MCP_Geometric
+                                compiled with numba, bit for bit: its costs by Dial's buckets, its paths
+                                by its own heap, searched only as far as asked; ndimage's dilation); local state
+  actions, rewards and metrics  spatial goals, idle commands, revisit penalties, GRER / CE / PE, stuck and
+                                barren runs, the record schema
   environment                   VfmEnv (gymnasium, registered as vfm/Explore-v0): one command per step
   policies                      RAND, epsilon-greedy over a Q-network, FRONTIER
   network                       the input encoding, the ResNet-18 Q-network and its checkpoints
@@ -1493,6 +1494,8 @@ def decode_states(overhead: np.ndarray, vfm: np.ndarray | None, distance: np.nda
 NO_MOVE_M = 0.005  # less than this travelled ...
 NO_TURN_DEG = 1.0  # ... and less than this turned is "no movement"
 STUCK_MOVE_M = 0.01  # a command that ends less than this from where it began went nowhere (stuck_streak)
+BARREN_NEW_PX = 100  # a command that marks fewer new room pixels than this, moving or not, is barren (barren_streak)
+BARREN_RUN_COMMANDS = 50  # a barren run this long is a loop that moves: the tables count such episodes, the gate alarms
 IDLE_NEW_PX = 10  # ... and one that also sees fewer new pixels than this is idle (a turn back re-sees
 # the rays' fringe, 4-5 px): with idle_is_no_movement its reward is the no-movement penalty
 BACKOFF_MAX_M = 0.05  # after a bump the robot reverses at most this far ...
@@ -1891,13 +1894,13 @@ PE_MIN_DISTANCE_M = 1.0  # PE counts only episodes that travelled more than this
 # required when read). "method" holds the config's label (the method's name unless an ablation
 # sets one). train_seed names the training run of a learned method's model (null for RAND and
 # FRONTIER); shift names a shifted world (absent in the profile's own). The authors' released file
-# has no seed, train_seed, ce, pe or stuck_streak.
+# has no seed, train_seed, ce, pe, stuck_streak or barren_streak.
 RECORD_SCHEMA: dict[str, tuple[str, bool]] = {
     "method": ("label", True), "seed": ("count", False), "train_seed": ("count", False), "episode": ("count", True),
     "found": ("flag", True), "failed": ("flag", True), "commands": ("count", True),
     "explored_px": ("count", True), "distance_m": ("amount", True), "grer": ("amount", True),
     "ce": ("number", False), "pe": ("number", False), "stuck_streak": ("count", False),
-    "mask_fallbacks": ("count", False), "shift": ("label", False),
+    "barren_streak": ("count", False), "mask_fallbacks": ("count", False), "shift": ("label", False),
 }
 RECORD_FIELDS = tuple(RECORD_SCHEMA)
 
@@ -2048,6 +2051,7 @@ class VfmEnv(gym.Env):
         self.distance_m = 0.0
         self.stuck_now = 0  # consecutive commands so far that went nowhere
         self.stuck_streak = 0  # the longest such run this episode
+        self.barren_now = self.barren_streak = 0  # consecutive barren commands (BARREN_NEW_PX), the longest run
         self.idle = IdleMask()
         self._mask: np.ndarray | None = None  # action_mask() of the current state
         self.found = False
@@ -2088,6 +2092,8 @@ class VfmEnv(gym.Env):
         went_nowhere = float(np.hypot(*(self.world.xy - start_xy))) < STUCK_MOVE_M
         self.stuck_now = self.stuck_now + 1 if went_nowhere else 0
         self.stuck_streak = max(self.stuck_streak, self.stuck_now)
+        self.barren_now = self.barren_now + 1 if new_px < BARREN_NEW_PX else 0
+        self.barren_streak = max(self.barren_streak, self.barren_now)
         self.distance_m += motion.moved_m
         self.found = self.found or motion.found
         no_move = motion.moved_m < NO_MOVE_M and abs(motion.turned_deg) < NO_TURN_DEG
@@ -2162,7 +2168,7 @@ class VfmEnv(gym.Env):
         values = {"method": self.cfg.label, "seed": self.base_seed, "train_seed": train_seed, "episode": self.episode,
                   "found": self.found, "failed": not self.found, "commands": self.commands,
                   "distance_m": self.distance_m, "stuck_streak": self.stuck_streak,
-                  "mask_fallbacks": self.mask_fallbacks, **m}
+                  "barren_streak": self.barren_streak, "mask_fallbacks": self.mask_fallbacks, **m}
         if self.cfg.shift != NO_SHIFT:  # records of the profile's own world stay as they were
             values["shift"] = self.cfg.shift
         return {k: values[k] for k in RECORD_FIELDS if k in values}
@@ -3302,9 +3308,19 @@ def count_failures(records: list[dict[str, Any]]) -> int:
     return sum(bool(r["failed"]) for r in records)
 
 
-def longest_stuck(records: list[dict[str, Any]]) -> int | None:
-    """The longest run of commands that went nowhere in any of these episodes (None: none recorded)."""
-    return max((r["stuck_streak"] for r in records if r.get("stuck_streak") is not None), default=None)
+def longest_run(records: list[dict[str, Any]], field: str) -> int | None:
+    """The longest run a run-length field (stuck_streak: commands that went nowhere) holds in any of
+    these episodes (None: none recorded)."""
+    return max((r[field] for r in records if r.get(field) is not None), default=None)
+
+
+def run_summary(records: list[dict[str, Any]], key: str) -> dict[str, int | None]:
+    """A run row of the metric table: the longest run, and the episodes with one of at least run_of
+    commands among the n that record it."""
+    metric = METRIC_TABLE[key]
+    have = [r[metric.field] for r in records if r.get(metric.field) is not None]
+    return {"longest": max(have, default=None), "runs": sum(v >= metric.run_of for v in have) if have else None,
+            "n": len(have)}
 
 
 def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
@@ -3324,7 +3340,8 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
         "commands": _stats([r["commands"] for r in records]),
         "explored_px": _stats([r["explored_px"] for r in records]),
         "distance_m": _stats([r["distance_m"] for r in records]),
-        "max_stuck_streak": longest_stuck(records),  # longest run of commands that went nowhere
+        "max_stuck_streak": longest_run(records, "stuck_streak"),  # longest run of commands that went nowhere
+        **{f"{key}_run": run_summary(records, key) for key in RUN_KEYS},
     }
 
 
@@ -3464,6 +3481,7 @@ class Metric:
     lower_is_better: bool
     paper_table: str | None = None  # the paper's table it is (its printed values sit beside ours)
     note: str = ""  # what Table 4.x adds to the title
+    run_of: int | None = None  # a run length: printed as the longest, and the episodes with one of at least this
 
 
 # A table row's metrics; PE both ways (Section 4.2): the paper's tables count an episode of 1 m or
@@ -3479,8 +3497,11 @@ METRIC_TABLE: dict[str, Metric] = {
                         "episodes longer than 1 m / N (std counts the others as 0)"),
     "pe_text": Metric("pe", math.nan, "PE", "PE as the paper's text defines it: mean over episodes longer than 1 m",
                       "PE: px per metre, episodes > 1 m", "PE, episodes > 1 m (higher is better)", 1, False),
+    "barren": Metric("barren_streak", math.nan, "barren run", f"commands in a row that marked < {BARREN_NEW_PX} new px",
+                     "longest barren run", "longest barren run", 0, True, run_of=BARREN_RUN_COMMANDS),
 }
-TABLE_KEYS = tuple(METRIC_TABLE)
+TABLE_KEYS = tuple(k for k, m in METRIC_TABLE.items() if m.run_of is None)  # means, intervals, claims
+RUN_KEYS = tuple(k for k, m in METRIC_TABLE.items() if m.run_of is not None)  # the longest and a count
 HEADLINE_KEYS = ("grer", "ce", "pe_tables")  # what the claims, the shifted worlds and the scale study compare
 FIGURE_KEYS = ("grer", "ce", "pe_text")  # Figure 4.1's panels
 
@@ -3567,6 +3588,7 @@ def method_table_row(records: list[dict[str, Any]]) -> dict[str, Any]:
         m, seeds, _ = score_matrix(records, key)
         row[key] = metric_summary(m)
     row["train_seeds"] = [k for k in seeds if k is not None]
+    row.update({key: run_summary(records, key) for key in RUN_KEYS})
     return row
 
 
@@ -3686,17 +3708,27 @@ def _ci(s: dict[str, Any], d: int, low: str = "ci_low", high: str = "ci_high") -
     return f"[{_fmt(s[low], d)}, {_fmt(s[high], d)}]"
 
 
+def _run_cells(run: dict[str, int | None]) -> str:
+    """A run row's two table cells: the longest run and the episodes with a long one ('-': not recorded)."""
+    if run["longest"] is None:
+        return " - | - |"
+    return f" {run['longest']} | {run['runs']} / {run['n']} |"
+
+
 def appendix_markdown(by_method: dict[str, list[dict[str, Any]]]) -> list[str]:
     """Every training run of every method on its own: means over its rooms."""
+    runs = [METRIC_TABLE[k] for k in RUN_KEYS]
     out = ["## Appendix: every training run", "",
-           "| method | train seed | N | GRER | CE | PE (tables) | failures | max stuck streak |",
-           "|---|---|---|---|---|---|---|---|"]
+           "| method | train seed | N | GRER | CE | PE (tables) | failures | max stuck streak |"
+           + "".join(f" {r.name}: longest | {r.run_of} or more |" for r in runs),
+           "|---|---|---|---|---|---|---|---|" + "---|---|" * len(runs)]
     for m, recs in by_method.items():
         for k, rs in by_training_run(recs).items():
             s = summarize(rs)
             out.append(f"| {m.upper()} | {'-' if k is None else k} | {len(rs)} | {_fmt(s['grer']['mean'], 3)} | "
                        f"{_fmt(s['ce']['mean'], 1)} | {_fmt(s['pe_sum_over_n'], 1)} | {s['failures']} | "
-                       f"{'-' if s['max_stuck_streak'] is None else s['max_stuck_streak']} |")
+                       f"{'-' if s['max_stuck_streak'] is None else s['max_stuck_streak']} |"
+                       + "".join(_run_cells(s[f"{key}_run"]) for key in RUN_KEYS))
     return out + [""]
 
 
@@ -3725,12 +3757,14 @@ def tables_markdown(rows: dict[str, dict[str, Any]], by_method: dict[str, list[d
     for m, row in rows.items():
         s = row["pe_text"]
         out.append(f"| {m.upper()} | {s['n']} of {row['n']} | {_fmt(s['mean'], 1)} | {_fmt(s['std'], 1)} | {_ci(s, 1)} |")
+    runs = [METRIC_TABLE[k] for k in RUN_KEYS]
     out += ["", "## Table 4.4: failures (command budget reached)", "",
-            "| method | failures | paper |", "|---|---|---|"]
+            "| method | failures | paper |" + "".join(f" {r.title}: longest | episodes with {r.run_of} or more |" for r in runs),
+            "|---|---|---|" + "---|---|" * len(runs)]
     for m, row in rows.items():
         paper = PAPER_TABLES.get(m, {}).get("failures")
         out.append(f"| {m.upper()} | {row['failures']} / {row['n']} | "
-                   f"{'-' if paper is None else f'{paper} / 200'} |")
+                   f"{'-' if paper is None else f'{paper} / 200'} |" + "".join(_run_cells(row[k]) for k in RUN_KEYS))
     out += ["", *appendix_markdown(by_method), "## The paper's claims, tested on the same rooms", "",
             "Each comparison: the difference of the means with its 95% paired bootstrap interval and the "
             "probability that a training run of the first method beats one of the second in a room. A claim "
@@ -3760,6 +3794,12 @@ def tables_csv(rows: dict[str, dict[str, Any]]) -> str:
         paper_f = PAPER_TABLES.get(m, {}).get("failures")
         w.writerow([m, "failures", row["grer"]["runs"], row["n"], row["failures"], "", "", "", "", "", "",
                     "" if paper_f is None else paper_f, ""])
+        for key in RUN_KEYS:  # (mean: the longest run, then the episodes with a long one; n: those recording it)
+            run = row[key]
+            w.writerow([m, f"{key}_longest", row["grer"]["runs"], run["n"], run["longest"], "", "", "", "", "",
+                        "", "", ""])
+            w.writerow([m, f"{key}_{METRIC_TABLE[key].run_of}_or_more", row["grer"]["runs"], run["n"],
+                        run["runs"], "", "", "", "", "", "", "", ""])
     return buf.getvalue()
 
 
@@ -4121,6 +4161,11 @@ def _summary_table(summary: dict[str, Any]) -> Table:
         table.add_row(key, fmt(st["mean"]), fmt(st["std"]), str(st["n"]))
     table.add_row("pe (sum / N)", "-" if summary["pe_sum_over_n"] is None else f"{summary['pe_sum_over_n']:.3f}", "", "")
     table.add_row("failures", str(summary["failures"]), "", str(summary["episodes"]))
+    for key in RUN_KEYS:
+        run, metric = summary[f"{key}_run"], METRIC_TABLE[key]
+        if run["longest"] is not None:
+            table.add_row(f"longest {metric.name}", str(run["longest"]), "", str(run["n"]))
+            table.add_row(f"{metric.name} of {metric.run_of}+", str(run["runs"]), "", str(run["n"]))
     return table
 
 
@@ -4425,7 +4470,7 @@ GATE_PLATEAU_MAX = 0.01  # ... and its median share of valid actions tied at the
 def gate_verdicts(cfg: Config, checkpoints: list[Path], records: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """The gate on each model: its failures, longest stuck run and plateau share on select_seed's
     rooms, whether it is loop-free (stuck < GATE_MAX_STREAK, plateau <= GATE_PLATEAU_MAX) and whether it
-    passes (loop-free and 0 failures)."""
+    passes (loop-free and 0 failures); and its barren runs (a loop that moves: an alarm, never a stop)."""
     runs = by_training_run(records)
     out = []
     for f in model_factories(cfg, checkpoints):
@@ -4434,12 +4479,21 @@ def gate_verdicts(cfg: Config, checkpoints: list[Path], records: list[dict[str, 
         with torch_threads(EVAL_THREADS):
             plateau = network_health(net, f.cfg, torch.device("cpu"), health_probes(f.cfg))["plateau"]
         fails = count_failures(recs)
-        stuck = longest_stuck(recs) or 0
+        stuck = longest_run(recs, "stuck_streak") or 0
         loop_free = bool(recs) and stuck < GATE_MAX_STREAK and plateau <= GATE_PLATEAU_MAX
+        barren = run_summary(recs, "barren")
         out.append({"model": str(f.checkpoint), "train_seed": f.cfg.train_seed, "rooms": len(recs), "failures": fails,
                     "max_stuck_streak": stuck, "plateau": plateau, "loop_free": loop_free,
-                    "passed": loop_free and fails == 0})
+                    "passed": loop_free and fails == 0, "max_barren_streak": barren["longest"],
+                    "barren_runs": barren["runs"], "barren_alarm": bool(barren["runs"])})
     return out
+
+
+def barren_alarm(verdict: dict[str, Any], seed: int) -> str:
+    """The gate's line for a model with barren runs: a loop that keeps moving is the method's behaviour."""
+    return (f"gate alarm: {Path(verdict['model']).name} had a barren run of {BARREN_RUN_COMMANDS} or more commands "
+            f"(each marking < {BARREN_NEW_PX} new px) in {verdict['barren_runs']} of {verdict['rooms']} rooms of seed "
+            f"{seed} (longest {verdict['max_barren_streak']}): a loop that moves, reported, not a stop")
 
 
 def _run_gate(a: dict[str, Any]) -> None:
@@ -4454,6 +4508,8 @@ def _run_gate(a: dict[str, Any]) -> None:
         err.print(f"gate: {Path(v['model']).name} failed {v['failures']} of {v['rooms']} rooms of seed {a['seed']} "
                   f"with no stuck run of {GATE_MAX_STREAK} (longest {v['max_stuck_streak']}) and no plateau: "
                   f"the method's result, reported, not a stop ({run_dir.gate})", markup=False, highlight=False)
+    for v in (v for v in verdicts if v["barren_alarm"]):
+        err.print(barren_alarm(v, a["seed"]), markup=False, highlight=False)
     failed = [v for v in verdicts if not v["loop_free"]]
     if failed:
         v = failed[0]
@@ -5156,7 +5212,7 @@ def shift_cells(records: list[dict[str, Any]]) -> dict[str, Any]:
     """One method in one world: each metric's mean with its 95% interval over runs and rooms, the
     failures and the longest stuck run."""
     cells: dict[str, Any] = {"n": len(records), "failures": count_failures(records),
-                             "max_stuck": longest_stuck(records) or 0}
+                             "max_stuck": longest_run(records, "stuck_streak") or 0}
     for key in HEADLINE_KEYS:
         st = metric_summary(score_matrix(records, key)[0])
         cells[key] = {"mean": st["mean"], "low": st["ci_low"], "high": st["ci_high"]}

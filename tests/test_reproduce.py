@@ -317,6 +317,31 @@ def test_a_stuck_run_or_a_plateau_at_the_gate_stops_the_run_and_failures_alone_a
     assert all(set(v) >= {"failures", "max_stuck_streak", "plateau", "loop_free", "passed"} for v in verdicts)
     assert len((tmp_path / "gate" / "sam-seed1" / "episodes.jsonl").read_text().splitlines()) == 4  # 2 rooms x 2 models
 
+def test_a_barren_run_at_the_gate_is_an_alarm_line_and_gate_json_keeps_it(smoke_run, tmp_path, monkeypatch, capsys):
+    """A loop that keeps moving (a barren run of BARREN_RUN_COMMANDS) is the method's behaviour: the gate
+    says it in one line per model and keeps it in gate.json, and the run goes on."""
+    models = [Path(smoke_run / "art" / "models" / f"sam-t{k}.pt") for k in (1000, 1001)]
+    cfg = vfm.load_config(SMOKE, "sam", {"command_budget": 12})
+    long = vfm.BARREN_RUN_COMMANDS
+    records = [{"train_seed": k, "failed": False, "stuck_streak": 0, "barren_streak": b} for k, b in
+               ((1000, long), (1000, 3), (1001, long - 1))]
+    verdicts = vfm.gate_verdicts(cfg, models, records)
+    assert [(v["max_barren_streak"], v["barren_runs"], v["barren_alarm"]) for v in verdicts] == [
+        (long, 1, True), (long - 1, 0, False)]
+    assert vfm.barren_alarm(verdicts[0], 1) == (
+        f"gate alarm: sam-t1000.pt had a barren run of {long} or more commands (each marking < {vfm.BARREN_NEW_PX} "
+        f"new px) in 1 of 2 rooms of seed 1 (longest {long}): a loop that moves, reported, not a stop")
+    moving = [{**v, "loop_free": True, "passed": True} for v in verdicts]
+    monkeypatch.setattr(vfm, "gate_verdicts", lambda *a: moving)
+    args = dict(config=vfm.config_to_toml(cfg), method="sam", seed=1, episodes=1, workers=1,
+                checkpoints=[str(m) for m in models], run_dir=str(tmp_path / "gate" / "sam-seed1"))
+    capsys.readouterr()
+    vfm.run_stage("gate", args)  # no stop
+    said = capsys.readouterr().err.strip().splitlines()
+    assert [l for l in said if l.startswith("gate alarm:")] == [vfm.barren_alarm(moving[0], 1)]
+    assert json.loads((tmp_path / "gate" / "sam-seed1" / "gate.json").read_text()) == moving
+
+
 class TwoAtOnce(vfm.Executor):
     """An executor whose two stages end in the same poll, the first of them failed."""
 

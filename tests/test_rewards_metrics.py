@@ -124,13 +124,28 @@ def test_stuck_streak_is_the_longest_run_of_commands_that_went_nowhere(empty_cfg
     env.close()
 
 
+def test_a_loop_over_explored_floor_is_one_long_barren_run_and_no_stuck_run(empty_cfg):
+    """Back and forth over the same 0.3 m of floor: every command moves, and after the first laps none
+    marks BARREN_NEW_PX new pixels, so the barren run grows while the stuck run stays 0."""
+    env = make_env(empty_cfg)
+    back = local_action(-0.3, 0.0)  # turn round and drive 0.3 m, again and again
+    new_px = [env.step(back)[4]["new_px"] for _ in range(24)]
+    rec = env.record()
+    assert rec["stuck_streak"] == 0 and not rec["found"] and rec["distance_m"] > 24 * 0.25
+    assert max(new_px[4:]) < vfm.BARREN_NEW_PX and rec["barren_streak"] >= 20
+    summary = vfm.summarize([rec, {**rec, "episode": 1, "barren_streak": vfm.BARREN_RUN_COMMANDS}])
+    assert summary["barren_run"] == {"longest": vfm.BARREN_RUN_COMMANDS, "runs": 1, "n": 2}
+    env.close()
+
+
 def test_records_without_stuck_streak_still_read(tmp_path):
-    # The authors' file and runs made before the field existed lack it: summaries say None.
+    # The authors' file and runs made before the fields existed lack them: summaries say None.
     path = tmp_path / "old.jsonl"
     path.write_text(json.dumps(dict(method="rand", seed=9, episode=0, found=True, failed=False, commands=3,
                                     explored_px=100, distance_m=2.0, grer=0.5)) + "\n")
     recs = vfm.parse_records(path)
     assert vfm.summarize(recs)["max_stuck_streak"] is None
+    assert vfm.summarize(recs)["barren_run"] == {"longest": None, "runs": None, "n": 0}
     path.write_text(path.read_text().replace('"grer": 0.5', '"grer": 0.5, "stuck_streak": -1'))
     with pytest.raises(vfm.KitError, match="stuck_streak"):
         vfm.parse_records(path)

@@ -158,6 +158,23 @@ def test_tables_of_several_training_runs_show_each_run_and_the_aggregate(tmp_pat
     assert rows[("sam", "grer")]["runs"] == "3" and float(rows[("sam", "grer")]["iqm"]) > 0
 
 
+def test_the_barren_run_is_a_column_of_table_4_4_and_the_appendix_and_a_row_of_the_csv(tmp_path):
+    """Longest barren run and the episodes with one of BARREN_RUN_COMMANDS or more; '-' where unrecorded."""
+    long = vfm.BARREN_RUN_COMMANDS
+    recs = [{**r, "barren_streak": b} for r, b in zip(_records("sam", np.ones((2, 3)), (1000, 1001)),
+                                                      (2, long, 7, 1, long + 5, 0))]
+    rand = _records("rand", np.ones(3))  # recorded before the field existed
+    path = tmp_path / "runs.jsonl"
+    path.write_text("".join(json.dumps(r) + "\n" for r in recs + rand))
+    assert vfm.main(["tables", "--runs", str(path), "--out", str(tmp_path / "t")]) == 0
+    md = (tmp_path / "t" / "tables.md").read_text()
+    assert "| SAM | 0 / 6 | 2 / 200 | %d | 2 / 6 |" % (long + 5) in md and "| RAND | 0 / 3 | 7 / 200 | - | - |" in md
+    assert "| SAM | 1000 | 3 | 1.000 |" in md and md.count(f" | {long} | 1 / 3 |") == 1  # t1000's run on its own
+    rows = {(r["method"], r["metric"]): r for r in csv.DictReader(open(tmp_path / "t" / "tables.csv"))}
+    assert rows[("sam", "barren_longest")]["mean"] == str(long + 5) and rows[("sam", "barren_longest")]["n"] == "6"
+    assert rows[("sam", f"barren_{long}_or_more")]["mean"] == "2" and rows[("rand", "barren_longest")]["mean"] == ""
+
+
 def _untrained_model(path: Path, cfg: "vfm.Config") -> Path:
     """A weights-only model file of an untrained network (enough to play a few commands)."""
     import torch
