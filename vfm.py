@@ -1503,10 +1503,10 @@ def decode_states(overhead: np.ndarray, vfm: np.ndarray | None, distance: np.nda
 NO_MOVE_M = 0.005  # less than this travelled ...
 NO_TURN_DEG = 1.0  # ... and less than this turned is "no movement"
 STUCK_MOVE_M = 0.01  # a command that ends less than this from where it began went nowhere (stuck_streak)
-BARREN_NEW_PX = 100  # a command that marks fewer new room pixels than this, moving or not, is barren (barren_streak)
-BARREN_RUN_COMMANDS = 50  # a barren run this long is a loop that moves: the tables count such episodes, the gate alarms
 IDLE_NEW_PX = 10  # ... and one that also sees fewer new pixels than this is idle (a turn back re-sees
 # the rays' fringe, 4-5 px): with idle_is_no_movement its reward is the no-movement penalty
+BARREN_NEW_PX = IDLE_NEW_PX  # a command that marks fewer new room pixels, moving or not, is barren (barren_streak)
+BARREN_RUN_COMMANDS = 50  # a barren run this long is a loop, moving or not: tables count such episodes, the gate alarms
 BACKOFF_MAX_M = 0.05  # after a bump the robot reverses at most this far ...
 BACKOFF_STEP_M = 0.005  # ... in checked steps of this, until it stands outside the configuration space
 # Local pixels that command nothing: the robot would stop a radius short of them without moving and
