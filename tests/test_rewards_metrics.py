@@ -131,7 +131,7 @@ def test_a_loop_over_explored_floor_is_one_long_barren_run_and_no_stuck_run(empt
     back = local_action(-0.3, 0.0)  # turn round and drive 0.3 m, again and again
     new_px = [env.step(back)[4]["new_px"] for _ in range(24)]
     rec = env.record()
-    assert rec["stuck_streak"] == 0 and not rec["found"] and rec["distance_m"] > 24 * 0.25
+    assert rec["stuck_streak"] == 0 and not rec["found"] and rec["distance_m"] > 24 * 0.2  # (0.3 m less a radius)
     assert max(new_px[4:]) < vfm.BARREN_NEW_PX and rec["barren_streak"] >= 20
     summary = vfm.summarize([rec, {**rec, "episode": 1, "barren_streak": vfm.BARREN_RUN_COMMANDS}])
     assert summary["barren_run"] == {"longest": vfm.BARREN_RUN_COMMANDS, "runs": 1, "n": 2}
