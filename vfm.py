@@ -1051,6 +1051,8 @@ def _plan_search(costs: np.ndarray, values: np.ndarray, slots: np.ndarray, slot_
     for k in range(ends.shape[0]):
         is_end[ends[k, 0] * nc + ends[k, 1]] = True
         wanted += cum[ends[k, 0] * nc + ends[k, 1]] == np.inf
+    if ends.shape[0] and not wanted:
+        return values, slots
     while here >= 0 or count:
         if here < 0:  # pop: down the minima to the lowest slot holding the least value; the last slot moves there
             i = 1
@@ -1107,8 +1109,9 @@ class PlanSearch:
 
     def take(self, ends: np.ndarray) -> None:
         """Search on until every one of `ends` (E, 2) (pixels with a path) is taken out of the heap."""
+        ends = np.unique(ends.astype(np.int64), axis=0)  # (_plan_search counts ends, as MCP_Geometric does)
         if (self.state[3][ends[:, 0] * self.costs.shape[1] + ends[:, 1]] == np.inf).any():
-            self.state[:2] = _plan_search(self.costs, *self.state, ends.astype(np.int64), False)
+            self.state[:2] = _plan_search(self.costs, *self.state, ends, False)
 
     def path(self, end: tuple[int, int]) -> np.ndarray:
         """plan_path to `end` (a pixel with a path): its pixels (K, 2), from the start."""
@@ -1393,7 +1396,8 @@ class Maps:
         at_least_m = (self.plan_costs[er, ec] - SHORT_PLAN_SLACK_PX) / PIXELS_PER_M - ROBOT_RADIUS_M
         planned = at_least_m < shorter_than_m
         travel, legs = np.full(len(goals), math.inf), []
-        self._search().take(np.stack([er[planned], ec[planned]], axis=1))  # (one search as far as the farthest)
+        if planned.any():  # (one search as far as the farthest)
+            self._search().take(np.stack([er[planned], ec[planned]], axis=1))
         for n, (g, end) in enumerate(zip(goals, zip(er.tolist(), ec.tolist()))):
             if not planned[n]:
                 legs.append([])
@@ -1541,9 +1545,9 @@ def steering_free(maps: "Maps", xy: np.ndarray, yaw: float, directions: int, len
 # start and whose scans cannot reveal IDLE_NEW_PX new pixels changes nothing but the visit counts, so
 # it is not an action. The bound is conservative: it never masks a command that can move or reveal.
 IDLE_NEAR_M = ROBOT_RADIUS_M + STUCK_MOVE_M + 1.0 / PIXELS_PER_M  # farther goals always move the robot
-SHORT_PLAN_SLACK_PX = math.sqrt(2) + 0.5  # a path from its cost: two half-diagonals (start, goal) and rounding
 # (a plan travels at least |goal| - max(radius, its shortfall), and the shortfall of a reachable goal
 # is under a radius plus half a pixel diagonal)
+SHORT_PLAN_SLACK_PX = math.sqrt(2) + 0.5  # a path from its cost: two half-diagonals (start, goal) and rounding
 LOCAL_GOAL_M = np.hypot(LOCAL_FWD_M, LOCAL_RIGHT_M)  # distance of each local pixel's centre from the robot
 LOCAL_NEAR = LOCAL_GOAL_M < IDLE_NEAR_M
 LOCAL_TURN_RAD = -np.arctan2(LOCAL_RIGHT_M, LOCAL_FWD_M)  # heading of each local pixel (left positive)
@@ -3769,12 +3773,13 @@ def tables_markdown(rows: dict[str, dict[str, Any]], by_method: dict[str, list[d
         out.append(f"| {m.upper()} | {s['n']} of {row['n']} | {_fmt(s['mean'], 1)} | {_fmt(s['std'], 1)} | {_ci(s, 1)} |")
     runs = [METRIC_TABLE[k] for k in RUN_KEYS]
     out += ["", "## Table 4.4: failures (command budget reached)", "",
-            "| method | failures | paper |" + "".join(f" {r.title}: longest | episodes with {r.run_of} or more |" for r in runs),
+            "| method | failures | paper |" + "".join(f" longest {r.name} | episodes with one of {r.run_of}+ |" for r in runs),
             "|---|---|---|" + "---|---|" * len(runs)]
     for m, row in rows.items():
         paper = PAPER_TABLES.get(m, {}).get("failures")
         out.append(f"| {m.upper()} | {row['failures']} / {row['n']} | "
                    f"{'-' if paper is None else f'{paper} / 200'} |" + "".join(_run_cells(row[k]) for k in RUN_KEYS))
+    out += [""] + [f"A {r.name}: {r.title} (- where not recorded)." for r in runs]
     out += ["", *appendix_markdown(by_method), "## The paper's claims, tested on the same rooms", "",
             "Each comparison: the difference of the means with its 95% paired bootstrap interval and the "
             "probability that a training run of the first method beats one of the second in a room. A claim "
@@ -4825,8 +4830,9 @@ class Reproduction:
         import hashlib
         import importlib.metadata as md
         self.report["total_seconds"] = round(self.total_s, 2)
-        self.report["packages"] = {p: md.version(p) for p in ("torch", "numpy", "pybullet", "scikit-image",
-                                                              "gymnasium", "typer", "rich", "imageio", "matplotlib")}
+        self.report["packages"] = {p: md.version(p) for p in ("torch", "numpy", "pybullet", "scikit-image", "numba",
+                                                              "llvmlite", "gymnasium", "typer", "rich", "imageio",
+                                                              "matplotlib")}
         self.report["python"] = platform.python_version()
         self.report["config_sha256"] = {m: hashlib.sha256(config_to_toml(c).encode()).hexdigest()
                                         for m, c in cfgs.items()}

@@ -54,12 +54,12 @@ def episode_windows(monkeypatch_module):
         calls.append((costs.copy(), (sr, sc), ends.copy(), first_end))
         return real_costs(costs, sr, sc, ends, first_end)
 
-    def plan(blocked, sr, sc):
+    def window_costs(blocked, sr, sc):
         calls.append((np.where(blocked, np.inf, 1.0), (sr, sc), vfm.NO_ENDS, False))
         return real_distances(blocked, sr, sc)
 
     monkeypatch_module.setattr(vfm, "plan_costs", frontier_search)
-    monkeypatch_module.setattr(vfm, "plan_distances", plan)
+    monkeypatch_module.setattr(vfm, "plan_distances", window_costs)
     plan = [("sam-vfm-sig", {}), ("sam", {}), ("st-com", {}), ("frontier", {}), ("sam-vfm-sig", {"shift": "room-6m"})]
     for method, over in plan:
         env = vfm.VfmEnv(vfm.load_config(None, method, over))
@@ -143,6 +143,9 @@ def test_a_path_is_searched_only_as_far_as_its_end_and_the_search_goes_on_from_t
     taken = np.isfinite(search.state[3]).reshape(41, 41)  # the costs of the pixels taken out of the heap so far
     assert 9 <= taken.sum() <= 7 * 7 and taken[20, 23] and not taken[0, 0]
     assert len(search.path((0, 0))) == 21 and np.isfinite(search.state[3]).sum() > 39 * 39
+    again = vfm.PlanSearch(np.zeros((41, 41), bool), (20, 20))
+    again.take(np.array([[20, 23], [20, 23], [20, 22]]))  # an end asked twice is one end
+    assert 9 <= np.isfinite(again.state[3]).sum() <= 7 * 7
 
 
 def test_the_planner_still_runs_where_its_machine_code_cannot_be_cached(tmp_path):

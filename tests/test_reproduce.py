@@ -31,6 +31,7 @@ def test_reproduce_writes_everything_and_a_rerun_skips_finished_stages(smoke_run
     assert all(s["done"] for s in report["stages"].values()) and len(report["stages"]) == 8 + 6 + 1 + 6 + 1
     assert list(report["stages"])[:2] == ["train sam-vfm-sig-t1000", "train sam-vfm-sig-t1001"]
     assert report["packages"]["torch"].startswith("2.13.0") and set(report["config_sha256"]) == set(vfm.METHODS)
+    assert report["packages"]["numba"] == "0.68.1" and report["packages"]["llvmlite"] == "0.50.0"  # the planner's compiler
     assert "ray" not in report
     wall = report["wall_seconds"]  # the run's wall-clock time and each phase's
     assert set(wall) == {"total", "train", "eval", "outputs"} and 0 < wall["train"] < wall["total"]
@@ -316,6 +317,7 @@ def test_a_stuck_run_or_a_plateau_at_the_gate_stops_the_run_and_failures_alone_a
     assert [v["train_seed"] for v in verdicts] == [1000, 1001] and [v["max_stuck_streak"] for v in verdicts] == [10, 10]
     assert all(set(v) >= {"failures", "max_stuck_streak", "plateau", "loop_free", "passed"} for v in verdicts)
     assert len((tmp_path / "gate" / "sam-seed1" / "episodes.jsonl").read_text().splitlines()) == 4  # 2 rooms x 2 models
+
 
 def test_a_barren_run_at_the_gate_is_an_alarm_line_and_gate_json_keeps_it(smoke_run, tmp_path, monkeypatch, capsys):
     """A loop that keeps moving (a barren run of BARREN_RUN_COMMANDS) is the method's behaviour: the gate
