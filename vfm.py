@@ -1115,7 +1115,8 @@ class PlanSearch:
 
     def path(self, end: tuple[int, int]) -> np.ndarray:
         """plan_path to `end` (a pixel with a path): its pixels (K, 2), from the start."""
-        self.take(np.array([end]))
+        if self.state[3][end[0] * self.costs.shape[1] + end[1]] == np.inf:  # (most are out already: short_plans)
+            self.take(np.array([end]))
         return plan_path(self.state[4].reshape(self.costs.shape), *end)
 
 
@@ -3333,8 +3334,8 @@ def run_summary(records: list[dict[str, Any]], key: str) -> dict[str, int | None
     commands among the n that record it."""
     metric = METRIC_TABLE[key]
     have = [r[metric.field] for r in records if r.get(metric.field) is not None]
-    return {"longest": max(have, default=None), "runs": sum(v >= metric.run_of for v in have) if have else None,
-            "n": len(have)}
+    return {"longest": longest_run(records, metric.field),
+            "runs": sum(v >= metric.run_of for v in have) if have else None, "n": len(have)}
 
 
 def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
