@@ -3661,9 +3661,7 @@ def load_runs(inputs: list[Path]) -> tuple[dict[str, list[dict[str, Any]]], dict
     by_method: dict[str, list[dict[str, Any]]] = {}
     source: dict[str, Path] = {}
     for item in inputs:
-        path = EvalRun(item).records if item.is_dir() else item
-        if not path.is_file():
-            raise KitError(f"no episodes file at {path}")
+        path = records_path(item)
         groups: dict[str, list[dict[str, Any]]] = {}
         for rec in parse_records(path):
             groups.setdefault(row_name(rec), []).append(rec)
@@ -3672,6 +3670,30 @@ def load_runs(inputs: list[Path]) -> tuple[dict[str, list[dict[str, Any]]], dict
                 raise KitError(f"method '{method}' is in both {source[method]} and {path}")
             by_method[method], source[method] = recs, path
     return by_method, source
+
+
+def records_path(item: Path) -> Path:
+    """The episodes file of a run directory, or the .jsonl file itself; one that is not there is named."""
+    path = EvalRun(item).records if item.is_dir() else item
+    if not path.is_file():
+        raise KitError(f"no episodes file at {path}")
+    return path
+
+
+def one_method_records(inputs: list[Path]) -> list[dict[str, Any]]:
+    """One method's records gathered from several inputs (e.g. a run directory per training seed)."""
+    recs = [r for item in inputs for r in parse_records(records_path(item))]
+    names = sorted({row_name(r) for r in recs})
+    if len(names) != 1:
+        raise KitError(f"{' '.join(map(str, inputs))}: records of {len(names)} methods ({', '.join(names) or 'none'}); "
+                       "one side of a comparison is one method")
+    seen: set[tuple[Any, int]] = set()
+    for r in recs:
+        if (r.get("train_seed"), r["episode"]) in seen:
+            raise KitError(f"{names[0]}: training seed {r.get('train_seed')} plays room {r['episode']} twice "
+                           "in the given inputs")
+        seen.add((r.get("train_seed"), r["episode"]))
+    return recs
 
 
 def _fmt(v: float, digits: int) -> str:
@@ -4362,6 +4384,27 @@ def print_tables(files: Artifacts, wrote: bool = True) -> None:
     out_console.print(files.tables.read_text(), markup=False, highlight=False)
     if wrote:
         out_console.print(f"wrote {files.tables}, {files.tables_csv}, {files.figure}")
+
+
+@app.command("compare")
+def compare_cmd(
+    a: list[Path] = typer.Option(..., "--a", help="method A's records: run directories or .jsonl files "
+                                 "(repeat, e.g. one per training seed)"),
+    b: list[Path] = typer.Option(..., "--b", help="method B's records on the same rooms (repeat)"),
+    keys: list[str] = typer.Option(["grer"], "--key", help=f"metric to compare (repeat): {', '.join(TABLE_KEYS)}"),
+) -> None:
+    """Paired comparisons of A against B on the same rooms (an ablation against its base, say): A - B
+    with its 95% bootstrap interval over rooms and training runs, P(A better), a verdict; then every run."""
+    for key in keys:
+        if key not in TABLE_KEYS:
+            raise KitError(f"--key: unknown metric '{key}'; one of: {', '.join(TABLE_KEYS)}")
+    ra, rb = one_method_records(a), one_method_records(b)
+    name_a, name_b = row_name(ra[0]), row_name(rb[0])
+    if name_a == name_b:
+        raise KitError(f"--a and --b both hold {name_a}; compare two methods (give an ablation a label of its own)")
+    lines = [_comparison_line(name_a, name_b, compare(ra, rb, key)) for key in keys]
+    text = "\n".join(lines + [""] + appendix_markdown({name_a: ra, name_b: rb})[2:])
+    out_console.print(text, markup=False, highlight=False)
 
 
 @app.command("curves")

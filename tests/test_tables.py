@@ -91,6 +91,30 @@ def test_paired_comparison_verdicts():
     assert vfm.combine(["holds", "does not hold", "inconclusive"]) == "does not hold"
 
 
+def _jsonl(path: Path, records: list[dict]) -> Path:
+    path.write_text("".join(json.dumps(r) + "\n" for r in records))
+    return path
+
+
+def test_compare_pairs_an_ablation_with_its_base_gathered_from_a_file_per_training_seed(tmp_path, capsys):
+    rooms = np.random.default_rng(1).gamma(2.0, 0.5, 100)
+    base = _records("sam", rooms[None] * np.array([[1.0], [1.2]]), (1000, 1001))
+    abl = [_jsonl(tmp_path / f"p{k}.jsonl", _records("sam-p", rooms[None] * f, (k,))) for k, f in ((1000, 0.6), (1001, 0.7))]
+    argv = ["compare", "--b", str(_jsonl(tmp_path / "sam.jsonl", base)), "--key", "grer", "--key", "ce"]
+    assert vfm.main(argv + [arg for p in abl for arg in ("--a", str(p))]) == 0
+    out = capsys.readouterr().out
+    assert "GRER: SAM-P - SAM = -0." in out and ": holds" in out  # lower GRER in every room: holds
+    assert "CE: SAM-P - SAM = +0.0" in out and "inconclusive" in out  # the same CE everywhere
+    assert "| SAM-P | 1001 | 100 |" in out and "| SAM | 1000 | 100 |" in out  # every run on its own
+    # the same training seed twice, two methods on one side, one method on both: one line, exit 2
+    for a in ([abl[0], abl[0]], [abl[0], tmp_path / "sam.jsonl"], [tmp_path / "sam.jsonl"]):
+        assert vfm.main(["compare", "--b", str(tmp_path / "sam.jsonl")] + [x for p in a for x in ("--a", str(p))]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert "plays room 0 twice" in err[0] and "records of 2 methods (sam, sam-p)" in err[1] and "both hold sam" in err[2]
+    assert vfm.main(argv + ["--a", str(abl[0]), "--key", "speed"]) == 2
+    assert "unknown metric 'speed'" in capsys.readouterr().err
+
+
 def test_ce_and_pe_are_derived_when_absent():
     rec = vfm.complete_record({"method": "x", "episode": 0, "found": True, "failed": False, "commands": 4,
                                "explored_px": 1000, "distance_m": 0.8, "grer": 0.1})
