@@ -3624,8 +3624,10 @@ def compare(a: list[dict[str, Any]], b: list[dict[str, Any]], key: str) -> dict[
         wins = np.where(np.isnan(x) | np.isnan(y), np.nan, (x > y) + 0.5 * (x == y))
     better_side = (hi < 0) if sign < 0 else (lo > 0)
     worse_side = (lo > 0) if sign < 0 else (hi < 0)
-    diff = float(np.nanmean(ma) - np.nanmean(mb))
-    return {"key": key, "diff": diff, "low": lo, "high": hi, "p_better": float(np.nanmean(wins)),
+    with warnings.catch_warnings():  # a side with no defined value (PE of episodes <= 1 m): NaN, inconclusive
+        warnings.simplefilter("ignore", RuntimeWarning)
+        diff, p_better = float(np.nanmean(ma) - np.nanmean(mb)), float(np.nanmean(wins))
+    return {"key": key, "diff": diff, "low": lo, "high": hi, "p_better": p_better,
             "verdict": "holds" if better_side else ("does not hold" if worse_side else "inconclusive"),
             **power(diff, lo, hi, min(ma.shape[0], mb.shape[0]))}
 
@@ -3639,7 +3641,7 @@ def power(diff: float, low: float, high: float, runs: int) -> dict[str, Any]:
     would be conclusive (runs_needed), both from the interval's own half-width, assuming it shrinks as
     1 / sqrt(runs) (the rooms' share of it does not: an optimistic count)."""
     half = (high - low) / 2
-    needed = math.ceil(runs * (half / abs(diff)) ** 2) if diff != 0 else None
+    needed = math.ceil(runs * (half / abs(diff)) ** 2) if diff != 0 and math.isfinite(half / diff) else None
     return {"runs": runs, "detectable": (Z_95 + Z_80) / Z_95 * half, "runs_needed": needed}
 
 
@@ -3687,11 +3689,14 @@ def one_method_records(inputs: list[Path]) -> list[dict[str, Any]]:
     if len(names) != 1:
         raise KitError(f"{' '.join(map(str, inputs))}: records of {len(names)} methods ({', '.join(names) or 'none'}); "
                        "one side of a comparison is one method")
+    seeds = sorted({r.get("seed") for r in recs}, key=str)
+    if len(seeds) > 1:
+        raise KitError(f"{names[0]}: records of room seeds {', '.join(map(str, seeds))}; a comparison is on one seed's rooms")
     seen: set[tuple[Any, int]] = set()
     for r in recs:
         if (r.get("train_seed"), r["episode"]) in seen:
-            raise KitError(f"{names[0]}: training seed {r.get('train_seed')} plays room {r['episode']} twice "
-                           "in the given inputs")
+            run = "no training seed" if r.get("train_seed") is None else f"training seed {r['train_seed']}"
+            raise KitError(f"{names[0]}: {run} plays room {r['episode']} twice in the given inputs")
         seen.add((r.get("train_seed"), r["episode"]))
     return recs
 
@@ -4402,6 +4407,8 @@ def compare_cmd(
     name_a, name_b = row_name(ra[0]), row_name(rb[0])
     if name_a == name_b:
         raise KitError(f"--a and --b both hold {name_a}; compare two methods (give an ablation a label of its own)")
+    if ra[0].get("seed") != rb[0].get("seed"):
+        raise KitError(f"--a played rooms of seed {ra[0].get('seed')}, --b of seed {rb[0].get('seed')}: not the same rooms")
     lines = [_comparison_line(name_a, name_b, compare(ra, rb, key)) for key in keys]
     text = "\n".join(lines + [""] + appendix_markdown({name_a: ra, name_b: rb})[2:])
     out_console.print(text, markup=False, highlight=False)

@@ -103,9 +103,11 @@ def test_compare_pairs_an_ablation_with_its_base_gathered_from_a_file_per_traini
     argv = ["compare", "--b", str(_jsonl(tmp_path / "sam.jsonl", base)), "--key", "grer", "--key", "ce"]
     assert vfm.main(argv + [arg for p in abl for arg in ("--a", str(p))]) == 0
     out = capsys.readouterr().out
-    assert "GRER: SAM-P - SAM = -0." in out and ": holds" in out  # lower GRER in every room: holds
-    assert "CE: SAM-P - SAM = +0.0" in out and "inconclusive" in out  # the same CE everywhere
+    grer, ce = out.splitlines()[:2]
+    assert grer.startswith("GRER: SAM-P - SAM = -0.") and grer.endswith(": holds")  # lower GRER in every room
+    assert ce.startswith("CE: SAM-P - SAM = +0.0") and ": inconclusive (" in ce  # the same CE everywhere
     assert "| SAM-P | 1001 | 100 |" in out and "| SAM | 1000 | 100 |" in out  # every run on its own
+    assert "| method | train seed |" in out and "## Appendix" not in out
     # the same training seed twice, two methods on one side, one method on both: one line, exit 2
     for a in ([abl[0], abl[0]], [abl[0], tmp_path / "sam.jsonl"], [tmp_path / "sam.jsonl"]):
         assert vfm.main(["compare", "--b", str(tmp_path / "sam.jsonl")] + [x for p in a for x in ("--a", str(p))]) == 2
@@ -113,6 +115,15 @@ def test_compare_pairs_an_ablation_with_its_base_gathered_from_a_file_per_traini
     assert "plays room 0 twice" in err[0] and "records of 2 methods (sam, sam-p)" in err[1] and "both hold sam" in err[2]
     assert vfm.main(argv + ["--a", str(abl[0]), "--key", "speed"]) == 2
     assert "unknown metric 'speed'" in capsys.readouterr().err
+    seed1 = _jsonl(tmp_path / "s1.jsonl", [{**r, "seed": 1} for r in _records("sam-p", rooms[None] * 0.6, (1000,))])
+    assert vfm.main(argv + ["--a", str(seed1)]) == 2  # the gate's rooms against seed 9's are not a pairing
+    assert "--a played rooms of seed 1, --b of seed 9" in capsys.readouterr().err
+    assert vfm.main(argv + ["--a", str(seed1), "--a", str(abl[1])]) == 2
+    assert "records of room seeds 1, 9" in capsys.readouterr().err
+    # a PE no episode of B defines (every episode <= 1 m): a NaN difference, inconclusive, no crash
+    short = _jsonl(tmp_path / "short.jsonl", [{**r, "distance_m": 0.5, "pe": None} for r in base])
+    assert vfm.main(["compare", "--a", str(abl[0]), "--a", str(abl[1]), "--b", str(short), "--key", "pe_text"]) == 0
+    assert "no number of runs" in capsys.readouterr().out
 
 
 def test_ce_and_pe_are_derived_when_absent():
