@@ -40,7 +40,7 @@ def at_smoke_scale(command: str, folder: Path) -> list[str]:
 
 def test_the_ablation_example_runs_as_written_at_smoke_scale(tmp_path):
     commands = bash_commands("### Ablations")
-    assert len(commands) == 5
+    assert len(commands) == 6
     for command in commands:  # through vfm.main, as `python vfm.py` runs it (tests/test_cli.py runs the process)
         with contextlib.chdir(ROOT):
             assert vfm.main(at_smoke_scale(command, tmp_path)[2:]) == 0, command
