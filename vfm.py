@@ -3534,13 +3534,18 @@ def score_matrix(records: list[dict[str, Any]], key: str) -> tuple[np.ndarray, l
     row for RAND and FRONTIER. PE: 'pe_tables' counts an episode of 1 m or less as 0 (the paper's
     tables), 'pe_text' leaves it out (NaN; the paper's text)."""
     field, missing = METRIC_TABLE[key].field, METRIC_TABLE[key].null_as
-    runs = {k: {r["episode"]: missing if r[field] is None else r[field] for r in rs}
-            for k, rs in by_training_run(records).items()}
+    runs: dict[Any, dict[int, float]] = {}
+    for k, rs in by_training_run(records).items():
+        runs[k] = {r["episode"]: missing if r[field] is None else r[field] for r in rs}
+        if len(runs[k]) != len(rs):  # (a dict would keep one of the two silently)
+            twice = min(e for e in runs[k] if sum(r["episode"] == e for r in rs) > 1)
+            run = "no training seed" if k is None else f"training seed {k}"
+            raise KitError(f"{row_name(rs[0])}: {run} plays room {twice} twice")
     seeds = list(runs)
     rooms = sorted(runs[seeds[0]])
     for k in seeds:
         if sorted(runs[k]) != rooms:
-            raise KitError(f"{records[0]['method']}: training seed {k} has other rooms than seed {seeds[0]} "
+            raise KitError(f"{row_name(records[0])}: training seed {k} has other rooms than seed {seeds[0]} "
                            f"({len(runs[k])} vs {len(rooms)}); every run must play the same rooms")
     return np.array([[runs[k][e] for e in rooms] for k in seeds], float), seeds, rooms
 
@@ -3575,9 +3580,8 @@ def _interval(replicates: np.ndarray) -> tuple[float, float]:
 
 
 def _nanmean_rows(x: np.ndarray) -> np.ndarray:
-    with warnings.catch_warnings():  # an all-NaN row (no episode longer than 1 m) is NaN, on purpose
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return np.nanmean(x, axis=1)
+    with warnings.catch_warnings(action="ignore", category=RuntimeWarning):  # an all-NaN row is NaN, on purpose
+        return np.nanmean(x, axis=1)  # (PE of a run with no episode longer than 1 m)
 
 
 def metric_summary(m: np.ndarray) -> dict[str, Any]:
@@ -3612,10 +3616,14 @@ def compare(a: list[dict[str, Any]], b: list[dict[str, Any]], key: str) -> dict[
     with its 95% bootstrap interval, the probability that a run of `a` beats a run of `b` in a room
     (Agarwal et al.'s probability of improvement), and a verdict on "a is better than b": holds
     (the interval lies on the better side of 0), does not hold (on the worse side), inconclusive."""
+    seeds = sorted({r.get("seed") for r in a + b}, key=str)
+    if len(seeds) > 1:  # rooms 0-99 of seed 1 and of seed 9 share their numbers, not their rooms
+        raise KitError(f"{row_name(a[0])} and {row_name(b[0])}: records of room seeds {', '.join(map(str, seeds))}; "
+                       "a paired comparison is on one seed's rooms")
     ma, _, rooms_a = score_matrix(a, key)
     mb, _, rooms_b = score_matrix(b, key)
     if rooms_a != rooms_b:
-        raise KitError(f"{a[0]['method']} and {b[0]['method']} played different rooms; a paired comparison needs the same")
+        raise KitError(f"{row_name(a[0])} and {row_name(b[0])} played different rooms; a paired comparison needs the same")
     reps = bootstrap([ma, mb], _nanmean_rows)
     lo, hi = _interval(reps[:, 0] - reps[:, 1])
     sign = -1.0 if METRIC_TABLE[key].lower_is_better else 1.0
@@ -3624,8 +3632,7 @@ def compare(a: list[dict[str, Any]], b: list[dict[str, Any]], key: str) -> dict[
         wins = np.where(np.isnan(x) | np.isnan(y), np.nan, (x > y) + 0.5 * (x == y))
     better_side = (hi < 0) if sign < 0 else (lo > 0)
     worse_side = (lo > 0) if sign < 0 else (hi < 0)
-    with warnings.catch_warnings():  # a side with no defined value (PE of episodes <= 1 m): NaN, inconclusive
-        warnings.simplefilter("ignore", RuntimeWarning)
+    with warnings.catch_warnings(action="ignore", category=RuntimeWarning):  # a side with no defined value: NaN
         diff, p_better = float(np.nanmean(ma) - np.nanmean(mb)), float(np.nanmean(wins))
     return {"key": key, "diff": diff, "low": lo, "high": hi, "p_better": p_better,
             "verdict": "holds" if better_side else ("does not hold" if worse_side else "inconclusive"),
@@ -3689,15 +3696,6 @@ def one_method_records(inputs: list[Path]) -> list[dict[str, Any]]:
     if len(names) != 1:
         raise KitError(f"{' '.join(map(str, inputs))}: records of {len(names)} methods ({', '.join(names) or 'none'}); "
                        "one side of a comparison is one method")
-    seeds = sorted({r.get("seed") for r in recs}, key=str)
-    if len(seeds) > 1:
-        raise KitError(f"{names[0]}: records of room seeds {', '.join(map(str, seeds))}; a comparison is on one seed's rooms")
-    seen: set[tuple[Any, int]] = set()
-    for r in recs:
-        if (r.get("train_seed"), r["episode"]) in seen:
-            run = "no training seed" if r.get("train_seed") is None else f"training seed {r['train_seed']}"
-            raise KitError(f"{names[0]}: {run} plays room {r['episode']} twice in the given inputs")
-        seen.add((r.get("train_seed"), r["episode"]))
     return recs
 
 
@@ -3707,6 +3705,8 @@ def _fmt(v: float, digits: int) -> str:
 
 def _comparison_line(a: str, b: str, c: dict[str, Any]) -> str:
     name, d = METRIC_TABLE[c["key"]].name, METRIC_TABLE[c["key"]].digits
+    if math.isnan(c["diff"]):
+        return f"{name}: {a.upper()} - {b.upper()} is undefined (a side with no defined value): inconclusive"
     line = (f"{name}: {a.upper()} - {b.upper()} = {c['diff']:+.{d}f} [{c['low']:+.{d}f}, {c['high']:+.{d}f}], "
             f"P({a.upper()} better) = {c['p_better']:.2f}: {c['verdict']}")
     if c["verdict"] != "inconclusive":
@@ -3760,8 +3760,7 @@ def _run_cells(run: dict[str, int | None]) -> str:
 def appendix_markdown(by_method: dict[str, list[dict[str, Any]]]) -> list[str]:
     """Every training run of every method on its own: means over its rooms."""
     runs = [METRIC_TABLE[k] for k in RUN_KEYS]
-    out = ["## Appendix: every training run", "",
-           "| method | train seed | N | GRER | CE | PE (tables) | failures | max stuck streak |"
+    out = ["| method | train seed | N | GRER | CE | PE (tables) | failures | max stuck streak |"
            + "".join(f" {r.name}: longest | {r.run_of} or more |" for r in runs),
            "|---|---|---|---|---|---|---|---|" + "---|---|" * len(runs)]
     for m, recs in by_method.items():
@@ -3808,7 +3807,7 @@ def tables_markdown(rows: dict[str, dict[str, Any]], by_method: dict[str, list[d
         out.append(f"| {m.upper()} | {row['failures']} / {row['n']} | "
                    f"{'-' if paper is None else f'{paper} / 200'} |" + "".join(_run_cells(row[k]) for k in RUN_KEYS))
     out += [""] + [f"A {r.name}: {r.title} (- where not recorded)." for r in runs]
-    out += ["", *appendix_markdown(by_method), "## The paper's claims, tested on the same rooms", "",
+    out += ["", "## Appendix: every training run", "", *appendix_markdown(by_method), "## The paper's claims, tested on the same rooms", "",
             "Each comparison: the difference of the means with its 95% paired bootstrap interval and the "
             "probability that a training run of the first method beats one of the second in a room. A claim "
             "holds when every interval lies on its side of 0, does not hold when one lies on the other side, "
@@ -4407,10 +4406,8 @@ def compare_cmd(
     name_a, name_b = row_name(ra[0]), row_name(rb[0])
     if name_a == name_b:
         raise KitError(f"--a and --b both hold {name_a}; compare two methods (give an ablation a label of its own)")
-    if ra[0].get("seed") != rb[0].get("seed"):
-        raise KitError(f"--a played rooms of seed {ra[0].get('seed')}, --b of seed {rb[0].get('seed')}: not the same rooms")
     lines = [_comparison_line(name_a, name_b, compare(ra, rb, key)) for key in keys]
-    text = "\n".join(lines + [""] + appendix_markdown({name_a: ra, name_b: rb})[2:])
+    text = "\n".join(lines + [""] + appendix_markdown({name_a: ra, name_b: rb}))
     out_console.print(text, markup=False, highlight=False)
 
 

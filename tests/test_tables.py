@@ -76,6 +76,20 @@ def test_a_method_whose_runs_played_other_rooms_is_refused():
         vfm.score_matrix(recs, "grer")
 
 
+def test_a_run_that_plays_a_room_twice_is_refused_not_kept_once():
+    recs = _records("sam", np.ones((1, 3)), (1000,))
+    twice = recs + [{**recs[1], "seed": 1}]  # room 1 of another seed: the same number, another room
+    with pytest.raises(vfm.KitError, match="sam: training seed 1000 plays room 1 twice"):
+        vfm.score_matrix(twice, "grer")
+
+
+def test_claims_pair_no_rooms_of_two_seeds():
+    sam = _records("sam", np.ones((1, 3)), (1000,))
+    rand = [{**r, "seed": 1} for r in _records("rand", np.ones((1, 3)), (None,))]
+    with pytest.raises(vfm.KitError, match="sam and rand: records of room seeds 1, 9; a paired comparison is on one"):
+        vfm.compare(sam, rand, "grer")
+
+
 def test_paired_comparison_verdicts():
     rng = np.random.default_rng(0)
     rooms = rng.gamma(2.0, 0.5, 200)  # some rooms are hard for everyone: pairing removes that spread
@@ -104,7 +118,7 @@ def test_compare_pairs_an_ablation_with_its_base_gathered_from_a_file_per_traini
     assert vfm.main(argv + [arg for p in abl for arg in ("--a", str(p))]) == 0
     out = capsys.readouterr().out
     grer, ce = out.splitlines()[:2]
-    assert grer.startswith("GRER: SAM-P - SAM = -0.") and grer.endswith(": holds")  # lower GRER in every room
+    assert grer.startswith("GRER: SAM-P - SAM = -0.") and grer.endswith("P(SAM-P better) = 1.00: holds")  # every room
     assert ce.startswith("CE: SAM-P - SAM = +0.0") and ": inconclusive (" in ce  # the same CE everywhere
     assert "| SAM-P | 1001 | 100 |" in out and "| SAM | 1000 | 100 |" in out  # every run on its own
     assert "| method | train seed |" in out and "## Appendix" not in out
@@ -117,13 +131,13 @@ def test_compare_pairs_an_ablation_with_its_base_gathered_from_a_file_per_traini
     assert "unknown metric 'speed'" in capsys.readouterr().err
     seed1 = _jsonl(tmp_path / "s1.jsonl", [{**r, "seed": 1} for r in _records("sam-p", rooms[None] * 0.6, (1000,))])
     assert vfm.main(argv + ["--a", str(seed1)]) == 2  # the gate's rooms against seed 9's are not a pairing
-    assert "--a played rooms of seed 1, --b of seed 9" in capsys.readouterr().err
-    assert vfm.main(argv + ["--a", str(seed1), "--a", str(abl[1])]) == 2
-    assert "records of room seeds 1, 9" in capsys.readouterr().err
+    assert "sam-p and sam: records of room seeds 1, 9" in capsys.readouterr().err
+    assert vfm.main(argv + ["--a", str(seed1), "--a", str(abl[1])]) == 2  # one side on two seeds
+    assert "sam-p and sam: records of room seeds 1, 9" in capsys.readouterr().err
     # a PE no episode of B defines (every episode <= 1 m): a NaN difference, inconclusive, no crash
     short = _jsonl(tmp_path / "short.jsonl", [{**r, "distance_m": 0.5, "pe": None} for r in base])
     assert vfm.main(["compare", "--a", str(abl[0]), "--a", str(abl[1]), "--b", str(short), "--key", "pe_text"]) == 0
-    assert "no number of runs" in capsys.readouterr().out
+    assert "PE: SAM-P - SAM is undefined (a side with no defined value): inconclusive" in capsys.readouterr().out
 
 
 def test_ce_and_pe_are_derived_when_absent():
