@@ -39,15 +39,23 @@ reverse; tests/test_layout.py checks that):
 from __future__ import annotations
 
 import contextlib
+import csv
 import dataclasses
 import fcntl
 import functools
+import hashlib
+import importlib.metadata
+import io
 import json
 import math
+import multiprocessing
 import os
 import platform
+import queue
 import re
+import shutil
 import signal
+import subprocess
 import sys
 import tempfile
 import threading
@@ -319,13 +327,8 @@ _FIELD_TYPES = {f.name: f.type for f in dataclasses.fields(Config)}
 def _coerce(name: str, value: Any) -> Any:
     """Check one TOML value against the field's type (ints are accepted for floats)."""
     type_name = _FIELD_TYPES[name]
-    ok = {
-        "float": isinstance(value, (int, float)) and not isinstance(value, bool),
-        "int": isinstance(value, int) and not isinstance(value, bool),
-        "bool": isinstance(value, bool),
-        "str": isinstance(value, str),
-    }[type_name]
-    if not ok:
+    kinds = {"float": (int, float), "int": int, "bool": bool, "str": str}[type_name]
+    if not isinstance(value, kinds) or (isinstance(value, bool) and type_name != "bool"):  # (a bool is an int)
         raise KitError(f"config field '{name}' = {value!r}: expected {type_name}")
     return float(value) if type_name == "float" else value
 
@@ -434,14 +437,8 @@ def config_to_toml(cfg: Config) -> str:
     """The resolved config as TOML (what is saved beside every run)."""
     lines = ["# resolved config written by vfm.py; every field, defaults included"]
     for f in dataclasses.fields(cfg):
-        value = getattr(cfg, f.name)
-        if isinstance(value, bool):
-            text = "true" if value else "false"
-        elif isinstance(value, str):
-            text = json.dumps(value)
-        else:
-            text = repr(value)
-        lines.append(f"{f.name} = {text}")
+        value = getattr(cfg, f.name)  # (JSON's true, false and quoted strings are TOML's too)
+        lines.append(f"{f.name} = {json.dumps(value) if isinstance(value, (bool, str)) else repr(value)}")
     return "\n".join(lines) + "\n"
 
 
@@ -519,7 +516,6 @@ def append_line(fh: Any, path: Path, text: str) -> None:
 
 def copy_atomic(src: Path, dst: Path) -> None:
     """Copy a file atomically."""
-    import shutil
     with atomic_output(dst) as tmp:
         shutil.copyfile(src, tmp)
 
@@ -2826,10 +2822,6 @@ class Learner:
         self.opt = torch.optim.SGD(self.net.parameters(), lr=cfg.lr, momentum=cfg.momentum,
                                    weight_decay=cfg.weight_decay)
 
-    def q_values(self, states: np.ndarray, net: nn.Module | None = None) -> torch.Tensor:
-        """Q-values (B, n_actions) in fp32 for decoded states, without gradients."""
-        return q_values(net or self.net, states, self.cfg, self.device)
-
     def update(self, replay: Replay, idx: np.ndarray) -> tuple[float, float]:
         """One double-DQN step on replay slots: returns (Huber loss, max Q(s, a))."""
         cfg, dev = self.cfg, self.device
@@ -2864,14 +2856,6 @@ def epsilon_at(cfg: Config, step: int) -> float:
     return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
 
 
-def _rng_state(rng: np.random.Generator) -> str:
-    return json.dumps(rng.bit_generator.state)
-
-
-def _set_rng_state(rng: np.random.Generator, text: str) -> None:
-    rng.bit_generator.state = json.loads(text)
-
-
 class Trainer:
     """The training run's whole state, so a checkpoint can resume it exactly."""
 
@@ -2884,13 +2868,8 @@ class Trainer:
         self.policy = QPolicy(self.learner.net, cfg, device, 1.0)
         self.env = training_env(cfg)
         self.probes = health_probes(cfg)
-        self.step = 0  # environment steps taken
-        self.updates = 0
-        self.episode = 0
-        self.episode_actions: list[int] = []
-        self.episode_reward = 0.0
-        self.episode_losses: list[float] = []
-        self.episode_q: list[float] = []
+        self.step = self.updates = self.episode = 0  # environment steps taken, updates made, training rooms begun
+        self.episode_actions, self.episode_reward, self.episode_losses, self.episode_q = [], 0.0, [], []
         self.slot = -1  # absolute replay number of the current state
         self.last_good = -1  # update count of the last checkpoint written
 
@@ -2948,7 +2927,7 @@ class Trainer:
             "step": self.step, "updates": self.updates, "episode": self.episode,
             "episode_actions": list(self.episode_actions), "episode_reward": self.episode_reward,
             "episode_losses": list(self.episode_losses), "episode_q": list(self.episode_q),
-            "slot": self.slot, "rng": _rng_state(self.rng), "torch_rng": torch.get_rng_state(),
+            "slot": self.slot, "rng": json.dumps(self.rng.bit_generator.state), "torch_rng": torch.get_rng_state(),
         }
 
     def health(self) -> dict[str, Any]:
@@ -2976,7 +2955,7 @@ class Trainer:
             self.learner.opt.load_state_dict(data["optimizer"])
             self.replay.load_state_dict(data["replay"])
             self.step, self.updates, self.episode = int(data["step"]), int(data["updates"]), int(data["episode"])
-            _set_rng_state(self.rng, data["rng"])
+            self.rng.bit_generator.state = json.loads(data["rng"])
             torch.set_rng_state(data["torch_rng"])
             self.env.reset(seed=self.cfg.train_seed, options={"episode": self.episode})
             for a in data["episode_actions"]:  # the env is deterministic: replaying rebuilds its state
@@ -3089,7 +3068,7 @@ class TrainLog:
                 self.on_log(info)
             self.window = (now, t.step)
         if t.step % cfg.qmap_every == 0 and t.learner.net.spatial:
-            q = t.learner.q_values(t.env.observation()[None])[0].reshape(1, LOCAL_PX, LOCAL_PX)
+            q = q_values(t.learner.net, t.env.observation()[None], cfg, t.device)[0].reshape(1, LOCAL_PX, LOCAL_PX)
             self.tb.add_image("qmap", (q - q.min()) / (q.max() - q.min() + 1e-9), t.step)
 
     def close(self) -> None:
@@ -3221,12 +3200,8 @@ def select_model(cfg: Config, out: Path, workers: int = 1) -> dict[str, Any]:
 
 def file_digest(path: Path) -> str:
     """sha256 of a file, hex."""
-    import hashlib
-    h = hashlib.sha256()
     with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+        return hashlib.file_digest(fh, "sha256").hexdigest()
 
 
 def run_episode(env: VfmEnv, policy: Policy, seed: int, episode: int) -> dict[str, Any]:
@@ -3449,7 +3424,6 @@ def _play_rooms(make_policy: "PolicyFactory", todo: list[tuple[int, int]], out: 
         return
     with contextlib.ExitStack() as stack:
         if workers > 1 and len(todo) > 1:
-            import multiprocessing
             pool = stack.enter_context(multiprocessing.get_context("spawn").Pool(
                 min(workers, len(todo)), initializer=_worker_init, initargs=(make_policy,)))
             results: Iterator[dict[str, Any]] = pool.imap(_worker_episode, todo)
@@ -3821,8 +3795,6 @@ def tables_markdown(rows: dict[str, dict[str, Any]], by_method: dict[str, list[d
 
 def tables_csv(rows: dict[str, dict[str, Any]]) -> str:
     """One CSV row per method and metric."""
-    import csv
-    import io
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["method", "metric", "runs", "n", "mean", "std", "ci_low", "ci_high", "iqm", "iqm_low", "iqm_high",
@@ -4875,12 +4847,10 @@ class Reproduction:
     def finish(self, cfgs: dict[str, Config]) -> None:
         """Record package versions, config hashes and the machine (this invocation's; `machines` says
         which machine finished which stage)."""
-        import hashlib
-        import importlib.metadata as md
         self.report["total_seconds"] = round(self.total_s, 2)
-        self.report["packages"] = {p: md.version(p) for p in ("torch", "numpy", "pybullet", "scikit-image", "numba",
-                                                              "llvmlite", "gymnasium", "typer", "rich", "imageio",
-                                                              "matplotlib")}
+        packages = ("torch", "numpy", "pybullet", "scikit-image", "numba", "llvmlite", "gymnasium", "typer", "rich",
+                    "imageio", "matplotlib")
+        self.report["packages"] = {p: importlib.metadata.version(p) for p in packages}
         self.report["python"] = platform.python_version()
         self.report["config_sha256"] = {m: hashlib.sha256(config_to_toml(c).encode()).hexdigest()
                                         for m, c in cfgs.items()}
@@ -4897,8 +4867,6 @@ class StageProcess:
     reaches it once, forwarded): its output goes line by line to WORK/logs/NAME.log and a queue."""
 
     def __init__(self, s: Stage, log: Path, lines: Any):
-        import subprocess
-        import threading
         self.stage, self.log, self.started, self.last = s, log, time.perf_counter(), ""
         make_dir(log.parent)
         env = {**os.environ, "PYTHONUNBUFFERED": "1", "COLUMNS": "200"}  # whole lines, as they come
@@ -4924,7 +4892,6 @@ class StageProcess:
 
     def stop(self, sig: int) -> None:
         """Ask it to stop (a training saves a checkpoint, an evaluation keeps its whole records) and wait."""
-        import subprocess
         with contextlib.suppress(ProcessLookupError):
             self.proc.send_signal(sig)
         try:
@@ -4984,7 +4951,6 @@ class StageBoard:
 
 def _show_lines(board: StageBoard, lines: Any, wait_s: float = 0.0) -> None:
     """Show the stages' output lines queued so far (waiting up to wait_s for the first one)."""
-    import queue
     with contextlib.suppress(queue.Empty):
         board.line(*(lines.get(timeout=wait_s) if wait_s else lines.get_nowait()))
         while True:
@@ -5088,7 +5054,6 @@ class ChildProcesses(Executor):
     StageBoard and in WORK/logs/NAME.log."""
 
     def __init__(self, cores: int, files: Artifacts):
-        import queue
         self.cores, self.files, self.lines, self.procs = cores, files, queue.Queue(), []
         self.board = StageBoard()
 
@@ -5754,8 +5719,6 @@ def _bench_train_worker(cfg: Config, steps: int, barrier: Any, results: Any) -> 
 def bench_train_side_by_side(cfg: Config, steps: int, runs: int) -> list[float]:
     """bench_train_step of `runs` trainings of a profile at once, one process each, their timed
     steps started together (what reproduce's training slots do): each run's median seconds."""
-    import multiprocessing
-    import queue
     ctx = multiprocessing.get_context("spawn")
     barrier, results = ctx.Barrier(runs), ctx.Queue()
     procs = [ctx.Process(target=_bench_train_worker, args=(cfg, steps, barrier, results)) for _ in range(runs)]
