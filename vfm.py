@@ -3590,14 +3590,14 @@ def compare(a: list[dict[str, Any]], b: list[dict[str, Any]], key: str) -> dict[
     with its 95% bootstrap interval, the probability that a run of `a` beats a run of `b` in a room
     (Agarwal et al.'s probability of improvement), and a verdict on "a is better than b": holds
     (the interval lies on the better side of 0), does not hold (on the worse side), inconclusive."""
-    seeds = sorted({r.get("seed") for r in a + b}, key=str)
+    names, seeds = f"{row_name(a[0])} and {row_name(b[0])}", sorted({r.get("seed") for r in a + b}, key=str)
     if len(seeds) > 1:  # rooms 0-99 of seed 1 and of seed 9 share their numbers, not their rooms
-        raise KitError(f"{row_name(a[0])} and {row_name(b[0])}: records of room seeds {', '.join(map(str, seeds))}; "
-                       "a paired comparison is on one seed's rooms")
+        raise KitError(f"{names}: records of room seeds {', '.join(map(str, seeds))}; a paired comparison is on one "
+                       "seed's rooms")
     ma, _, rooms_a = score_matrix(a, key)
     mb, _, rooms_b = score_matrix(b, key)
     if rooms_a != rooms_b:
-        raise KitError(f"{row_name(a[0])} and {row_name(b[0])} played different rooms; a paired comparison needs the same")
+        raise KitError(f"{names} played different rooms; a paired comparison needs the same")
     reps = bootstrap([ma, mb], _nanmean_rows)
     lo, hi = _interval(reps[:, 0] - reps[:, 1])
     sign = -1.0 if METRIC_TABLE[key].lower_is_better else 1.0
@@ -3781,7 +3781,8 @@ def tables_markdown(rows: dict[str, dict[str, Any]], by_method: dict[str, list[d
         out.append(f"| {m.upper()} | {row['failures']} / {row['n']} | "
                    f"{'-' if paper is None else f'{paper} / 200'} |" + "".join(_run_cells(row[k]) for k in RUN_KEYS))
     out += [""] + [f"A {r.name}: {r.title} (- where not recorded)." for r in runs]
-    out += ["", "## Appendix: every training run", "", *appendix_markdown(by_method), "## The paper's claims, tested on the same rooms", "",
+    out += ["", "## Appendix: every training run", "", *appendix_markdown(by_method),
+            "## The paper's claims, tested on the same rooms", "",
             "Each comparison: the difference of the means with its 95% paired bootstrap interval and the "
             "probability that a training run of the first method beats one of the second in a room. A claim "
             "holds when every interval lies on its side of 0, does not hold when one lies on the other side, "
