@@ -3242,9 +3242,9 @@ def parse_records(path: Path, repair_tail: bool = False) -> list[dict[str, Any]]
         if problem:
             raise KitError(f"{path}:{no}: {problem}")
         # the same room twice would count twice in every mean and narrow every interval
-        key = (rec["method"], rec.get("seed"), rec["episode"], rec.get("train_seed"))
+        key = (row_name(rec), rec.get("seed"), rec["episode"], rec.get("train_seed"))  # (a shifted world: its own row)
         if key in first_line:
-            raise KitError(f"{path}:{no}: repeats line {first_line[key]} ({rec['method']} seed "
+            raise KitError(f"{path}:{no}: repeats line {first_line[key]} ({key[0]} seed "
                            f"{rec.get('seed')} episode {rec['episode']}); each room may be recorded once")
         first_line[key] = no
         records.append(complete_record(rec))

@@ -89,6 +89,13 @@ def test_records_that_repeat_a_room_are_refused_naming_both_lines(tmp_path):
         vfm.parse_records(path)
     rc, stderr = finish(cli("tables", "--runs", str(path), "-o", str(tmp_path / "tables")))
     assert rc == 2 and "repeats line 1" in stderr and not (tmp_path / "tables" / "tables.md").exists()
+    # the same room in a shifted world is another row's record, not a repeat
+    path.write_text("\n".join(json.dumps(r) for r in (rec, {**rec, "shift": "dense"})) + "\n")
+    by_row, _ = vfm.load_runs([path])
+    assert sorted(by_row) == ["rand", "rand@dense"] and all(len(v) == 1 for v in by_row.values())
+    path.write_text("\n".join(json.dumps(r) for r in (rec, {**rec, "shift": "dense"}, {**rec, "shift": "dense"})) + "\n")
+    with pytest.raises(vfm.KitError, match=r"episodes\.jsonl:3: repeats line 2 \(rand@dense seed 9 episode 0\)"):
+        vfm.parse_records(path)
 
 
 def test_a_full_disk_while_appending_a_record_is_one_line_and_leaves_no_torn_line(tmp_path, tiny, monkeypatch, capsys):
