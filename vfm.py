@@ -3510,11 +3510,12 @@ def score_matrix(records: list[dict[str, Any]], key: str) -> tuple[np.ndarray, l
     field, missing = METRIC_TABLE[key].field, METRIC_TABLE[key].null_as
     runs: dict[Any, dict[int, float]] = {}
     for k, rs in by_training_run(records).items():
-        runs[k] = {r["episode"]: missing if r[field] is None else r[field] for r in rs}
-        if len(runs[k]) != len(rs):  # (a dict would keep one of the two silently)
-            twice = min(e for e in runs[k] if sum(r["episode"] == e for r in rs) > 1)
-            run = "no training seed" if k is None else f"training seed {k}"
-            raise KitError(f"{row_name(rs[0])}: {run} plays room {twice} twice")
+        cells = runs[k] = {}
+        for r in rs:  # (a dict would keep the last of a room played twice, silently)
+            if r["episode"] in cells:
+                run = "no training seed" if k is None else f"training seed {k}"
+                raise KitError(f"{row_name(r)}: {run} plays room {r['episode']} twice")
+            cells[r["episode"]] = missing if r[field] is None else r[field]
     seeds = list(runs)
     rooms = sorted(runs[seeds[0]])
     for k in seeds:
@@ -3553,9 +3554,13 @@ def _interval(replicates: np.ndarray) -> tuple[float, float]:
     return float(lo), float(hi)
 
 
-def _nanmean_rows(x: np.ndarray) -> np.ndarray:
-    with warnings.catch_warnings(action="ignore", category=RuntimeWarning):  # an all-NaN row is NaN, on purpose
-        return np.nanmean(x, axis=1)  # (PE of a run with no episode longer than 1 m)
+def _nanmean(x: np.ndarray, axis: int | None = None) -> Any:
+    """np.nanmean, an all-NaN slice NaN on purpose (PE where no episode is longer than 1 m), unwarned."""
+    with warnings.catch_warnings(action="ignore", category=RuntimeWarning):
+        return np.nanmean(x, axis=axis)
+
+
+_nanmean_rows = functools.partial(_nanmean, axis=1)  # a bootstrap statistic: the mean of each replicate's row
 
 
 def metric_summary(m: np.ndarray) -> dict[str, Any]:
@@ -3606,8 +3611,7 @@ def compare(a: list[dict[str, Any]], b: list[dict[str, Any]], key: str) -> dict[
         wins = np.where(np.isnan(x) | np.isnan(y), np.nan, (x > y) + 0.5 * (x == y))
     better_side = (hi < 0) if sign < 0 else (lo > 0)
     worse_side = (lo > 0) if sign < 0 else (hi < 0)
-    with warnings.catch_warnings(action="ignore", category=RuntimeWarning):  # a side with no defined value: NaN
-        diff, p_better = float(np.nanmean(ma) - np.nanmean(mb)), float(np.nanmean(wins))
+    diff, p_better = float(_nanmean(ma) - _nanmean(mb)), float(_nanmean(wins))  # (NaN: a side with no defined value)
     return {"key": key, "diff": diff, "low": lo, "high": hi, "p_better": p_better,
             "verdict": "holds" if better_side else ("does not hold" if worse_side else "inconclusive"),
             **power(diff, lo, hi, min(ma.shape[0], mb.shape[0]))}
