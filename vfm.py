@@ -1220,7 +1220,8 @@ class Maps:
     def to_px(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Global (row, col) of world points (..., 2), clipped to the grid."""
         row, col = (np.floor(v).astype(np.int64) for v in self.to_grid(xy))
-        return np.clip(row, 0, self.n - 1), np.clip(col, 0, self.n - 1)
+        top = self.n - 1  # (np.minimum and np.maximum: np.clip's Python wrapper costs more, per call)
+        return np.minimum(np.maximum(row, 0), top), np.minimum(np.maximum(col, 0), top)
 
     def to_world(self, row: np.ndarray, col: np.ndarray) -> np.ndarray:
         """World (x, y) of pixel centres."""
@@ -1643,9 +1644,9 @@ def hidden_everywhere(points: np.ndarray, obstacles: np.ndarray, xy: np.ndarray,
         apex = xy + SENSOR_OFFSET_M * np.array([math.cos(phi), math.sin(phi)])
         q = obstacles - apex
         r = np.hypot(q[:, 0], q[:, 1])
-        w = np.arcsin(np.minimum(HIT_SLACK_M / np.maximum(r, 1e-9), 1.0))
-        lo = np.floor((np.arctan2(q[:, 1], q[:, 0]) - w) / SHADOW_BIN_RAD).astype(np.int64)
-        n = np.floor((np.arctan2(q[:, 1], q[:, 0]) + w) / SHADOW_BIN_RAD).astype(np.int64) - lo + 1
+        w, bearing = np.arcsin(np.minimum(HIT_SLACK_M / np.maximum(r, 1e-9), 1.0)), np.arctan2(q[:, 1], q[:, 0])
+        lo = np.floor((bearing - w) / SHADOW_BIN_RAD).astype(np.int64)
+        n = np.floor((bearing + w) / SHADOW_BIN_RAD).astype(np.int64) - lo + 1
         depth = np.full(bins, np.inf)
         idx = np.repeat(lo, n) + (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n))
         np.minimum.at(depth, idx % bins, np.repeat(r, n))
@@ -1717,8 +1718,9 @@ def reveal_bounds(u: Unseen, deltas: np.ndarray, travels: np.ndarray, cfg: Confi
         unturned = np.where(d >= 0, first_left[far] > d, first_right[far] > -d)  # not seen on the turn
         b = u.alpha[far] - d
         px, py = u.rho[far] * np.cos(b) - SENSOR_OFFSET_M - t, u.rho[far] * np.sin(b)
-        new = (sector_distance(px, py, vis_half, vis_r) <= 1e-9) | (
-            u.by_hit[far] & (sector_distance(px, py, hit_half, hit_r) <= HIT_SLACK_M))
+        new = sector_distance(px, py, vis_half, vis_r) <= 1e-9
+        by_hit = u.by_hit[far]  # (few: the hit sector's test runs on them alone)
+        new[:, by_hit] |= sector_distance(px[:, by_hit], py[:, by_hit], hit_half, hit_r) <= HIT_SLACK_M
         counts[drive] += (unturned & new).sum(axis=1)
     return counts
 
