@@ -965,6 +965,11 @@ LOCAL_ROBOT_DISK = np.hypot(LOCAL_FWD_M, LOCAL_RIGHT_M) <= ROBOT_RADIUS_M
 LOCAL_ROBOT_BOX = (np.abs(LOCAL_FWD_M) <= ROBOT_LENGTH_M / 2) & (np.abs(LOCAL_RIGHT_M) <= ROBOT_WIDTH_M / 2)
 
 
+def clamp(v: np.ndarray, lo: int, hi: int) -> np.ndarray:
+    """np.clip(v, lo, hi) of integer indices, without np.clip's Python wrapper (about 10 us a call)."""
+    return np.minimum(np.maximum(v, lo), hi)
+
+
 def wrap_angle(rad: Any) -> Any:
     """Angles (a float or an array) wrapped into [-pi, pi): the signed way round, the shorter one."""
     return (rad + math.pi) % (2 * math.pi) - math.pi
@@ -1220,8 +1225,7 @@ class Maps:
     def to_px(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Global (row, col) of world points (..., 2), clipped to the grid."""
         row, col = (np.floor(v).astype(np.int64) for v in self.to_grid(xy))
-        top = self.n - 1  # (np.minimum and np.maximum: np.clip's Python wrapper costs more, per call)
-        return np.minimum(np.maximum(row, 0), top), np.minimum(np.maximum(col, 0), top)
+        return clamp(row, 0, self.n - 1), clamp(col, 0, self.n - 1)
 
     def to_world(self, row: np.ndarray, col: np.ndarray) -> np.ndarray:
         """World (x, y) of pixel centres."""
@@ -1239,7 +1243,7 @@ class Maps:
         dx = self.col_x[None, c0:c1] - origin[0]
         rho = np.hypot(dx, dy)
         bearing = wrap_angle(np.arctan2(dy, dx) - yaw)
-        ray = np.clip(np.rint((bearing + half_fov) / step).astype(np.int64), 0, len(dist) - 1)
+        ray = clamp(np.rint((bearing + half_fov) / step).astype(np.int64), 0, len(dist) - 1)
         visible = (np.abs(bearing) <= half_fov + step / 2) & (rho <= dist[ray])
         seg = self.seg[r0:r1, c0:c1]
         seg[visible & (seg == UNKNOWN)] = FLOOR  # free never overwrites a seen obstacle
@@ -1278,8 +1282,8 @@ class Maps:
     def _stamp_cspace(self, rows: np.ndarray, cols: np.ndarray) -> None:
         """Dilate only the newly seen obstacle pixels by the robot radius (no whole-map dilation)."""
         dr, dc = CSPACE_DISK
-        rr = np.clip(rows[:, None] + dr[None, :], 0, self.n - 1)
-        cc = np.clip(cols[:, None] + dc[None, :], 0, self.n - 1)
+        rr = clamp(rows[:, None] + dr[None, :], 0, self.n - 1)
+        cc = clamp(cols[:, None] + dc[None, :], 0, self.n - 1)
         self.cspace[rr, cc] = True
 
     def end_action(self) -> tuple[int, np.ndarray]:
@@ -1320,8 +1324,8 @@ class Maps:
         r0, c0 = max(row - reach, 0), max(col - reach, 0)
         win = self.seg[r0:row + reach + 1, c0:col + reach + 1]
         orow, ocol = np.nonzero((win == OBSTACLE) | (win == TARGET))
-        rr = np.clip(row + dr, 0, self.n - 1)
-        cc = np.clip(col + dc, 0, self.n - 1)
+        rr = clamp(row + dr, 0, self.n - 1)
+        cc = clamp(col + dc, 0, self.n - 1)
         if orow.size == 0:
             return rr, cc
         d2 = (rr[:, None] - orow[None, :] - r0) ** 2 + (cc[:, None] - ocol[None, :] - c0) ** 2
@@ -1381,9 +1385,10 @@ class Maps:
                     shorter_than_m: float = math.inf) -> tuple[np.ndarray, list[list[tuple[float, float]]]]:
         """planned_turns of path_to + truncate_path (what plan_command plans) for goals (G, 2) near the
         robot whose straight line is blocked: (travel, turns), the nearest reachable pixels found at once.
-        A goal whose path's cost shows it travels at least `shorter_than_m` gets travel inf, no turns, and
-        no path (the path runs from the robot's pixel to its end's through pixel centres, so the
-        truncated one is shorter by at most two half-diagonals and a robot radius)."""
+        A goal whose path's cost or straight line shows it travels at least `shorter_than_m` gets travel
+        inf, no turns, and no path (the path runs from the robot's pixel to its end's through pixel
+        centres, so the truncated one is shorter by at most two half-diagonals and a robot radius; and it
+        is no shorter than the line from the robot to its end, less the truncation)."""
         r0, c0 = self.plan_window
         gr, gc = self.to_px(goals)
         gr, gc = gr - r0, gc - c0
@@ -1391,7 +1396,10 @@ class Maps:
         er, ec = gr.copy(), gc.copy()
         if not reach.all():
             er[~reach], ec[~reach] = self.nearest_finite(gr[~reach], gc[~reach])
-        at_least_m = (self.plan_costs[er, ec] - SHORT_PLAN_SLACK_PX) / PIXELS_PER_M - ROBOT_RADIUS_M
+        last = np.where(reach[:, None], goals, self.to_world(er + r0, ec + c0))  # where each path ends
+        line_m = np.hypot(*(last - xy).T) - np.maximum(ROBOT_RADIUS_M - np.hypot(*(last - goals).T), 0.0)
+        at_least_m = np.maximum((self.plan_costs[er, ec] - SHORT_PLAN_SLACK_PX) / PIXELS_PER_M - ROBOT_RADIUS_M,
+                                line_m - SHORT_PLAN_SLACK_M)
         planned = at_least_m < shorter_than_m
         travel, legs = np.full(len(goals), math.inf), []
         if planned.any():  # (one search as far as the farthest)
@@ -1474,7 +1482,7 @@ class Maps:
         overhead[LOCAL_ROBOT_BOX] = ROBOT_CODE
         r0, c0 = self.plan_window
         size = self.plan_costs.shape[0]
-        wr, wc = np.clip(rows - r0, 0, size - 1), np.clip(cols - c0, 0, size - 1)
+        wr, wc = clamp(rows - r0, 0, size - 1), clamp(cols - c0, 0, size - 1)
         dist = self.plan_costs[wr, wc]
         dist = np.where(np.isfinite(dist), np.minimum(dist / PIXELS_PER_M, DIST_CAP_M), DIST_CAP_M)
         return LocalState(overhead=overhead, vfm=self.vfm[rows, cols], distance=dist.astype(np.float16),
@@ -1546,6 +1554,7 @@ IDLE_NEAR_M = ROBOT_RADIUS_M + STUCK_MOVE_M + 1.0 / PIXELS_PER_M  # farther goal
 # (a plan travels at least |goal| - max(radius, its shortfall), and the shortfall of a reachable goal
 # is under a radius plus half a pixel diagonal)
 SHORT_PLAN_SLACK_PX = math.sqrt(2) + 0.5  # a path from its cost: two half-diagonals (start, goal) and rounding
+SHORT_PLAN_SLACK_M = 1e-7  # a planned travel from its straight line: the legs under 1e-9 m it drops, and rounding
 LOCAL_GOAL_M = np.hypot(LOCAL_FWD_M, LOCAL_RIGHT_M)  # distance of each local pixel's centre from the robot
 LOCAL_NEAR = LOCAL_GOAL_M < IDLE_NEAR_M
 LOCAL_TURN_RAD = -np.arctan2(LOCAL_RIGHT_M, LOCAL_FWD_M)  # heading of each local pixel (left positive)
@@ -1638,7 +1647,7 @@ def hidden_everywhere(points: np.ndarray, obstacles: np.ndarray, xy: np.ndarray,
     """Points (P, 2) that known obstacle pixels (K, 2, centres; each blocking the rays within half a
     pixel diagonal of it) hide from the sensor at every heading the robot could turn to here: obstacle
     interiors and the shadows behind seen faces, which no scan from this spot can mark."""
-    hidden = np.ones(len(points), bool)
+    which = np.arange(len(points))  # the points hidden from every apex so far (few after the first)
     bins = int(round(2 * math.pi / SHADOW_BIN_RAD))
     for phi in yaw + 2 * math.pi * np.arange(SHADOW_APEXES) / SHADOW_APEXES:
         apex = xy + SENSOR_OFFSET_M * np.array([math.cos(phi), math.sin(phi)])
@@ -1650,11 +1659,13 @@ def hidden_everywhere(points: np.ndarray, obstacles: np.ndarray, xy: np.ndarray,
         depth = np.full(bins, np.inf)
         idx = np.repeat(lo, n) + (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n))
         np.minimum.at(depth, idx % bins, np.repeat(r, n))
-        p = points - apex
+        p = points[which] - apex
         b = np.floor(np.arctan2(p[:, 1], p[:, 0]) / SHADOW_BIN_RAD).astype(np.int64) % bins
-        hidden &= np.hypot(p[:, 0], p[:, 1]) > depth[b] + SHADOW_SLACK_M
-        if not hidden.any():
+        which = which[np.hypot(p[:, 0], p[:, 1]) > depth[b] + SHADOW_SLACK_M]
+        if not which.size:
             break
+    hidden = np.zeros(len(points), bool)
+    hidden[which] = True
     return hidden
 
 
@@ -2293,7 +2304,7 @@ class FrontierPolicy:
         if self._last is not None and explored <= self._explored:  # the last trip showed nothing new
             r, c = self._last
             dr, dc = _disk_offsets(FRONTIER_BLACKLIST_PX)
-            self.blocked[np.clip(r + dr, 0, maps.n - 1), np.clip(c + dc, 0, maps.n - 1)] = True
+            self.blocked[clamp(r + dr, 0, maps.n - 1), clamp(c + dc, 0, maps.n - 1)] = True
         self._explored = explored
         front = self.frontier(maps) & ~self.blocked
         fr, fc = np.nonzero(front)
