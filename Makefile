@@ -12,9 +12,12 @@ MODELS ?=
 
 install: $(STAMP)
 
+# pip byte-compiles what it installs on one core; compileall does it on every core (half the time on
+# two), but for the one file torch ships in Python 3.12 syntax (pip skips it too).
 $(STAMP): requirements.txt
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --disable-pip-version-check -r requirements.txt
+	$(PY) -m pip install -q --disable-pip-version-check --no-compile -r requirements.txt
+	$(PY) -m compileall -q -j 0 -x py312_intrinsics $(VENV)/lib
 	rm -f $(VENV)/.installed-*
 	touch $(STAMP)
 
