@@ -3895,6 +3895,7 @@ def write_tables(inputs: list[Path], out: Path) -> tuple[dict[str, dict[str, Any
 PANEL_PX = 320  # side of the top-down panels in a GIF frame
 CHANNEL_PX = 160  # side of each state-channel panel
 HEADER_PX = 16
+GIF_HOLD_FRAMES = 8  # frames' worth of time the last frame of an episode stays on screen
 TRUTH_COLORS = np.array([[245, 245, 245], [70, 70, 70], [20, 20, 20], [220, 40, 40]], np.uint8)  # floor, obstacle, wall, target
 EXPLORED_TINT = np.array([150, 200, 255], np.uint8)
 SEG_COLORS = np.array([[0, 0, 0], [235, 235, 235], [110, 110, 110], [220, 40, 40], [30, 90, 230]], np.uint8)
@@ -4064,13 +4065,14 @@ def render_episode(cfg: Config, policy: Policy, seed: int, episode: int, out: Pa
             sink.offer(draw, force=terminated or truncated)
             if terminated or truncated:
                 break
-    frames = sink.frames + [sink.frames[-1]] * 8  # hold the last frame
+    frames = sink.frames  # the last held for GIF_HOLD_FRAMES more (Pillow merges repeats so: the same bytes)
+    durations_ms = [frame_ms] * (len(frames) - 1) + [frame_ms * (1 + GIF_HOLD_FRAMES)]
     # Encoded in memory, then written as one file: a writer that failed at the disk (full, quota)
     # would raise again from its finaliser, long after the one-line error.
-    gif = iio.imwrite("<bytes>", np.stack(frames), extension=".gif", duration=frame_ms, loop=0)
+    gif = iio.imwrite("<bytes>", np.stack(frames), extension=".gif", duration=durations_ms, loop=0)
     with atomic_output(out) as tmp:
         tmp.write_bytes(gif)
-    return {"frames": len(frames), "record": info["episode_record"], "bytes": out.stat().st_size}
+    return {"frames": len(frames) + GIF_HOLD_FRAMES, "record": info["episode_record"], "bytes": out.stat().st_size}
 
 
 def read_train_log(path: Path) -> list[dict[str, Any]]:

@@ -53,12 +53,11 @@ def test_workers_give_the_same_records(tmp_path):
     assert (tmp_path / "one" / "episodes.jsonl").read_bytes() == (tmp_path / "two" / "episodes.jsonl").read_bytes()
 
 
-def test_paper_tables_evaluates_what_it_can_and_names_the_rest(tmp_path):
+def test_paper_tables_evaluates_what_it_can_and_names_the_rest(tmp_path, capfd):
+    """As a user types it (its own process, two workers), then again in this process into a fresh folder."""
     art = tmp_path / "artifacts"
     train_dir = tmp_path / "train"
-    p = subprocess.run([sys.executable, str(ROOT / "vfm.py"), "train", "-m", "sam-vfm-sig", "-c", str(SMOKE),
-                        "-o", str(train_dir), "--updates", "3"], capture_output=True, text=True, cwd=ROOT)
-    assert p.returncode == 0, p.stderr
+    assert vfm.main(["train", "-m", "sam-vfm-sig", "-c", str(SMOKE), "-o", str(train_dir), "--updates", "3"]) == 0
     (art / "models").mkdir(parents=True)
     (art / "models" / "sam-vfm-sig-t1000.pt").write_bytes((train_dir / "model.pt").read_bytes())
     p = subprocess.run([sys.executable, str(ROOT / "vfm.py"), "paper-tables", "--out", str(art), "--episodes", "2",
@@ -76,13 +75,12 @@ def test_paper_tables_evaluates_what_it_can_and_names_the_rest(tmp_path):
     assert [r["episode"] for r in recs] == [0, 1] and all(r["seed"] == 9 for r in recs)
     # A fresh evaluation of the same models into another folder gives the same episodes, byte for byte.
     fresh = tmp_path / "fresh"
-    p = subprocess.run([sys.executable, str(ROOT / "vfm.py"), "paper-tables", "--out", str(fresh), "--episodes", "2",
-                        "--budget", "15", "--workers", "1", "--config", str(SMOKE), "--models", str(art / "models")],
-                       capture_output=True, text=True, cwd=ROOT)
-    assert p.returncode == 0, p.stderr
+    assert vfm.main(["paper-tables", "--out", str(fresh), "--episodes", "2", "--budget", "15", "--workers", "1",
+                     "--config", str(SMOKE), "--models", str(art / "models")]) == 0
     for method in ("sam-vfm-sig", "rand"):
         run = f"{method}-seed9/episodes.jsonl"
         assert (fresh / run).read_bytes() == (art / run).read_bytes()
-    p = subprocess.run([sys.executable, str(ROOT / "vfm.py"), "paper-tables", "--out", str(fresh),
-                        "--models", str(tmp_path / "nowhere")], capture_output=True, text=True, cwd=ROOT)
-    assert p.returncode == 2 and "--models: no folder" in p.stderr and "Traceback" not in p.stderr
+    capfd.readouterr()
+    assert vfm.main(["paper-tables", "--out", str(fresh), "--models", str(tmp_path / "nowhere")]) == 2
+    err = capfd.readouterr().err
+    assert "--models: no folder" in err and "Traceback" not in err

@@ -13,7 +13,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 import vfm
-from conftest import run_in
+from conftest import ONE_AT_A_TIME, run_in
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "configs" / "smoke.toml"
@@ -88,8 +88,10 @@ def test_update_flops_counts_a_whole_batch_update():
 def points(smoke_run) -> Path:
     """Two smoke points in one folder: S0, the shared smoke reproduce (every method, 2 training runs each),
     and S1, the three methods at twice the width (1 run each), as `reproduce --methods` makes it: two
-    methods first, the third later into the same folder (a point that takes more than one session)."""
-    s1 = ["reproduce", *SCALE_ARGS, "--out", "s1", "--work", "w1", "--set", "train_seeds=1", "--set", "net_width=16"]
+    methods first, the third later into the same folder (a point that takes more than one session); one
+    stage at a time, as S0 (side by side writes the same bytes: test_reproduce)."""
+    s1 = ["reproduce", *SCALE_ARGS, "--out", "s1", "--work", "w1", "--set", "train_seeds=1", "--set", "net_width=16",
+          *ONE_AT_A_TIME]
     assert run_in(smoke_run, [*s1, "--methods", "sam,sam-vfm-sig"]) == 0
     (smoke_run / "s1-first-tables.md").write_text((smoke_run / "s1" / "tables.md").read_text())
     assert run_in(smoke_run, [*s1, "--methods", "sam-vfm"]) == 0
