@@ -4065,14 +4065,14 @@ def render_episode(cfg: Config, policy: Policy, seed: int, episode: int, out: Pa
             sink.offer(draw, force=terminated or truncated)
             if terminated or truncated:
                 break
-    frames = sink.frames  # the last held for GIF_HOLD_FRAMES more (Pillow merges repeats so: the same bytes)
-    durations_ms = [frame_ms] * (len(frames) - 1) + [frame_ms * (1 + GIF_HOLD_FRAMES)]
+    durations_ms = [frame_ms] * len(sink.frames)
+    durations_ms[-1] *= 1 + GIF_HOLD_FRAMES  # one frame: Pillow merges repeated frames into one the same way
     # Encoded in memory, then written as one file: a writer that failed at the disk (full, quota)
     # would raise again from its finaliser, long after the one-line error.
-    gif = iio.imwrite("<bytes>", np.stack(frames), extension=".gif", duration=durations_ms, loop=0)
+    gif = iio.imwrite("<bytes>", np.stack(sink.frames), extension=".gif", duration=durations_ms, loop=0)
     with atomic_output(out) as tmp:
         tmp.write_bytes(gif)
-    return {"frames": len(frames) + GIF_HOLD_FRAMES, "record": info["episode_record"], "bytes": out.stat().st_size}
+    return {"frames": len(durations_ms) + GIF_HOLD_FRAMES, "record": info["episode_record"], "bytes": out.stat().st_size}
 
 
 def read_train_log(path: Path) -> list[dict[str, Any]]:
