@@ -2214,8 +2214,9 @@ def make_gym_env(method: str = "sam-vfm-sig", config: str | Path | None = None,
 
 
 if ENV_ID not in gym.registry:  # registered on import; a second import (e.g. as __main__) keeps the first
-    # The env truncates at its config's command_budget itself; TimeLimit's cap is the paper's budget.
-    gym.register(id=ENV_ID, entry_point=make_gym_env, max_episode_steps=Config().command_budget)
+    # No TimeLimit: the env truncates at its own config's command_budget (with its episode record), which
+    # overrides and shifted worlds change; a registered cap would cut a longer world short.
+    gym.register(id=ENV_ID, entry_point=make_gym_env, max_episode_steps=None)
 
 
 # =====================================================================================

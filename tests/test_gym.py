@@ -18,7 +18,7 @@ def test_gym_make_gives_a_configured_env_that_renders_rgb_arrays_and_passes_chec
                    render_mode="rgb_array")
     raw = env.unwrapped
     assert isinstance(raw, vfm.VfmEnv) and raw.cfg.method == "sam" and raw.cfg.obstacles_max == 3
-    assert env.spec.max_episode_steps == vfm.Config().command_budget
+    assert env.spec.max_episode_steps is None  # no TimeLimit: the env's own command_budget rules
     obs, _ = env.reset(seed=0)
     assert obs.shape == (3, vfm.LOCAL_PX, vfm.LOCAL_PX)  # SAM: no VFM channel
     first = env.render()
@@ -26,6 +26,23 @@ def test_gym_make_gives_a_configured_env_that_renders_rgb_arrays_and_passes_chec
     env.step(env.action_space.sample())
     assert not np.array_equal(env.render(), first)  # the picture follows the episode
     check_env(raw, skip_render_check=False)
+    env.close()
+
+
+def test_gym_make_runs_a_world_to_its_own_command_budget_past_the_papers_500(monkeypatch):
+    """A world with a larger budget (a shifted world, --set command_budget) is not cut at the paper's 500
+    by a TimeLimit: it ends at its own budget, with its episode record, as eval plays it."""
+    seen = vfm.VfmEnv.scan
+    monkeypatch.setattr(vfm.VfmEnv, "scan", lambda self: seen(self) and False)  # the target is never seen
+    env = gym.make(vfm.ENV_ID, method="rand", config=SMOKE, overrides={"command_budget": 503})
+    env.reset(seed=1)
+    rng, steps, truncated, terminated, info = np.random.default_rng(0), 0, False, False, {}
+    while not (terminated or truncated):
+        valid = np.flatnonzero(env.unwrapped.action_mask())
+        _, _, terminated, truncated, info = env.step(int(rng.choice(valid)))
+        steps += 1
+    assert (steps, terminated, truncated) == (503, False, True)
+    assert info["episode_record"]["commands"] == 503 and info["episode_record"]["failed"]
     env.close()
 
 
