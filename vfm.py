@@ -203,9 +203,10 @@ class Config:
     # --- health and model selection (not in the paper, which ships its last network) ---
     select_every: int = 7000  # the saved models at multiples of this many updates are validated, and the last
     select_seed: int = 1  # room seed of the validation episodes (seed 1: the validation set)
-    select_episodes: int = 20  # validation rooms per validated model
-    gate_episodes: int = 100  # reproduce's final gate: rooms of select_seed every shipped model plays before any
-    # seed-9 evaluation (0 failures, stuck run < GATE_MAX_STREAK, plateau <= GATE_PLATEAU_MAX, or the run stops); 0: none
+    select_episodes: int = 20  # validation rooms per validated model: rooms 0..select_episodes-1 of select_seed
+    gate_episodes: int = 100  # reproduce's final gate: rooms of select_seed after the validation's, which every shipped
+    # model plays before any seed-9 evaluation (0 failures, stuck run < GATE_MAX_STREAK, plateau <= GATE_PLATEAU_MAX,
+    # or the run stops); 0: none
     select_criterion: str = "grer-clean"  # among healthy validated models: lowest GRER of the clean ones (no
     # failure, longest stuck run < SELECT_MAX_STREAK; else fewest failures, then the shorter such run, then GRER;
     # ties go to the later model); "grer-no-failures": the same without the streak; "last": the last healthy
@@ -3368,13 +3369,15 @@ def model_sources(factories: list["PolicyFactory"]) -> list[dict[str, Any]]:
              "sha256": file_digest(f.checkpoint) if f.checkpoint else None} for f in factories]
 
 
-def expected_room(index: int, parts: int, episodes: int) -> tuple[int, int]:
-    """(model part, episode) the index-th record of a run directory must hold: parts in order,
-    rooms 0..episodes-1 each (one part: rooms 0, 1, ... without end, so a run can be extended)."""
-    return (0, index) if parts == 1 else divmod(index, episodes)
+def expected_room(index: int, parts: int, episodes: int, first: int = 0) -> tuple[int, int]:
+    """(model part, episode) the index-th record of a run directory must hold: parts in order, rooms
+    first..first+episodes-1 each (one part: rooms first, first+1, ... without end, so a run can be extended)."""
+    part, i = (0, index) if parts == 1 else divmod(index, episodes)
+    return part, first + i
 
 
-def prepare_run_dir(out: Path, factories: list["PolicyFactory"], seed: int, episodes: int) -> list[dict[str, Any]]:
+def prepare_run_dir(out: Path, factories: list["PolicyFactory"], seed: int, episodes: int,
+                    first: int = 0) -> list[dict[str, Any]]:
     """Create or resume a run directory for one method's models (one for RAND and FRONTIER, one per
     training seed for a learned method); refuse one that holds another method, seed, config or model."""
     cfg = factories[0].cfg  # (the models' configs differ in train_seed at most: records name each one's)
@@ -3388,7 +3391,7 @@ def prepare_run_dir(out: Path, factories: list["PolicyFactory"], seed: int, epis
             raise KitError(f"{out} holds episodes of other models ({src_path}); use another --out")
     records = parse_records(rec_path, repair_tail=True) if rec_path.exists() else []
     for no, rec in enumerate(records, 1):
-        part, episode = expected_room(no - 1, len(factories), episodes)
+        part, episode = expected_room(no - 1, len(factories), episodes, first)
         want = sources[part]["train_seed"] if part < len(factories) else "none"
         if (rec["method"], rec.get("seed"), rec.get("train_seed"), rec["episode"]) != (cfg.label, seed, want, episode):
             raise KitError(f"{rec_path}:{no}: holds {rec['method']} seed {rec.get('seed')} train_seed "
@@ -3414,17 +3417,18 @@ def _worker_episode(job: tuple[int, int]) -> dict[str, Any]:
 
 def evaluate(factories: list["PolicyFactory"], seed: int, episodes: int, out: Path,
              on_episode: Callable[[dict[str, Any]], None] | None = None, workers: int = 1,
-             on_start: Callable[[int], None] | None = None) -> list[dict[str, Any]]:
-    """Evaluate rooms 0..episodes-1 of `seed` for each model in turn into out/episodes.jsonl (one line
-    per episode, flushed), resumable. With workers > 1 episodes run in parallel processes and are
-    written in order: the same file. on_start(n): the records already there, before the first room."""
+             on_start: Callable[[int], None] | None = None, first: int = 0) -> list[dict[str, Any]]:
+    """Evaluate rooms first..first+episodes-1 of `seed` for each model in turn into out/episodes.jsonl
+    (one line per episode, flushed), resumable. With workers > 1 episodes run in parallel processes and
+    are written in order: the same file. on_start(n): the records already there, before the first room."""
     with hold_run_dir(out):
-        records = prepare_run_dir(out, factories, seed, episodes)
+        records = prepare_run_dir(out, factories, seed, episodes, first)
         if on_start is not None:
             on_start(len(records))
         for part, factory in enumerate(factories):
             have = sum(expected_room(i, len(factories), episodes)[0] == part for i in range(len(records)))
-            _play_rooms(factory, [(seed, i) for i in range(have, episodes)], out, records, on_episode, workers)
+            _play_rooms(factory, [(seed, first + i) for i in range(have, episodes)], out, records, on_episode,
+                        workers)
         if len(factories) == 1:
             records = records[:episodes]
         atomic_write_text(EvalRun(out).summary, json.dumps(summarize(records), indent=2) + "\n")
@@ -4212,7 +4216,7 @@ def _progress_bar() -> Progress:
 
 
 def _evaluate_with_progress(factories: list[PolicyFactory], seed: int, episodes: int, out: Path,
-                            workers: int) -> list[dict[str, Any]]:
+                            workers: int, first: int = 0) -> list[dict[str, Any]]:
     """evaluate() with a rich progress bar, or plain lines every 10% when stderr is no terminal."""
     interactive, cfg = err.is_terminal, factories[0].cfg
     total = episodes * len(factories)
@@ -4237,14 +4241,16 @@ def _evaluate_with_progress(factories: list[PolicyFactory], seed: int, episodes:
                 rate = (count[1] - count[0]) / max(time.perf_counter() - t0[0], 1e-9)
                 err.print(f"eval {cfg.label}: {count[1]}/{total} episodes, {rate:.2f} episodes/s, {last}")
 
-        return evaluate(factories, seed, episodes, out, on_episode, workers, on_start)
+        return evaluate(factories, seed, episodes, out, on_episode, workers, on_start, first)
 
 
 @app.command("eval")
 def eval_cmd(
     method: str = MethodOpt,
-    episodes: int = typer.Option(200, "--episodes", "-n", min=1, help="number of episodes (rooms 0..N-1)"),
+    episodes: int = typer.Option(200, "--episodes", "-n", min=1, help="number of episodes (rooms F..F+N-1)"),
     seed: int = typer.Option(9, "--seed", "-s", min=0, help="room seed (the paper's evaluation: 9)"),
+    first: int = typer.Option(0, "--first-room", "-f", min=0, help="F, the first room (the final gate's: "
+                              "select_episodes, the first room selection never played)"),
     out: Path = typer.Option(..., "--out", "-o", help="run directory (rerun to resume)"),
     config: Path | None = ConfigOpt,
     budget: int | None = BudgetOpt,
@@ -4256,7 +4262,7 @@ def eval_cmd(
     """Evaluate a method on seeded rooms: DIR/episodes.jsonl, DIR/summary.json, a summary table.
     Without --config, a model is played with the config it was trained with."""
     cfg = _model_config(config, method, checkpoints, budget, device, sets)
-    records = _evaluate_with_progress(model_factories(cfg, checkpoints), seed, episodes, out, workers)
+    records = _evaluate_with_progress(model_factories(cfg, checkpoints), seed, episodes, out, workers, first)
     out_console.print(_summary_table(summarize(records)))
     out_console.print(f"wrote {out / 'episodes.jsonl'} and {out / 'summary.json'}")
 
@@ -4553,12 +4559,15 @@ def barren_alarm(verdict: dict[str, Any], seed: int) -> str:
 
 
 def _run_gate(a: dict[str, Any]) -> None:
-    """The final gate (an alarm, not a filter): every model that would ship plays gate_episodes rooms
-    of select_seed; one with a stuck run or a plateau stops reproduce, to be fixed on seed 1 and the run
-    restarted; failures of a loop-free model are said in one line and kept in gate.json."""
-    _run_eval(a)
+    """The final gate (an alarm, not a filter): every model that would ship plays gate_episodes rooms of
+    select_seed that selection never played (from room select_episodes on); one with a stuck run or a
+    plateau stops reproduce, to be fixed on seed 1 and the run restarted; failures of a loop-free model
+    are said in one line and kept in gate.json."""
+    cfg = _stage_config(a)
+    _evaluate_with_progress(model_factories(cfg, _paths(a["checkpoints"])), a["seed"], a["episodes"],
+                            Path(a["run_dir"]), a["workers"], first=cfg.select_episodes)
     run_dir = EvalRun(Path(a["run_dir"]))
-    verdicts = gate_verdicts(_stage_config(a), _paths(a["checkpoints"]), parse_records(run_dir.records))
+    verdicts = gate_verdicts(cfg, _paths(a["checkpoints"]), parse_records(run_dir.records))
     atomic_write_text(run_dir.gate, json.dumps(verdicts, indent=1) + "\n")
     for v in (v for v in verdicts if v["loop_free"] and not v["passed"]):
         err.print(f"gate: {Path(v['model']).name} failed {v['failures']} of {v['rooms']} rooms of seed {a['seed']} "
@@ -4655,8 +4664,9 @@ def eval_stages(cfgs: dict[str, Config], files: Artifacts, seed: int, episodes: 
 
 
 def gate_stages(cfgs: dict[str, Config], files: Artifacts, workers: int, chosen: dict[str, list[Path]]) -> list[Stage]:
-    """One gate stage per learned method whose profile asks for one (gate_episodes > 0): all its
-    models on gate_episodes rooms of select_seed, into OUT/gate/METHOD-seedS, after its trainings."""
+    """One gate stage per learned method whose profile asks for one (gate_episodes > 0): all its models
+    on gate_episodes rooms of select_seed from room select_episodes on (none that selection played), into
+    OUT/gate/METHOD-seedS, after its trainings."""
     stages = []
     for method, models in chosen.items():
         cfg = cfgs[method]

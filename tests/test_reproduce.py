@@ -283,6 +283,28 @@ def test_the_final_gate_runs_before_any_seed9_evaluation_of_its_method():
         vfm.method_configs(SMOKE, {}), files, 9, 2, 1, 0.0)))  # smoke.toml: gate_episodes = 0
 
 
+def test_the_gate_plays_the_rooms_after_the_validations_and_eval_first_room_replays_them(smoke_run, tmp_path):
+    """Selection chooses on rooms 0..select_episodes-1 of select_seed; the gate then plays gate_episodes rooms
+    that selection never saw, from room select_episodes on: the same records as `eval --first-room`."""
+    work = smoke_run / "work" / "sam-t1000"
+    chosen = {json.loads(l)["episode"] for f in (work / "validation").glob("u*/episodes.jsonl")
+              for l in f.read_text().splitlines()}
+    assert chosen == {0}  # smoke.toml: select_episodes = 1
+    models = [smoke_run / "art" / "models" / f"sam-t{k}.pt" for k in (1000, 1001)]
+    cfgs = vfm.method_configs(SMOKE, {"command_budget": 12, "gate_episodes": 2}, ("sam",))
+    files = vfm.Artifacts(tmp_path / "art", tmp_path / "work")
+    (gate,) = vfm.gate_stages(cfgs, files, 1, {"sam": models})
+    vfm.run_stage(gate.kind, gate.args)
+    played = vfm.parse_records(files.gate("sam", 1).records)
+    assert [(r["train_seed"], r["episode"]) for r in played] == [(k, e) for k in (1000, 1001) for e in (1, 2)]
+    argv = ["eval", "-m", "sam", "-c", str(SMOKE), "--budget", "12", "-s", "1", "--first-room", "1", "-n", "2",
+            "-o", str(tmp_path / "replay")] + [a for m in models for a in ("--checkpoint", str(m))]
+    assert vfm.main(argv) == 0
+    assert (tmp_path / "replay" / "episodes.jsonl").read_bytes() == files.gate("sam", 1).records.read_bytes()
+    assert vfm.main(argv) == 0  # a rerun resumes after the last room it holds: nothing more to play
+    assert vfm.main(argv[:argv.index("--first-room")] + argv[argv.index("--first-room") + 2:]) == 2  # rooms 0, 1: refused
+
+
 def test_a_stuck_run_or_a_plateau_at_the_gate_stops_the_run_and_failures_alone_are_reported(smoke_run, tmp_path,
                                                                                                monkeypatch, capsys):
     """The gate is an alarm: a stuck run of 10 or a plateau (the kit's failure modes) stops the run in one
