@@ -294,6 +294,9 @@ CROSS_RULES: list[tuple[str, Callable[[Any], bool], Callable[[Any], str]]] = [
     ("replay_size", lambda c: c.replay_size >= c.batch_size, lambda c: f"must be >= batch_size ({c.batch_size})"),
     ("obstacles_max", lambda c: c.obstacles_max >= c.obstacles_min,
      lambda c: f"must be >= obstacles_min ({c.obstacles_min})"),
+    ("select_every", lambda c: c.select_every % c.checkpoint_every == 0 or c.select_every >= c.total_updates,
+     lambda c: f"must be a multiple of checkpoint_every ({c.checkpoint_every}): only checkpoints are saved models"),
+    # (else selection skips the models it is due to validate, unsaid; past total_updates only the last is due)
     ("label", lambda c: c.label == c.method or c.label not in METHODS,
      lambda c: f"names another method; an ablation of {c.method} needs a label of its own"),
 ]

@@ -134,3 +134,18 @@ def test_every_config_field_has_one_role_and_the_checks_follow_the_roles():
     moved = vfm.dataclasses.replace(base, train_seeds=5, gate_episodes=7, train_threads=2, shift="dense",
                                     train_seed=1003, label="x", total_updates=9)
     assert vfm.config_changes(moved, base) == ["total_updates 2000 -> 9"]
+
+
+def test_a_profile_whose_select_every_is_no_multiple_of_checkpoint_every_is_refused_in_one_line(tmp_path, capfd):
+    """Only checkpoints are saved models: select_every = 150 over checkpoints every 100 would validate u300
+    alone (u150 is never saved), so such a profile is refused, naming both fields; multiples pass."""
+    assert vfm.load_config(SMOKE, "sam", {"select_every": 200}).select_every == 200
+    assert vfm.load_config(SMOKE, "sam", {"select_every": 250}).select_every == 250  # past the run: the last only
+    profile = tmp_path / "odd.toml"
+    profile.write_text(f'base = "{SMOKE}"\nselect_every = 150\n')
+    capfd.readouterr()
+    assert vfm.main(["train", "-m", "sam", "-c", str(profile), "-o", str(tmp_path / "run")]) == 2
+    lines = [l for l in capfd.readouterr().err.splitlines() if l.strip()]
+    assert lines == ["vfm.py: error: config field 'select_every' = 150: must be a multiple of checkpoint_every (100): "
+                     "only checkpoints are saved models"]
+    assert not (tmp_path / "run").exists()  # refused before anything is written
