@@ -2409,11 +2409,14 @@ class QNet(nn.Module):
     """ResNet-18 backbone (no BN, no conv biases; stem stride 2 + max-pool, stages stride 1) with
     a 1x1-conv head giving a 128x128 Q-map, or global pooling + linear for steering commands."""
 
-    def __init__(self, in_channels: int, n_actions: int, width: int = 64, head_leak: float = 0.0):
+    def __init__(self, in_channels: int, n_actions: int, width: int = 64, head_leak: float = 0.0,
+                 spatial: bool = True):
         super().__init__()
         w = width
         self.head_leak = head_leak
-        self.spatial = n_actions == LOCAL_PX * LOCAL_PX
+        self.spatial = spatial  # the action space's kind picks the head, never its size
+        if spatial and n_actions != LOCAL_PX * LOCAL_PX:
+            raise ValueError(f"a spatial Q-map has {LOCAL_PX * LOCAL_PX} actions, not {n_actions}")
         self.stem = nn.Conv2d(in_channels, w, 7, stride=2, padding=3, bias=False)
         self.pool = nn.MaxPool2d(3, stride=2, padding=1)
         blocks, c = [], w
@@ -2458,7 +2461,7 @@ class QNet(nn.Module):
 
 def build_qnet(cfg: Config) -> QNet:
     """The Q-network a config describes."""
-    return QNet(cfg.channels, cfg.n_actions, cfg.net_width, cfg.head_leak)
+    return QNet(cfg.channels, cfg.n_actions, cfg.net_width, cfg.head_leak, spatial=cfg.action == "spatial")
 
 
 # What a checkpoint's meta says beside its method and training run (provenance: said, not matched): the

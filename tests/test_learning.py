@@ -29,6 +29,14 @@ def test_output_shapes(method, n, px):
     assert out.shape == (2, n) and torch.isfinite(out).all()
 
 
+def test_the_action_space_picks_the_head_not_its_size():
+    """A steering net with as many headings as a Q-map has pixels still pools into a linear head."""
+    cfg = smoke("st-com", steering_directions=vfm.LOCAL_PX * vfm.LOCAL_PX)
+    net = vfm.build_qnet(cfg)
+    assert not net.spatial and hasattr(net, "fc") and not hasattr(net, "head")
+    assert net(torch.rand(1, cfg.channels, 128, 128)).shape == (1, cfg.n_actions)
+
+
 def _resnet18_conv_params(c_in: int, w: int) -> int:
     """Conv weights of ResNet-18 (no BN, no biases) with stage widths w, 2w, 4w, 8w."""
     total = c_in * w * 49
