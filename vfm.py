@@ -2635,11 +2635,13 @@ REPLAY_ARRAYS = ("inputs", "valid", "s", "s2", "action", "reward", "moved", "ter
 class Replay:
     """Replay of what the network eats: each state is stored once, encoded (encode_states: resized,
     log-VFM, in the first conv's dtype, channels last) with its valid-action mask as bits; a
-    transition points at two stored states. Sampling then only gathers."""
+    transition points at two stored states. Sampling then only gathers. An episode of L commands stores
+    L + 1 states: the ring starts with room for episodes of 4 or more commands on average and grows
+    (rarely: shorter ones) before it would overwrite a state that a held transition points at."""
 
     def __init__(self, capacity: int, cfg: Config):
         self.cfg, self.capacity = cfg, capacity
-        self.n_states = capacity + capacity // 4 + 2  # room for each episode's extra final state
+        self.n_states = capacity + capacity // 4 + 2  # room for each episode's extra first state
         px = cfg.net_input_px
         # bf16 has no numpy dtype: its bits are kept as uint16 and viewed back when sampled
         store = np.uint16 if input_dtype(cfg) == torch.bfloat16 else np.float32
@@ -2664,6 +2666,9 @@ class Replay:
 
     def add_state(self, observation: np.ndarray, mask: np.ndarray) -> int:
         """Store a decoded state (C, 128, 128) and its action mask; returns its absolute state number."""
+        oldest = 0 if self.written < self.capacity else self.written % self.capacity  # the oldest transition's slot
+        if self.written and self.states_written - self.n_states >= self.s[oldest]:  # its state would go
+            self._grow()
         k = self.states_written % self.n_states
         x = encode_states(observation[None], self.cfg, torch.device("cpu"))[0].permute(1, 2, 0)
         self.inputs[k] = (x.view(torch.int16) if x.dtype == torch.bfloat16 else x).numpy()
@@ -2678,16 +2683,20 @@ class Replay:
         self.reward[k], self.moved[k], self.terminal[k] = reward, moved_m, terminal
         self.written += 1
 
+    def _grow(self) -> None:
+        """Room for capacity // 4 + 1 more states; every held state moves to its number's new slot."""
+        n = self.n_states + self.capacity // 4 + 1
+        held = np.arange(max(self.states_written - self.n_states, 0), self.states_written)
+        for name in ("inputs", "valid"):
+            old = getattr(self, name)
+            new = np.zeros((n, *old.shape[1:]), old.dtype)
+            new[held % n] = old[held % self.n_states]
+            setattr(self, name, new)
+        self.n_states = n
+
     def sample(self, rng: np.random.Generator, batch: int) -> np.ndarray:
-        """Slots of `batch` transitions whose states are still held."""
-        oldest = self.states_written - self.n_states
-        idx = rng.integers(0, len(self), batch)
-        for _ in range(100):
-            stale = self.s[idx] < oldest
-            if not stale.any():
-                return idx
-            idx[stale] = rng.integers(0, len(self), int(stale.sum()))
-        raise RuntimeError("replay holds too few intact transitions")
+        """Slots of `batch` transitions, uniform over those held (add_state keeps every one's states)."""
+        return rng.integers(0, len(self), batch)
 
     def states(self, numbers: np.ndarray, device: torch.device) -> torch.Tensor:
         """Encoded states (B, C, P, P), channels_last on the device, for absolute state numbers."""
@@ -2712,7 +2721,10 @@ class Replay:
             raise KitError(f"replay capacity {d['capacity']} in the checkpoint, {self.capacity} in the config")
         self.states_written, self.written = int(d["states_written"]), int(d["written"])
         for name in REPLAY_ARRAYS:
+            if getattr(self, name).shape != d[name].shape:  # a ring that grew
+                setattr(self, name, np.empty(tuple(d[name].shape), getattr(self, name).dtype))
             getattr(self, name)[...] = d[name].numpy()
+        self.n_states = len(self.inputs)
 
 
 def q_of_inputs(net: nn.Module, x: torch.Tensor, cfg: Config) -> torch.Tensor:

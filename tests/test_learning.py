@@ -123,6 +123,48 @@ def test_a_method_table_in_a_profile_applies_to_that_method_only(tmp_path):
         vfm.load_config(profile, "sam")
 
 
+def _one_state_each(replay: vfm.Replay, cfg: vfm.Config, lengths: list[int]) -> dict[int, int]:
+    """Episodes of these lengths into the replay, state k's mask marking action k: {state number: k}."""
+    obs, marks, n = np.zeros((cfg.channels, vfm.LOCAL_PX, vfm.LOCAL_PX), np.float32), {}, 0
+
+    def add() -> int:
+        nonlocal n
+        mask = np.zeros(cfg.n_actions, bool)
+        mask[n % cfg.n_actions] = True
+        k = replay.add_state(obs, mask)
+        marks[k], n = n % cfg.n_actions, n + 1
+        return k
+
+    for length in lengths:
+        s = add()
+        for step in range(length):
+            s2 = add()
+            replay.add(s, 0, -1.0, 0.1, step == length - 1, s2)
+            s = s2
+    return marks
+
+
+def test_replay_keeps_every_held_transitions_states_however_short_the_episodes():
+    """Episodes of one command store two states a transition: the ring grows before it would overwrite
+    a state a held transition points at, so every held transition stays sampleable, uniformly."""
+    cfg = smoke("sam")
+    replay = vfm.Replay(40, cfg)
+    marks = _one_state_each(replay, cfg, [1] * 200)
+    assert replay.n_states >= 2 * 40 and len(replay) == 40
+    for slot in range(40):  # every held transition's two states are the ones stored for it
+        for number in (replay.s[slot], replay.s2[slot]):
+            assert np.flatnonzero(replay.masks(np.array([number]))[0]).tolist() == [marks[number]]
+    drawn = np.concatenate([replay.sample(np.random.default_rng(i), 8) for i in range(100)])
+    assert set(drawn.tolist()) == set(range(40))
+    resumed = vfm.Replay(40, cfg)  # a grown ring goes through a checkpoint whole
+    resumed.load_state_dict(replay.state_dict())
+    numbers = np.concatenate([replay.s, replay.s2])
+    assert resumed.n_states == replay.n_states and np.array_equal(resumed.masks(numbers), replay.masks(numbers))
+    usual = vfm.Replay(40, cfg)
+    _one_state_each(usual, cfg, [5] * 60)  # episodes of 4 or more commands: the ring never grows
+    assert usual.n_states == 40 + 40 // 4 + 2
+
+
 def test_replay_memory_per_transition():
     cpu = vfm.load_config(vfm.CONFIG_DIR / "cpu.toml", "sam-vfm-sig")
     paper = vfm.load_config(None, "sam-vfm-sig")
