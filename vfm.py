@@ -3067,13 +3067,13 @@ class TrainLog:
     def __init__(self, trainer: "Trainer", on_log: Callable[[dict[str, Any]], None] | None):
         from torch.utils.tensorboard import SummaryWriter
         self.trainer, self.on_log = trainer, on_log
-        self.file = open(trainer.run.log, "a")
+        self.file = open(trainer.run.log, "ab", buffering=0)
         self.tb = SummaryWriter(str(trainer.run.tb), purge_step=trainer.step)
         self.window = (time.perf_counter(), trainer.step)  # steps/s over the last log interval
 
     def write(self, line: dict[str, Any]) -> None:
-        self.file.write(json.dumps(line) + "\n")
-        self.file.flush()
+        """One whole line (append_line: a crash or a full disk never leaves half of one)."""
+        append_line(self.file, self.trainer.run.log, json.dumps(line))
 
     def after_step(self, episode_line: dict[str, Any] | None) -> None:
         """Log what this step finished: an episode, a health check, a Q-map image."""
@@ -4099,16 +4099,25 @@ def render_episode(cfg: Config, policy: Policy, seed: int, episode: int, out: Pa
 
 
 def read_train_log(path: Path) -> list[dict[str, Any]]:
-    """The episode lines of a train.jsonl, with the file and line named on a malformed one."""
+    """The episode lines of a train.jsonl, with the file and line named on a malformed one; a torn last
+    line (a run killed mid-write before lines were whole, which a resumed run drops) is read past, said once."""
     rows = []
-    for no, text in enumerate(path.read_text().splitlines(), 1):
+    lines = path.read_text().split("\n")
+    for no, text in enumerate(lines, 1):
+        if not text.strip():
+            continue
         try:
             row = json.loads(text)
             if isinstance(row, dict) and row.get("kind") == "health":
                 continue
             rows.append({"step": int(row["step"]), "reward": float(row["reward"]),
                          "length": int(row["length"])})
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+        except json.JSONDecodeError:
+            if no < len(lines):  # a whole line: not a torn tail
+                raise KitError(f"{path}:{no}: not a train.jsonl episode line") from None
+            err.print(f"warning: {path}:{no}: a torn last line (the run stopped mid-write), left out",
+                      markup=False, highlight=False)
+        except (KeyError, TypeError, ValueError):
             raise KitError(f"{path}:{no}: not a train.jsonl episode line") from None
     return rows
 

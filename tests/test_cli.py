@@ -306,6 +306,13 @@ def test_curves_plots_training_logs_and_names_a_bad_line(tmp_path, capsys):
     (run_dir / "train.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows[:3]) + "{oops\n")
     assert vfm.main(["curves", "--runs", str(run_dir), "--out", str(png)]) == 2
     assert f"{run_dir / 'train.jsonl'}:4" in capsys.readouterr().err
+    # a torn tail (killed mid-write): read past with one warning line, the whole lines plotted
+    (run_dir / "train.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows) + '{"step": 30')
+    png.unlink()
+    assert vfm.main(["curves", "--runs", str(run_dir), "--out", str(png)]) == 0
+    said = [l for l in capsys.readouterr().err.splitlines() if l.strip()]
+    assert said == [f"warning: {run_dir / 'train.jsonl'}:31: a torn last line (the run stopped mid-write), left out"]
+    assert png.is_file() and len(vfm.read_train_log(run_dir / "train.jsonl")) == 30
 
 
 def test_frame_sink_spreads_frames_over_the_whole_episode():

@@ -125,6 +125,33 @@ def test_a_full_disk_while_appending_a_record_is_one_line_and_leaves_no_torn_lin
     assert (out / "episodes.jsonl").read_text() == (clean / "episodes.jsonl").read_text()
 
 
+def test_a_full_disk_while_logging_a_training_is_one_line_and_leaves_train_jsonl_whole(tmp_path, monkeypatch, capsys):
+    """train.jsonl gets whole lines as records do: half a line that fits before the disk fills is cut back
+    off, so curves reads it and a rerun with space again logs what a clean run logs."""
+    from conftest import train_log_without_clock
+    real_write, calls = os.write, []
+
+    def write(fd: int, data) -> int:  # the second line: half of it fits, then the disk is full
+        if os.readlink(f"/proc/self/fd/{fd}").endswith("train.jsonl"):
+            calls.append(1)
+            if len(calls) == 2:
+                real_write(fd, bytes(data[: len(data) // 2]))
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real_write(fd, data)
+
+    args = ["train", "-m", "st-com", "-c", str(SMOKE), "--set", "total_updates=60", "--set", "learning_starts=8"]
+    monkeypatch.setattr(vfm.os, "write", write)
+    assert vfm.main([*args, "-o", str(tmp_path / "run")]) == 1
+    log = tmp_path / "run" / "train.jsonl"
+    assert capsys.readouterr().err.strip().splitlines()[-1] == f"vfm.py: error: {log}: No space left on device"
+    assert log.read_bytes().count(b"\n") == 1 and log.read_bytes().endswith(b"\n")  # the first line, whole
+    assert [json.loads(line)["kind"] for line in log.read_text().splitlines()] == ["health"]
+    monkeypatch.setattr(vfm.os, "write", real_write)
+    assert vfm.main([*args, "-o", str(tmp_path / "run")]) == 0  # space again: the rerun goes on
+    assert vfm.main([*args, "-o", str(tmp_path / "clean")]) == 0
+    assert train_log_without_clock(log) == train_log_without_clock(tmp_path / "clean" / "train.jsonl")
+
+
 def test_a_write_the_disk_refuses_while_writing_a_gif_is_one_line_with_no_traceback_and_no_file(tmp_path):
     """The fault is the kernel's, at the file's own write (a 20 kB file-size limit: EFBIG, as a full disk
     gives ENOSPC), in a process of its own, so a GIF writer left open would speak from its finaliser."""
