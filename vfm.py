@@ -3733,13 +3733,13 @@ def _comparison_line(a: str, b: str, c: dict[str, Any]) -> str:
 def paper_claims(by_method: dict[str, list[dict[str, Any]]]) -> list[tuple[str, str | None, list[str]]]:
     """The paper's four claims, each tested on the same rooms: (claim, verdict, the comparisons
     behind it). verdict: holds, does not hold, inconclusive; None when a method it needs has no runs."""
-    sig, others = LEARNED_METHODS[0], LEARNED_METHODS[1:]
+    sig, others = "sam-vfm-sig", ("sam-vfm", "sam", "st-com")  # the paper's four, named: not the kit's list
     specs = [
         ("SAM-VFM-SIG has the lowest GRER and the highest CE and PE of the four learned methods",
          [(sig, m, k) for k in HEADLINE_KEYS for m in others]),
         ("SAM-VFM and SAM-VFM-SIG have lower GRER than SAM", [(sig, "sam", "grer"), ("sam-vfm", "sam", "grer")]),
         ("every learned method beats RAND on GRER and CE",
-         [(m, "rand", k) for m in LEARNED_METHODS for k in ("grer", "ce")]),
+         [(m, "rand", k) for m in (sig, *others) for k in ("grer", "ce")]),
     ]
     out: list[tuple[str, str | None, list[str]]] = []
     for text, pairs in specs:

@@ -176,6 +176,16 @@ def test_the_authors_evaluation_shows_all_four_claims_and_tables_md_says_so(tmp_
     assert "| SAM-VFM-SIG | - | 200 | 0.502 |" in md  # the appendix: one run, no training seed recorded
 
 
+def test_the_claims_name_their_methods_whatever_the_kits_list_of_methods(monkeypatch):
+    """A method added to the kit, or its list reordered, changes no claim: each names the paper's methods."""
+    by_method, _ = vfm.load_runs([AUTHORS])
+    claims = vfm.paper_claims(by_method)
+    monkeypatch.setattr(vfm, "LEARNED_METHODS", ("st-com", "sam", "sam-vfm", "sam-vfm-sig"))
+    assert vfm.paper_claims(by_method) == claims
+    assert [l.split(" = ")[0] for l in claims[0][2][:3]] == [
+        "GRER: SAM-VFM-SIG - SAM-VFM", "GRER: SAM-VFM-SIG - SAM", "GRER: SAM-VFM-SIG - ST-COM"]
+
+
 def test_a_claim_that_fails_is_reported_with_its_numbers():
     by_method, _ = vfm.load_runs([AUTHORS])
     for r in by_method["sam"]:
