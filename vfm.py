@@ -5476,15 +5476,26 @@ def parse_point(text: str) -> tuple[str, Path]:
 
 def load_point(name: str, folder: Path, seed: int) -> ScalePoint:
     """A point's records, its first training config and its ledger; a method whose evaluation is not
-    there or, by the ledger, not finished yet is missing (a half-played run is not a result)."""
+    there or not finished yet is missing (a half-played run is not a result). Finished: by the ledger of
+    a reproduce into the folder; in a folder without one (a paper-tables output, eval runs laid out by
+    hand), an evaluation whose summary.json, written once evaluate has played every room, counts all
+    its records (an evaluation stopped, or extended and stopped, has none or an older one)."""
     report = read_ledger(folder) or {}
     stages = report.get("stages", {})
 
     files = Artifacts(folder)
 
     def finished(m: str) -> bool:
-        done = not stages or stages.get(eval_stage_name(m), {}).get("done")
-        return files.evaluation(m, seed).records.is_file() and done
+        run = files.evaluation(m, seed)
+        if not run.records.is_file():
+            return False
+        if stages:
+            return bool(stages.get(eval_stage_name(m), {}).get("done"))
+        try:
+            summary = json.loads(run.summary.read_text()) if run.summary.is_file() else {}
+        except json.JSONDecodeError:
+            raise KitError(f"{run.summary} is damaged; rerun its eval (it resumes) to write it again") from None
+        return summary.get("episodes") == len(parse_records(run.records))
 
     records, cfg = {}, None
     baselines = {m: parse_records(files.evaluation(m, seed).records) for m in SCALE_BASELINES if finished(m)}

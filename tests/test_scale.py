@@ -166,6 +166,23 @@ def test_a_point_whose_evaluation_has_not_finished_is_not_tabled_as_a_result(poi
     assert "| GRER: SAM-VFM-SIG - SAM | " in md and md.count("| GRER: SAM-VFM-SIG - SAM-VFM | ") == 1
 
 
+def test_a_point_without_a_ledger_counts_an_evaluation_finished_when_its_summary_counts_every_record(points, tmp_path):
+    """A folder no reproduce wrote (a paper-tables output, eval runs laid out by hand) has no ledger: an
+    evaluation is finished when its summary.json, written once every room is played, counts all its
+    records; one stopped before its summary, or extended past it and stopped, is not a result."""
+    bare = tmp_path / "s1"
+    shutil.copytree(points / "s1", bare)
+    (bare / "report.json").unlink()
+    assert vfm.load_point("S1", bare, 9).missing == []
+    (bare / "sam-seed9" / "summary.json").unlink()  # stopped before its last room
+    sam_vfm = bare / "sam-vfm-seed9" / "episodes.jsonl"
+    last = json.loads(sam_vfm.read_text().splitlines()[-1])
+    with open(sam_vfm, "a") as fh:  # extended by one room, then stopped
+        fh.write(json.dumps({**last, "episode": last["episode"] + 1}) + "\n")
+    p = vfm.load_point("S1", bare, 9)
+    assert p.missing == ["sam-vfm", "sam"] and set(p.records) == {"sam-vfm-sig"}
+
+
 @pytest.mark.parametrize("args, message", [
     (["-p", "S0"], "--point 'S0' is not NAME=DIR"),
     (["-p", "S0=art", "-p", "S0=s1"], "two points share a name"),
