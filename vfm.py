@@ -5362,8 +5362,8 @@ def plot_shifts(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str], 
             else:
                 c = [cells[worlds[i]][m][key] for i in have]
                 y = np.array([v["mean"] for v in c])
-                err = np.array([[v["mean"] - v["low"] for v in c], [v["high"] - v["mean"] for v in c]])
-                ax.errorbar(x[have] + dx, y, yerr=err, fmt="o-", ms=4, capsize=2, label=m.upper())
+                bars = np.array([[v["mean"] - v["low"] for v in c], [v["high"] - v["mean"] for v in c]])
+                ax.errorbar(x[have] + dx, y, yerr=bars, fmt="o-", ms=4, capsize=2, label=m.upper())
             ax.set(title=title, xticks=x, xticklabels=worlds)
             ax.tick_params(axis="x", labelrotation=30)
             ax.grid(alpha=0.3)
@@ -5635,8 +5635,8 @@ def plot_scale(points: list[ScalePoint], shares: dict[str, float],
             c = [comps[p.name][(a, b, key)] for p in have]
             x = np.array([shares[p.name] for p in have]) * 10 ** ((j - 1) * 0.05)  # side by side, not on top
             y = np.array([v["diff"] for v in c])
-            err = np.array([[v["diff"] - v["low"] for v in c], [v["high"] - v["diff"] for v in c]]).reshape(2, -1)
-            ax.errorbar(x, y, yerr=err, fmt="o-", ms=4, capsize=3, label=f"{a.upper()} - {b.upper()}")
+            bars = np.array([[v["diff"] - v["low"] for v in c], [v["high"] - v["diff"] for v in c]]).reshape(2, -1)
+            ax.errorbar(x, y, yerr=bars, fmt="o-", ms=4, capsize=3, label=f"{a.upper()} - {b.upper()}")
         for p in done:  # the point's name at the top of the panel, over its x
             ax.annotate(p.name, (shares[p.name], 1.0), xycoords=("data", "axes fraction"), xytext=(0, -12),
                         textcoords="offset points", ha="center", fontsize=8)
