@@ -5516,15 +5516,17 @@ def config_changes(cfg: Config, base: Config) -> list[str]:
 
 def point_health(p: ScalePoint) -> list[dict[str, Any]]:
     """Every training run of a point: its shipped model's health and seed-1 validation (selected.json)
-    and the final gate's verdict on it (where it has one)."""
+    and the final gate's verdict on it (where it has one), with the rooms it played (gates differ)."""
     out = []
     for m, recs in p.records.items():
-        gate_file = Artifacts(p.folder).gate(m, p.train_cfg.select_seed).gate
-        gates = {g["train_seed"]: g for g in json.loads(gate_file.read_text())} if gate_file.is_file() else {}
+        gate = Artifacts(p.folder).gate(m, p.train_cfg.select_seed)
+        gates = {g["train_seed"]: g for g in json.loads(gate.gate.read_text())} if gate.gate.is_file() else {}
+        played = by_training_run(parse_records(gate.records)) if gates else {}
         for k in (k for k in by_training_run(recs) if k is not None):
             chosen = Artifacts(p.folder).training(Artifacts(p.folder).model(m, k)).selected
+            rooms = [r["episode"] for r in played.get(k, [])]
             out.append({"run": f"{m}-t{k}", "selected": json.loads(chosen.read_text()) if chosen.is_file() else {},
-                        "gate": gates.get(k)})
+                        "gate": gates.get(k) and {**gates[k], "room_span": f"{min(rooms)}-{max(rooms)}"}})
     return out
 
 
@@ -5569,8 +5571,8 @@ def _health_table(points: list[ScalePoint]) -> list[str]:
     for p in (p for p in points if p.train_cfg is not None):
         for h in point_health(p):
             s, g = h["selected"], h["gate"]
-            gate = (f"{g['rooms']} | {g['failures']} | {g['max_stuck_streak']} | {g['plateau']:.4f} | "
-                    f"{'yes' if g['passed'] else 'NO'}") if g else "- | - | - | - | no gate run"
+            gate = (f"{g['rooms']} ({g['room_span']}) | {g['failures']} | {g['max_stuck_streak']} | "
+                    f"{g['plateau']:.4f} | {'yes' if g['passed'] else 'NO'}") if g else "- | - | - | - | no gate run"
             out.append(f"| {p.name} | {h['run']} | {s.get('updates', '-')} updates | {s.get('healthy', '-')} | "
                        f"{_fmt(s.get('q_spread'), 3)} | {_fmt(s.get('plateau'), 4)} | {gate} |")
     return out

@@ -183,6 +183,19 @@ def test_a_point_without_a_ledger_counts_an_evaluation_finished_when_its_summary
     assert p.missing == ["sam-vfm", "sam"] and set(p.records) == {"sam-vfm-sig"}
 
 
+def test_the_health_table_says_which_rooms_each_gate_played(points, tmp_path):
+    """Points gated at different times may have played different rooms of seed 1: each row names its span."""
+    gated = tmp_path / "s1"
+    shutil.copytree(points / "s1", gated)
+    files = vfm.Artifacts(gated, tmp_path / "work")
+    cfgs = vfm.method_configs(SMOKE, {"command_budget": 12, "gate_episodes": 2, "net_width": 16}, ("sam",))
+    (gate,) = vfm.gate_stages(cfgs, files, 1, {"sam": [files.model("sam", 1000)]})
+    vfm.run_stage(gate.kind, gate.args)
+    rows = vfm._health_table([vfm.load_point("S1", gated, 9)])
+    assert [r for r in rows if "| sam-t1000 |" in r][0].split(" | ")[6] == "2 (1-2)"  # smoke: select_episodes = 1
+    assert all(r.endswith("no gate run |") for r in rows[2:] if "| sam-t1000 |" not in r)
+
+
 @pytest.mark.parametrize("args, message", [
     (["-p", "S0"], "--point 'S0' is not NAME=DIR"),
     (["-p", "S0=art", "-p", "S0=s1"], "two points share a name"),
