@@ -10,9 +10,8 @@ The paper's system, in data-flow order (a reader who wants the algorithm stops a
                                 files (atomic writes, whole-line appends, one process per run folder) and
                                 the run layout (TrainingRun, EvalRun, Artifacts: every path of a run)
   world                         seeded rooms; the PyBullet scene, contacts and sensor rays
-  sensing and maps              scans -> overhead map, configuration space, VFM; planner (MCP_Geometric
-                                compiled with numba, bit for bit: its costs by Dial's buckets, its paths
-                                by its own heap, searched only as far as asked; ndimage's dilation); local state
+  sensing and maps              scans -> overhead map, configuration space, VFM; the planner (specified as
+                                scikit-image's MCP_Geometric); local state
   actions, rewards and metrics  spatial goals, idle commands, revisit penalties, GRER / CE / PE, stuck and
                                 barren runs, the record schema
   environment                   VfmEnv (gymnasium, registered as vfm/Explore-v0): one command per step
@@ -23,6 +22,9 @@ The paper's system, in data-flow order (a reader who wants the algorithm stops a
   evaluation and tables         seeded evaluation, records, Tables 4.1-4.4 and Figure 4.1
   rendering                     GIFs of episodes, training curves
   CLI                           train, eval, render, tables, curves; main()
+  compiled kernels              the planner and ndimage's dilation compiled with numba, bit for bit (its
+                                costs by Dial's buckets, its paths by its own heap, searched only as far
+                                as asked): skip on a first read
 
 THE MACHINERY, after the divider (it runs the system at scale and names the half above, never the
 reverse; tests/test_layout.py checks that):
@@ -897,15 +899,6 @@ OVERHEAD_LEVELS = np.array([0.0, 0.25, 0.5, 0.75, 1.0], dtype=np.float32)  # cha
 VFM_CHANNEL = 2  # decoded state channels: overhead, robot disk, [VFM], distance
 
 
-def _jit(fn: Callable) -> Callable:
-    """numba.njit, its machine code cached beside vfm.py (or in NUMBA_CACHE_DIR, or the user's cache)
-    so that every process on a machine compiles once; where none can be written, compiled in memory."""
-    try:
-        return numba.njit(cache=True)(fn)
-    except RuntimeError:  # numba: "cannot cache function ...: no locator available"
-        return numba.njit(fn)
-
-
 def _disk_offsets(radius_px: float) -> tuple[np.ndarray, np.ndarray]:
     r = int(math.ceil(radius_px))
     dr, dc = np.mgrid[-r:r + 1, -r:r + 1]
@@ -921,45 +914,8 @@ def _footprint(offsets: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
     return fp
 
 
-def run_widths(footprint: np.ndarray) -> np.ndarray:
-    """Per row of a footprint symmetric about its centre, the half-width of its one centred run of set
-    pixels (-1: none): what `dilate` takes."""
-    fp = np.asarray(footprint, bool)
-    h = fp.shape[0] // 2
-    widths = np.array([int(row.sum()) // 2 if row.any() else -1 for row in fp], np.int64)
-    centred = np.abs(np.arange(fp.shape[1]) - h)[None, :] <= widths[:, None]
-    if fp.shape != (2 * h + 1,) * 2 or not np.array_equal(centred, fp):
-        raise ValueError("dilate takes a square, odd footprint whose rows are runs about its centre")
-    return widths
-
-
-@_jit
-def dilate(mask: np.ndarray, widths: np.ndarray) -> np.ndarray:
-    """ndimage.binary_dilation(mask, footprint) for a footprint given by run_widths: a pixel is set where
-    the footprint centred on it covers a set pixel (nothing is set outside the mask). Each distinct
-    row width dilates the mask's rows once (a running count), then the rows are OR-ed into place."""
-    nr, nc = mask.shape
-    h = widths.shape[0] // 2
-    out, along = np.zeros((nr, nc), np.bool_), np.zeros((nr, nc), np.bool_)
-    for w in np.unique(widths[widths >= 0]):
-        for r in range(nr):
-            count = 0
-            for c in range(min(w, nc)):
-                count += mask[r, c]
-            for c in range(nc):
-                count += mask[r, c + w] if c + w < nc else 0
-                count -= mask[r, c - w - 1] if c - w - 1 >= 0 else 0
-                along[r, c] = count > 0
-        for i in range(widths.shape[0]):
-            if widths[i] == w:
-                for r in range(max(0, h - i), min(nr, nr + h - i)):
-                    out[r] |= along[r + i - h]
-    return out
-
-
 CSPACE_DISK = _disk_offsets(ROBOT_RADIUS_M * PIXELS_PER_M)
 ROBOT_FOOTPRINT = _footprint(CSPACE_DISK)  # the robot's disk, for dilating the reachable set
-ROBOT_DISK_WIDTHS, SQUARE_WIDTHS = run_widths(ROBOT_FOOTPRINT), run_widths(np.ones((3, 3), bool))
 
 # Local-frame coordinates of the local map's pixel centres: forward (up) and right, metres.
 _LOCAL_IDX = np.arange(LOCAL_PX)
@@ -992,189 +948,6 @@ def world_to_local(xy: np.ndarray, yaw: float, pts: np.ndarray) -> tuple[np.ndar
     return d[..., 0] * cy + d[..., 1] * sy, d[..., 0] * sy - d[..., 1] * cy
 
 
-# The planner: scikit-image's MCP_Geometric (fully connected, 2-D) compiled, bit for bit. Its heap
-# (skimage.graph.heap.BinaryHeap) keeps values in slots 0..n-1 under a tree of pairwise minima: a pop
-# takes the lowest slot holding the minimum and moves the last slot into it, a push appends, a cheaper
-# path lowers a held value in place. Ties follow the slots, so the same heap gives the same
-# tracebacks; a step costs length * 0.5 * (cost left + cost entered), summed in the same order.
-PLAN_OFFSETS = np.array([(r, c) for r in (-1, 0, 1) for c in (-1, 0, 1) if (r, c) != (0, 0)])  # make_offsets' order
-PLAN_STEP_LENGTHS = np.sqrt((PLAN_OFFSETS ** 2).sum(axis=1).astype(np.float64))
-PLAN_HEAP_LEVELS = 7  # BinaryHeap(initial_capacity=128); a full heap grows a level, its slots kept
-NO_ENDS = np.zeros((0, 2), np.int64)  # plan_costs over the whole window
-
-
-@_jit
-def _heap_fix(values: np.ndarray, levels: int, i: int, settle: bool) -> None:
-    """The pairwise minima on the path from leaf i up to the top (BinaryHeap._update_one); settle: the
-    only leaf changed was i, so the path stops at the first minimum that stays (those above it depend
-    on it alone)."""
-    if i % 2 == 0:
-        i -= 1
-    for _ in range(levels - 1):
-        up = (i - 1) // 2
-        least = min(values[i], values[i + 1])
-        if settle and values[up] == least:
-            return
-        values[up] = least
-        i = up if up % 2 else up - 1
-
-
-@_jit
-def _heap_grow(values: np.ndarray, slots: np.ndarray, levels: int, count: int) -> tuple:
-    """The heap one level deeper, every slot where it was, the minima rebuilt (_add_or_remove_level(1))."""
-    grown, grown_slots = np.full(4 << levels, np.inf), np.full(2 << levels, -1, np.int64)
-    grown[(2 << levels) - 1:(2 << levels) - 1 + count] = values[(1 << levels) - 1:(1 << levels) - 1 + count]
-    grown_slots[:count] = slots[:count]
-    for level in range(levels + 1, 1, -1):
-        for i in range((1 << level) - 1, (2 << level) - 1, 2):
-            grown[(i - 1) // 2] = grown[i] if grown[i] < grown[i + 1] else grown[i + 1]
-    return grown, grown_slots, levels + 1
-
-
-@_jit
-def _plan_start(costs: np.ndarray, start_r: int, start_c: int) -> tuple:
-    """A search from the start with nothing taken out of its heap yet: (values, slots, slot_of, cum, via,
-    meta), meta = [count, levels, a pixel taken out whose neighbours wait to be pushed (-1 none)]."""
-    size, levels = costs.size, PLAN_HEAP_LEVELS
-    values, slots = np.full(2 << levels, np.inf), np.full(1 << levels, -1, np.int64)  # the heap: see above
-    slot_of, cum, via = np.full(size, -1, np.int64), np.full(size, np.inf), np.full(size, -2, np.int64)
-    start = start_r * costs.shape[1] + start_c
-    via[start], slots[0], slot_of[start] = -1, start, 0
-    values[(1 << levels) - 1] = 0.0  # the start costs nothing (MCP_Geometric: use_start_cost = 0)
-    _heap_fix(values, levels, (1 << levels) - 1, True)
-    return values, slots, slot_of, cum, via, np.array([1, levels, -1], np.int64)
-
-
-@_jit
-def _plan_search(costs: np.ndarray, values: np.ndarray, slots: np.ndarray, slot_of: np.ndarray, cum: np.ndarray,
-                 via: np.ndarray, meta: np.ndarray, ends: np.ndarray, first_end: bool) -> tuple:
-    """Go on with _plan_start's search until the first of `ends` (first_end) or all of them not yet
-    taken out are taken out (no ends: every pixel); cum is set as a pixel is taken out. (values, slots)."""
-    nr, nc = costs.shape
-    flat, count, levels, here, leaf0 = costs.ravel(), meta[0], meta[1], meta[2], (1 << meta[1]) - 1
-    is_end, found, wanted = np.zeros(flat.size, np.bool_), 0, 0
-    for k in range(ends.shape[0]):
-        is_end[ends[k, 0] * nc + ends[k, 1]] = True
-        wanted += cum[ends[k, 0] * nc + ends[k, 1]] == np.inf
-    if ends.shape[0] and not wanted:
-        return values, slots
-    while here >= 0 or count:
-        if here < 0:  # pop: down the minima to the lowest slot holding the least value; the last slot moves there
-            i = 1
-            for _ in range(levels - 1):
-                i = 2 * i + 1 + 2 * np.int64(values[i] > values[i + 1])  # (left on a tie)
-            i += np.int64(values[i] > values[i + 1])
-            here, cum[slots[i - leaf0]], last = slots[i - leaf0], values[i], leaf0 + count - 1
-            slot_of[slots[count - 1]], slot_of[here] = i - leaf0, -1
-            values[i], slots[i - leaf0], values[last], count = values[last], slots[count - 1], np.inf, count - 1
-            _heap_fix(values, levels, i, False)  # (two leaves changed: both paths in full)
-            _heap_fix(values, levels, last, False)
-            found += is_end[here]
-            if is_end[here] and (first_end or found == wanted):
-                break  # (its neighbours are pushed when the search goes on)
-        row, col = divmod(here, nc)
-        for k in range(PLAN_OFFSETS.shape[0]):  # push if lower, each neighbour in make_offsets' order
-            r, c = row + PLAN_OFFSETS[k, 0], col + PLAN_OFFSETS[k, 1]
-            there = r * nc + c
-            if r < 0 or r >= nr or c < 0 or c >= nc or cum[there] != np.inf or flat[there] < 0 or flat[there] == np.inf:
-                continue
-            value = cum[here] + PLAN_STEP_LENGTHS[k] * 0.5 * (flat[here] + flat[there])
-            if value == np.inf or (slot_of[there] != -1 and not values[leaf0 + slot_of[there]] > value):
-                continue  # (held: lowered only by a strictly cheaper path)
-            if slot_of[there] == -1:  # appended, the heap a level deeper when full (the same slots)
-                if count == 1 << levels:
-                    values, slots, levels = _heap_grow(values, slots, levels, count)
-                    leaf0 = (1 << levels) - 1
-                slots[count], slot_of[there], count = there, count, count + 1
-            values[leaf0 + slot_of[there]] = value
-            _heap_fix(values, levels, leaf0 + slot_of[there], True)
-            via[there] = k
-        here = -1
-    meta[0], meta[1], meta[2] = count, levels, here
-    return values, slots
-
-
-@_jit
-def plan_costs(costs: np.ndarray, start_r: int, start_c: int, ends: np.ndarray, first_end: bool) -> tuple:
-    """MCP_Geometric(costs, fully_connected=True).find_costs([start], ends, find_all_ends=not first_end)
-    (no ends: every pixel): cumulative costs (inf: not reached) and, per pixel, the index into
-    PLAN_OFFSETS of the step that reached it (-1 the start, -2 not reached)."""
-    values, slots, slot_of, cum, via, meta = _plan_start(costs, start_r, start_c)
-    _plan_search(costs, values, slots, slot_of, cum, via, meta, ends, first_end)
-    return cum.reshape(costs.shape), via.reshape(costs.shape)
-
-
-class PlanSearch:
-    """plan_costs from the robot over its planning window, run only as far as the paths asked for so far
-    need (a pixel's step is final once the search has taken it out of its heap): the same paths."""
-
-    def __init__(self, blocked: np.ndarray, start: tuple[int, int]):
-        self.costs = np.where(blocked, np.inf, 1.0)
-        self.state = list(_plan_start(self.costs, *start))
-
-    def take(self, ends: np.ndarray) -> None:
-        """Search on until every one of `ends` (E, 2) (pixels with a path) is taken out of the heap."""
-        ends = np.unique(ends.astype(np.int64), axis=0)  # (_plan_search counts ends, as MCP_Geometric does)
-        if (self.state[3][ends[:, 0] * self.costs.shape[1] + ends[:, 1]] == np.inf).any():
-            self.state[:2] = _plan_search(self.costs, *self.state, ends, False)
-
-    def path(self, end: tuple[int, int]) -> np.ndarray:
-        """plan_path to `end` (a pixel with a path): its pixels (K, 2), from the start."""
-        if self.state[3][end[0] * self.costs.shape[1] + end[1]] == np.inf:  # (most are out already: short_plans)
-            self.take(np.array([end]))
-        return plan_path(self.state[4].reshape(self.costs.shape), *end)
-
-
-@_jit
-def plan_distances(blocked: np.ndarray, start_r: int, start_c: int) -> np.ndarray:
-    """plan_costs' cumulative costs over a whole window of unit costs (blocked: inf), bit for bit, by Dial's
-    buckets: a step adds 1 or sqrt 2, so once every pixel costing under k has stepped, those costing
-    k up to k + 1 are final (none can lower another) and the order among them changes no sum."""
-    nr, nc = blocked.shape
-    flat, cum, done = blocked.ravel(), np.full(blocked.size, np.inf), np.zeros(blocked.size, np.bool_)
-    buckets, fill = np.empty((3, 4 * (nr + nc)), np.int64), np.zeros(3, np.int64)  # floors k..k+2, cyclic
-    buckets[0, 0], fill[0], cum[start_r * nc + start_c], floor = start_r * nc + start_c, 1, 0.0, 0
-    while fill[0] or fill[1] or fill[2]:
-        b = floor % 3
-        while fill[b]:
-            fill[b] -= 1
-            here = buckets[b, fill[b]]
-            if done[here] or flat[here]:  # (a blocked start: every step from it costs inf)
-                done[here] = True
-                continue
-            done[here] = True
-            row, col = divmod(here, nc)
-            for k in range(PLAN_OFFSETS.shape[0]):
-                r, c = row + PLAN_OFFSETS[k, 0], col + PLAN_OFFSETS[k, 1]
-                there = r * nc + c
-                if r < 0 or r >= nr or c < 0 or c >= nc or done[there] or flat[there]:
-                    continue
-                value = cum[here] + PLAN_STEP_LENGTHS[k]  # (plan_costs' length * 0.5 * (1 + 1), exactly)
-                if value < cum[there]:
-                    cum[there], to = value, np.int64(value) % 3
-                    if fill[to] == buckets.shape[1]:
-                        grown = np.empty((3, 2 * buckets.shape[1]), np.int64)
-                        grown[:, :buckets.shape[1]] = buckets
-                        buckets = grown
-                    buckets[to, fill[to]], fill[to] = there, fill[to] + 1
-        floor += 1
-    return cum.reshape(nr, nc)
-
-
-@_jit
-def plan_path(via: np.ndarray, end_r: int, end_c: int) -> np.ndarray:
-    """MCP.traceback(end) of plan_costs' steps: the path's pixels (K, 2), from the start to `end`."""
-    path = [(end_r, end_c)]
-    r, c = end_r, end_c
-    while via[r, c] >= 0:
-        r, c = r - PLAN_OFFSETS[via[r, c], 0], c - PLAN_OFFSETS[via[r, c], 1]
-        path.append((r, c))
-    out = np.empty((len(path), 2), np.int64)
-    for j in range(len(path)):
-        out[j, 0], out[j, 1] = path[len(path) - 1 - j]
-    return out
-
-
 def octile_distance(size: int, start: tuple[int, int]) -> np.ndarray:
     """8-connected path length (px) from `start` to every pixel of an empty size x size window: the
     closed form of plan_costs' field with no obstacle (equal to it up to float rounding)."""
@@ -1182,6 +955,14 @@ def octile_distance(size: int, start: tuple[int, int]) -> np.ndarray:
     dc = np.abs(np.arange(size) - start[1])[None, :]
     lo, hi = np.minimum(dr, dc), np.maximum(dr, dc)
     return (hi - lo) + math.sqrt(2) * lo
+
+
+# The planner, as specified: scikit-image's MCP_Geometric(costs, fully_connected=True) over the robot's
+# planning window, costs 1 on free pixels and inf on the configuration space (a step costs its offset's
+# length x 0.5 x (cost left + cost entered): 1 or sqrt 2), find_costs() from the robot's pixel for the
+# shortest-path channel and traceback() for a goal's path; a tie keeps the first parent its heap found.
+# Maps calls the compiled kernels at the end of this half (plan_costs, plan_distances, plan_path,
+# PlanSearch; dilate for ndimage's binary_dilation), which equal them bit for bit (tests/test_planner.py).
 
 
 class Maps:
@@ -4484,6 +4265,246 @@ def _main(argv: list[str] | None) -> int:
         where = f"{exc.filename}: " if exc.filename else ""
         print(f"vfm.py: error: {where}{exc.strerror or exc}", file=sys.stderr)
         return 1
+
+
+# -------------------------------------------------------------------------------------
+# compiled kernels (skip on a first read): the planner and the dilation, compiled with numba, bit for
+# bit the libraries they replace (their specification stands beside Maps). In: a window of costs or
+# a mask; out: cumulative costs, tracebacks, paths, dilated masks.
+# -------------------------------------------------------------------------------------
+
+
+def _jit(fn: Callable) -> Callable:
+    """numba.njit, its machine code cached beside vfm.py (or in NUMBA_CACHE_DIR, or the user's cache)
+    so that every process on a machine compiles once; where none can be written, compiled in memory."""
+    try:
+        return numba.njit(cache=True)(fn)
+    except RuntimeError:  # numba: "cannot cache function ...: no locator available"
+        return numba.njit(fn)
+
+
+def run_widths(footprint: np.ndarray) -> np.ndarray:
+    """Per row of a footprint symmetric about its centre, the half-width of its one centred run of set
+    pixels (-1: none): what `dilate` takes."""
+    fp = np.asarray(footprint, bool)
+    h = fp.shape[0] // 2
+    widths = np.array([int(row.sum()) // 2 if row.any() else -1 for row in fp], np.int64)
+    centred = np.abs(np.arange(fp.shape[1]) - h)[None, :] <= widths[:, None]
+    if fp.shape != (2 * h + 1,) * 2 or not np.array_equal(centred, fp):
+        raise ValueError("dilate takes a square, odd footprint whose rows are runs about its centre")
+    return widths
+
+
+@_jit
+def dilate(mask: np.ndarray, widths: np.ndarray) -> np.ndarray:
+    """ndimage.binary_dilation(mask, footprint) for a footprint given by run_widths: a pixel is set where
+    the footprint centred on it covers a set pixel (nothing is set outside the mask). Each distinct
+    row width dilates the mask's rows once (a running count), then the rows are OR-ed into place."""
+    nr, nc = mask.shape
+    h = widths.shape[0] // 2
+    out, along = np.zeros((nr, nc), np.bool_), np.zeros((nr, nc), np.bool_)
+    for w in np.unique(widths[widths >= 0]):
+        for r in range(nr):
+            count = 0
+            for c in range(min(w, nc)):
+                count += mask[r, c]
+            for c in range(nc):
+                count += mask[r, c + w] if c + w < nc else 0
+                count -= mask[r, c - w - 1] if c - w - 1 >= 0 else 0
+                along[r, c] = count > 0
+        for i in range(widths.shape[0]):
+            if widths[i] == w:
+                for r in range(max(0, h - i), min(nr, nr + h - i)):
+                    out[r] |= along[r + i - h]
+    return out
+
+
+ROBOT_DISK_WIDTHS, SQUARE_WIDTHS = run_widths(ROBOT_FOOTPRINT), run_widths(np.ones((3, 3), bool))
+
+
+# The planner: scikit-image's MCP_Geometric (fully connected, 2-D) compiled, bit for bit. Its heap
+# (skimage.graph.heap.BinaryHeap) keeps values in slots 0..n-1 under a tree of pairwise minima: a pop
+# takes the lowest slot holding the minimum and moves the last slot into it, a push appends, a cheaper
+# path lowers a held value in place. Ties follow the slots, so the same heap gives the same
+# tracebacks; a step costs length * 0.5 * (cost left + cost entered), summed in the same order.
+PLAN_OFFSETS = np.array([(r, c) for r in (-1, 0, 1) for c in (-1, 0, 1) if (r, c) != (0, 0)])  # make_offsets' order
+PLAN_STEP_LENGTHS = np.sqrt((PLAN_OFFSETS ** 2).sum(axis=1).astype(np.float64))
+PLAN_HEAP_LEVELS = 7  # BinaryHeap(initial_capacity=128); a full heap grows a level, its slots kept
+NO_ENDS = np.zeros((0, 2), np.int64)  # plan_costs over the whole window
+
+
+@_jit
+def _heap_fix(values: np.ndarray, levels: int, i: int, settle: bool) -> None:
+    """The pairwise minima on the path from leaf i up to the top (BinaryHeap._update_one); settle: the
+    only leaf changed was i, so the path stops at the first minimum that stays (those above it depend
+    on it alone)."""
+    if i % 2 == 0:
+        i -= 1
+    for _ in range(levels - 1):
+        up = (i - 1) // 2
+        least = min(values[i], values[i + 1])
+        if settle and values[up] == least:
+            return
+        values[up] = least
+        i = up if up % 2 else up - 1
+
+
+@_jit
+def _heap_grow(values: np.ndarray, slots: np.ndarray, levels: int, count: int) -> tuple:
+    """The heap one level deeper, every slot where it was, the minima rebuilt (_add_or_remove_level(1))."""
+    grown, grown_slots = np.full(4 << levels, np.inf), np.full(2 << levels, -1, np.int64)
+    grown[(2 << levels) - 1:(2 << levels) - 1 + count] = values[(1 << levels) - 1:(1 << levels) - 1 + count]
+    grown_slots[:count] = slots[:count]
+    for level in range(levels + 1, 1, -1):
+        for i in range((1 << level) - 1, (2 << level) - 1, 2):
+            grown[(i - 1) // 2] = grown[i] if grown[i] < grown[i + 1] else grown[i + 1]
+    return grown, grown_slots, levels + 1
+
+
+@_jit
+def _plan_start(costs: np.ndarray, start_r: int, start_c: int) -> tuple:
+    """A search from the start with nothing taken out of its heap yet: (values, slots, slot_of, cum, via,
+    meta), meta = [count, levels, a pixel taken out whose neighbours wait to be pushed (-1 none)]."""
+    size, levels = costs.size, PLAN_HEAP_LEVELS
+    values, slots = np.full(2 << levels, np.inf), np.full(1 << levels, -1, np.int64)  # the heap: see above
+    slot_of, cum, via = np.full(size, -1, np.int64), np.full(size, np.inf), np.full(size, -2, np.int64)
+    start = start_r * costs.shape[1] + start_c
+    via[start], slots[0], slot_of[start] = -1, start, 0
+    values[(1 << levels) - 1] = 0.0  # the start costs nothing (MCP_Geometric: use_start_cost = 0)
+    _heap_fix(values, levels, (1 << levels) - 1, True)
+    return values, slots, slot_of, cum, via, np.array([1, levels, -1], np.int64)
+
+
+@_jit
+def _plan_search(costs: np.ndarray, values: np.ndarray, slots: np.ndarray, slot_of: np.ndarray, cum: np.ndarray,
+                 via: np.ndarray, meta: np.ndarray, ends: np.ndarray, first_end: bool) -> tuple:
+    """Go on with _plan_start's search until the first of `ends` (first_end) or all of them not yet
+    taken out are taken out (no ends: every pixel); cum is set as a pixel is taken out. (values, slots)."""
+    nr, nc = costs.shape
+    flat, count, levels, here, leaf0 = costs.ravel(), meta[0], meta[1], meta[2], (1 << meta[1]) - 1
+    is_end, found, wanted = np.zeros(flat.size, np.bool_), 0, 0
+    for k in range(ends.shape[0]):
+        is_end[ends[k, 0] * nc + ends[k, 1]] = True
+        wanted += cum[ends[k, 0] * nc + ends[k, 1]] == np.inf
+    if ends.shape[0] and not wanted:
+        return values, slots
+    while here >= 0 or count:
+        if here < 0:  # pop: down the minima to the lowest slot holding the least value; the last slot moves there
+            i = 1
+            for _ in range(levels - 1):
+                i = 2 * i + 1 + 2 * np.int64(values[i] > values[i + 1])  # (left on a tie)
+            i += np.int64(values[i] > values[i + 1])
+            here, cum[slots[i - leaf0]], last = slots[i - leaf0], values[i], leaf0 + count - 1
+            slot_of[slots[count - 1]], slot_of[here] = i - leaf0, -1
+            values[i], slots[i - leaf0], values[last], count = values[last], slots[count - 1], np.inf, count - 1
+            _heap_fix(values, levels, i, False)  # (two leaves changed: both paths in full)
+            _heap_fix(values, levels, last, False)
+            found += is_end[here]
+            if is_end[here] and (first_end or found == wanted):
+                break  # (its neighbours are pushed when the search goes on)
+        row, col = divmod(here, nc)
+        for k in range(PLAN_OFFSETS.shape[0]):  # push if lower, each neighbour in make_offsets' order
+            r, c = row + PLAN_OFFSETS[k, 0], col + PLAN_OFFSETS[k, 1]
+            there = r * nc + c
+            if r < 0 or r >= nr or c < 0 or c >= nc or cum[there] != np.inf or flat[there] < 0 or flat[there] == np.inf:
+                continue
+            value = cum[here] + PLAN_STEP_LENGTHS[k] * 0.5 * (flat[here] + flat[there])
+            if value == np.inf or (slot_of[there] != -1 and not values[leaf0 + slot_of[there]] > value):
+                continue  # (held: lowered only by a strictly cheaper path)
+            if slot_of[there] == -1:  # appended, the heap a level deeper when full (the same slots)
+                if count == 1 << levels:
+                    values, slots, levels = _heap_grow(values, slots, levels, count)
+                    leaf0 = (1 << levels) - 1
+                slots[count], slot_of[there], count = there, count, count + 1
+            values[leaf0 + slot_of[there]] = value
+            _heap_fix(values, levels, leaf0 + slot_of[there], True)
+            via[there] = k
+        here = -1
+    meta[0], meta[1], meta[2] = count, levels, here
+    return values, slots
+
+
+@_jit
+def plan_costs(costs: np.ndarray, start_r: int, start_c: int, ends: np.ndarray, first_end: bool) -> tuple:
+    """MCP_Geometric(costs, fully_connected=True).find_costs([start], ends, find_all_ends=not first_end)
+    (no ends: every pixel): cumulative costs (inf: not reached) and, per pixel, the index into
+    PLAN_OFFSETS of the step that reached it (-1 the start, -2 not reached)."""
+    values, slots, slot_of, cum, via, meta = _plan_start(costs, start_r, start_c)
+    _plan_search(costs, values, slots, slot_of, cum, via, meta, ends, first_end)
+    return cum.reshape(costs.shape), via.reshape(costs.shape)
+
+
+class PlanSearch:
+    """plan_costs from the robot over its planning window, run only as far as the paths asked for so far
+    need (a pixel's step is final once the search has taken it out of its heap): the same paths."""
+
+    def __init__(self, blocked: np.ndarray, start: tuple[int, int]):
+        self.costs = np.where(blocked, np.inf, 1.0)
+        self.state = list(_plan_start(self.costs, *start))
+
+    def take(self, ends: np.ndarray) -> None:
+        """Search on until every one of `ends` (E, 2) (pixels with a path) is taken out of the heap."""
+        ends = np.unique(ends.astype(np.int64), axis=0)  # (_plan_search counts ends, as MCP_Geometric does)
+        if (self.state[3][ends[:, 0] * self.costs.shape[1] + ends[:, 1]] == np.inf).any():
+            self.state[:2] = _plan_search(self.costs, *self.state, ends, False)
+
+    def path(self, end: tuple[int, int]) -> np.ndarray:
+        """plan_path to `end` (a pixel with a path): its pixels (K, 2), from the start."""
+        if self.state[3][end[0] * self.costs.shape[1] + end[1]] == np.inf:  # (most are out already: short_plans)
+            self.take(np.array([end]))
+        return plan_path(self.state[4].reshape(self.costs.shape), *end)
+
+
+@_jit
+def plan_distances(blocked: np.ndarray, start_r: int, start_c: int) -> np.ndarray:
+    """plan_costs' cumulative costs over a whole window of unit costs (blocked: inf), bit for bit, by Dial's
+    buckets: a step adds 1 or sqrt 2, so once every pixel costing under k has stepped, those costing
+    k up to k + 1 are final (none can lower another) and the order among them changes no sum."""
+    nr, nc = blocked.shape
+    flat, cum, done = blocked.ravel(), np.full(blocked.size, np.inf), np.zeros(blocked.size, np.bool_)
+    buckets, fill = np.empty((3, 4 * (nr + nc)), np.int64), np.zeros(3, np.int64)  # floors k..k+2, cyclic
+    buckets[0, 0], fill[0], cum[start_r * nc + start_c], floor = start_r * nc + start_c, 1, 0.0, 0
+    while fill[0] or fill[1] or fill[2]:
+        b = floor % 3
+        while fill[b]:
+            fill[b] -= 1
+            here = buckets[b, fill[b]]
+            if done[here] or flat[here]:  # (a blocked start: every step from it costs inf)
+                done[here] = True
+                continue
+            done[here] = True
+            row, col = divmod(here, nc)
+            for k in range(PLAN_OFFSETS.shape[0]):
+                r, c = row + PLAN_OFFSETS[k, 0], col + PLAN_OFFSETS[k, 1]
+                there = r * nc + c
+                if r < 0 or r >= nr or c < 0 or c >= nc or done[there] or flat[there]:
+                    continue
+                value = cum[here] + PLAN_STEP_LENGTHS[k]  # (plan_costs' length * 0.5 * (1 + 1), exactly)
+                if value < cum[there]:
+                    cum[there], to = value, np.int64(value) % 3
+                    if fill[to] == buckets.shape[1]:
+                        grown = np.empty((3, 2 * buckets.shape[1]), np.int64)
+                        grown[:, :buckets.shape[1]] = buckets
+                        buckets = grown
+                    buckets[to, fill[to]], fill[to] = there, fill[to] + 1
+        floor += 1
+    return cum.reshape(nr, nc)
+
+
+@_jit
+def plan_path(via: np.ndarray, end_r: int, end_c: int) -> np.ndarray:
+    """MCP.traceback(end) of plan_costs' steps: the path's pixels (K, 2), from the start to `end`."""
+    path = [(end_r, end_c)]
+    r, c = end_r, end_c
+    while via[r, c] >= 0:
+        r, c = r - PLAN_OFFSETS[via[r, c], 0], c - PLAN_OFFSETS[via[r, c], 1]
+        path.append((r, c))
+    out = np.empty((len(path), 2), np.int64)
+    for j in range(len(path)):
+        out[j, 0], out[j, 1] = path[len(path) - 1 - j]
+    return out
+
+
 
 
 # #####################################################################################
