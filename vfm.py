@@ -6,9 +6,9 @@ in a PyBullet room explores until it sees a target cube. The file has two halves
 
 The paper's system, in data-flow order (a reader who wants the algorithm stops at the divider):
   config                        Config (defaults: the paper), the named shifted worlds, TOML profiles (a
-                                `base` line names the profile they change) and --set loading, validation,
-                                files (atomic writes, whole-line appends, one process per run folder) and
-                                the run layout (TrainingRun, EvalRun, Artifacts: every path of a run)
+                                `base` line names the profile they change) and --set loading, validation
+  files and run layouts         atomic writes, whole-line appends, one process per run folder; the run
+                                layout (TrainingRun, EvalRun, Artifacts: every path of a run)
   world                         seeded rooms; the PyBullet scene, contacts and sensor rays
   sensing and maps              scans -> overhead map, configuration space, VFM; the planner (specified as
                                 scikit-image's MCP_Geometric); local state
@@ -85,6 +85,9 @@ class KitError(Exception):
 # =====================================================================================
 # config
 # =====================================================================================
+# In: the method's name, a TOML profile (configs/*.toml), --set overrides. Out: one validated, frozen
+# Config, every other section's only source of settings, and its resolved TOML (saved beside every run).
+# Skip on a first read: FIELD_RULES and CROSS_RULES (what a field must be) and the profile loader.
 
 # The map geometry every section shares (the config's limits and the action space depend on it).
 PIXELS_PER_M = 128  # all maps: 1 px = 7.8 mm
@@ -459,6 +462,13 @@ def config_from_toml(text: str, where: str) -> Config:
     return validate_config(dataclasses.replace(Config().with_method(method), **fields))
 
 
+# =====================================================================================
+# files and run layouts
+# =====================================================================================
+# In: a path and what to write there. Out: files that are whole or absent (atomic writes, fsynced
+# whole-line appends), one process per run folder (an OS lock), and every path of a training run, an
+# evaluation and an artifacts folder named in one place. Skip on a first read: all of it.
+
 def _naming(exc: OSError, path: Path) -> OSError:
     """The OSError with the path being written, when it names none (a writer's "no space left")."""
     return exc if exc.filename is not None else OSError(exc.errno, exc.strerror, str(path))
@@ -599,11 +609,11 @@ class EvalRun(RunFolder):
 
 class Artifacts:
     """The files of an artifacts folder (reproduce and paper-tables write it; eval, shifts and scale read
-    it), of a tables folder (its tables.md, tables.csv, figure-4-1.png) and of reproduce's work folder
-    (the training runs with their checkpoints, and the stages' logs)."""
+    it) and of a tables folder (its tables.md, tables.csv, figure-4-1.png); what only reproduce adds is
+    PipelineFiles, after the divider."""
 
-    def __init__(self, root: Path, work: Path | None = None, models: Path | None = None):
-        self.root, self.work, self.ledger = root, work, root / "report.json"
+    def __init__(self, root: Path, models: Path | None = None):
+        self.root = root
         self.models = root / "models" if models is None else models  # METHOD-tK.pt, each trained with seed K
         self.tables, self.tables_csv, self.figure = root / "tables.md", root / "tables.csv", root / "figure-4-1.png"
         self.curves = root / "training-curves.png"
@@ -622,21 +632,9 @@ class Artifacts:
         """The training records of a shipped model (TrainingRun.SHIPPED): OUT/training/METHOD-tK."""
         return TrainingRun(self.root / "training" / model.stem)
 
-    def work_run(self, model: Path) -> TrainingRun:
-        """The training run that makes a model, checkpoints and all: WORK/METHOD-tK."""
-        return TrainingRun(self.work / model.stem)
-
-    def log(self, stage: str) -> Path:
-        """A stage's output, when it runs in a child process: WORK/logs/NAME.log."""
-        return self.work / "logs" / f"{stage.replace(' ', '-')}.log"
-
     def evaluation(self, method: str, seed: int) -> EvalRun:
         """A method's evaluation on the rooms of one seed, every training seed in it: OUT/METHOD-seedS."""
         return EvalRun(self.root / f"{method}-seed{seed}")
-
-    def gate(self, method: str, seed: int) -> EvalRun:
-        """The final gate's evaluation of a method's models: OUT/gate/METHOD-seedS."""
-        return EvalRun(self.root / "gate" / f"{method}-seed{seed}")
 
     def gif(self, method: str) -> Path:
         """A method's GIF of room 0: OUT/gifs/METHOD.gif."""
@@ -4519,6 +4517,27 @@ def plan_path(via: np.ndarray, end_r: int, end_c: int) -> np.ndarray:
 # =====================================================================================
 
 
+class PipelineFiles(Artifacts):
+    """An artifacts folder as reproduce writes it: Artifacts, its ledger and the final gate's runs, and
+    reproduce's work folder (the training runs with their checkpoints, and the stages' logs)."""
+
+    def __init__(self, root: Path, work: Path | None = None, models: Path | None = None):
+        super().__init__(root, models)
+        self.work, self.ledger = work, root / "report.json"
+
+    def work_run(self, model: Path) -> TrainingRun:
+        """The training run that makes a model, checkpoints and all: WORK/METHOD-tK."""
+        return TrainingRun(self.work / model.stem)
+
+    def log(self, stage: str) -> Path:
+        """A stage's output, when it runs in a child process: WORK/logs/NAME.log."""
+        return self.work / "logs" / f"{stage.replace(' ', '-')}.log"
+
+    def gate(self, method: str, seed: int) -> EvalRun:
+        """The final gate's evaluation of a method's models: OUT/gate/METHOD-seedS."""
+        return EvalRun(self.root / "gate" / f"{method}-seed{seed}")
+
+
 def cpu_facts() -> dict[str, Any]:
     """What bench and report.json say of the CPU beyond the platform: its name, whether bf16 is native,
     and the instruction set torch's kernels dispatch to (AVX2 and AVX512 round floats differently,
@@ -4711,7 +4730,8 @@ def eval_stages(cfgs: dict[str, Config], files: Artifacts, seed: int, episodes: 
     return stages
 
 
-def gate_stages(cfgs: dict[str, Config], files: Artifacts, workers: int, chosen: dict[str, list[Path]]) -> list[Stage]:
+def gate_stages(cfgs: dict[str, Config], files: PipelineFiles, workers: int,
+                chosen: dict[str, list[Path]]) -> list[Stage]:
     """One gate stage per learned method whose profile asks for one (gate_episodes > 0): all its models
     on gate_episodes rooms of select_seed from room select_episodes on (none that selection played), into
     OUT/gate/METHOD-seedS, after its trainings."""
@@ -4732,7 +4752,7 @@ def tables_stage(evals: list[Stage], files: Artifacts) -> Stage:
                  tuple(s.name for s in evals))
 
 
-def train_stages(cfgs: dict[str, Config], files: Artifacts, train_gpus: float) -> list[Stage]:
+def train_stages(cfgs: dict[str, Config], files: PipelineFiles, train_gpus: float) -> list[Stage]:
     """Every training run of the learned methods of `cfgs` (train_seeds each), into WORK/METHOD-tK,
     its model shipped to OUT/models/ and its records to OUT/training/. A training stage uses its
     config's train_threads cores throughout (its validation runs that many workers too)."""
@@ -4747,7 +4767,7 @@ def train_stages(cfgs: dict[str, Config], files: Artifacts, train_gpus: float) -
     return stages
 
 
-def reproduce_stages(cfgs: dict[str, Config], files: Artifacts, seed: int, episodes: int, workers: int,
+def reproduce_stages(cfgs: dict[str, Config], files: PipelineFiles, seed: int, episodes: int, workers: int,
                      train_gpus: float) -> list[Stage]:
     """reproduce's stages in the order a local run takes them, for the methods of `cfgs`: every
     training run of the learned ones, their gates, every evaluation, the tables, a GIF per method
@@ -4813,7 +4833,7 @@ def paper_tables_cmd(
 
 def read_ledger(out: Path) -> dict[str, Any] | None:
     """OUT/report.json, the ledger of an earlier reproduce into OUT (None when there is none)."""
-    path = Artifacts(out).ledger
+    path = PipelineFiles(out).ledger
     if not path.exists():
         return None
     try:
@@ -4828,7 +4848,7 @@ def with_ledger_methods(methods: tuple[str, ...], out: Path) -> tuple[str, ...]:
     stages are skipped), so its tables and curves cover them all."""
     stages = (read_ledger(out) or {}).get("stages", {})
     if earlier := [m for m in METHODS if eval_stage_name(m) in stages and m not in methods]:
-        err.print(f"{Artifacts(out).ledger} holds {', '.join(earlier)} too: kept in the run (finished stages are "
+        err.print(f"{PipelineFiles(out).ledger} holds {', '.join(earlier)} too: kept in the run (finished stages are "
                   "skipped), so its tables and curves cover every method of the ledger", markup=False)
     return tuple(m for m in METHODS if m in methods or m in earlier)
 
@@ -4837,7 +4857,7 @@ class Reproduction:
     """The reproduce pipeline's ledger: which stages are done and how long each took, in
     OUT/report.json, so a rerun skips finished stages and resumes an interrupted one."""
 
-    def __init__(self, files: Artifacts, config: Path, stages: list[Stage], cores: int | None = None):
+    def __init__(self, files: PipelineFiles, config: Path, stages: list[Stage], cores: int | None = None):
         self.path, self.cores = files.ledger, cores
         make_dir(files.root)
         self.report: dict[str, Any] = read_ledger(files.root) or {"stages": {}}
@@ -5132,7 +5152,7 @@ class ChildProcesses(Executor):
     as their CPUs fit in the cores (a stage bigger than the machine runs alone), their output on a
     StageBoard and in WORK/logs/NAME.log."""
 
-    def __init__(self, cores: int, files: Artifacts):
+    def __init__(self, cores: int, files: PipelineFiles):
         self.cores, self.files, self.lines, self.procs = cores, files, queue.Queue(), []
         self.board = StageBoard()
 
@@ -5276,7 +5296,7 @@ def reproduce_cmd(
     if train_gpus and ray_address is None:
         raise KitError("--train-gpus needs --ray (a local run trains on the config's device)")
     cfgs = method_configs(config, overrides, with_ledger_methods(parse_methods(methods_opt), out))
-    files = Artifacts(out, work)
+    files = PipelineFiles(out, work)
     stages = reproduce_stages(cfgs, files, seed, episodes, workers, train_gpus)
     if ray_address is None and (warning := slow_bf16_warning(c for m, c in cfgs.items() if m in LEARNED_METHODS)):
         err.print(warning, markup=False)
@@ -5540,7 +5560,7 @@ def point_health(p: ScalePoint) -> list[dict[str, Any]]:
     and the final gate's verdict on it (where it has one), with the rooms it played (gates differ)."""
     out = []
     for m, recs in p.records.items():
-        gate = Artifacts(p.folder).gate(m, p.train_cfg.select_seed)
+        gate = PipelineFiles(p.folder).gate(m, p.train_cfg.select_seed)
         gates = {g["train_seed"]: g for g in json.loads(gate.gate.read_text())} if gate.gate.is_file() else {}
         played = by_training_run(parse_records(gate.records)) if gates else {}
         for k in (k for k in by_training_run(recs) if k is not None):

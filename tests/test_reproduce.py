@@ -87,7 +87,7 @@ def same_files_but_clocks(full: Path, part: Path) -> None:
 def test_the_run_layout_names_every_file_reproduce_writes(smoke_run):
     """Artifacts, TrainingRun and EvalRun own every path: each file the smoke run wrote into its artifacts
     and work folders (but the folder locks and TensorBoard's event files) is one they name."""
-    files = vfm.Artifacts(smoke_run / "art", smoke_run / "work")
+    files = vfm.PipelineFiles(smoke_run / "art", smoke_run / "work")
     named = {files.ledger, files.tables, files.tables_csv, files.figure, files.curves}
 
     def of_eval(run: vfm.EvalRun) -> set:
@@ -126,12 +126,12 @@ def test_the_ledger_says_which_machine_finished_which_stage(tmp_path, monkeypatc
     redone there (the tables) moves to it, and a machine left with no stage leaves the list."""
     stages = [vfm.Stage("train a-t1000", "train", {}), vfm.Stage("eval a", "eval", {}, ("train a-t1000",)),
               vfm.Stage("tables", "tables", {}, ("eval a",))]
-    first = vfm.Reproduction(vfm.Artifacts(tmp_path), Path("p.toml"), stages, cores=2)
+    first = vfm.Reproduction(vfm.PipelineFiles(tmp_path), Path("p.toml"), stages, cores=2)
     first.record("train a-t1000", 1.0)
     first.record("tables", 1.0)
     other = {"cpu_name": "another", "bf16_native": False, "cpu_capability": "AVX2"}
     monkeypatch.setattr(vfm, "cpu_facts", lambda: other)
-    second = vfm.Reproduction(vfm.Artifacts(tmp_path), Path("p.toml"), stages, cores=2)
+    second = vfm.Reproduction(vfm.PipelineFiles(tmp_path), Path("p.toml"), stages, cores=2)
     second.record("eval a", 1.0, done=False)  # interrupted: nobody has finished it
     second.record("eval a", 1.0)
     second.record("tables", 1.0)
@@ -139,7 +139,7 @@ def test_the_ledger_says_which_machine_finished_which_stage(tmp_path, monkeypatc
     assert [m["stages"] for m in machines] == [["train a-t1000"], ["eval a", "tables"]]
     assert machines[0]["machine"] == first.machine != machines[1]["machine"]
     assert machines[1]["machine"]["cpu_name"] == "another" and machines[1]["machine"]["cpu_capability"] == "AVX2"
-    vfm.Reproduction(vfm.Artifacts(tmp_path), Path("p.toml"), stages, cores=2).record("train a-t1000", 1.0)
+    vfm.Reproduction(vfm.PipelineFiles(tmp_path), Path("p.toml"), stages, cores=2).record("train a-t1000", 1.0)
     machines = json.loads((tmp_path / "report.json").read_text())["machines"]
     assert [m["stages"] for m in machines] == [["train a-t1000", "eval a", "tables"]]  # the ledger's order
 
@@ -150,7 +150,7 @@ def test_the_ledger_lists_a_machines_stages_in_its_own_order_whatever_order_they
     reports = []
     for order in (["eval c", "tables", "eval a", "eval b"], ["eval a", "eval b", "eval c", "tables"]):
         folder = tmp_path / str(len(reports))
-        ledger = vfm.Reproduction(vfm.Artifacts(folder), Path("p.toml"), stages, cores=2)
+        ledger = vfm.Reproduction(vfm.PipelineFiles(folder), Path("p.toml"), stages, cores=2)
         for name in order:
             ledger.record(name, 1.0)
         reports.append(json.loads((folder / "report.json").read_text()))
@@ -270,7 +270,7 @@ def test_dockerfile_installs_what_the_makefile_installs_and_runs_the_kit():
 
 
 def test_the_final_gate_runs_before_any_seed9_evaluation_of_its_method():
-    files = vfm.Artifacts(Path("art"), Path("work"))
+    files = vfm.PipelineFiles(Path("art"), Path("work"))
     stages = vfm.reproduce_stages(vfm.method_configs(SMOKE, {"gate_episodes": 3, "train_seeds": 2}), files, 9, 2, 1, 0.0)
     names = [s.name for s in stages]
     for m in vfm.LEARNED_METHODS:
@@ -292,7 +292,7 @@ def test_the_gate_plays_the_rooms_after_the_validations_and_eval_first_room_repl
     assert chosen == {0}  # smoke.toml: select_episodes = 1
     models = [smoke_run / "art" / "models" / f"sam-t{k}.pt" for k in (1000, 1001)]
     cfgs = vfm.method_configs(SMOKE, {"command_budget": 12, "gate_episodes": 2}, ("sam",))
-    files = vfm.Artifacts(tmp_path / "art", tmp_path / "work")
+    files = vfm.PipelineFiles(tmp_path / "art", tmp_path / "work")
     (gate,) = vfm.gate_stages(cfgs, files, 1, {"sam": models})
     vfm.run_stage(gate.kind, gate.args)
     played = vfm.parse_records(files.gate("sam", 1).records)
@@ -387,7 +387,7 @@ class TwoAtOnce(vfm.Executor):
 def test_a_stage_that_ends_beside_a_failed_one_is_recorded_done(tmp_path):
     """The scheduler records every stage that ended before it stops the run on the failed one."""
     stages = [vfm.Stage("eval a", "eval", {}), vfm.Stage("eval b", "eval", {})]
-    ledger = vfm.Reproduction(vfm.Artifacts(tmp_path), Path("p.toml"), stages, cores=2)
+    ledger = vfm.Reproduction(vfm.PipelineFiles(tmp_path), Path("p.toml"), stages, cores=2)
     with pytest.raises(vfm.KitError, match=r"stage 'eval a' failed \(boom\); rerun to resume"):
         vfm.run_stages(stages, ledger, TwoAtOnce())
     report = json.loads((tmp_path / "report.json").read_text())

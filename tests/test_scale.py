@@ -187,7 +187,7 @@ def test_the_health_table_says_which_rooms_each_gate_played(points, tmp_path):
     """Points gated at different times may have played different rooms of seed 1: each row names its span."""
     gated = tmp_path / "s1"
     shutil.copytree(points / "s1", gated)
-    files = vfm.Artifacts(gated, tmp_path / "work")
+    files = vfm.PipelineFiles(gated, tmp_path / "work")
     cfgs = vfm.method_configs(SMOKE, {"command_budget": 12, "gate_episodes": 2, "net_width": 16}, ("sam",))
     (gate,) = vfm.gate_stages(cfgs, files, 1, {"sam": [files.model("sam", 1000)]})
     vfm.run_stage(gate.kind, gate.args)
