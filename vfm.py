@@ -19,9 +19,10 @@ The paper's system, in data-flow order (a reader who wants the algorithm stops a
   network                       the input encoding, the ResNet-18 Q-network and its checkpoints
   replay and training           replay of encoded states, double DQN, health checks, the training
                                 loop, selection
-  evaluation and tables         seeded evaluation, records, Tables 4.1-4.4 and Figure 4.1
+  evaluation and tables         seeded evaluation, records, paired comparisons (compare), the paper's
+                                claims, Tables 4.1-4.4 and Figure 4.1
   rendering                     GIFs of episodes, training curves
-  CLI                           train, eval, render, tables, curves; main()
+  CLI                           train, eval, render, tables, compare, curves; main()
   compiled kernels              the planner and ndimage's dilation compiled with numba, bit for bit (its
                                 costs by Dial's buckets, its paths by its own heap, searched only as far
                                 as asked): skip on a first read
@@ -644,6 +645,10 @@ class Artifacts:
 # =====================================================================================
 # world
 # =====================================================================================
+# In: the config's world fields and a (seed, room) pair. Out: a Room (obstacles, target, the robot's
+# pose) drawn from that pair alone, the PyBullet scene built from it on the env's own client, the
+# robot's drives with their contacts, and depth scans (each ray's distance and what it hit).
+# Skip on a first read: the file-descriptor plumbing that keeps PyBullet's C output off the terminal.
 
 @contextlib.contextmanager
 def _fds_to(target: int, fds: tuple[int, ...]) -> Iterator[None]:
@@ -884,6 +889,9 @@ class World:
 # =====================================================================================
 # sensing and maps
 # =====================================================================================
+# In: depth scans and the robot's pose. Out: the global overhead map, configuration space and VFM, the
+# planner's shortest-path distances from the robot, and the local state (the network's 128 x 128 px
+# channels). Skip on a first read: the planning window's bookkeeping inside Maps.
 
 LOCAL_CENTRE_PX = LOCAL_PX // 2  # the robot sits at local pixel (64, 64), heading up
 MAP_MARGIN_M = 0.75  # grid margin outside the room, so every rotated local crop stays inside it
@@ -1292,6 +1300,10 @@ def decode_states(overhead: np.ndarray, vfm: np.ndarray | None, distance: np.nda
 # =====================================================================================
 # actions, rewards and metrics
 # =====================================================================================
+# In: an action (a pixel of the local map, or a steering heading), the maps and the pose. Out: the
+# valid-action mask, the command's motion (a straight line or a planned path), the step's reward
+# (exploration minus revisit penalty, or the collision penalty) and the episode's GRER, CE and PE.
+# Skip on a first read: the idle mask (Deviations 23) and its view geometry, fenced below.
 
 NO_MOVE_M = 0.005  # less than this travelled ...
 NO_TURN_DEG = 1.0  # ... and less than this turned is "no movement"
@@ -1731,6 +1743,9 @@ def episode_metrics(vfm_room: np.ndarray, commands: int, distance_m: float) -> d
 # =====================================================================================
 # environment
 # =====================================================================================
+# In: a config and an action per step. Out: VfmEnv, the paper's step (plan, drive, scan, reward,
+# observe) as a gymnasium env (vfm/Explore-v0), and each episode's record when it ends.
+# Skip on a first read: Drive's contact and back-off details.
 
 
 ENV_ID = "vfm/Explore-v0"  # gym.make(ENV_ID, method=..., config=..., overrides=..., render_mode=...)
@@ -2005,6 +2020,9 @@ if ENV_ID not in gym.registry:  # registered on import; a second import (e.g. as
 # =====================================================================================
 # policies
 # =====================================================================================
+# In: the env and the episode's policy stream. Out: an action: RAND (uniform over valid actions),
+# epsilon-greedy over a Q-network, or the classical FRONTIER explorer; PolicyFactory builds one per
+# worker process. Skip on a first read: how FRONTIER picks and drops its goals.
 
 Policy = Callable[[VfmEnv, np.random.Generator], int]  # (env, the episode's policy stream) -> action
 
@@ -2165,6 +2183,9 @@ class PolicyFactory:
 # =====================================================================================
 # network
 # =====================================================================================
+# In: decoded states (B, C, 128, 128). Out: the encoded input and Q-values from the ResNet-18
+# Q-network (a 128 x 128 Q-map, or one value per heading), and checkpoints loaded without pickled
+# code. Skip on a first read: bf16, thread and device helpers and the checkpoint-fit messages.
 
 QNET_FORMAT = 1  # bump when the checkpoint layout changes
 
@@ -2254,7 +2275,7 @@ def net_meta(cfg: Config) -> dict[str, Any]:
             **{k: getattr(cfg, k) for k in META_NETWORK}, "train_seed": cfg.train_seed}
 
 
-META_DEFAULTS = {"head_leak": 0.0}  # what a checkpoint saved before the field existed was made with
+META_DEFAULTS = {"head_leak": 0.0}  # a network field a checkpoint's meta lacks: the value it was made with
 
 
 def pick_device(name: str) -> torch.device:
@@ -2280,8 +2301,8 @@ def cpu_bf16_native(caps: dict[str, Any] | None = None) -> bool:
 
 
 def slow_bf16_warning(cfgs: Iterable[Config], native: bool | None = None) -> str | None:
-    """One warning line when a config computes in bf16 on a CPU without native bf16 (measured on an
-    AVX2 EPYC: a cpu-profile update took 3.71 s in bf16, 0.46 s in fp32), else None."""
+    """One warning line when a config computes in bf16 on a CPU without native bf16 (there torch's bf16
+    convolutions are ~8x slower than fp32's: artifacts/README.md), else None."""
     on_cpu = [c for c in cfgs if c.precision == "bf16" and pick_device(c.device).type == "cpu"]
     if not on_cpu or (cpu_bf16_native() if native is None else native):
         return None
@@ -2400,6 +2421,10 @@ def load_qnet(path: Path, cfg: Config, device: torch.device) -> QNet:
 # =====================================================================================
 # replay and training
 # =====================================================================================
+# In: a config and a run folder. Out: a trained run (checkpoints, a model per checkpoint, train.jsonl,
+# TensorBoard), resumable bit for bit, by double DQN over a replay of encoded states, with health
+# checks (Q spread, dead units, plateau share); then selection on seed 1 ships model.pt.
+# Skip on a first read: the replay's storage layout, signals and the log's resume rules.
 
 TRAIN_STREAM = 2  # random stream of the trainer's own choices (epsilon, replay sampling)
 PROBE_STREAM = 3  # random stream of the health check's fixed probe states
@@ -2592,7 +2617,7 @@ def plateau_share(q: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """Per state, the share of the other valid actions tied exactly with the Q-map's max (where greedy
     is a random pick among them): 0 when one action holds the max, 1 when every valid action does.
     The argmax itself is not counted, so the share means the same for 18 headings as for 8000 pixels
-    (counting it, one steering network with no tie at all read 1/18, over the gate's 0.01)."""
+    (counted, the argmax alone would give a steering network with no tie 1/18, over the gate's 0.01)."""
     masked = np.where(valid, q, np.nan)
     tied = (masked == np.nanmax(masked, axis=1, keepdims=True)).sum(axis=1)
     return (tied - 1) / np.maximum(valid.sum(axis=1) - 1, 1)
@@ -3009,6 +3034,10 @@ def select_model(cfg: Config, out: Path, workers: int = 1) -> dict[str, Any]:
 # =====================================================================================
 # evaluation and tables
 # =====================================================================================
+# In: models (or RAND and FRONTIER) and seeded rooms. Out: episodes.jsonl (a whole, fsynced record per
+# episode, resumable, the same bytes with any --workers), summaries, paired bootstrap comparisons
+# (compare), the paper's four claims, Tables 4.1-4.4 and Figure 4.1. Skip on a first read: the
+# record checks in parse_records and the bootstrap's blocks.
 
 def file_digest(path: Path) -> str:
     """sha256 of a file, hex."""
@@ -3693,6 +3722,9 @@ def write_tables(inputs: list[Path], out: Path) -> tuple[dict[str, dict[str, Any
 # =====================================================================================
 # rendering
 # =====================================================================================
+# In: a policy and a room, or training logs. Out: an off-screen GIF of an episode (the room with its
+# explored area and path, the VFM, the state channels, the Q-map) and training-curve PNGs.
+# Skip on a first read: all of it.
 
 PANEL_PX = 320  # side of the top-down panels in a GIF frame
 CHANNEL_PX = 160  # side of each state-channel panel
@@ -3948,6 +3980,9 @@ def plot_training(runs: list[Path], out: Path, window: int = 20) -> None:
 # =====================================================================================
 # CLI
 # =====================================================================================
+# In: the command line. Out: the core commands (train, eval, render, tables, compare, curves) and main(),
+# which turns bad input into one line and exit 2, an OS error into one line and exit 1, a signal into
+# 130 or 143. Skip on a first read: the progress bars.
 
 import click  # noqa: E402  (typer's own dependency; imported here, where the CLI starts)
 import typer  # noqa: E402
@@ -4513,8 +4548,11 @@ def plan_path(via: np.ndarray, end_r: int, end_c: int) -> np.ndarray:
 
 
 # =====================================================================================
-# reproduce: its stages, the gate, the ledger and the executors (this process, child processes, Ray)
+# reproduce
 # =====================================================================================
+# In: a profile and an artifacts folder. Out: paper-tables and reproduce: stages (train, gate, eval,
+# tables, GIFs, curves), the final gate, the ledger report.json (time per stage, the machines that ran
+# it) and the executors (this process, child processes side by side, Ray tasks).
 
 
 class PipelineFiles(Artifacts):
@@ -5329,8 +5367,10 @@ def stage_cmd(kind: str = typer.Argument(..., help="a stage kind"),
 
 
 # =====================================================================================
-# shifted worlds: the shipped models one step outside their rooms
+# shifted worlds
 # =====================================================================================
+# In: a finished run's models and configs. Out: their evaluations in the named shifted worlds
+# (SHIFTS), shifts.md, shifts.csv and a figure.
 
 
 BASE_WORLD = "base"  # the column of the profile's own world in the shifted-world tables
@@ -5485,8 +5525,10 @@ def shifts_cmd(
 
 
 # =====================================================================================
-# the scale study: claims 1-2 at more training compute (the design: artifacts/README.md)
+# scale study
 # =====================================================================================
+# In: scale points (folders a reproduce wrote). Out: claims 1-2 at each point against its training
+# compute (FLOPs per update x updates), scale.md, scale.csv and a figure (the design: artifacts/README.md).
 
 SCALE_METHODS = ("sam-vfm-sig", "sam-vfm", "sam")  # the methods of claims 1 and 2
 SCALE_PAIRS = (("sam-vfm-sig", "sam-vfm"), ("sam-vfm-sig", "sam"), ("sam-vfm", "sam"))
@@ -5725,9 +5767,9 @@ def scale_cmd(
     loaded = [load_point(n, f, seed) for n, f in parsed]
     if loaded[0].train_cfg is None:
         raise KitError(f"the base point {loaded[0].folder} holds no {'/'.join(SCALE_METHODS)}-seed{seed}/ evaluation")
-    note = (f"The design was fixed before any run (issue 24): each point changes one axis of the base point's "
-            f"profile; every point is reported. Rooms: seed {seed}. RAND and FRONTIER do not depend on the network: "
-            f"the base point's records stand for every point.")
+    note = (f"The design was fixed before any run (artifacts/README.md): each point changes one axis of the base "
+            f"point's profile; every point is reported. Rooms: seed {seed}. RAND and FRONTIER do not depend on the "
+            f"network: the base point's records stand for every point.")
     with hold_run_dir(out):
         write_scale(loaded, load_config(paper, SCALE_METHODS[0]), out, note)
     out_console.print((out / "scale.md").read_text(), markup=False, highlight=False)
@@ -5737,6 +5779,8 @@ def scale_cmd(
 # =====================================================================================
 # benchmark
 # =====================================================================================
+# In: a profile. Out: env-step, update and training-step timings (one run alone and runs side by side),
+# FLOPs per update against this core's GEMM rate; the bench command.
 
 
 def bench_env(cfg: Config, steps: int, seed: int = 0) -> dict[str, float]:
