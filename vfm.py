@@ -2932,20 +2932,18 @@ def signals_caught(caught: dict[str, int | None]) -> Iterator[None]:
 
 
 def train(cfg: Config, out: Path, on_log: Callable[[dict[str, Any]], None] | None = None,
-          stop: Callable[[int], bool] = lambda updates: False, workers: int = 1) -> dict[str, Any]:
-    """Train a method into a run directory (resuming it when it holds a checkpoint), then choose the
-    model to ship on the validation rooms (select_model). The loop is the algorithm (act, store,
+          stop: Callable[[int], bool] = lambda updates: False) -> dict[str, Any]:
+    """Train a method into a run directory (resuming it when it holds a checkpoint); a finished run's
+    model to ship is then the caller's to choose (select_model). The loop is the algorithm (act, store,
     learn, sync the target); the Trainer holds the run's state, TrainLog reports it. stop(updates),
     Ctrl-C or SIGTERM end the loop early with a checkpoint ("interrupted"; result["signal"] names the
-    signal), and nothing is chosen. Torch runs cfg.train_threads threads, whatever the machine: the
-    same seed gives the same bytes."""
+    signal). Torch runs cfg.train_threads threads, whatever the machine: the same seed gives the same
+    bytes."""
     caught: dict[str, int | None] = {"signal": None}
     with hold_run_dir(out), torch_threads(cfg.train_threads):
         with signals_caught(caught):
             result = _train_loop(cfg, out, on_log, lambda updates: caught["signal"] is not None or stop(updates))
         result["signal"] = caught["signal"] if result["status"] == "interrupted" else None
-        if result["status"] == "finished":
-            result["selected"] = select_model(cfg, out, workers)
     return result
 
 
@@ -3012,22 +3010,23 @@ def validate_saved_model(cfg: Config, out: Path, path: Path, workers: int) -> di
 
 
 def select_model(cfg: Config, out: Path, workers: int = 1) -> dict[str, Any]:
-    """Validate the run's saved models at every select_every updates and the last; copy the one
+    """Validate a finished run's saved models at every select_every updates and the last; copy the one
     select_criterion picks to out/model.pt. No healthy model: nothing is shipped (KitError)."""
     run = TrainingRun(out)
-    paths = sorted(run.models.glob("u*.pt"))
-    due = [p for p in paths if int(p.stem[1:]) % cfg.select_every == 0 or int(p.stem[1:]) == cfg.total_updates]
-    entries = [validate_saved_model(cfg, out, p, workers) for p in due]
-    atomic_write_text(run.validation, "".join(json.dumps(e) + "\n" for e in entries))
-    chosen = choose_model(entries, cfg.select_criterion)
-    if chosen is None:
-        with contextlib.suppress(FileNotFoundError):
-            run.model.unlink()
-        raise KitError(f"{out}: no healthy network among the validated models "
-                       f"({', '.join(e['model'] for e in entries)}); nothing shipped (see {run.validation.name})")
-    copy_atomic(run.root / chosen["model"], run.model)
-    selected = {"criterion": cfg.select_criterion, **chosen}
-    atomic_write_text(run.selected, json.dumps(selected, indent=2) + "\n")
+    with hold_run_dir(out), torch_threads(cfg.train_threads):  # (the run's threads, as in training)
+        paths = sorted(run.models.glob("u*.pt"))
+        due = [p for p in paths if int(p.stem[1:]) % cfg.select_every == 0 or int(p.stem[1:]) == cfg.total_updates]
+        entries = [validate_saved_model(cfg, out, p, workers) for p in due]
+        atomic_write_text(run.validation, "".join(json.dumps(e) + "\n" for e in entries))
+        chosen = choose_model(entries, cfg.select_criterion)
+        if chosen is None:
+            with contextlib.suppress(FileNotFoundError):
+                run.model.unlink()
+            raise KitError(f"{out}: no healthy network among the validated models "
+                           f"({', '.join(e['model'] for e in entries)}); nothing shipped (see {run.validation.name})")
+        copy_atomic(run.root / chosen["model"], run.model)
+        selected = {"criterion": cfg.select_criterion, **chosen}
+        atomic_write_text(run.selected, json.dumps(selected, indent=2) + "\n")
     return selected
 
 
@@ -4168,12 +4167,12 @@ def _train_with_progress(cfg: Config, out: Path, workers: int = 2) -> dict[str, 
     with _progress_bar() as progress:
         task = progress.add_task(f"train {cfg.label} ({pick_device(cfg.device).type}, {cfg.train_threads} "
                                  "threads)", total=cfg.learning_starts + cfg.total_updates, note="")
-        result = train(cfg, out, _train_log(cfg, progress, task), workers=workers)
+        result = train(cfg, out, _train_log(cfg, progress, task))
     if result["status"] == "interrupted":
         err.print(f"interrupted at update {result['updates']}: checkpoint saved in {out}; "
                   "rerun the same command to resume")
         raise typer.Exit(128 + result["signal"])  # 130 or 143, as a shell reports a death by that signal
-    sel = result["selected"]
+    sel = result["selected"] = select_model(cfg, out, workers)
     err.print(f"shipped the model at {sel['updates']} updates ({cfg.select_criterion} on {sel['episodes']} rooms "
               f"of seed {sel['seed']}): GRER {sel['grer']:.3f}, {sel['failures']} failed, "
               f"Q spread {sel['q_spread']:.3g}; see {TrainingRun(out).validation}")
@@ -4595,24 +4594,61 @@ class Stage:
 
     name: str  # the ledger's name: "train METHOD-tK", "eval METHOD", "tables", "gif METHOD", "curves"
     kind: str  # a key of STAGE_KINDS
-    args: dict[str, Any]  # JSON-able: paths as strings, a config as its resolved TOML (config_to_toml)
+    args: "TrainArgs | PlayArgs | GatherArgs"  # its kind's: sent as a dict of primitives (JSON, a Ray pickle)
     needs: tuple[str, ...] = ()  # stages whose outputs this one reads
     cpus: int = 1  # cores it uses (a training: torch threads; an evaluation: its worker processes)
     gpus: float = 0.0  # GPUs it uses (a training on cuda)
 
 
-def _stage_config(a: dict[str, Any]) -> Config:
-    return config_from_toml(a["config"], f"stage config of {a['method']}")
+@dataclass(frozen=True)
+class TrainArgs:
+    """A training stage's arguments: paths as strings, the config as its resolved TOML (config_to_toml)."""
+
+    config: str  # the run's resolved config, train_seed included
+    method: str
+    run: str  # WORK/METHOD-tK: the training run, checkpoints and all
+    model: str  # OUT/models/METHOD-tK.pt: where its chosen model ships
+    logs: str  # OUT/training/METHOD-tK: where its records ship
+    workers: int  # validation processes (the config's train_threads)
+
+    def cfg(self) -> Config:
+        """The resolved config, validated."""
+        return config_from_toml(self.config, f"stage config of {self.method}")
 
 
-def _paths(items: list[str]) -> list[Path]:
-    return [Path(p) for p in items]
+@dataclass(frozen=True)
+class PlayArgs:
+    """An evaluation's, a gate's or a GIF's arguments: a method's models played on rooms of a seed."""
+
+    config: str  # the method's resolved config
+    method: str
+    checkpoints: list[str]  # one model per training seed (none for RAND and FRONTIER)
+    seed: int
+    episodes: int = 1  # rooms per model
+    workers: int = 1  # episodes in parallel processes
+    run_dir: str = ""  # the evaluation's folder (eval, gate)
+    gif: str = ""  # the GIF to write (gif: room 0 of the first model)
+
+    cfg = TrainArgs.cfg
+
+    def paths(self) -> list[Path]:
+        """The model files."""
+        return [Path(p) for p in self.checkpoints]
 
 
-def _run_train(a: dict[str, Any]) -> None:
-    run, model, logs = TrainingRun(Path(a["run"])), Path(a["model"]), Path(a["logs"])
+@dataclass(frozen=True)
+class GatherArgs:
+    """A stage that gathers others' outputs: the tables (evaluation folders -> OUT) or the training
+    curves (training records -> a PNG)."""
+
+    runs: list[str]
+    out: str
+
+
+def _run_train(a: TrainArgs) -> None:
+    run, model, logs = TrainingRun(Path(a.run)), Path(a.model), Path(a.logs)
     if not run.finished.exists():  # (a stage that died after dropping its checkpoint: just copy)
-        _train_with_progress(_stage_config(a), run.root, a["workers"])
+        _train_with_progress(a.cfg(), run.root, a.workers)
     make_dir(model.parent)
     copy_atomic(run.model, model)
     # The logs travel with the artifacts at once (WORK's checkpoints are too big to ship, and a
@@ -4622,9 +4658,8 @@ def _run_train(a: dict[str, Any]) -> None:
     drop_checkpoint(run)
 
 
-def _run_eval(a: dict[str, Any]) -> None:
-    factories = model_factories(_stage_config(a), _paths(a["checkpoints"]))
-    _evaluate_with_progress(factories, a["seed"], a["episodes"], Path(a["run_dir"]), a["workers"])
+def _run_eval(a: PlayArgs) -> None:
+    _evaluate_with_progress(model_factories(a.cfg(), a.paths()), a.seed, a.episodes, Path(a.run_dir), a.workers)
 
 
 GATE_MAX_STREAK = 10  # the gate: a shipped model's longest run of commands that went nowhere stays under this ...
@@ -4663,60 +4698,70 @@ def barren_alarm(verdict: dict[str, Any], seed: int) -> str:
             f"{seed} (longest {verdict['max_barren_streak']}): a loop that moves, reported, not a stop")
 
 
-def _run_gate(a: dict[str, Any]) -> None:
+def _run_gate(a: PlayArgs) -> None:
     """The final gate (an alarm, not a filter): every model that would ship plays gate_episodes rooms of
     select_seed that selection never played (from room select_episodes on); one with a stuck run or a
     plateau stops reproduce, to be fixed on seed 1 and the run restarted; failures of a loop-free model
     are said in one line and kept in gate.json."""
-    cfg = _stage_config(a)
-    _evaluate_with_progress(model_factories(cfg, _paths(a["checkpoints"])), a["seed"], a["episodes"],
-                            Path(a["run_dir"]), a["workers"], first=cfg.select_episodes)
-    run_dir = EvalRun(Path(a["run_dir"]))
-    verdicts = gate_verdicts(cfg, _paths(a["checkpoints"]), parse_records(run_dir.records))
+    cfg = a.cfg()
+    _evaluate_with_progress(model_factories(cfg, a.paths()), a.seed, a.episodes, Path(a.run_dir), a.workers,
+                            first=cfg.select_episodes)
+    run_dir = EvalRun(Path(a.run_dir))
+    verdicts = gate_verdicts(cfg, a.paths(), parse_records(run_dir.records))
     atomic_write_text(run_dir.gate, json.dumps(verdicts, indent=1) + "\n")
     for v in (v for v in verdicts if v["loop_free"] and not v["passed"]):
-        err.print(f"gate: {Path(v['model']).name} failed {v['failures']} of {v['rooms']} rooms of seed {a['seed']} "
+        err.print(f"gate: {Path(v['model']).name} failed {v['failures']} of {v['rooms']} rooms of seed {a.seed} "
                   f"with no stuck run of {GATE_MAX_STREAK} (longest {v['max_stuck_streak']}) and no plateau: "
                   f"the method's result, reported, not a stop ({run_dir.gate})", markup=False, highlight=False)
     for v in (v for v in verdicts if v["barren_alarm"]):
-        err.print(barren_alarm(v, a["seed"]), markup=False, highlight=False)
+        err.print(barren_alarm(v, a.seed), markup=False, highlight=False)
     failed = [v for v in verdicts if not v["loop_free"]]
     if failed:
         v = failed[0]
-        raise KitError(f"gate: {Path(v['model']).name} failed on {v['rooms']} rooms of seed {a['seed']} "
+        raise KitError(f"gate: {Path(v['model']).name} failed on {v['rooms']} rooms of seed {a.seed} "
                        f"({v['failures']} failures, longest stuck run {v['max_stuck_streak']}, plateau {v['plateau']:.3f}; "
                        f"needs 0, < {GATE_MAX_STREAK}, <= {GATE_PLATEAU_MAX}): find the cause on seed 1, fix it, "
                        f"and start the final run again ({run_dir.gate})")
 
 
-def _run_gif(a: dict[str, Any]) -> None:
-    f = model_factories(_stage_config(a), _paths(a["checkpoints"]))[0]
-    render_episode(f.cfg, f(), a["seed"], 0, Path(a["gif"]))
+def _run_gif(a: PlayArgs) -> None:
+    f = model_factories(a.cfg(), a.paths())[0]
+    render_episode(f.cfg, f(), a.seed, 0, Path(a.gif))
 
 
 @dataclass(frozen=True)
 class StageKind:
-    """What a kind of stage runs, the phase of the run its time counts in (wall_seconds), and whether
-    it gathers other stages' outputs (then it is redone when the stages it gathers change)."""
+    """What a kind of stage runs, with what arguments, the phase of the run its time counts in
+    (wall_seconds), and whether it gathers other stages' outputs (then it is redone when they change)."""
 
-    run: Callable[[dict[str, Any]], Any]
+    run: Callable[[Any], Any]
+    args: type  # TrainArgs, PlayArgs or GatherArgs
     phase: str
     gathers: bool = False
 
 
 STAGE_KINDS: dict[str, StageKind] = {
-    "train": StageKind(_run_train, "train"),
-    "eval": StageKind(_run_eval, "eval"),
-    "gate": StageKind(_run_gate, "eval"),
-    "tables": StageKind(lambda a: write_tables(_paths(a["runs"]), Path(a["out"])), "outputs", gathers=True),
-    "gif": StageKind(_run_gif, "outputs"),
-    "curves": StageKind(lambda a: plot_training(_paths(a["runs"]), Path(a["png"])), "outputs", gathers=True),
+    "train": StageKind(_run_train, TrainArgs, "train"),
+    "eval": StageKind(_run_eval, PlayArgs, "eval"),
+    "gate": StageKind(_run_gate, PlayArgs, "eval"),
+    "tables": StageKind(lambda a: write_tables([Path(p) for p in a.runs], Path(a.out)), GatherArgs, "outputs", True),
+    "gif": StageKind(_run_gif, PlayArgs, "outputs"),
+    "curves": StageKind(lambda a: plot_training([Path(p) for p in a.runs], Path(a.out)), GatherArgs, "outputs", True),
 }
 PHASES = ("train", "eval", "outputs")  # wall_seconds's phases, in the order a run goes through them
 
 
-def run_stage(kind: str, args: dict[str, Any]) -> None:
-    """Run one stage of `reproduce` (or `paper-tables`) here."""
+def run_stage(kind: str, args: Any) -> None:
+    """Run one stage of `reproduce` (or `paper-tables`) here: its arguments typed, or as the dict of
+    primitives a child process or a Ray task receives (a key the kind does not take is one KitError)."""
+    typed = STAGE_KINDS[kind].args
+    if isinstance(args, dict):
+        try:
+            args = typed(**args)
+        except TypeError as exc:
+            raise KitError(f"stage {kind}: {exc}") from None
+    elif not isinstance(args, typed):
+        raise KitError(f"stage {kind}: its arguments are not a {typed.__name__}")
     STAGE_KINDS[kind].run(args)
 
 
@@ -4745,9 +4790,9 @@ def method_configs(config: Path, overrides: dict[str, Any], methods: tuple[str, 
     return {m: load_config(config, m, overrides) for m in methods}
 
 
-def _play_args(cfg: Config, checkpoints: list[Path], **more: Any) -> dict[str, Any]:
+def _play_args(cfg: Config, checkpoints: list[Path], **more: Any) -> PlayArgs:
     """A stage's arguments to play a method's models: its resolved config and the model files."""
-    return dict(config=config_to_toml(cfg), method=cfg.method, checkpoints=[str(p) for p in checkpoints], **more)
+    return PlayArgs(config=config_to_toml(cfg), method=cfg.method, checkpoints=[str(p) for p in checkpoints], **more)
 
 
 def eval_stages(cfgs: dict[str, Config], files: Artifacts, seed: int, episodes: int, workers: int,
@@ -4786,7 +4831,7 @@ def gate_stages(cfgs: dict[str, Config], files: PipelineFiles, workers: int,
 
 def tables_stage(evals: list[Stage], files: Artifacts) -> Stage:
     """Tables 4.1-4.4 and Figure 4.1 from the evaluation stages' runs."""
-    return Stage("tables", "tables", dict(runs=[s.args["run_dir"] for s in evals], out=str(files.root)),
+    return Stage("tables", "tables", GatherArgs(runs=[s.args.run_dir for s in evals], out=str(files.root)),
                  tuple(s.name for s in evals))
 
 
@@ -4798,9 +4843,9 @@ def train_stages(cfgs: dict[str, Config], files: PipelineFiles, train_gpus: floa
     for method, cfg in ((m, c) for m, c in cfgs.items() if m in LEARNED_METHODS):
         for k in training_seeds(cfg):
             model = files.model(method, k)
-            args = dict(config=config_to_toml(validate_config(dataclasses.replace(cfg, train_seed=k))), method=method,
-                        run=str(files.work_run(model).root), model=str(model), logs=str(files.training(model).root),
-                        workers=cfg.train_threads)
+            args = TrainArgs(config=config_to_toml(validate_config(dataclasses.replace(cfg, train_seed=k))),
+                             method=method, run=str(files.work_run(model).root), model=str(model),
+                             logs=str(files.training(model).root), workers=cfg.train_threads)
             stages.append(Stage(train_stage_name(model), "train", args, cpus=cfg.train_threads, gpus=train_gpus))
     return stages
 
@@ -4813,10 +4858,10 @@ def reproduce_stages(cfgs: dict[str, Config], files: PipelineFiles, seed: int, e
     trains = train_stages(cfgs, files, train_gpus)
     chosen: dict[str, list[Path]] = {}  # each method's models, whatever else OUT/models holds
     for s in trains:
-        chosen.setdefault(s.args["method"], []).append(Path(s.args["model"]))
+        chosen.setdefault(s.args.method, []).append(Path(s.args.model))
     gates = gate_stages(cfgs, files, workers, chosen)
     evals = eval_stages(cfgs, files, seed, episodes, workers, chosen=chosen)
-    evals = [dataclasses.replace(s, needs=s.needs + tuple(g.name for g in gates if g.args["method"] == s.args["method"]))
+    evals = [dataclasses.replace(s, needs=s.needs + tuple(g.name for g in gates if g.args.method == s.args.method))
              for s in evals]  # no seed-9 evaluation of a method before its models passed the gate
     stages = trains + gates + evals + [tables_stage(evals, files)]
     for method, cfg in cfgs.items():
@@ -4824,7 +4869,7 @@ def reproduce_stages(cfgs: dict[str, Config], files: PipelineFiles, seed: int, e
         # after the method's seed-9 evaluation, so no model plays a room of seed 9 before its gate
         stages.append(Stage(f"gif {method}", "gif", args, (eval_stage_name(method),)))
     if trains:
-        stages.append(Stage("curves", "curves", dict(runs=[s.args["logs"] for s in trains], png=str(files.curves)),
+        stages.append(Stage("curves", "curves", GatherArgs(runs=[s.args.logs for s in trains], out=str(files.curves)),
                             tuple(s.name for s in trains)))
     return stages
 
@@ -5007,7 +5052,8 @@ class StageProcess:
         self.stage, self.log, self.started, self.last = s, log, time.perf_counter(), ""
         make_dir(log.parent)
         env = {**os.environ, "PYTHONUNBUFFERED": "1", "COLUMNS": "200"}  # whole lines, as they come
-        self.proc = subprocess.Popen([sys.executable, str(KIT_DIR / "vfm.py"), "stage", s.kind, json.dumps(s.args)],
+        self.proc = subprocess.Popen([sys.executable, str(KIT_DIR / "vfm.py"), "stage", s.kind,
+                                      json.dumps(dataclasses.asdict(s.args))],
                                      stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                      text=True, env=env, start_new_session=True)
         self.reader = threading.Thread(target=self._read, args=(lines,), daemon=True)
@@ -5242,7 +5288,7 @@ class RayTasks(Executor):
 
     def start(self, s: Stage) -> None:
         options = dict(num_cpus=s.cpus, num_gpus=s.gpus, runtime_env=self.runtime_env)
-        ref = self.task.options(**options).remote(s.kind, s.args, self.cwd)
+        ref = self.task.options(**options).remote(s.kind, dataclasses.asdict(s.args), self.cwd)
         self.running[ref] = s
         err.print(f"[ray] started {s.name} ({s.cpus} CPUs, {s.gpus:g} GPUs)", markup=False)
 

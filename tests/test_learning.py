@@ -210,8 +210,8 @@ def test_resume_after_a_crash_matches_an_uninterrupted_run(tmp_path):
     assert saved["updates"] == 40
     result = vfm.train(cfg, crashed)
     assert result["resumed"] and result["updates"] == 90
-    a = torch.load(straight / "model.pt", weights_only=True)["model"]
-    b = torch.load(crashed / "model.pt", weights_only=True)["model"]
+    a = torch.load(straight / "models" / "u000090.pt", weights_only=True)["model"]
+    b = torch.load(crashed / "models" / "u000090.pt", weights_only=True)["model"]
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert train_log_without_clock(straight / "train.jsonl") == train_log_without_clock(crashed / "train.jsonl")
 
@@ -248,7 +248,7 @@ def test_a_signal_during_training_saves_a_checkpoint_and_ships_nothing(tmp_path)
             os.kill(os.getpid(), signal.SIGTERM)
 
     r = vfm.train(cfg, tmp_path / "run", on_log=on_log)
-    assert r["status"] == "interrupted" and r["signal"] == signal.SIGTERM and "selected" not in r
+    assert r["status"] == "interrupted" and r["signal"] == signal.SIGTERM
     assert torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)["updates"] == r["updates"] == 10
     assert not (tmp_path / "run" / "model.pt").exists() and signal.getsignal(signal.SIGTERM) is before
     assert vfm.train(cfg, tmp_path / "run")["updates"] == 30  # and it resumes
@@ -258,6 +258,7 @@ def test_corrupted_and_mismatched_checkpoints_are_refused(tmp_path):
     cfg = smoke(total_updates=5, learning_starts=40)
     out = tmp_path / "run"
     vfm.train(cfg, out)
+    vfm.select_model(cfg, out)
     model = out / "model.pt"
     policy = vfm.policy_for(cfg, model)
     assert isinstance(policy, vfm.QPolicy)
@@ -375,11 +376,12 @@ def _dies_after(n: int):
 def test_a_run_whose_network_dies_ships_its_last_healthy_model(tmp_path, monkeypatch):
     cfg = smoke(total_updates=60, checkpoint_every=20, select_every=20, learning_starts=40, log_every=10)
     monkeypatch.setattr(vfm.Learner, "update", _dies_after(30))
-    result = vfm.train(cfg, tmp_path / "run")
+    assert vfm.train(cfg, tmp_path / "run")["status"] == "finished" and not (tmp_path / "run" / "model.pt").exists()
+    selected = vfm.select_model(cfg, tmp_path / "run")  # train() trains; its caller chooses the model
     rows = [json.loads(l) for l in (tmp_path / "run" / "validation.jsonl").read_text().splitlines()]
     assert [(r["updates"], r["healthy"]) for r in rows] == [(20, True), (40, False), (60, False)]
     assert "grer" in rows[0] and "grer" not in rows[1]  # a dead network is not even validated
-    assert result["selected"]["updates"] == 20
+    assert selected["updates"] == 20
     shipped = torch.load(tmp_path / "run" / "model.pt", weights_only=True)
     assert shipped["updates"] == 20 and shipped["health"]["healthy"]
     health = [json.loads(l) for l in (tmp_path / "run" / "train.jsonl").read_text().splitlines()
@@ -390,8 +392,9 @@ def test_a_run_whose_network_dies_ships_its_last_healthy_model(tmp_path, monkeyp
 def test_a_run_that_is_never_healthy_ships_nothing(tmp_path, monkeypatch):
     cfg = smoke(total_updates=40, checkpoint_every=20, select_every=20, learning_starts=40)
     monkeypatch.setattr(vfm.Learner, "update", _dies_after(0))
+    vfm.train(cfg, tmp_path / "run")
     with pytest.raises(vfm.KitError, match="no healthy network"):
-        vfm.train(cfg, tmp_path / "run")
+        vfm.select_model(cfg, tmp_path / "run")
     assert not (tmp_path / "run" / "model.pt").exists()
     assert (tmp_path / "run" / "models" / "u000040.pt").exists()  # kept, for a post-mortem
 

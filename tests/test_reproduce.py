@@ -275,12 +275,25 @@ def test_the_final_gate_runs_before_any_seed9_evaluation_of_its_method():
     names = [s.name for s in stages]
     for m in vfm.LEARNED_METHODS:
         gate = stages[names.index(f"gate {m}")]
-        assert gate.args["seed"] == 1 and gate.args["episodes"] == 3 and gate.args["run_dir"] == f"art/gate/{m}-seed1"
+        assert gate.args.seed == 1 and gate.args.episodes == 3 and gate.args.run_dir == f"art/gate/{m}-seed1"
         assert set(gate.needs) == {f"train {m}-t1000", f"train {m}-t1001"}
         assert f"gate {m}" in stages[names.index(f"eval {m}")].needs
         assert stages[names.index(f"gif {m}")].needs == (f"eval {m}",)  # a GIF plays room 0 of seed 9: after the gate too
     assert not any(n.startswith("gate") for n in (s.name for s in vfm.reproduce_stages(
         vfm.method_configs(SMOKE, {}), files, 9, 2, 1, 0.0)))  # smoke.toml: gate_episodes = 0
+
+
+def test_a_stage_takes_its_kinds_arguments_and_a_stray_one_is_one_line(capsys):
+    """Stages carry typed arguments (a typo fails where the stage is made, not in a child process); what
+    a child process receives as JSON is checked against its kind's fields."""
+    files = vfm.PipelineFiles(Path("art"), Path("work"))
+    stages = vfm.reproduce_stages(vfm.method_configs(SMOKE, {"gate_episodes": 3}), files, 9, 2, 1, 0.0)
+    assert {type(s.args).__name__ for s in stages} == {"TrainArgs", "PlayArgs", "GatherArgs"}
+    assert all(isinstance(s.args, vfm.STAGE_KINDS[s.kind].args) for s in stages)
+    capsys.readouterr()
+    assert vfm.main(["stage", "eval", json.dumps({"method": "rand", "seeds": 9})]) == 2
+    said = capsys.readouterr().err.strip().splitlines()
+    assert len(said) == 1 and said[0].startswith("vfm.py: error: stage eval: ") and "'seeds'" in said[0]
 
 
 def test_the_gate_plays_the_rooms_after_the_validations_and_eval_first_room_replays_them(smoke_run, tmp_path):
