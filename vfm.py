@@ -105,7 +105,6 @@ POLICIES = ("learned", "random", "frontier")
 PRECISIONS = ("fp32", "bf16")
 DEVICES = ("auto", "cpu", "cuda")
 SELECT_CRITERIA = ("grer-clean", "grer-no-failures", "last")
-SELECT_MAX_STREAK = 20  # a validated model with a stuck run this long (commands that went nowhere) is not clean
 DISCOUNTS = ("command", "distance")
 # Shifted worlds: named changes of the world laid over a profile, to evaluate models one step outside
 # the rooms they trained in (the design: artifacts/README.md). shift_values() scales the command budget
@@ -1307,11 +1306,20 @@ def decode_states(overhead: np.ndarray, vfm: np.ndarray | None, distance: np.nda
 
 NO_MOVE_M = 0.005  # less than this travelled ...
 NO_TURN_DEG = 1.0  # ... and less than this turned is "no movement"
+# Loops, and what health, selection and the final gate ask of a model (every such criterion, here):
 STUCK_MOVE_M = 0.01  # a command that ends less than this from where it began went nowhere (stuck_streak)
 IDLE_NEW_PX = 10  # ... and one that also sees fewer new pixels than this is idle (a turn back re-sees
 # the rays' fringe, 4-5 px): with idle_is_no_movement its reward is the no-movement penalty
 BARREN_NEW_PX = IDLE_NEW_PX  # a command that marks fewer new room pixels, moving or not, is barren (barren_streak)
 BARREN_RUN_COMMANDS = 50  # a barren run this long is a loop, moving or not: tables count such episodes, the gate alarms
+HEALTH_DEAD_MAX = 0.95  # a watched layer with at least this share of units never active is dead ...
+HEALTH_SPREAD_MIN = 1e-4  # ... and so is a Q-map flatter than this (median over probes of max - min): not shipped
+SELECT_MAX_STREAK = 20  # a validated model with a stuck run this long (commands that went nowhere) is not clean
+GATE_MAX_STREAK = 10  # the gate: a shipped model's longest run of commands that went nowhere stays under this ...
+GATE_PLATEAU_MAX = 0.01  # ... and its median share of valid actions tied at the Q-map's max at most this
+# (the gate also asks for 0 failures). A stuck run or a plateau is the kit's fault and stops the run; a failure
+# of a model that kept moving is the method's result (a SAM without a VFM may circle in explored rooms, as the
+# paper says): reported.
 BACKOFF_MAX_M = 0.05  # after a bump the robot reverses at most this far ...
 BACKOFF_STEP_M = 0.005  # ... in checked steps of this, until it stands outside the configuration space
 # Local pixels that command nothing: the robot would stop a radius short of them without moving and
@@ -2429,8 +2437,6 @@ def load_qnet(path: Path, cfg: Config, device: torch.device) -> QNet:
 TRAIN_STREAM = 2  # random stream of the trainer's own choices (epsilon, replay sampling)
 PROBE_STREAM = 3  # random stream of the health check's fixed probe states
 HEALTH_PROBE_ROOMS, HEALTH_PROBE_STEPS = 8, 8  # probe states: 8 random-policy states in each of 8 training rooms
-HEALTH_DEAD_MAX = 0.95  # a watched layer with at least this share of units never active is dead ...
-HEALTH_SPREAD_MIN = 1e-4  # ... and so is a Q-map flatter than this (median over probes of max - min)
 
 
 REPLAY_ARRAYS = ("inputs", "valid", "s", "s2", "action", "reward", "moved", "terminal")
@@ -3571,27 +3577,32 @@ def _ci(s: dict[str, Any], d: int, low: str = "ci_low", high: str = "ci_high") -
     return f"[{_fmt(s[low], d)}, {_fmt(s[high], d)}]"
 
 
-def _run_cells(run: dict[str, int | None]) -> str:
+def md_table(header: list[str], rows: Iterable[Iterable[Any]]) -> list[str]:
+    """A Markdown table's lines: the header, its rule, a line per row (every table of the kit)."""
+    def line(cells: Iterable[Any]) -> str:
+        return "| " + " | ".join(map(str, cells)) + " |"
+    return [line(header), "|" + "---|" * len(header), *map(line, rows)]
+
+
+def _run_cells(run: dict[str, int | None]) -> list[Any]:
     """A run row's two table cells: the longest run and the episodes with a long one ('-': not recorded)."""
-    if run["longest"] is None:
-        return " - | - |"
-    return f" {run['longest']} | {run['runs']} / {run['n']} |"
+    return ["-", "-"] if run["longest"] is None else [run["longest"], f"{run['runs']} / {run['n']}"]
 
 
 def appendix_markdown(by_method: dict[str, list[dict[str, Any]]]) -> list[str]:
     """Every training run of every method on its own: means over its rooms."""
     runs = [METRIC_TABLE[k] for k in RUN_KEYS]
-    out = ["| method | train seed | N | GRER | CE | PE (tables) | failures | max stuck streak |"
-           + "".join(f" {r.name}: longest | {r.run_of} or more |" for r in runs),
-           "|---|---|---|---|---|---|---|---|" + "---|---|" * len(runs)]
+    header = ["method", "train seed", "N", "GRER", "CE", "PE (tables)", "failures", "max stuck streak",
+              *(h for r in runs for h in (f"{r.name}: longest", f"{r.run_of} or more"))]
+    rows = []
     for m, recs in by_method.items():
         for k, rs in by_training_run(recs).items():
             s = summarize(rs)
-            out.append(f"| {m.upper()} | {'-' if k is None else k} | {len(rs)} | {_fmt(s['grer']['mean'], 3)} | "
-                       f"{_fmt(s['ce']['mean'], 1)} | {_fmt(s['pe_sum_over_n'], 1)} | {s['failures']} | "
-                       f"{'-' if s['max_stuck_streak'] is None else s['max_stuck_streak']} |"
-                       + "".join(_run_cells(s[f"{key}_run"]) for key in RUN_KEYS))
-    return out + [""]
+            rows.append([m.upper(), "-" if k is None else k, len(rs), _fmt(s["grer"]["mean"], 3),
+                         _fmt(s["ce"]["mean"], 1), _fmt(s["pe_sum_over_n"], 1), s["failures"],
+                         "-" if s["max_stuck_streak"] is None else s["max_stuck_streak"],
+                         *(c for key in RUN_KEYS for c in _run_cells(s[f"{key}_run"]))])
+    return md_table(header, rows) + [""]
 
 
 def tables_markdown(rows: dict[str, dict[str, Any]], by_method: dict[str, list[dict[str, Any]]],
@@ -3603,30 +3614,23 @@ def tables_markdown(rows: dict[str, dict[str, Any]], by_method: dict[str, list[d
            f"training runs, seed {BOOTSTRAP_SEED}). Paper: the printed values.", ""]
     for key, metric in ((k, m) for k, m in METRIC_TABLE.items() if m.paper_table):
         d = metric.digits
-        out += [f"## Table {metric.paper_table}: {metric.note or metric.title}", "",
-                "| method | runs | N | mean | std | 95% CI | IQM | IQM 95% CI | paper mean | paper std |",
-                "|---|---|---|---|---|---|---|---|---|---|"]
-        for m, row in rows.items():
-            s = row[key]
-            paper = PAPER_TABLES.get(m, {}).get(metric.field)
-            pm, ps = (paper if paper else (None, None))
-            out.append(f"| {m.upper()} | {s['runs']} | {s['n']} | {_fmt(s['mean'], d)} | {_fmt(s['std'], d)} | "
-                       f"{_ci(s, d)} | {_fmt(s['iqm'], d)} | {_ci(s, d, 'iqm_low', 'iqm_high')} | "
-                       f"{_fmt(pm, d)} | {_fmt(ps, d)} |")
-        out.append("")
-    out += [f"## Table 4.3b: {METRIC_TABLE['pe_text'].title}", "",
-            "| method | episodes > 1 m | mean | std | 95% CI |", "|---|---|---|---|---|"]
-    for m, row in rows.items():
-        s = row["pe_text"]
-        out.append(f"| {m.upper()} | {s['n']} of {row['n']} | {_fmt(s['mean'], 1)} | {_fmt(s['std'], 1)} | {_ci(s, 1)} |")
+        paper = {m: PAPER_TABLES.get(m, {}).get(metric.field) or (None, None) for m in rows}
+        out += [f"## Table {metric.paper_table}: {metric.note or metric.title}", "", *md_table(
+            ["method", "runs", "N", "mean", "std", "95% CI", "IQM", "IQM 95% CI", "paper mean", "paper std"],
+            ([m.upper(), s["runs"], s["n"], _fmt(s["mean"], d), _fmt(s["std"], d), _ci(s, d), _fmt(s["iqm"], d),
+              _ci(s, d, "iqm_low", "iqm_high"), _fmt(paper[m][0], d), _fmt(paper[m][1], d)]
+             for m, s in ((m, row[key]) for m, row in rows.items()))), ""]
+    out += [f"## Table 4.3b: {METRIC_TABLE['pe_text'].title}", "", *md_table(
+        ["method", "episodes > 1 m", "mean", "std", "95% CI"],
+        ([m.upper(), f"{s['n']} of {row['n']}", _fmt(s["mean"], 1), _fmt(s["std"], 1), _ci(s, 1)]
+         for m, row in rows.items() for s in [row["pe_text"]]))]
     runs = [METRIC_TABLE[k] for k in RUN_KEYS]
-    out += ["", "## Table 4.4: failures (command budget reached)", "",
-            "| method | failures | paper |" + "".join(f" longest {r.name} | episodes with one of {r.run_of}+ |" for r in runs),
-            "|---|---|---|" + "---|---|" * len(runs)]
-    for m, row in rows.items():
-        paper = PAPER_TABLES.get(m, {}).get("failures")
-        out.append(f"| {m.upper()} | {row['failures']} / {row['n']} | "
-                   f"{'-' if paper is None else f'{paper} / 200'} |" + "".join(_run_cells(row[k]) for k in RUN_KEYS))
+    paper_f = {m: PAPER_TABLES.get(m, {}).get("failures") for m in rows}
+    out += ["", "## Table 4.4: failures (command budget reached)", "", *md_table(
+        ["method", "failures", "paper",
+         *(h for r in runs for h in (f"longest {r.name}", f"episodes with one of {r.run_of}+"))],
+        ([m.upper(), f"{row['failures']} / {row['n']}", "-" if paper_f[m] is None else f"{paper_f[m]} / 200",
+          *(c for k in RUN_KEYS for c in _run_cells(row[k]))] for m, row in rows.items()))]
     out += [""] + [f"A {r.name}: {r.title} (- where not recorded)." for r in runs]
     out += ["", "## Appendix: every training run", "", *appendix_markdown(by_method),
             "## The paper's claims, tested on the same rooms", "",
@@ -4662,12 +4666,6 @@ def _run_eval(a: PlayArgs) -> None:
     _evaluate_with_progress(model_factories(a.cfg(), a.paths()), a.seed, a.episodes, Path(a.run_dir), a.workers)
 
 
-GATE_MAX_STREAK = 10  # the gate: a shipped model's longest run of commands that went nowhere stays under this ...
-GATE_PLATEAU_MAX = 0.01  # ... and its median share of valid actions tied at the Q-map's max at most this
-# (the gate also asks for 0 failures). A stuck run or a plateau is the kit's fault and stops the run; a failure
-# of a model that kept moving is the method's result (a SAM without a VFM may circle in explored rooms, as the
-# paper says): reported.
-
 
 def gate_verdicts(cfg: Config, checkpoints: list[Path], records: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """The gate on each model: its failures, longest stuck run and plateau share on select_seed's
@@ -5441,12 +5439,10 @@ def shift_methods(cells: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
 def shift_markdown(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str], note: str) -> str:
     """One table per metric: methods as rows, the base world and each shift as columns."""
     methods = shift_methods(cells)
-    head = ["| method | " + " | ".join(worlds) + " |", "|---|" + "---|" * len(worlds)]
 
     def table(title: str, cell: Callable[[dict[str, Any]], str]) -> list[str]:
-        rows = [f"| {m.upper()} | " + " | ".join(cell(cells[w][m]) if m in cells[w] else "-" for w in worlds) + " |"
-                for m in methods]
-        return [f"## {title}", "", *head, *rows, ""]
+        rows = ([m.upper(), *(cell(cells[w][m]) if m in cells[w] else "-" for w in worlds)] for m in methods)
+        return [f"## {title}", "", *md_table(["method", *worlds], rows), ""]
 
     out = ["# Shifted worlds", "", note, ""]
     for key in HEADLINE_KEYS:
@@ -5677,34 +5673,33 @@ def _point_time(report: dict[str, Any]) -> str:
 
 
 def _points_table(points: list[ScalePoint], shares: dict[str, float], flops: dict[str, float]) -> list[str]:
-    base = points[0]
-    out = ["| point | folder | changes from " + base.name + " | GFLOP per update | updates | training compute, "
-           "share of the paper's | runs per method | rooms per run | time |", "|---|---|---|---|---|---|---|---|---|"]
+    base, rows = points[0], []
     for p in points:
         if p.train_cfg is None:
-            out.append(f"| {p.name} | `{p.folder}` | not run yet | - | - | - | - | - | - |")
+            rows.append([p.name, f"`{p.folder}`", "not run yet", *["-"] * 6])
             continue
         changes = "; ".join(config_changes(p.train_cfg, base.train_cfg)) or "-"
         changes += f" (not evaluated yet: {', '.join(p.missing)})" if p.missing else ""
         runs = sorted({len(by_training_run(r)) for r in p.records.values()})
         rooms = sorted({len(rs) for r in p.records.values() for rs in by_training_run(r).values()})
-        out.append(f"| {p.name} | `{p.folder}` | {changes} | {flops[p.name] / 1e9:.1f} | {p.train_cfg.total_updates} | "
-                   f"{_share(shares[p.name])} | {'/'.join(map(str, runs))} | {'/'.join(map(str, rooms))} | "
-                   f"{_point_time(p.report)} |")
-    return out
+        rows.append([p.name, f"`{p.folder}`", changes, f"{flops[p.name] / 1e9:.1f}", p.train_cfg.total_updates,
+                     _share(shares[p.name]), "/".join(map(str, runs)), "/".join(map(str, rooms)),
+                     _point_time(p.report)])
+    return md_table(["point", "folder", f"changes from {base.name}", "GFLOP per update", "updates",
+                     "training compute, share of the paper's", "runs per method", "rooms per run", "time"], rows)
 
 
 def _health_table(points: list[ScalePoint]) -> list[str]:
-    out = ["| point | run | model | healthy | Q spread | plateau share | gate rooms | gate failures | "
-           "gate longest stuck | gate plateau | gate passed |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    rows = []
     for p in (p for p in points if p.train_cfg is not None):
         for h in point_health(p):
             s, g = h["selected"], h["gate"]
-            gate = (f"{g['rooms']} ({g['room_span']}) | {g['failures']} | {g['max_stuck_streak']} | "
-                    f"{g['plateau']:.4f} | {'yes' if g['passed'] else 'NO'}") if g else "- | - | - | - | no gate run"
-            out.append(f"| {p.name} | {h['run']} | {s.get('updates', '-')} updates | {s.get('healthy', '-')} | "
-                       f"{_fmt(s.get('q_spread'), 3)} | {_fmt(s.get('plateau'), 4)} | {gate} |")
-    return out
+            gate = ([f"{g['rooms']} ({g['room_span']})", g["failures"], g["max_stuck_streak"], f"{g['plateau']:.4f}",
+                     "yes" if g["passed"] else "NO"] if g else ["-", "-", "-", "-", "no gate run"])
+            rows.append([p.name, h["run"], f"{s.get('updates', '-')} updates", s.get("healthy", "-"),
+                         _fmt(s.get("q_spread"), 3), _fmt(s.get("plateau"), 4), *gate])
+    return md_table(["point", "run", "model", "healthy", "Q spread", "plateau share", "gate rooms", "gate failures",
+                     "gate longest stuck", "gate plateau", "gate passed"], rows)
 
 
 def scale_markdown(points: list[ScalePoint], shares: dict[str, float], flops: dict[str, float],
@@ -5715,25 +5710,24 @@ def scale_markdown(points: list[ScalePoint], shares: dict[str, float], flops: di
     out = ["# Scale study: claims 1 and 2 at more training compute", "", note, "", "## Points", "",
            *_points_table(points, shares, flops), "", "## Paired comparisons on the same rooms", "",
            "A - B: the difference of the means [95% paired bootstrap interval over runs and rooms], and the verdict "
-           "on \"A is better than B\" (GRER: lower is better; CE, PE: higher).", "",
-           "| comparison | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+           "on \"A is better than B\" (GRER: lower is better; CE, PE: higher).", ""]
+    comparisons = []
     for key in HEADLINE_KEYS:
         label, d = METRIC_TABLE[key].name, METRIC_TABLE[key].digits
         for a, b in SCALE_PAIRS:
-            cells = [(f"{c['diff']:+.{d}f} [{c['low']:+.{d}f}, {c['high']:+.{d}f}] {c['verdict']}"
-                      if (c := comps[n].get((a, b, key))) else "-") for n in names]
-            out.append(f"| {label}: {a.upper()} - {b.upper()} | " + " | ".join(cells) + " |")
-    out += ["", "## Each method: mean [95% interval] over training runs and rooms", "",
-            "| point | method | runs | N | GRER | CE | PE (tables) | failures | longest stuck run |",
-            "|---|---|---|---|---|---|---|---|---|"]
+            comparisons.append([f"{label}: {a.upper()} - {b.upper()}", *(
+                f"{c['diff']:+.{d}f} [{c['low']:+.{d}f}, {c['high']:+.{d}f}] {c['verdict']}"
+                if (c := comps[n].get((a, b, key))) else "-" for n in names)])
+    out += md_table(["comparison", *names], comparisons)
+    out += ["", "## Each method: mean [95% interval] over training runs and rooms", ""]
     rows = [(p.name, m, recs) for p in points for m, recs in p.records.items()]
     rows += [(f"{base.name} (every point)", m, recs) for m, recs in base.baselines.items()]
-    for name, m, recs in rows:
-        c = shift_cells(recs)
-        nums = " | ".join(f"{_fmt(c[k]['mean'], d)} [{_fmt(c[k]['low'], d)}, {_fmt(c[k]['high'], d)}]"
-                          for k in HEADLINE_KEYS for d in [METRIC_TABLE[k].digits])
-        out.append(f"| {name} | {m.upper()} | {len(by_training_run(recs))} | {c['n']} | {nums} | {c['failures']} | "
-                   f"{c['max_stuck']} |")
+    cells = [(name, m, recs, shift_cells(recs)) for name, m, recs in rows]
+    out += md_table(["point", "method", "runs", "N", "GRER", "CE", "PE (tables)", "failures", "longest stuck run"],
+                    ([name, m.upper(), len(by_training_run(recs)), c["n"],
+                      *(f"{_fmt(c[k]['mean'], d)} [{_fmt(c[k]['low'], d)}, {_fmt(c[k]['high'], d)}]"
+                        for k in HEADLINE_KEYS for d in [METRIC_TABLE[k].digits]), c["failures"], c["max_stuck"]]
+                     for name, m, recs, c in cells))
     out += ["", "## Each training run: its shipped model's health, and the final gate on seed 1", "",
             *_health_table(points)]
     return "\n".join(out) + "\n"
