@@ -74,7 +74,6 @@ import gymnasium as gym
 import torch
 import torch.nn.functional as F
 from torch import nn
-from skimage.draw import line as draw_line
 from scipy import ndimage
 import numba
 
@@ -953,6 +952,20 @@ def world_to_local(xy: np.ndarray, yaw: float, pts: np.ndarray) -> tuple[np.ndar
     return d[..., 0] * cy + d[..., 1] * sy, d[..., 0] * sy - d[..., 1] * cy
 
 
+def line_pixels(sr: int, sc: int, gr: np.ndarray, gc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The pixels of the straight line from (sr, sc) to each end (G,): Bresenham's, as skimage.draw.line
+    draws them, in closed form for all ends at once: (rows, cols), (G, L), a shorter line's last pixel
+    repeated. The straight-line test of path_to and of lines_clear (the idle mask's), so both agree."""
+    dr, dc = gr - sr, gc - sc
+    steep = np.abs(dr) > np.abs(dc)
+    major, minor = np.where(steep, np.abs(dr), np.abs(dc)), np.where(steep, np.abs(dc), np.abs(dr))
+    i = np.minimum(np.arange(int(major.max(initial=0)) + 1)[None, :], major[:, None])
+    off = (2 * minor[:, None] * i + major[:, None]) // np.maximum(2 * major[:, None], 1)
+    rows = sr + np.sign(dr)[:, None] * np.where(steep[:, None], i, off)
+    cols = sc + np.sign(dc)[:, None] * np.where(steep[:, None], off, i)
+    return rows, cols
+
+
 def octile_distance(size: int, start: tuple[int, int]) -> np.ndarray:
     """8-connected path length (px) from `start` to every pixel of an empty size x size window: the
     closed form of plan_costs' field with no obstacle (equal to it up to float rounding)."""
@@ -1157,18 +1170,11 @@ class Maps:
             self.plan_reach = dilate(np.isfinite(self.plan_costs), ROBOT_DISK_WIDTHS)
 
     def lines_clear(self, goals_xy: np.ndarray) -> np.ndarray:
-        """For goals (G, 2): True where path_to drives straight there (no blocked pixel on the
-        draw_line from the robot's pixel to the goal's; its Bresenham pixels in closed form)."""
+        """For goals (G, 2): True where path_to drives straight there (no blocked pixel on the line of
+        pixels from the robot's to the goal's: line_pixels, the one rule both use)."""
         r0, c0 = self.plan_window
-        sr, sc = self.plan_start
         gr, gc = self.to_px(goals_xy)
-        dr, dc = gr - r0 - sr, gc - c0 - sc
-        steep = np.abs(dr) > np.abs(dc)
-        major, minor = np.where(steep, np.abs(dr), np.abs(dc)), np.where(steep, np.abs(dc), np.abs(dr))
-        i = np.minimum(np.arange(int(major.max()) + 1)[None, :], major[:, None])  # the last pixel repeats
-        off = (2 * minor[:, None] * i + major[:, None]) // np.maximum(2 * major[:, None], 1)
-        rows = sr + np.sign(dr)[:, None] * np.where(steep[:, None], i, off)
-        cols = sc + np.sign(dc)[:, None] * np.where(steep[:, None], off, i)
+        rows, cols = line_pixels(*self.plan_start, gr - r0, gc - c0)
         return ~self.plan_blocked[rows, cols].any(axis=1)
 
     def short_plans(self, xy: np.ndarray, yaw: float, goals: np.ndarray,
@@ -1248,8 +1254,7 @@ class Maps:
         size = self.plan_blocked.shape[0]
         if not (0 <= gr < size and 0 <= gc < size):
             raise ValueError("goal outside the planning window")
-        sr, sc = self.plan_start
-        lr, lc = draw_line(sr, sc, gr, gc)
+        lr, lc = line_pixels(*self.plan_start, np.array([gr]), np.array([gc]))
         if not self.plan_blocked[lr, lc].any():
             return [np.asarray(goal_xy, float)], 0.0
         end = (gr, gc)

@@ -182,3 +182,24 @@ def test_the_dilations_are_ndimage_s_on_every_mask_shape_and_edge():
             assert np.array_equal(vfm.dilate(mask, vfm.run_widths(footprint)), ndimage.binary_dilation(mask, footprint))
     with pytest.raises(ValueError, match="runs about its centre"):
         vfm.run_widths(np.array([[1, 0, 1], [1, 1, 1], [1, 0, 1]], bool))
+
+
+def test_the_straight_line_rule_is_skimages_line_on_ten_thousand_segments_of_generated_rooms():
+    """path_to drives straight where line_pixels finds no blocked pixel, and the idle mask's lines_clear
+    asks the same function: both are sound only if it draws skimage.draw.line's pixels, in its order."""
+    from skimage.draw import line
+    cfg = vfm.load_config(ROOT / "configs" / "smoke.toml", "rand")
+    env, rng, checked = vfm.VfmEnv(cfg), np.random.default_rng(0), 0
+    for room in range(10):
+        env.reset(seed=1, options={"episode": room})
+        (sr, sc), size = env.maps.plan_start, env.maps.plan_blocked.shape[0]
+        ends = rng.integers(0, size, (1000, 2))
+        rows, cols = vfm.line_pixels(sr, sc, ends[:, 0], ends[:, 1])
+        for (gr, gc), r, c in zip(ends, rows, cols):
+            want_r, want_c = line(sr, sc, int(gr), int(gc))
+            n = len(want_r)
+            assert np.array_equal(r[:n], want_r) and np.array_equal(c[:n], want_c)
+            assert (r[n:] == gr).all() and (c[n:] == gc).all()  # the padding repeats the end
+            checked += 1
+    env.close()
+    assert checked == 10_000
