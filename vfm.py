@@ -1355,19 +1355,6 @@ def steering_free(maps: "Maps", xy: np.ndarray, yaw: float, directions: int, len
     return ~maps.cspace[rows, cols].any(axis=1)
 
 
-# --- idle commands (README Deviations 23): a command the plan says ends within STUCK_MOVE_M of its
-# start and whose scans cannot reveal IDLE_NEW_PX new pixels changes nothing but the visit counts, so
-# it is not an action. The bound is conservative: it never masks a command that can move or reveal.
-IDLE_NEAR_M = ROBOT_RADIUS_M + STUCK_MOVE_M + 1.0 / PIXELS_PER_M  # farther goals always move the robot
-# (a plan travels at least |goal| - max(radius, its shortfall), and the shortfall of a reachable goal
-# is under a radius plus half a pixel diagonal)
-SHORT_PLAN_SLACK_PX = math.sqrt(2) + 0.5  # a path from its cost: two half-diagonals (start, goal) and rounding
-SHORT_PLAN_SLACK_M = 1e-7  # a planned travel from its straight line: the legs under 1e-9 m it drops, and rounding
-LOCAL_GOAL_M = np.hypot(LOCAL_FWD_M, LOCAL_RIGHT_M)  # distance of each local pixel's centre from the robot
-LOCAL_NEAR = LOCAL_GOAL_M < IDLE_NEAR_M
-LOCAL_TURN_RAD = -np.arctan2(LOCAL_RIGHT_M, LOCAL_FWD_M)  # heading of each local pixel (left positive)
-
-
 def plan_command(maps: "Maps", xy: np.ndarray, yaw: float, action: int, cfg: Config) -> tuple[list[np.ndarray], np.ndarray | None]:
     """The waypoints a command drives through (turning to face each first) and the point it turns to
     face when it has none: what VfmEnv executes, and what the idle mask predicts from."""
@@ -1380,6 +1367,127 @@ def plan_command(maps: "Maps", xy: np.ndarray, yaw: float, action: int, cfg: Con
     return waypoints, (goal if not waypoints else None)
 
 
+def turn_angle(start: float, target: float) -> float:
+    """The signed turn (radians, the shorter way) from one heading to another, as the robot turns."""
+    return wrap_angle(target - start)
+
+
+def revisit_penalty(penalty: str, counts: np.ndarray, room_px: int, new_px: int = 0) -> float:
+    """Penalty of one action from the updated visit counts f of its re-seen pixels (and its new ones).
+
+    sigmoid: sum 2 / (1 + e^-f) (the paper's SAM-VFM-SIG). The incremental penalty in three readings:
+    incremental-sum: sum f, the "pixel size of revisited areas" the text describes (it can "explode"
+    past a collision's 15000); incremental: sum f / size(G), the printed formula (~1e-5 per pixel,
+    zero in effect); incremental-mean: sum of f over all pixels seen in the action / their number
+    (the authors' code; 0 when nothing was seen, where theirs was 0/0). none: 0.
+    """
+    f = counts.astype(np.float64)
+    if penalty == "sigmoid":
+        return float(np.sum(2.0 / (1.0 + np.exp(-f))))
+    if penalty == "incremental-sum":
+        return float(f.sum())
+    if penalty == "incremental":
+        return float(f.sum() / max(room_px, 1))
+    if penalty == "incremental-mean":
+        seen = f.size + new_px
+        return float((f.sum() + new_px) / seen) if seen else 0.0  # new pixels have f = 1
+    if penalty == "none":
+        return 0.0
+    raise ValueError(f"unknown penalty {penalty!r}")
+
+
+def step_reward(cfg: Config, new_px: int, reseen_counts: np.ndarray, room_px: int, failed_move: bool) -> float:
+    """Reward of one action: new pixels minus revisit penalty, or the collision/no-move penalty."""
+    if failed_move:
+        return -float(cfg.collision_penalty)
+    return float(new_px) - revisit_penalty(cfg.penalty, reseen_counts, room_px, new_px)
+
+
+def truncate_path(start: np.ndarray, waypoints: list[np.ndarray], shorten_m: float) -> list[np.ndarray]:
+    """The polyline start->waypoints with its last `shorten_m` metres cut off."""
+    pts = [np.asarray(start, float)] + [np.asarray(w, float) for w in waypoints]
+    seg = [float(np.hypot(*(b - a))) for a, b in zip(pts[:-1], pts[1:])]
+    keep = sum(seg) - shorten_m
+    if keep <= 0:
+        return []
+    out: list[np.ndarray] = []
+    for a, b, length in zip(pts[:-1], pts[1:], seg):
+        if keep <= length:
+            if keep > 1e-9:
+                out.append(a + (b - a) * (keep / length))
+            break
+        out.append(b)
+        keep -= length
+    return out
+
+
+def spatial_goal(xy: np.ndarray, yaw: float, action: int) -> np.ndarray:
+    """World point of a spatial action (a pixel of the heading-up local map)."""
+    i, j = divmod(int(action), LOCAL_PX)
+    return local_to_world(xy, yaw, LOCAL_FWD_M[i, j], LOCAL_RIGHT_M[i, j])
+
+
+@dataclass
+class Motion:
+    """What executing one command did."""
+
+    moved_m: float = 0.0
+    turned_deg: float = 0.0
+    collided: bool = False
+    found: bool = False
+    since_scan_m: float = 0.0  # travel since the last scan (scans are spaced across waypoints)
+    since_scan_deg: float = 0.0  # turning since the last scan
+    scanned_here: bool = False  # the latest pose has been scanned (skip a duplicate final scan)
+
+
+PE_MIN_DISTANCE_M = 1.0  # PE counts only episodes that travelled more than this (Section 4.2)
+
+# One line of episodes.jsonl per episode, fields in file order: field -> (what its value must be,
+# required when read). "method" holds the config's label (the method's name unless an ablation
+# sets one). train_seed names the training run of a learned method's model (null for RAND and
+# FRONTIER); shift names a shifted world (absent in the profile's own). The authors' released file
+# has no seed, train_seed, ce, pe, stuck_streak or barren_streak.
+RECORD_SCHEMA: dict[str, tuple[str, bool]] = {
+    "method": ("label", True), "seed": ("count", False), "train_seed": ("count", False), "episode": ("count", True),
+    "found": ("flag", True), "failed": ("flag", True), "commands": ("count", True),
+    "explored_px": ("count", True), "distance_m": ("amount", True), "grer": ("amount", True),
+    "ce": ("number", False), "pe": ("number", False), "stuck_streak": ("count", False),
+    "barren_streak": ("count", False), "mask_fallbacks": ("count", False), "shift": ("label", False),
+}
+RECORD_FIELDS = tuple(RECORD_SCHEMA)
+
+
+def efficiency(explored_px: int, commands: int, distance_m: float) -> tuple[float | None, float | None]:
+    """CE (explored px per command) and PE (per metre; None unless the robot went over 1 m)."""
+    ce = float(explored_px / commands) if commands > 0 else None
+    pe = float(explored_px / distance_m) if distance_m > PE_MIN_DISTANCE_M else None
+    return ce, pe
+
+
+def episode_metrics(vfm_room: np.ndarray, commands: int, distance_m: float) -> dict[str, Any]:
+    """Section 4.2 on the global VFM: explored px, GRER, CE, and PE (None where distance <= 1 m)."""
+    counts = vfm_room[vfm_room > 0].astype(np.int64)
+    explored = int(counts.size)
+    grer = float((counts - 1).sum() / explored) if explored else 0.0
+    ce, pe = efficiency(explored, commands, distance_m)
+    return {"explored_px": explored, "grer": grer, "ce": ce, "pe": pe}
+
+
+# --- Deviations 23: idle commands (mask_idle = false is the paper, which masks nothing of the kind) ---
+# A command the plan says ends within STUCK_MOVE_M of its start and whose scans cannot reveal IDLE_NEW_PX
+# new pixels changes nothing but the visit counts, so it is not an action. The bound is conservative: it
+# never masks a command that can move or reveal. VfmEnv.action_mask takes the valid actions above and,
+# with mask_idle, leaves out the idle ones (IdleMask).
+IDLE_NEAR_M = ROBOT_RADIUS_M + STUCK_MOVE_M + 1.0 / PIXELS_PER_M  # farther goals always move the robot
+# (a plan travels at least |goal| - max(radius, its shortfall), and the shortfall of a reachable goal
+# is under a radius plus half a pixel diagonal)
+SHORT_PLAN_SLACK_PX = math.sqrt(2) + 0.5  # a path from its cost: two half-diagonals (start, goal) and rounding
+SHORT_PLAN_SLACK_M = 1e-7  # a planned travel from its straight line: the legs under 1e-9 m it drops, and rounding
+LOCAL_GOAL_M = np.hypot(LOCAL_FWD_M, LOCAL_RIGHT_M)  # distance of each local pixel's centre from the robot
+LOCAL_NEAR = LOCAL_GOAL_M < IDLE_NEAR_M
+LOCAL_TURN_RAD = -np.arctan2(LOCAL_RIGHT_M, LOCAL_FWD_M)  # heading of each local pixel (left positive)
+
+
 POSE_KEY_DIGITS = 9  # poses and plans equal to 1e-9 m (and rad) count as the same (IdleMask.seen_idle)
 
 
@@ -1387,11 +1495,6 @@ def plan_signature(waypoints: list[np.ndarray], face: np.ndarray | None) -> byte
     """A plan as bytes: two plans with the same signature drive the same motion."""
     pts = [*waypoints, *([face] if face is not None else [])]
     return np.round(np.array(pts, float).reshape(-1), POSE_KEY_DIGITS).tobytes() + (b"f" if face is not None else b"")
-
-
-def turn_angle(start: float, target: float) -> float:
-    """The signed turn (radians, the shorter way) from one heading to another, as the robot turns."""
-    return wrap_angle(target - start)
 
 
 def planned_turns(xy: np.ndarray, yaw: float, waypoints: list[np.ndarray], face: np.ndarray | None) -> tuple[float, list[tuple[float, float]]]:
@@ -1650,107 +1753,6 @@ def pose_key(xy: np.ndarray, yaw: float) -> tuple[float, float, float]:
     """A pose to POSE_KEY_DIGITS, the heading in [0, 2 pi) (a turn there and back lands within float
     rounding of it)."""
     return tuple(round(float(v), POSE_KEY_DIGITS) for v in (*xy, yaw % (2 * math.pi)))  # type: ignore[return-value]
-
-
-def revisit_penalty(penalty: str, counts: np.ndarray, room_px: int, new_px: int = 0) -> float:
-    """Penalty of one action from the updated visit counts f of its re-seen pixels (and its new ones).
-
-    sigmoid: sum 2 / (1 + e^-f) (the paper's SAM-VFM-SIG). The incremental penalty in three readings:
-    incremental-sum: sum f, the "pixel size of revisited areas" the text describes (it can "explode"
-    past a collision's 15000); incremental: sum f / size(G), the printed formula (~1e-5 per pixel,
-    zero in effect); incremental-mean: sum of f over all pixels seen in the action / their number
-    (the authors' code; 0 when nothing was seen, where theirs was 0/0). none: 0.
-    """
-    f = counts.astype(np.float64)
-    if penalty == "sigmoid":
-        return float(np.sum(2.0 / (1.0 + np.exp(-f))))
-    if penalty == "incremental-sum":
-        return float(f.sum())
-    if penalty == "incremental":
-        return float(f.sum() / max(room_px, 1))
-    if penalty == "incremental-mean":
-        seen = f.size + new_px
-        return float((f.sum() + new_px) / seen) if seen else 0.0  # new pixels have f = 1
-    if penalty == "none":
-        return 0.0
-    raise ValueError(f"unknown penalty {penalty!r}")
-
-
-def step_reward(cfg: Config, new_px: int, reseen_counts: np.ndarray, room_px: int, failed_move: bool) -> float:
-    """Reward of one action: new pixels minus revisit penalty, or the collision/no-move penalty."""
-    if failed_move:
-        return -float(cfg.collision_penalty)
-    return float(new_px) - revisit_penalty(cfg.penalty, reseen_counts, room_px, new_px)
-
-
-def truncate_path(start: np.ndarray, waypoints: list[np.ndarray], shorten_m: float) -> list[np.ndarray]:
-    """The polyline start->waypoints with its last `shorten_m` metres cut off."""
-    pts = [np.asarray(start, float)] + [np.asarray(w, float) for w in waypoints]
-    seg = [float(np.hypot(*(b - a))) for a, b in zip(pts[:-1], pts[1:])]
-    keep = sum(seg) - shorten_m
-    if keep <= 0:
-        return []
-    out: list[np.ndarray] = []
-    for a, b, length in zip(pts[:-1], pts[1:], seg):
-        if keep <= length:
-            if keep > 1e-9:
-                out.append(a + (b - a) * (keep / length))
-            break
-        out.append(b)
-        keep -= length
-    return out
-
-
-def spatial_goal(xy: np.ndarray, yaw: float, action: int) -> np.ndarray:
-    """World point of a spatial action (a pixel of the heading-up local map)."""
-    i, j = divmod(int(action), LOCAL_PX)
-    return local_to_world(xy, yaw, LOCAL_FWD_M[i, j], LOCAL_RIGHT_M[i, j])
-
-
-@dataclass
-class Motion:
-    """What executing one command did."""
-
-    moved_m: float = 0.0
-    turned_deg: float = 0.0
-    collided: bool = False
-    found: bool = False
-    since_scan_m: float = 0.0  # travel since the last scan (scans are spaced across waypoints)
-    since_scan_deg: float = 0.0  # turning since the last scan
-    scanned_here: bool = False  # the latest pose has been scanned (skip a duplicate final scan)
-
-
-PE_MIN_DISTANCE_M = 1.0  # PE counts only episodes that travelled more than this (Section 4.2)
-
-# One line of episodes.jsonl per episode, fields in file order: field -> (what its value must be,
-# required when read). "method" holds the config's label (the method's name unless an ablation
-# sets one). train_seed names the training run of a learned method's model (null for RAND and
-# FRONTIER); shift names a shifted world (absent in the profile's own). The authors' released file
-# has no seed, train_seed, ce, pe, stuck_streak or barren_streak.
-RECORD_SCHEMA: dict[str, tuple[str, bool]] = {
-    "method": ("label", True), "seed": ("count", False), "train_seed": ("count", False), "episode": ("count", True),
-    "found": ("flag", True), "failed": ("flag", True), "commands": ("count", True),
-    "explored_px": ("count", True), "distance_m": ("amount", True), "grer": ("amount", True),
-    "ce": ("number", False), "pe": ("number", False), "stuck_streak": ("count", False),
-    "barren_streak": ("count", False), "mask_fallbacks": ("count", False), "shift": ("label", False),
-}
-RECORD_FIELDS = tuple(RECORD_SCHEMA)
-
-
-def efficiency(explored_px: int, commands: int, distance_m: float) -> tuple[float | None, float | None]:
-    """CE (explored px per command) and PE (per metre; None unless the robot went over 1 m)."""
-    ce = float(explored_px / commands) if commands > 0 else None
-    pe = float(explored_px / distance_m) if distance_m > PE_MIN_DISTANCE_M else None
-    return ce, pe
-
-
-def episode_metrics(vfm_room: np.ndarray, commands: int, distance_m: float) -> dict[str, Any]:
-    """Section 4.2 on the global VFM: explored px, GRER, CE, and PE (None where distance <= 1 m)."""
-    counts = vfm_room[vfm_room > 0].astype(np.int64)
-    explored = int(counts.size)
-    grer = float((counts - 1).sum() / explored) if explored else 0.0
-    ce, pe = efficiency(explored, commands, distance_m)
-    return {"explored_px": explored, "grer": grer, "ce": ce, "pe": pe}
 
 
 # =====================================================================================
