@@ -1679,11 +1679,12 @@ class IdleMask:
                 idle[action] = True
         return idle
 
-    def spatial(self, maps: "Maps", state: "LocalState", xy: np.ndarray, yaw: float, cfg: Config) -> np.ndarray:
-        """The spatial action mask: valid pixels, less the idle ones."""
-        valid = valid_actions(state.overhead, state.reachable).reshape(-1)
-        if not cfg.mask_idle:
-            return valid
+    def filter(self, valid: np.ndarray, maps: "Maps", xy: np.ndarray, yaw: float, cfg: Config) -> np.ndarray:
+        """The paper's valid actions less the idle ones: spatial pixels (flat), or steering headings whose
+        drive is free. Where every valid action is idle they are all kept (counted in fallbacks); a
+        steering mask left empty lets the env try any heading."""
+        if cfg.action == "steering":
+            return self._steering(valid.copy(), maps, xy, yaw, cfg)
         idle = idle_pixels(maps, xy, yaw, valid, cfg)
         idle |= self.seen_idle(maps, xy, yaw, valid & ~idle, cfg)
         if idle.any() and not (valid & ~idle).any():
@@ -1691,12 +1692,8 @@ class IdleMask:
             return valid
         return valid & ~idle
 
-    def steering(self, maps: "Maps", xy: np.ndarray, yaw: float, cfg: Config) -> np.ndarray:
-        """The steering mask: headings whose drive is free, less the idle ones."""
+    def _steering(self, free: np.ndarray, maps: "Maps", xy: np.ndarray, yaw: float, cfg: Config) -> np.ndarray:
         n = cfg.steering_directions
-        free = steering_free(maps, xy, yaw, n, cfg.steering_step_m)
-        if not cfg.mask_idle:
-            return free if free.any() else np.ones(n, bool)
         free &= ~self.seen_idle(maps, xy, yaw, free, cfg)
         if free.any():
             return free
@@ -1707,10 +1704,9 @@ class IdleMask:
         revealing = reveal_bounds(unseen_near(maps, xy, yaw, cfg), turns, np.zeros(n), cfg) >= IDLE_NEW_PX
         keep = moving | revealing
         keep &= ~self.seen_idle(maps, xy, yaw, keep, cfg)
-        if keep.any():
-            return keep
-        self.fallbacks += 1
-        return np.ones(n, bool)
+        if not keep.any():
+            self.fallbacks += 1
+        return keep
 
 
 def idle_pixels(maps: "Maps", xy: np.ndarray, yaw: float, valid: np.ndarray, cfg: Config) -> np.ndarray:
@@ -1979,9 +1975,15 @@ class VfmEnv(gym.Env):
         obstacle or wall, or steering commands that do not drive into one; with mask_idle, none the
         plan says is idle, unless no other is left (counted in mask_fallbacks)."""
         if self._mask is None:
-            xy, yaw = self.world.xy, self.world.yaw
-            mask = (self.idle.steering(self.maps, xy, yaw, self.cfg) if self.cfg.action == "steering"
-                    else self.idle.spatial(self.maps, self.state, xy, yaw, self.cfg))
+            xy, yaw, cfg = self.world.xy, self.world.yaw, self.cfg
+            if cfg.action == "steering":
+                mask = steering_free(self.maps, xy, yaw, cfg.steering_directions, cfg.steering_step_m)
+            else:
+                mask = valid_actions(self.state.overhead, self.state.reachable).reshape(-1)
+            if cfg.mask_idle:  # Deviations 23 (the paper masks nothing more)
+                mask = self.idle.filter(mask, self.maps, xy, yaw, cfg)
+            if cfg.action == "steering" and not mask.any():
+                mask = np.ones(cfg.steering_directions, bool)  # no heading drives free: any may be tried
             mask.setflags(write=False)
             self._mask = mask
         return self._mask
