@@ -979,8 +979,9 @@ def octile_distance(size: int, start: tuple[int, int]) -> np.ndarray:
 # planning window, costs 1 on free pixels and inf on the configuration space (a step costs its offset's
 # length x 0.5 x (cost left + cost entered): 1 or sqrt 2), find_costs() from the robot's pixel for the
 # shortest-path channel and traceback() for a goal's path; a tie keeps the first parent its heap found.
-# Maps calls the compiled kernels at the end of this half (plan_costs, plan_distances, plan_path,
-# PlanSearch; dilate for ndimage's binary_dilation), which equal them bit for bit (tests/test_planner.py).
+# Maps and its Plan call the compiled kernels at the end of this half (plan_costs, plan_distances,
+# plan_path, PlanSearch; dilate for ndimage's binary_dilation), which equal them bit for bit
+# (tests/test_planner.py).
 
 
 class Maps:
@@ -1004,11 +1005,7 @@ class Maps:
         self.vfm = np.zeros((self.n, self.n), np.uint16)
         self.seen_action = np.zeros((self.n, self.n), bool)
         self._box = [self.n, 0, self.n, 0]  # bounding box of seen_action: r0, r1, c0, c1
-        self.plan_window: tuple[int, int] = (0, 0)
-        self.plan_costs = np.zeros((1, 1))
-        self.plan_blocked = np.zeros((1, 1), bool)
-        self.plan_reach = np.ones((1, 1), bool)
-        self.plan_search: PlanSearch | None = None  # the paths of plan_from's plan, found as they are asked
+        self.plan = Plan(self, (0, 0), np.zeros((1, 1), bool), (0, 0), np.zeros((1, 1)), np.ones((1, 1), bool))
         self.scans = 0
 
     def reset(self) -> None:
@@ -1149,33 +1146,63 @@ class Maps:
             blocked[rr[inside] - r0, cc[inside] - c0] = False
         return blocked, (row - r0, col - c0)
 
-    def plan_from(self, xy: np.ndarray) -> None:
-        """Shortest-path costs from the robot over a window that holds every reachable goal."""
+    def plan_from(self, xy: np.ndarray, goals: bool = True) -> "Plan":
+        """Shortest-path costs from the robot over a window that holds every reachable goal: the Plan
+        the step's state, mask and command read. goals: the actions name goal pixels (spatial), so
+        which of them the robot can reach is worked out too."""
         row, col = (int(v) for v in self.to_px(xy))
         size = 2 * PLAN_HALF_PX + 1
         r0 = min(max(row - PLAN_HALF_PX, 0), self.n - size)
         c0 = min(max(col - PLAN_HALF_PX, 0), self.n - size)
         blocked, start = self.passable(xy, r0, r0 + size, c0, c0 + size)
-        self.plan_window, self.plan_blocked, self.plan_start = (r0, c0), blocked, start
-        self._finite: np.ndarray | None = None  # pixels with a path (path_to, made when first needed)
-        self._paths: dict[tuple[int, int], np.ndarray] = {}  # _corners of this plan
-        self.plan_reach, self.plan_search = PLAN_ALL_REACHABLE, None  # (the paths' search: when one is asked)
         if not blocked.any():  # nothing known blocks: every straight line is clear, no search needed
-            self.plan_costs = octile_distance(size, start)
-            return
-        self.plan_costs = plan_distances(blocked, *start)
-        if self.cfg.action == "spatial":  # (steering commands name no goal pixel)
-            # A goal is reachable when the robot's disk can cover it from a pixel with a path: the
-            # face of a known obstacle is, what lies behind a wall or inside an obstacle is not.
-            self.plan_reach = dilate(np.isfinite(self.plan_costs), ROBOT_DISK_WIDTHS)
+            self.plan = Plan(self, (r0, c0), blocked, start, octile_distance(size, start), PLAN_ALL_REACHABLE)
+            return self.plan
+        costs = plan_distances(blocked, *start)
+        # A goal is reachable when the robot's disk can cover it from a pixel with a path: the face of
+        # a known obstacle is, what lies behind a wall or inside an obstacle is not.
+        reach = dilate(np.isfinite(costs), ROBOT_DISK_WIDTHS) if goals else PLAN_ALL_REACHABLE
+        self.plan = Plan(self, (r0, c0), blocked, start, costs, reach)
+        return self.plan
+
+    def local_indices(self, xy: np.ndarray, yaw: float) -> tuple[np.ndarray, np.ndarray]:
+        """Global (row, col) under every local-map pixel, rotated so the heading points up."""
+        return self.to_px(local_to_world(xy, yaw, LOCAL_FWD_M, LOCAL_RIGHT_M))
+
+    def local_state(self, xy: np.ndarray, yaw: float) -> "LocalState":
+        """The robot-centred, heading-up 128x128 crops, compactly: overhead codes, VFM, distance."""
+        rows, cols = self.local_indices(xy, yaw)
+        overhead = self.seg[rows, cols]
+        overhead[LOCAL_ROBOT_BOX] = ROBOT_CODE
+        plan = self.plan
+        (r0, c0), size = plan.window, plan.costs.shape[0]
+        wr, wc = clamp(rows - r0, 0, size - 1), clamp(cols - c0, 0, size - 1)
+        dist = plan.costs[wr, wc]
+        dist = np.where(np.isfinite(dist), np.minimum(dist / PIXELS_PER_M, DIST_CAP_M), DIST_CAP_M)
+        return LocalState(overhead=overhead, vfm=self.vfm[rows, cols], distance=dist.astype(np.float16),
+                          reachable=plan.reach[wr, wc])
+
+
+class Plan:
+    """Planning from one pose (Maps.plan_from): the window (its corner in the global grid), its blocked
+    pixels, the robot's pixel in it, the shortest-path costs from there and the goal pixels the robot can
+    reach; the paths themselves are searched only as far as the pixels asked for need (PlanSearch)."""
+
+    def __init__(self, maps: "Maps", window: tuple[int, int], blocked: np.ndarray, start: tuple[int, int],
+                 costs: np.ndarray, reach: np.ndarray):
+        self.maps, self.window, self.blocked, self.start = maps, window, blocked, start
+        self.costs, self.reach = costs, reach
+        self._search_state: PlanSearch | None = None  # the paths' search, started when one is asked
+        self._finite: np.ndarray | None = None  # pixels with a path (nearest_finite, made when first needed)
+        self._paths: dict[tuple[int, int], np.ndarray] = {}  # _corners of this plan
 
     def lines_clear(self, goals_xy: np.ndarray) -> np.ndarray:
         """For goals (G, 2): True where path_to drives straight there (no blocked pixel on the line of
         pixels from the robot's to the goal's: line_pixels, the one rule both use)."""
-        r0, c0 = self.plan_window
-        gr, gc = self.to_px(goals_xy)
-        rows, cols = line_pixels(*self.plan_start, gr - r0, gc - c0)
-        return ~self.plan_blocked[rows, cols].any(axis=1)
+        r0, c0 = self.window
+        gr, gc = self.maps.to_px(goals_xy)
+        rows, cols = line_pixels(*self.start, gr - r0, gc - c0)
+        return ~self.blocked[rows, cols].any(axis=1)
 
     def short_plans(self, xy: np.ndarray, yaw: float, goals: np.ndarray,
                     shorter_than_m: float = math.inf) -> tuple[np.ndarray, list[list[tuple[float, float]]]]:
@@ -1185,16 +1212,16 @@ class Maps:
         inf, no turns, and no path (the path runs from the robot's pixel to its end's through pixel
         centres, so the truncated one is shorter by at most two half-diagonals and a robot radius; and it
         is no shorter than the line from the robot to its end, less the truncation)."""
-        r0, c0 = self.plan_window
-        gr, gc = self.to_px(goals)
+        r0, c0 = self.window
+        gr, gc = self.maps.to_px(goals)
         gr, gc = gr - r0, gc - c0
-        reach = np.isfinite(self.plan_costs[gr, gc])
+        reach = np.isfinite(self.costs[gr, gc])
         er, ec = gr.copy(), gc.copy()
         if not reach.all():
             er[~reach], ec[~reach] = self.nearest_finite(gr[~reach], gc[~reach])
-        last = np.where(reach[:, None], goals, self.to_world(er + r0, ec + c0))  # where each path ends
+        last = np.where(reach[:, None], goals, self.maps.to_world(er + r0, ec + c0))  # where each path ends
         line_m = np.hypot(*(last - xy).T) - np.maximum(ROBOT_RADIUS_M - np.hypot(*(last - goals).T), 0.0)
-        at_least_m = np.maximum((self.plan_costs[er, ec] - SHORT_PLAN_SLACK_PX) / PIXELS_PER_M - ROBOT_RADIUS_M,
+        at_least_m = np.maximum((self.costs[er, ec] - SHORT_PLAN_SLACK_PX) / PIXELS_PER_M - ROBOT_RADIUS_M,
                                 line_m - SHORT_PLAN_SLACK_M)
         planned = at_least_m < shorter_than_m
         travel, legs = np.full(len(goals), math.inf), []
@@ -1222,23 +1249,23 @@ class Maps:
                 path = np.vstack([path[1:-1][turn], path[-1:]])
             else:
                 path = path[-1:]
-            r0, c0 = self.plan_window
-            self._paths[end] = self.to_world(path[:, 0] + r0, path[:, 1] + c0)
+            r0, c0 = self.window
+            self._paths[end] = self.maps.to_world(path[:, 0] + r0, path[:, 1] + c0)
         return self._paths[end]
 
     def _search(self) -> PlanSearch:
         """The paths' search of this plan, started when first asked."""
-        if self.plan_search is None:
-            self.plan_search = PlanSearch(self.plan_blocked, self.plan_start)
-        return self.plan_search
+        if self._search_state is None:
+            self._search_state = PlanSearch(self.blocked, self.start)
+        return self._search_state
 
     def nearest_finite(self, gr: np.ndarray, gc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """For planning pixels (G,): the pixel with a path nearest to each, the first in row-major order
         among equals. The start has a path, so each lies within its distance from the start: only the
         box holding those disks is searched (the same answer as the whole window)."""
         if self._finite is None:
-            self._finite = np.isfinite(self.plan_costs)
-        sr, sc = self.plan_start
+            self._finite = np.isfinite(self.costs)
+        sr, sc = self.start
         h = np.ceil(np.hypot(gr - sr, gc - sc)).astype(np.int64) + 1
         a0, b0 = max(int((gr - h).min()), 0), max(int((gc - h).min()), 0)
         fr, fc = np.nonzero(self._finite[a0:int((gr + h).max()) + 1, b0:int((gc + h).max()) + 1])
@@ -1248,40 +1275,23 @@ class Maps:
     def path_to(self, goal_xy: np.ndarray) -> tuple[list[np.ndarray], float]:
         """Waypoints to the goal (straight if clear, else the 8-connected shortest path) and the
         distance from the path's end to the goal (non-zero when the goal itself is unreachable)."""
-        r0, c0 = self.plan_window
-        gr, gc = (int(v) for v in self.to_px(goal_xy))
+        r0, c0 = self.window
+        gr, gc = (int(v) for v in self.maps.to_px(goal_xy))
         gr, gc = gr - r0, gc - c0
-        size = self.plan_blocked.shape[0]
+        size = self.blocked.shape[0]
         if not (0 <= gr < size and 0 <= gc < size):
             raise ValueError("goal outside the planning window")
-        lr, lc = line_pixels(*self.plan_start, np.array([gr]), np.array([gc]))
-        if not self.plan_blocked[lr, lc].any():
+        lr, lc = line_pixels(*self.start, np.array([gr]), np.array([gc]))
+        if not self.blocked[lr, lc].any():
             return [np.asarray(goal_xy, float)], 0.0
         end = (gr, gc)
-        if not np.isfinite(self.plan_costs[gr, gc]):
+        if not np.isfinite(self.costs[gr, gc]):
             er, ec = self.nearest_finite(np.array([gr]), np.array([gc]))
             end = (int(er[0]), int(ec[0]))
         pts = self._corners(end).copy()
         end_xy = pts[-1] if end != (gr, gc) else np.asarray(goal_xy, float)
         pts[-1] = end_xy
         return list(pts), float(np.hypot(*(end_xy - goal_xy)))
-
-    def local_indices(self, xy: np.ndarray, yaw: float) -> tuple[np.ndarray, np.ndarray]:
-        """Global (row, col) under every local-map pixel, rotated so the heading points up."""
-        return self.to_px(local_to_world(xy, yaw, LOCAL_FWD_M, LOCAL_RIGHT_M))
-
-    def local_state(self, xy: np.ndarray, yaw: float) -> "LocalState":
-        """The robot-centred, heading-up 128x128 crops, compactly: overhead codes, VFM, distance."""
-        rows, cols = self.local_indices(xy, yaw)
-        overhead = self.seg[rows, cols]
-        overhead[LOCAL_ROBOT_BOX] = ROBOT_CODE
-        r0, c0 = self.plan_window
-        size = self.plan_costs.shape[0]
-        wr, wc = clamp(rows - r0, 0, size - 1), clamp(cols - c0, 0, size - 1)
-        dist = self.plan_costs[wr, wc]
-        dist = np.where(np.isfinite(dist), np.minimum(dist / PIXELS_PER_M, DIST_CAP_M), DIST_CAP_M)
-        return LocalState(overhead=overhead, vfm=self.vfm[rows, cols], distance=dist.astype(np.float16),
-                          reachable=self.plan_reach[wr, wc])
 
 
 @dataclass(frozen=True)
@@ -1362,7 +1372,7 @@ def plan_command(maps: "Maps", xy: np.ndarray, yaw: float, action: int, cfg: Con
         heading = yaw + 2 * math.pi * action / cfg.steering_directions
         return [xy + cfg.steering_step_m * np.array([math.cos(heading), math.sin(heading)])], None
     goal = spatial_goal(xy, yaw, action)
-    path, short_by = maps.path_to(goal)
+    path, short_by = maps.plan.path_to(goal)
     waypoints = truncate_path(xy, path, max(ROBOT_RADIUS_M - short_by, 0.0))
     return waypoints, (goal if not waypoints else None)
 
@@ -1721,10 +1731,10 @@ def idle_pixels(maps: "Maps", xy: np.ndarray, yaw: float, valid: np.ndarray, cfg
     turn = LOCAL_TURN_RAD.reshape(-1)[cand]
     i, j = np.divmod(cand, LOCAL_PX)
     goals = local_to_world(xy, yaw, LOCAL_FWD_M[i, j], LOCAL_RIGHT_M[i, j])
-    around = np.flatnonzero(~maps.lines_clear(goals))
+    around = np.flatnonzero(~maps.plan.lines_clear(goals))
     legs: dict[int, list[tuple[float, float]]] = {}  # plans of several turns (rare): the looser bound
     if around.size:
-        travel[around], plans = maps.short_plans(xy, yaw, goals[around], STUCK_MOVE_M)  # (farther: not idle)
+        travel[around], plans = maps.plan.short_plans(xy, yaw, goals[around], STUCK_MOVE_M)  # (farther: not idle)
         for k, leg in zip(around, plans):
             if len(leg) > 1 or (leg and leg[0][0] != 0.0):
                 legs[int(k)] = leg
@@ -1995,7 +2005,7 @@ class VfmEnv(gym.Env):
 
     def refresh(self) -> None:
         """Where the robot now stands: plan from here, the local state, and a mask still to compute."""
-        self.maps.plan_from(self.world.xy)
+        self.maps.plan_from(self.world.xy, goals=self.cfg.action == "spatial")
         self.state = self.maps.local_state(self.world.xy, self.world.yaw)
         self._mask = None
 

@@ -32,7 +32,7 @@ def test_path_around_a_wall_of_obstacles_reaches_goal_without_collision(empty_cf
     env = make_env(empty_cfg, obstacles=wall)
     goal = vfm.spatial_goal(env.world.xy, env.world.yaw, local_action(0.5, 0.3))
     start = env.world.xy.copy()
-    path, short_by = env.maps.path_to(goal)
+    path, short_by = env.maps.plan.path_to(goal)
     assert len(path) > 1 and short_by == 0.0  # the straight line is blocked: a planned path
     _, reward, _, _, info = env.step(local_action(0.5, 0.3))
     assert not info["collided"] and reward != -15000.0
@@ -182,7 +182,7 @@ def test_a_pixel_sealed_off_behind_known_walls_is_not_a_valid_action(empty_cfg):
 
 def test_with_nothing_known_in_reach_every_unknown_pixel_is_valid(empty_cfg):
     env = make_env(empty_cfg)
-    assert not env.maps.plan_blocked.any() and env.state.reachable.all()
+    assert not env.maps.plan.blocked.any() and env.state.reachable.all()
     assert np.array_equal(env.action_mask(), vfm.valid_actions(env.state.overhead, env.state.reachable).reshape(-1))
     env.close()
 

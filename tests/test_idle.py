@@ -146,7 +146,7 @@ def test_goals_left_unplanned_by_their_path_cost_change_no_idle_pixel(monkeypatc
     over corner and wall poses, idle_pixels is the same with every goal planned, each skipped goal's
     full plan does travel that far, and the planned ones travel what they did."""
     cfg = vfm.load_config(None, "sam-vfm-sig", {"obstacles_max": 12})
-    real, skipped, poses = vfm.Maps.short_plans, [], 0
+    real, skipped, poses = vfm.Plan.short_plans, [], 0
 
     def every_goal_planned(self, xy, yaw, goals, shorter_than_m=math.inf):
         quick, _ = real(self, xy, yaw, goals, shorter_than_m)
@@ -161,7 +161,7 @@ def test_goals_left_unplanned_by_their_path_cost_change_no_idle_pixel(monkeypatc
         valid = vfm.valid_actions(env.state.overhead, env.state.reachable).reshape(-1)
         quick = vfm.idle_pixels(env.maps, xy, yaw, valid, cfg)
         with monkeypatch.context() as m:
-            m.setattr(vfm.Maps, "short_plans", every_goal_planned)
+            m.setattr(vfm.Plan, "short_plans", every_goal_planned)
             assert np.array_equal(vfm.idle_pixels(env.maps, xy, yaw, valid, cfg), quick)
         poses += 1
     assert poses >= 150 and sum(skipped) >= 100, (poses, sum(skipped))

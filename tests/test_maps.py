@@ -163,12 +163,12 @@ def test_an_empty_planning_window_gets_the_closed_form_field_which_is_the_search
                               (searched / vfm.PIXELS_PER_M).astype(np.float16))
     # The env takes the closed form exactly where nothing known blocks its window, and searches otherwise.
     env = make_env(empty_cfg)
-    assert not env.maps.plan_blocked.any()
-    assert np.array_equal(env.maps.plan_costs, vfm.octile_distance(size, env.maps.plan_start))
+    assert not env.maps.plan.blocked.any()
+    assert np.array_equal(env.maps.plan.costs, vfm.octile_distance(size, env.maps.plan.start))
     env.close()
     env = make_env(empty_cfg, obstacles=[(0.2, 0.0)])
-    assert env.maps.plan_blocked.any()
-    assert np.array_equal(env.maps.plan_costs, vfm.plan_distances(env.maps.plan_blocked, *env.maps.plan_start))
+    assert env.maps.plan.blocked.any()
+    assert np.array_equal(env.maps.plan.costs, vfm.plan_distances(env.maps.plan.blocked, *env.maps.plan.start))
     env.close()
 
 

@@ -192,7 +192,7 @@ def test_the_straight_line_rule_is_skimages_line_on_ten_thousand_segments_of_gen
     env, rng, checked = vfm.VfmEnv(cfg), np.random.default_rng(0), 0
     for room in range(10):
         env.reset(seed=1, options={"episode": room})
-        (sr, sc), size = env.maps.plan_start, env.maps.plan_blocked.shape[0]
+        (sr, sc), size = env.maps.plan.start, env.maps.plan.blocked.shape[0]
         ends = rng.integers(0, size, (1000, 2))
         rows, cols = vfm.line_pixels(sr, sc, ends[:, 0], ends[:, 1])
         for (gr, gc), r, c in zip(ends, rows, cols):
