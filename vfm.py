@@ -232,25 +232,16 @@ class Config:
         return LOCAL_PX * LOCAL_PX if self.action == "spatial" else self.steering_directions
 
 
-# Each field's role, so that the checks of provenance and of a checkpoint's fit derive from it:
-# "name" says what records and tables call a run; "run" tells apart the runs of one profile; "network"
-# shapes the Q-network a checkpoint holds; "world" the rooms and the sensor; "method" what the agent
-# does and is rewarded for; "training" how a model is learned and chosen; "pipeline" only which runs
-# are made, where and how they are checked (never what a run learns or plays, but for the float bytes
-# that the thread count and the device give).
+# The roles a field plays in the checks of provenance and of a checkpoint's fit: "name" says what records
+# and tables call a run (config_changes leaves it out); "run" tells apart the runs of one profile (a model
+# plays under its own); "network" shapes the Q-network a checkpoint holds (META_NETWORK: what must match);
+# "pipeline" says only which runs are made, where and how they are checked (never what a run learns or
+# plays, but for the float bytes that the thread count and the device give). Every other field is what a
+# run learns and plays: its world, its method, its training.
 FIELD_ROLES: dict[str, tuple[str, ...]] = {
     "name": ("method", "label"),
     "run": ("train_seed",),
     "network": ("use_vfm", "action", "net_width", "net_input_px", "head_leak"),
-    "world": ("room_size_m", "obstacles_min", "obstacles_max", "obstacle_size_m", "obstacle_gap_m", "target_size_m",
-              "min_target_distance_m", "sensor_range_m", "sensor_fov_deg", "sensor_rays", "scan_every_m",
-              "scan_every_deg"),
-    "method": ("steering_directions", "steering_step_m", "penalty", "collision_penalty", "idle_is_no_movement",
-               "mask_idle", "command_budget", "train_command_budget", "policy", "eval_epsilon"),
-    "training": ("precision", "total_updates", "learning_starts", "replay_size", "batch_size", "lr", "momentum",
-                 "weight_decay", "grad_clip", "gamma", "discount_by", "gamma_distance_m", "target_update", "eps_start",
-                 "eps_end", "eps_steps", "reward_scale", "checkpoint_every", "log_every", "qmap_every", "select_every",
-                 "select_seed", "select_episodes", "select_criterion"),
     "pipeline": ("shift", "device", "train_threads", "train_seeds", "gate_episodes"),
 }
 
@@ -2292,8 +2283,8 @@ def build_qnet(cfg: Config) -> QNet:
 
 
 # What a checkpoint's meta says beside its method and training run (provenance: said, not matched): the
-# network fields (FIELD_ROLES) and the sizes they give, which must match; in the order always saved.
-META_NETWORK = ("use_vfm", "action", "channels", "n_actions", "net_width", "net_input_px", "head_leak")
+# network fields (FIELD_ROLES), the sizes after the two that give them, which must match; the saved order.
+META_NETWORK = (*fields_of("network")[:2], "channels", "n_actions", *fields_of("network")[2:])
 
 
 def net_meta(cfg: Config) -> dict[str, Any]:

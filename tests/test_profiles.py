@@ -115,16 +115,21 @@ def test_the_model_profile_is_found_where_the_kit_keeps_it(tmp_path):
     assert vfm.model_profile(art / "models" / "sam-t1004.pt") is None
 
 
-def test_every_config_field_has_one_role_and_the_checks_follow_the_roles():
-    """Which fields name a run, shape its network, its world, its method, its training or only the
-    pipeline: a checkpoint fits a config that differs from its own in anything but the network, and a
-    scale point's design lists no name, run or pipeline field."""
+def test_a_field_has_at_most_one_role_and_the_checks_follow_the_roles():
+    """Which fields name a run, tell its runs apart, shape its network or only the pipeline (the rest are
+    what a run learns and plays): a checkpoint fits a config that differs from its own in anything but
+    the network, its meta lists the network fields in the order shipped models hold them, and a scale
+    point's design lists no name, run or pipeline field."""
     roles = [k for fields in vfm.FIELD_ROLES.values() for k in fields]
-    assert sorted(roles) == sorted(f.name for f in vfm.dataclasses.fields(vfm.Config))  # each field once
+    fields = [f.name for f in vfm.dataclasses.fields(vfm.Config)]
+    assert len(roles) == len(set(roles)) and set(roles) < set(fields)  # each field in one role at most
     assert set(vfm.META_NETWORK) == set(vfm.fields_of("network")) | {"channels", "n_actions"}
+    shipped = vfm.torch.load(ROOT / "artifacts" / "models" / "sam-t1000.pt", weights_only=True)["meta"]
+    assert list(shipped) == ["kit", "format", "method", *vfm.META_NETWORK, "train_seed"]  # the saved order
     base = vfm.load_config(ROOT / "configs" / "cpu.toml", "sam")
     meta = vfm.net_meta(base)
-    for name in vfm.fields_of("name", "run", "world", "method", "training", "pipeline"):
+    assert list(meta) == list(shipped)
+    for name in (f for f in fields if f not in vfm.fields_of("network")):
         value = getattr(base, name)
         change = {bool: lambda v: not v, int: lambda v: v + 1, float: lambda v: v * 2}.get(type(value))
         if change is not None:  # (the str fields have choices; the network's are checked below)
