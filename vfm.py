@@ -530,7 +530,8 @@ def copy_atomic(src: Path, dst: Path) -> None:
 def hold_run_dir(out: Path) -> Iterator[None]:
     """Hold a run folder for this process: flock on OUT/.lock, which the OS releases when the holder
     dies (a crash leaves no stale lock). Another holder: KitError naming its pid. A folder is held
-    once, by the one function that writes it (train, evaluate, a command writing tables)."""
+    once at a time, by the function that writes it (train, then select_model; evaluate; a command writing
+    tables)."""
     make_dir(out)
     try:
         fd = os.open(out / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
@@ -880,7 +881,7 @@ class World:
 # =====================================================================================
 # In: depth scans and the robot's pose. Out: the global overhead map, configuration space and VFM, the
 # planner's shortest-path distances from the robot, and the local state (the network's 128 x 128 px
-# channels). Skip on a first read: the planning window's bookkeeping inside Maps.
+# channels). Skip on a first read: the planning window's bookkeeping (Plan).
 
 LOCAL_CENTRE_PX = LOCAL_PX // 2  # the robot sits at local pixel (64, 64), heading up
 MAP_MARGIN_M = 0.75  # grid margin outside the room, so every rotated local crop stays inside it
@@ -2545,6 +2546,10 @@ class Replay:
                 setattr(self, name, np.empty(tuple(d[name].shape), getattr(self, name).dtype))
             getattr(self, name)[...] = d[name].numpy()
         self.n_states = len(self.inputs)
+        oldest = 0 if self.written < self.capacity else self.written % self.capacity
+        if self.written and self.s[oldest] < self.states_written - self.n_states:  # (saved before rings grew)
+            raise KitError("the checkpoint's replay holds transitions whose states it no longer has; "
+                           "train into a fresh folder")
 
 
 def q_of_inputs(net: nn.Module, x: torch.Tensor, cfg: Config) -> torch.Tensor:
@@ -4551,8 +4556,6 @@ def plan_path(via: np.ndarray, end_r: int, end_c: int) -> np.ndarray:
     return out
 
 
-
-
 # #####################################################################################
 # THE MACHINERY: everything above is the paper's system and its core commands; everything below
 # runs it at scale (reproduce and its stages, ledger and executors, Ray, the gate, shifted worlds,
@@ -4602,8 +4605,8 @@ PROFILE_CONFIG = CONFIG_DIR / "cpu.toml"
 
 @dataclass(frozen=True)
 class Stage:
-    """One step of `reproduce` in primitives, so that a child process or a Ray worker can run it as well
-    as this process: its ledger name, what it runs (run_stage(kind, args)), the stages it needs done
+    """One step of `reproduce`: its ledger name, what it runs (run_stage(kind, args), its kind's typed
+    arguments, sent to a child process or a Ray worker as a dict of primitives), the stages it needs done
     first, and what it takes of a node. A stage that trains or plays carries its config, resolved."""
 
     name: str  # the ledger's name: "train METHOD-tK", "eval METHOD", "tables", "gif METHOD", "curves"
@@ -4674,7 +4677,6 @@ def _run_train(a: TrainArgs) -> None:
 
 def _run_eval(a: PlayArgs) -> None:
     _evaluate_with_progress(model_factories(a.cfg(), a.paths()), a.seed, a.episodes, Path(a.run_dir), a.workers)
-
 
 
 def gate_verdicts(cfg: Config, checkpoints: list[Path], records: list[dict[str, Any]]) -> list[dict[str, Any]]:

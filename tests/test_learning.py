@@ -160,6 +160,9 @@ def test_replay_keeps_every_held_transitions_states_however_short_the_episodes()
     resumed.load_state_dict(replay.state_dict())
     numbers = np.concatenate([replay.s, replay.s2])
     assert resumed.n_states == replay.n_states and np.array_equal(resumed.masks(numbers), replay.masks(numbers))
+    stale = {**replay.state_dict(), "states_written": replay.states_written + replay.n_states}
+    with pytest.raises(vfm.KitError, match="states it no longer has"):  # a ring that lost them, as before it grew
+        vfm.Replay(40, cfg).load_state_dict(stale)
     usual = vfm.Replay(40, cfg)
     _one_state_each(usual, cfg, [5] * 60)  # episodes of 4 or more commands: the ring never grows
     assert usual.n_states == 40 + 40 // 4 + 2
