@@ -5622,25 +5622,28 @@ def load_point(name: str, folder: Path, seed: int) -> ScalePoint:
 
     files = Artifacts(folder)
 
-    def finished(m: str) -> bool:
+    def finished(m: str) -> list[dict[str, Any]] | None:
+        """The method's records when its evaluation is finished, else None."""
         run = files.evaluation(m, seed)
-        if not run.records.is_file():
-            return False
+        if not run.records.is_file() or (stages and not stages.get(eval_stage_name(m), {}).get("done")):
+            return None
+        recs = parse_records(run.records)
         if stages:
-            return bool(stages.get(eval_stage_name(m), {}).get("done"))
+            return recs
         try:
             summary = json.loads(run.summary.read_text()) if run.summary.is_file() else {}
         except json.JSONDecodeError:
             raise KitError(f"{run.summary} is damaged; rerun its eval (it resumes) to write it again") from None
-        return summary.get("episodes") == len(parse_records(run.records))
+        return recs if summary.get("episodes") == len(recs) else None
 
-    records, cfg = {}, None
-    baselines = {m: parse_records(files.evaluation(m, seed).records) for m in SCALE_BASELINES if finished(m)}
-    for m in (m for m in SCALE_METHODS if finished(m)):
-        records[m] = parse_records(files.evaluation(m, seed).records)
-        if cfg is None:  # the training records of its first model
-            k = next(iter(by_training_run(records[m])))
-            cfg = load_config(files.training(files.model(m, k)).config, m, run_config=True)
+    played = {m: recs for m in (*SCALE_BASELINES, *SCALE_METHODS) if (recs := finished(m)) is not None}
+    baselines = {m: played[m] for m in SCALE_BASELINES if m in played}
+    records = {m: played[m] for m in SCALE_METHODS if m in played}
+    cfg = None
+    if records:  # the training records of its first method's first model
+        m = next(iter(records))
+        k = next(iter(by_training_run(records[m])))
+        cfg = load_config(files.training(files.model(m, k)).config, m, run_config=True)
     return ScalePoint(name, folder, records, [m for m in SCALE_METHODS if m not in records], baselines, cfg, report)
 
 
