@@ -272,10 +272,12 @@ FIELD_RULES: list[tuple[tuple[str, ...], Callable[[Any], bool], str]] = [
      "must be >= 1"),
     (("obstacles_min", "train_seed", "select_seed", "gate_episodes"), lambda v: v >= 0, "must be >= 0"),
     (("sensor_rays",), lambda v: v >= 2, "must be >= 2"),
-    (("net_input_px",), lambda v: v in (16, 32, 64, 128), "must be one of 16, 32, 64, 128 (128 divided by a power of two)"),
+    (("net_input_px",), lambda v: v in (16, 32, 64, 128),
+     "must be one of 16, 32, 64, 128 (128 divided by a power of two)"),
     (("room_size_m",), lambda v: 1.0 <= v <= 20.0, "must lie in [1, 20] m"),
     (("sensor_fov_deg",), lambda v: 0 < v <= 180, "must lie in (0, 180]"),
-    (("sensor_range_m", "steering_step_m"), lambda v: v <= LOCAL_HALF_M, f"must be <= {LOCAL_HALF_M} m (half the local map)"),
+    (("sensor_range_m", "steering_step_m"), lambda v: v <= LOCAL_HALF_M,
+     f"must be <= {LOCAL_HALF_M} m (half the local map)"),
     (("label",), lambda v: bool(LABEL_CHARS.fullmatch(v)), "must be 1-40 of a-z, 0-9, '.', '_', '-'"),
 ]
 # Rules between fields: (field, test of the config, what the error says).
@@ -285,7 +287,8 @@ CROSS_RULES: list[tuple[str, Callable[[Any], bool], Callable[[Any], str]]] = [
     ("train_seed", lambda c: not {c.select_seed, TEST_SEED} & set(training_seeds(c)),
      lambda c: f"its runs {training_seeds(c)} would train on the rooms of the validation seed "
                f"({c.select_seed}) or of the test seed ({TEST_SEED}); choose seeds away from both (1000)"),
-    ("learning_starts", lambda c: c.learning_starts >= c.batch_size, lambda c: f"must be >= batch_size ({c.batch_size})"),
+    ("learning_starts", lambda c: c.learning_starts >= c.batch_size,
+     lambda c: f"must be >= batch_size ({c.batch_size})"),
     ("replay_size", lambda c: c.replay_size >= c.batch_size, lambda c: f"must be >= batch_size ({c.batch_size})"),
     ("obstacles_max", lambda c: c.obstacles_max >= c.obstacles_min,
      lambda c: f"must be >= obstacles_min ({c.obstacles_min})"),
@@ -1357,7 +1360,8 @@ def steering_free(maps: "Maps", xy: np.ndarray, yaw: float, directions: int, len
     return ~maps.cspace[rows, cols].any(axis=1)
 
 
-def plan_command(maps: "Maps", xy: np.ndarray, yaw: float, action: int, cfg: Config) -> tuple[list[np.ndarray], np.ndarray | None]:
+def plan_command(maps: "Maps", xy: np.ndarray, yaw: float, action: int,
+                 cfg: Config) -> tuple[list[np.ndarray], np.ndarray | None]:
     """The waypoints a command drives through (turning to face each first) and the point it turns to
     face when it has none: what VfmEnv executes, and what the idle mask predicts from."""
     if cfg.action == "steering":
@@ -1499,7 +1503,8 @@ def plan_signature(waypoints: list[np.ndarray], face: np.ndarray | None) -> byte
     return np.round(np.array(pts, float).reshape(-1), POSE_KEY_DIGITS).tobytes() + (b"f" if face is not None else b"")
 
 
-def planned_turns(xy: np.ndarray, yaw: float, waypoints: list[np.ndarray], face: np.ndarray | None) -> tuple[float, list[tuple[float, float]]]:
+def planned_turns(xy: np.ndarray, yaw: float, waypoints: list[np.ndarray],
+                  face: np.ndarray | None) -> tuple[float, list[tuple[float, float]]]:
     """Travel (m) and the turns (start, signed angle; radians relative to `yaw`) of a planned command."""
     travel, here, heading, turns = 0.0, np.asarray(xy, float), 0.0, []
     legs = [(w, True) for w in waypoints] + ([(face, False)] if face is not None else [])
@@ -1548,7 +1553,8 @@ def sensor_sectors(cfg: Config) -> tuple[tuple[float, float], tuple[float, float
     """(half-angle, radius) of what one scan can mark: pixel centres its rays pass (integrate_scan's
     test), and the points its hits mark (pushed half a pixel into what they hit)."""
     fov = math.radians(cfg.sensor_fov_deg)
-    return (fov / 2 + fov / (cfg.sensor_rays - 1) / 2, cfg.sensor_range_m), (fov / 2, cfg.sensor_range_m + 0.5 / PIXELS_PER_M)
+    return ((fov / 2 + fov / (cfg.sensor_rays - 1) / 2, cfg.sensor_range_m),
+            (fov / 2, cfg.sensor_range_m + 0.5 / PIXELS_PER_M))
 
 
 SHADOW_APEXES = 24  # sensor positions around the robot from which occlusion is judged (unseen_near)
@@ -2047,7 +2053,8 @@ Policy = Callable[[VfmEnv, np.random.Generator], int]  # (env, the episode's pol
 
 
 def random_policy(env: VfmEnv, rng: np.random.Generator) -> int:
-    """RAND (and the random phase of training): a uniformly random valid (reachable, not known-obstacle) pixel of the local action map."""
+    """RAND (and the random phase of training): a uniformly random valid action (a reachable pixel of the
+    local action map not on a known obstacle, or a free heading)."""
     valid = np.flatnonzero(env.action_mask())
     return int(rng.choice(valid)) if valid.size else int(rng.integers(env.cfg.n_actions))
 
@@ -2644,7 +2651,8 @@ def plateau_share(q: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return (tied - 1) / np.maximum(valid.sum(axis=1) - 1, 1)
 
 
-def network_health(net: "QNet", cfg: Config, device: torch.device, probes: tuple[np.ndarray, np.ndarray]) -> dict[str, Any]:
+def network_health(net: "QNet", cfg: Config, device: torch.device,
+                   probes: tuple[np.ndarray, np.ndarray]) -> dict[str, Any]:
     """Is the network alive? Spread of its Q-values over valid actions (median over the probe
     states) and the share of never-active ReLU units in each watched layer; `healthy` sums it up."""
     active: dict[str, torch.Tensor] = {}
@@ -3748,7 +3756,8 @@ PANEL_PX = 320  # side of the top-down panels in a GIF frame
 CHANNEL_PX = 160  # side of each state-channel panel
 HEADER_PX = 16
 GIF_HOLD_FRAMES = 8  # frames' worth of time the last frame of an episode stays on screen
-TRUTH_COLORS = np.array([[245, 245, 245], [70, 70, 70], [20, 20, 20], [220, 40, 40]], np.uint8)  # floor, obstacle, wall, target
+TRUTH_COLORS = np.array([[245, 245, 245], [70, 70, 70], [20, 20, 20], [220, 40, 40]],
+                        np.uint8)  # floor, obstacle, wall, target
 EXPLORED_TINT = np.array([150, 200, 255], np.uint8)
 SEG_COLORS = np.array([[0, 0, 0], [235, 235, 235], [110, 110, 110], [220, 40, 40], [30, 90, 230]], np.uint8)
 
@@ -3924,7 +3933,8 @@ def render_episode(cfg: Config, policy: Policy, seed: int, episode: int, out: Pa
     gif = iio.imwrite("<bytes>", np.stack(sink.frames), extension=".gif", duration=durations_ms, loop=0)
     with atomic_output(out) as tmp:
         tmp.write_bytes(gif)
-    return {"frames": len(durations_ms) + GIF_HOLD_FRAMES, "record": info["episode_record"], "bytes": out.stat().st_size}
+    return {"frames": len(durations_ms) + GIF_HOLD_FRAMES, "record": info["episode_record"],
+            "bytes": out.stat().st_size}
 
 
 def read_train_log(path: Path) -> list[dict[str, Any]]:
@@ -4005,7 +4015,8 @@ def plot_training(runs: list[Path], out: Path, window: int = 20) -> None:
 import click  # noqa: E402  (typer's own dependency; imported here, where the CLI starts)
 import typer  # noqa: E402
 from rich.console import Console  # noqa: E402
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn  # noqa: E402
+from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,  # noqa: E402
+                           TimeElapsedColumn, TimeRemainingColumn)
 from rich.table import Table  # noqa: E402
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
@@ -4057,7 +4068,8 @@ def _summary_table(summary: dict[str, Any]) -> Table:
         st = summary[key]
         fmt = (lambda v: "-" if v is None else f"{v:.3f}")
         table.add_row(key, fmt(st["mean"]), fmt(st["std"]), str(st["n"]))
-    table.add_row("pe (sum / N)", "-" if summary["pe_sum_over_n"] is None else f"{summary['pe_sum_over_n']:.3f}", "", "")
+    pe_sum = summary["pe_sum_over_n"]
+    table.add_row("pe (sum / N)", "-" if pe_sum is None else f"{pe_sum:.3f}", "", "")
     table.add_row("failures", str(summary["failures"]), "", str(summary["episodes"]))
     for key in RUN_KEYS:
         run, metric = summary[f"{key}_run"], METRIC_TABLE[key]
@@ -4134,7 +4146,8 @@ def render_cmd(
     out: Path = typer.Option(..., "--out", "-o", help="GIF file to write"),
     config: Path | None = ConfigOpt,
     budget: int | None = BudgetOpt,
-    max_frames: int = typer.Option(200, "--max-frames", min=2, help="at most this many frames, spread over the episode"),
+    max_frames: int = typer.Option(200, "--max-frames", min=2,
+                                   help="at most this many frames, spread over the episode"),
     checkpoint: Path | None = CheckpointOpt,
     device: str | None = DeviceOpt,
     sets: list[str] = SetOpt,
@@ -4729,7 +4742,8 @@ def _run_gate(a: PlayArgs) -> None:
     if failed:
         v = failed[0]
         raise KitError(f"gate: {Path(v['model']).name} failed on {v['rooms']} rooms of seed {a.seed} "
-                       f"({v['failures']} failures, longest stuck run {v['max_stuck_streak']}, plateau {v['plateau']:.3f}; "
+                       f"({v['failures']} failures, longest stuck run {v['max_stuck_streak']}, "
+                       f"plateau {v['plateau']:.3f}; "
                        f"needs 0, < {GATE_MAX_STREAK}, <= {GATE_PLATEAU_MAX}): find the cause on seed 1, fix it, "
                        f"and start the final run again ({run_dir.gate})")
 
@@ -5459,8 +5473,8 @@ def shift_markdown(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str
     out = ["# Shifted worlds", "", note, ""]
     for key in HEADLINE_KEYS:
         d = METRIC_TABLE[key].digits
-        out += table(METRIC_TABLE[key].title, lambda c, key=key, d=d: f"{_fmt(c[key]['mean'], d)} [{_fmt(c[key]['low'], d)}, "
-                                                    f"{_fmt(c[key]['high'], d)}]")
+        out += table(METRIC_TABLE[key].title, lambda c, key=key, d=d:
+                     f"{_fmt(c[key]['mean'], d)} [{_fmt(c[key]['low'], d)}, {_fmt(c[key]['high'], d)}]")
     out += table("Failures (command budget reached)", lambda c: f"{c['failures']} / {c['n']}")
     out += table("Longest stuck run (commands in a row that went nowhere)", lambda c: str(c["max_stuck"]))
     return "\n".join(out)
@@ -5549,7 +5563,8 @@ def base_world(runs: dict[str, EvalRun], episodes: int) -> dict[str, list[dict[s
 @app.command("shifts")
 def shifts_cmd(
     base: Path = typer.Option(Path("artifacts"), "--from", help="folder of a finished run's METHOD-seedS/ evaluations"),
-    out: Path = typer.Option(Path("artifacts/shifts"), "--out", "-o", help="folder for SHIFT/METHOD/ runs and the tables"),
+    out: Path = typer.Option(Path("artifacts/shifts"), "--out", "-o",
+                             help="folder for SHIFT/METHOD/ runs and the tables"),
     names: list[str] = typer.Option([], "--shift", help=f"a shifted world (repeat; default all: {', '.join(SHIFTS)})"),
     episodes: int = typer.Option(50, "--episodes", "-n", min=1, help="rooms 0..N-1 in every world"),
     seed: int = typer.Option(TEST_SEED, "--seed", "-s", min=0, help="room seed of the finished run"),
@@ -5571,7 +5586,8 @@ def shifts_cmd(
         worlds.setdefault(name, {})[m] = records
     note = (f"Rooms 0-{episodes - 1} of seed {seed} in every world; the base world is those rooms of "
             f"{base}/METHOD-seed{seed}/, each shift the same models and configs with SHIFTS[name] over them "
-            f"(the command budget scaled by the room's area). Mean [95% bootstrap interval over training runs and rooms].")
+            f"(the command budget scaled by the room's area). Mean [95% bootstrap interval over training runs "
+            f"and rooms].")
     with hold_run_dir(out):
         write_shift_tables(worlds, out, note)
     out_console.print((out / "shifts.md").read_text(), markup=False, highlight=False)
