@@ -3018,7 +3018,7 @@ def choose_model(entries: list[dict[str, Any]], criterion: str) -> dict[str, Any
     limit = SELECT_MAX_STREAK if criterion == "grer-clean" else math.inf
 
     def key(e: dict[str, Any]) -> tuple:
-        loop = e.get("max_stuck_streak") or 0
+        loop = e.get("stuck_longest") or 0
         loop = loop if loop >= limit else 0
         return (e["failures"] > 0 or loop > 0, e["failures"], loop, e["grer"], -e["updates"])
     return min(ok, key=key)
@@ -3034,7 +3034,7 @@ def validate_saved_model(cfg: Config, out: Path, path: Path, workers: int) -> di
         summary = summarize(records)
         entry.update(seed=cfg.select_seed, episodes=len(records), grer=summary["grer"]["mean"],
                      ce=summary["ce"]["mean"], pe_sum_over_n=summary["pe_sum_over_n"],
-                     failures=summary["failures"], max_stuck_streak=summary["max_stuck_streak"])
+                     failures=summary["failures"], stuck_longest=summary["stuck"]["longest"])
     return entry
 
 
@@ -3167,19 +3167,13 @@ def count_failures(records: list[dict[str, Any]]) -> int:
     return sum(bool(r["failed"]) for r in records)
 
 
-def longest_run(records: list[dict[str, Any]], field: str) -> int | None:
-    """The longest run a run-length field (stuck_streak: commands that went nowhere) holds in any of
-    these episodes (None: none recorded)."""
-    return max((r[field] for r in records if r.get(field) is not None), default=None)
-
-
 def run_summary(records: list[dict[str, Any]], key: str) -> dict[str, int | None]:
-    """A run row of the metric table: the longest run, and the episodes with one of at least run_of
-    commands among the n that record it."""
-    metric = METRIC_TABLE[key]
-    have = [r[metric.field] for r in records if r.get(metric.field) is not None]
-    return {"longest": longest_run(records, metric.field),
-            "runs": sum(v >= metric.run_of for v in have) if have else None, "n": len(have)}
+    """A run metric of the metric table (stuck, barren) over these episodes: the longest run any of them
+    holds, and the episodes with one of at least run_of commands, among the n that record it (None: none)."""
+    field, run_of = METRIC_TABLE[key].field, METRIC_TABLE[key].run_of
+    have = [r[field] for r in records if r.get(field) is not None]
+    return {"longest": max(have, default=None), "runs": sum(v >= run_of for v in have) if have else None,
+            "n": len(have)}
 
 
 def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
@@ -3199,8 +3193,7 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
         "commands": _stats([r["commands"] for r in records]),
         "explored_px": _stats([r["explored_px"] for r in records]),
         "distance_m": _stats([r["distance_m"] for r in records]),
-        "max_stuck_streak": longest_run(records, "stuck_streak"),  # longest run of commands that went nowhere
-        **{f"{key}_run": run_summary(records, key) for key in RUN_KEYS},
+        **{key: run_summary(records, key) for key in RUN_KEYS},  # stuck, barren: {longest, runs, n}
     }
 
 
@@ -3358,6 +3351,9 @@ METRIC_TABLE: dict[str, Metric] = {
                         "episodes longer than 1 m / N (std counts the others as 0)"),
     "pe_text": Metric("pe", math.nan, "PE", "PE as the paper's text defines it: mean over episodes longer than 1 m",
                       "PE: px per metre, episodes > 1 m", "PE, episodes > 1 m (higher is better)", 1, False),
+    "stuck": Metric("stuck_streak", math.nan, "stuck run",
+                    f"commands in a row that each ended < {STUCK_MOVE_M * 100:g} cm from where it began",
+                    "longest stuck run", "longest stuck run", 0, True, run_of=GATE_MAX_STREAK),
     "barren": Metric("barren_streak", math.nan, "barren run", f"commands in a row that marked < {BARREN_NEW_PX} new px",
                      "longest barren run", "longest barren run", 0, True, run_of=BARREN_RUN_COMMANDS),
 }
@@ -3440,9 +3436,9 @@ def metric_summary(m: np.ndarray) -> dict[str, Any]:
     valid = m[~np.isnan(m)]
     row: dict[str, Any] = {**_stats(valid, math.nan), "runs": m.shape[0]}
     if valid.size == 0:
-        return {**row, "ci_low": math.nan, "ci_high": math.nan, "iqm": math.nan,
+        return {**row, "low": math.nan, "high": math.nan, "iqm": math.nan,
                 "iqm_low": math.nan, "iqm_high": math.nan}
-    row["ci_low"], row["ci_high"] = _interval(bootstrap([m], _nanmean_rows)[:, 0])
+    row["low"], row["high"] = _interval(bootstrap([m], _nanmean_rows)[:, 0])
     if np.isnan(m).any():  # an IQM over a varying number of episodes is not defined here
         row.update(iqm=math.nan, iqm_low=math.nan, iqm_high=math.nan)
     else:
@@ -3596,7 +3592,7 @@ def paper_claims(by_method: dict[str, list[dict[str, Any]]]) -> list[tuple[str, 
                    [f"{fails} of {len(recs)} episodes failed" + (f" ({runs})" if runs else "")])]
 
 
-def _ci(s: dict[str, Any], d: int, low: str = "ci_low", high: str = "ci_high") -> str:
+def _ci(s: dict[str, Any], d: int, low: str = "low", high: str = "high") -> str:
     return f"[{_fmt(s[low], d)}, {_fmt(s[high], d)}]"
 
 
@@ -3615,7 +3611,7 @@ def _run_cells(run: dict[str, int | None]) -> list[Any]:
 def appendix_markdown(by_method: dict[str, list[dict[str, Any]]]) -> list[str]:
     """Every training run of every method on its own: means over its rooms."""
     runs = [METRIC_TABLE[k] for k in RUN_KEYS]
-    header = ["method", "train seed", "N", "GRER", "CE", "PE (tables)", "failures", "max stuck streak",
+    header = ["method", "train seed", "N", "GRER", "CE", "PE (tables)", "failures",
               *(h for r in runs for h in (f"{r.name}: longest", f"{r.run_of} or more"))]
     rows = []
     for m, recs in by_method.items():
@@ -3623,8 +3619,7 @@ def appendix_markdown(by_method: dict[str, list[dict[str, Any]]]) -> list[str]:
             s = summarize(rs)
             rows.append([m.upper(), "-" if k is None else k, len(rs), _fmt(s["grer"]["mean"], 3),
                          _fmt(s["ce"]["mean"], 1), _fmt(s["pe_sum_over_n"], 1), s["failures"],
-                         "-" if s["max_stuck_streak"] is None else s["max_stuck_streak"],
-                         *(c for key in RUN_KEYS for c in _run_cells(s[f"{key}_run"]))])
+                         *(c for key in RUN_KEYS for c in _run_cells(s[key]))])
     return md_table(header, rows) + [""]
 
 
@@ -3672,13 +3667,13 @@ def tables_csv(rows: dict[str, dict[str, Any]]) -> str:
     """One CSV row per method and metric."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["method", "metric", "runs", "n", "mean", "std", "ci_low", "ci_high", "iqm", "iqm_low", "iqm_high",
+    w.writerow(["method", "metric", "runs", "n", "mean", "std", "low", "high", "iqm", "iqm_low", "iqm_high",
                 "paper_mean", "paper_std"])
     for m, row in rows.items():
         for key in TABLE_KEYS:
             s = row[key]
             paper = PAPER_TABLES.get(m, {}).get(METRIC_TABLE[key].field) if METRIC_TABLE[key].paper_table else None
-            w.writerow([m, key, s["runs"], s["n"], s["mean"], s["std"], s["ci_low"], s["ci_high"], s["iqm"],
+            w.writerow([m, key, s["runs"], s["n"], s["mean"], s["std"], s["low"], s["high"], s["iqm"],
                         s["iqm_low"], s["iqm_high"], paper[0] if paper else "", paper[1] if paper else ""])
         paper_f = PAPER_TABLES.get(m, {}).get("failures")
         w.writerow([m, "failures", row["grer"]["runs"], row["n"], row["failures"], "", "", "", "", "", "",
@@ -4072,7 +4067,7 @@ def _summary_table(summary: dict[str, Any]) -> Table:
     table.add_row("pe (sum / N)", "-" if pe_sum is None else f"{pe_sum:.3f}", "", "")
     table.add_row("failures", str(summary["failures"]), "", str(summary["episodes"]))
     for key in RUN_KEYS:
-        run, metric = summary[f"{key}_run"], METRIC_TABLE[key]
+        run, metric = summary[key], METRIC_TABLE[key]
         if run["longest"] is not None:
             table.add_row(f"longest {metric.name}", str(run["longest"]), "", str(run["n"]))
             table.add_row(f"{metric.name} of {metric.run_of}+", str(run["runs"]), "", str(run["n"]))
@@ -4703,22 +4698,20 @@ def gate_verdicts(cfg: Config, checkpoints: list[Path], records: list[dict[str, 
         net = load_qnet(f.checkpoint, f.cfg, torch.device("cpu"))
         with torch_threads(EVAL_THREADS):
             plateau = network_health(net, f.cfg, torch.device("cpu"), health_probes(f.cfg))["plateau"]
-        fails = count_failures(recs)
-        stuck = longest_run(recs, "stuck_streak") or 0
-        loop_free = bool(recs) and stuck < GATE_MAX_STREAK and plateau <= GATE_PLATEAU_MAX
-        barren = run_summary(recs, "barren")
+        fails, stuck, barren = count_failures(recs), run_summary(recs, "stuck"), run_summary(recs, "barren")
+        loop_free = bool(recs) and (stuck["longest"] or 0) < GATE_MAX_STREAK and plateau <= GATE_PLATEAU_MAX
         out.append({"model": str(f.checkpoint), "train_seed": f.cfg.train_seed, "rooms": len(recs), "failures": fails,
-                    "max_stuck_streak": stuck, "plateau": plateau, "loop_free": loop_free,
-                    "passed": loop_free and fails == 0, "max_barren_streak": barren["longest"],
-                    "barren_runs": barren["runs"], "barren_alarm": bool(barren["runs"])})
+                    "stuck": stuck, "plateau": plateau, "loop_free": loop_free, "passed": loop_free and fails == 0,
+                    "barren": barren, "barren_alarm": bool(barren["runs"])})
     return out
 
 
 def barren_alarm(verdict: dict[str, Any], seed: int) -> str:
     """The gate's line for a model with barren runs: a loop that keeps moving is the method's behaviour."""
+    barren = verdict["barren"]
     return (f"gate alarm: {Path(verdict['model']).name} had a barren run of {BARREN_RUN_COMMANDS} or more commands "
-            f"(each marking < {BARREN_NEW_PX} new px) in {verdict['barren_runs']} of {verdict['rooms']} rooms of seed "
-            f"{seed} (longest {verdict['max_barren_streak']}): a loop that moves, reported, not a stop")
+            f"(each marking < {BARREN_NEW_PX} new px) in {barren['runs']} of {verdict['rooms']} rooms of seed "
+            f"{seed} (longest {barren['longest']}): a loop that moves, reported, not a stop")
 
 
 def _run_gate(a: PlayArgs) -> None:
@@ -4734,7 +4727,7 @@ def _run_gate(a: PlayArgs) -> None:
     atomic_write_text(run_dir.gate, json.dumps(verdicts, indent=1) + "\n")
     for v in (v for v in verdicts if v["loop_free"] and not v["passed"]):
         err.print(f"gate: {Path(v['model']).name} failed {v['failures']} of {v['rooms']} rooms of seed {a.seed} "
-                  f"with no stuck run of {GATE_MAX_STREAK} (longest {v['max_stuck_streak']}) and no plateau: "
+                  f"with no stuck run of {GATE_MAX_STREAK} (longest {v['stuck']['longest'] or 0}) and no plateau: "
                   f"the method's result, reported, not a stop ({run_dir.gate})", markup=False, highlight=False)
     for v in (v for v in verdicts if v["barren_alarm"]):
         err.print(barren_alarm(v, a.seed), markup=False, highlight=False)
@@ -4742,7 +4735,7 @@ def _run_gate(a: PlayArgs) -> None:
     if failed:
         v = failed[0]
         raise KitError(f"gate: {Path(v['model']).name} failed on {v['rooms']} rooms of seed {a.seed} "
-                       f"({v['failures']} failures, longest stuck run {v['max_stuck_streak']}, "
+                       f"({v['failures']} failures, longest stuck run {v['stuck']['longest'] or 0}, "
                        f"plateau {v['plateau']:.3f}; "
                        f"needs 0, < {GATE_MAX_STREAK}, <= {GATE_PLATEAU_MAX}): find the cause on seed 1, fix it, "
                        f"and start the final run again ({run_dir.gate})")
@@ -5449,12 +5442,8 @@ BASE_WORLD = "base"  # the column of the profile's own world in the shifted-worl
 def shift_cells(records: list[dict[str, Any]]) -> dict[str, Any]:
     """One method in one world: each metric's mean with its 95% interval over runs and rooms, the
     failures and the longest stuck run."""
-    cells: dict[str, Any] = {"n": len(records), "failures": count_failures(records),
-                             "max_stuck": longest_run(records, "stuck_streak") or 0}
-    for key in HEADLINE_KEYS:
-        st = metric_summary(score_matrix(records, key)[0])
-        cells[key] = {"mean": st["mean"], "low": st["ci_low"], "high": st["ci_high"]}
-    return cells
+    return {"n": len(records), "failures": count_failures(records), "stuck": run_summary(records, "stuck"),
+            **{key: metric_summary(score_matrix(records, key)[0]) for key in HEADLINE_KEYS}}
 
 
 def shift_methods(cells: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
@@ -5476,17 +5465,17 @@ def shift_markdown(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str
         out += table(METRIC_TABLE[key].title, lambda c, key=key, d=d:
                      f"{_fmt(c[key]['mean'], d)} [{_fmt(c[key]['low'], d)}, {_fmt(c[key]['high'], d)}]")
     out += table("Failures (command budget reached)", lambda c: f"{c['failures']} / {c['n']}")
-    out += table("Longest stuck run (commands in a row that went nowhere)", lambda c: str(c["max_stuck"]))
+    out += table("Longest stuck run (commands in a row that went nowhere)", lambda c: str(c["stuck"]["longest"] or 0))
     return "\n".join(out)
 
 
 def shift_csv(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str]) -> str:
     """Every cell of the shifted-world tables, one line per world and method."""
-    lines = ["world,method,n,failures,max_stuck," + ",".join(f"{k},{k}_low,{k}_high" for k in HEADLINE_KEYS)]
+    lines = ["world,method,n,failures,stuck_longest," + ",".join(f"{k},{k}_low,{k}_high" for k in HEADLINE_KEYS)]
     for w in worlds:
         for m, c in cells[w].items():
             nums = ",".join(f"{c[k]['mean']:.6g},{c[k]['low']:.6g},{c[k]['high']:.6g}" for k in HEADLINE_KEYS)
-            lines.append(f"{w},{m},{c['n']},{c['failures']},{c['max_stuck']},{nums}")
+            lines.append(f"{w},{m},{c['n']},{c['failures']},{c['stuck']['longest'] or 0},{nums}")
     return "\n".join(lines) + "\n"
 
 
@@ -5496,7 +5485,7 @@ def plot_shifts(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str], 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     panels = [(k, METRIC_TABLE[k].panel, 0) for k in HEADLINE_KEYS] + [("failures", "failed episodes (%)", 0),
-                                                                ("max_stuck", "longest stuck run (commands)", 0)]
+                                                                ("stuck", "longest stuck run (commands)", 0)]
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 4.2))
     methods = shift_methods(cells)
     x = np.arange(len(worlds), dtype=float)
@@ -5504,9 +5493,9 @@ def plot_shifts(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str], 
         dx = (j - (len(methods) - 1) / 2) * 0.08
         have = [i for i, w in enumerate(worlds) if m in cells[w]]
         for ax, (key, title, _) in zip(axes, panels):
-            if key in ("failures", "max_stuck"):
+            if key in ("failures", "stuck"):
                 y = [100 * cells[worlds[i]][m]["failures"] / cells[worlds[i]][m]["n"] if key == "failures"
-                     else cells[worlds[i]][m]["max_stuck"] for i in have]
+                     else cells[worlds[i]][m]["stuck"]["longest"] or 0 for i in have]
                 ax.plot(x[have] + dx, y, "o-", ms=4, label=m.upper())
             else:
                 c = [cells[worlds[i]][m][key] for i in have]
@@ -5725,8 +5714,8 @@ def _health_table(points: list[ScalePoint]) -> list[str]:
     for p in (p for p in points if p.train_cfg is not None):
         for h in point_health(p):
             s, g = h["selected"], h["gate"]
-            gate = ([f"{g['rooms']} ({g['room_span']})", g["failures"], g["max_stuck_streak"], f"{g['plateau']:.4f}",
-                     "yes" if g["passed"] else "NO"] if g else ["-", "-", "-", "-", "no gate run"])
+            gate = ([f"{g['rooms']} ({g['room_span']})", g["failures"], g["stuck"]["longest"] or 0,
+                     f"{g['plateau']:.4f}", "yes" if g["passed"] else "NO"] if g else ["-"] * 4 + ["no gate run"])
             rows.append([p.name, h["run"], f"{s.get('updates', '-')} updates", s.get("healthy", "-"),
                          _fmt(s.get("q_spread"), 3), _fmt(s.get("plateau"), 4), *gate])
     return md_table(["point", "run", "model", "healthy", "Q spread", "plateau share", "gate rooms", "gate failures",
@@ -5757,7 +5746,8 @@ def scale_markdown(points: list[ScalePoint], shares: dict[str, float], flops: di
     out += md_table(["point", "method", "runs", "N", "GRER", "CE", "PE (tables)", "failures", "longest stuck run"],
                     ([name, m.upper(), len(by_training_run(recs)), c["n"],
                       *(f"{_fmt(c[k]['mean'], d)} [{_fmt(c[k]['low'], d)}, {_fmt(c[k]['high'], d)}]"
-                        for k in HEADLINE_KEYS for d in [METRIC_TABLE[k].digits]), c["failures"], c["max_stuck"]]
+                        for k in HEADLINE_KEYS for d in [METRIC_TABLE[k].digits]), c["failures"],
+                      c["stuck"]["longest"] or 0]
                      for name, m, recs, c in cells))
     out += ["", "## Each training run: its shipped model's health, and the final gate on seed 1", "",
             *_health_table(points)]

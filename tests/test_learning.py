@@ -414,18 +414,18 @@ def test_selection_prefers_no_failures_then_lowest_grer():
 
 
 def test_selection_rejects_a_model_that_loops_in_place_on_the_validation_rooms():
-    rows = [dict(updates=1000, healthy=True, failures=0, grer=0.7, max_stuck_streak=3),
-            dict(updates=2000, healthy=True, failures=0, grer=0.4, max_stuck_streak=vfm.SELECT_MAX_STREAK),
-            dict(updates=3000, healthy=True, failures=1, grer=0.2, max_stuck_streak=2)]
+    rows = [dict(updates=1000, healthy=True, failures=0, grer=0.7, stuck_longest=3),
+            dict(updates=2000, healthy=True, failures=0, grer=0.4, stuck_longest=vfm.SELECT_MAX_STREAK),
+            dict(updates=3000, healthy=True, failures=1, grer=0.2, stuck_longest=2)]
     assert vfm.choose_model(rows, "grer-clean")["updates"] == 1000
-    rows.append(dict(updates=1500, healthy=True, failures=0, grer=0.5, max_stuck_streak=9))
+    rows.append(dict(updates=1500, healthy=True, failures=0, grer=0.5, stuck_longest=9))
     assert vfm.choose_model(rows, "grer-clean")["updates"] == 1500  # among clean ones a short loop is no matter
     rows.pop()
     assert vfm.choose_model(rows, "grer-no-failures")["updates"] == 2000  # blind to the loop
     # none clean: fewest failures first, then the shorter loop
     assert vfm.choose_model(rows[1:], "grer-clean")["updates"] == 2000
-    rows[1]["max_stuck_streak"] = 50
-    rows.append(dict(updates=4000, healthy=True, failures=0, grer=0.9, max_stuck_streak=25))
+    rows[1]["stuck_longest"] = 50
+    rows.append(dict(updates=4000, healthy=True, failures=0, grer=0.9, stuck_longest=25))
     assert vfm.choose_model(rows[1:], "grer-clean")["updates"] == 4000
     assert vfm.Config().select_criterion == "grer-clean"
 

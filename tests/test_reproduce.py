@@ -349,8 +349,8 @@ def test_a_stuck_run_or_a_plateau_at_the_gate_stops_the_run_and_failures_alone_a
     with pytest.raises(vfm.KitError, match=r"gate: sam-t1000\.pt failed on 1 rooms of seed 1 .*needs 0, < 10, <= 0\.01"):
         vfm.run_stage("gate", args)
     verdicts = json.loads((tmp_path / "gate" / "sam-seed1" / "gate.json").read_text())
-    assert [v["train_seed"] for v in verdicts] == [1000, 1001] and [v["max_stuck_streak"] for v in verdicts] == [10, 10]
-    assert all(set(v) >= {"failures", "max_stuck_streak", "plateau", "loop_free", "passed"} for v in verdicts)
+    assert [v["train_seed"] for v in verdicts] == [1000, 1001] and [v["stuck"]["longest"] for v in verdicts] == [10, 10]
+    assert all(set(v) >= {"failures", "stuck", "plateau", "loop_free", "passed", "barren"} for v in verdicts)
     assert len((tmp_path / "gate" / "sam-seed1" / "episodes.jsonl").read_text().splitlines()) == 4  # 2 rooms x 2 models
 
 
@@ -363,8 +363,8 @@ def test_a_barren_run_at_the_gate_is_an_alarm_line_and_gate_json_keeps_it(smoke_
     records = [{"train_seed": k, "failed": False, "stuck_streak": 0, "barren_streak": b} for k, b in
                ((1000, long), (1000, 3), (1001, long - 1))]
     verdicts = vfm.gate_verdicts(cfg, models, records)
-    assert [(v["max_barren_streak"], v["barren_runs"], v["barren_alarm"]) for v in verdicts] == [
-        (long, 1, True), (long - 1, 0, False)]
+    assert [(v["barren"], v["barren_alarm"]) for v in verdicts] == [
+        ({"longest": long, "runs": 1, "n": 2}, True), ({"longest": long - 1, "runs": 0, "n": 1}, False)]
     assert vfm.barren_alarm(verdicts[0], 1) == (
         f"gate alarm: sam-t1000.pt had a barren run of {long} or more commands (each marking < {vfm.BARREN_NEW_PX} "
         f"new px) in 1 of 2 rooms of seed 1 (longest {long}): a loop that moves, reported, not a stop")

@@ -120,7 +120,9 @@ def test_stuck_streak_is_the_longest_run_of_commands_that_went_nowhere(empty_cfg
         env.step(a)
     assert env.record()["stuck_streak"] == 3
     recs = [env.record(), {**env.record(), "episode": 1, "stuck_streak": 5}]
-    assert vfm.summarize(recs)["max_stuck_streak"] == 5
+    assert vfm.summarize(recs)["stuck"] == {"longest": 5, "runs": 0, "n": 2}  # a run metric, as barren
+    recs[1]["stuck_streak"] = vfm.GATE_MAX_STREAK  # a loop the gate stops on
+    assert vfm.summarize(recs)["stuck"] == {"longest": vfm.GATE_MAX_STREAK, "runs": 1, "n": 2}
     env.close()
 
 
@@ -134,7 +136,7 @@ def test_a_loop_over_explored_floor_is_one_long_barren_run_and_no_stuck_run(empt
     assert rec["stuck_streak"] == 0 and not rec["found"] and rec["distance_m"] > 24 * 0.2  # (0.3 m less a radius)
     assert max(new_px[4:]) < vfm.BARREN_NEW_PX and rec["barren_streak"] >= 20
     summary = vfm.summarize([rec, {**rec, "episode": 1, "barren_streak": vfm.BARREN_RUN_COMMANDS}])
-    assert summary["barren_run"] == {"longest": vfm.BARREN_RUN_COMMANDS, "runs": 1, "n": 2}
+    assert summary["barren"] == {"longest": vfm.BARREN_RUN_COMMANDS, "runs": 1, "n": 2}
     env.close()
 
 
@@ -144,8 +146,7 @@ def test_records_without_stuck_streak_still_read(tmp_path):
     path.write_text(json.dumps(dict(method="rand", seed=9, episode=0, found=True, failed=False, commands=3,
                                     explored_px=100, distance_m=2.0, grer=0.5)) + "\n")
     recs = vfm.parse_records(path)
-    assert vfm.summarize(recs)["max_stuck_streak"] is None
-    assert vfm.summarize(recs)["barren_run"] == {"longest": None, "runs": None, "n": 0}
+    assert vfm.summarize(recs)["stuck"] == vfm.summarize(recs)["barren"] == {"longest": None, "runs": None, "n": 0}
     path.write_text(path.read_text().replace('"grer": 0.5', '"grer": 0.5, "stuck_streak": -1'))
     with pytest.raises(vfm.KitError, match="stuck_streak"):
         vfm.parse_records(path)

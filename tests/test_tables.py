@@ -62,7 +62,7 @@ def test_bootstrap_is_seeded_and_its_interval_covers_rooms_and_training_runs():
     row = vfm.metric_summary(runs)
     pooled = vfm.metric_summary(runs.reshape(1, -1))
     assert row["runs"] == 3 and row["mean"] == pytest.approx(pooled["mean"])
-    assert (row["ci_high"] - row["ci_low"]) > 2 * (pooled["ci_high"] - pooled["ci_low"])
+    assert (row["high"] - row["low"]) > 2 * (pooled["high"] - pooled["low"])
 
 
 def test_iqm_is_the_mean_of_the_middle_half():
@@ -217,21 +217,23 @@ def test_tables_of_several_training_runs_show_each_run_and_the_aggregate(tmp_pat
     assert rows[("sam", "grer")]["runs"] == "3" and float(rows[("sam", "grer")]["iqm"]) > 0
 
 
-def test_the_barren_run_is_a_column_of_table_4_4_and_the_appendix_and_a_row_of_the_csv(tmp_path):
-    """Longest barren run and the episodes with one of BARREN_RUN_COMMANDS or more; '-' where unrecorded."""
-    long = vfm.BARREN_RUN_COMMANDS
-    recs = [{**r, "barren_streak": b} for r, b in zip(_records("sam", np.ones((2, 3)), (1000, 1001)),
-                                                      (2, long, 7, 1, long + 5, 0))]
-    rand = _records("rand", np.ones(3))  # recorded before the field existed
+def test_stuck_and_barren_runs_are_columns_of_table_4_4_and_the_appendix_and_rows_of_the_csv(tmp_path):
+    """Each run metric: its longest run and the episodes with one of run_of or more; '-' where unrecorded."""
+    long, loop = vfm.BARREN_RUN_COMMANDS, vfm.GATE_MAX_STREAK
+    recs = [{**r, "barren_streak": b, "stuck_streak": s} for r, b, s in zip(
+        _records("sam", np.ones((2, 3)), (1000, 1001)), (2, long, 7, 1, long + 5, 0), (1, loop + 2, 3, 0, 2, loop))]
+    rand = _records("rand", np.ones(3))  # stuck runs of 0, recorded before barren runs existed
     path = tmp_path / "runs.jsonl"
     path.write_text("".join(json.dumps(r) + "\n" for r in recs + rand))
     assert vfm.main(["tables", "--runs", str(path), "--out", str(tmp_path / "t")]) == 0
     md = (tmp_path / "t" / "tables.md").read_text()
-    assert "| SAM | 0 / 6 | 2 / 200 | %d | 2 / 6 |" % (long + 5) in md and "| RAND | 0 / 3 | 7 / 200 | - | - |" in md
-    assert "| SAM | 1000 | 3 | 1.000 |" in md and md.count(f" | {long} | 1 / 3 |") == 1  # t1000's run on its own
+    assert f"| SAM | 0 / 6 | 2 / 200 | {loop + 2} | 2 / 6 | {long + 5} | 2 / 6 |" in md
+    assert "| RAND | 0 / 3 | 7 / 200 | 0 | 0 / 3 | - | - |" in md
+    assert "| SAM | 1000 | 3 | 1.000 |" in md and md.count(f" | {loop + 2} | 1 / 3 | {long} | 1 / 3 |") == 1  # t1000
     rows = {(r["method"], r["metric"]): r for r in csv.DictReader(open(tmp_path / "t" / "tables.csv"))}
     assert rows[("sam", "barren_longest")]["mean"] == str(long + 5) and rows[("sam", "barren_longest")]["n"] == "6"
     assert rows[("sam", f"barren_{long}_or_more")]["mean"] == "2" and rows[("rand", "barren_longest")]["mean"] == ""
+    assert rows[("sam", "stuck_longest")]["mean"] == str(loop + 2) and rows[("sam", f"stuck_{loop}_or_more")]["mean"] == "2"
 
 
 def _untrained_model(path: Path, cfg: "vfm.Config") -> Path:
@@ -338,3 +340,19 @@ def test_an_inconclusive_verdict_says_what_the_runs_could_detect():
     line = vfm._comparison_line("sam-vfm", "sam", c)
     assert f"~{c['runs_needed']} runs per method" in line and "80% power" in line
     assert "power" not in vfm._comparison_line("sam-vfm", "sam", {**c, "verdict": "holds"})
+
+
+def test_every_committed_summary_and_gate_verdict_is_what_the_code_makes_of_its_folders_records():
+    """The shipped evidence holds one summary shape: each summary.json is summarize() of its episodes.jsonl,
+    and each gate verdict's stuck and barren runs are run_summary() of its model's records."""
+    root = Path(__file__).resolve().parents[1] / "artifacts"
+    summaries, gates = sorted(root.rglob("summary.json")), sorted(root.rglob("gate.json"))
+    assert len(summaries) >= 60 and len(gates) >= 30
+    for path in summaries:
+        assert json.loads(path.read_text()) == vfm.summarize(vfm.parse_records(path.parent / "episodes.jsonl")), path
+    for path in gates:
+        runs = vfm.by_training_run(vfm.parse_records(path.parent / "episodes.jsonl"))
+        for v in json.loads(path.read_text()):
+            recs = runs[v["train_seed"]]
+            assert (v["stuck"], v["barren"]) == (vfm.run_summary(recs, "stuck"), vfm.run_summary(recs, "barren")), path
+            assert v["rooms"] == len(recs) and v["failures"] == vfm.count_failures(recs), path
