@@ -98,7 +98,9 @@ KIT_DIR = Path(__file__).resolve().parent  # on PYTHONPATH of every Ray worker: 
 CONFIG_DIR = KIT_DIR / "configs"  # the profiles: paper.toml, cpu.toml, ...
 
 METHODS = ("sam-vfm-sig", "sam-vfm", "sam", "st-com", "rand", "frontier")
-PENALTIES = ("sigmoid", "incremental-sum", "incremental", "incremental-mean", "none")
+# The revisit penalties by name (--set penalty=NAME): each a formula of the re-seen pixels' visit counts, the
+# room's size and the new pixels, written beside the reward (revisit_penalty); a new one is one entry there.
+PENALTIES: dict[str, Callable[[np.ndarray, int, int], float]] = {}
 ACTIONS = ("spatial", "steering")
 POLICIES = ("learned", "random", "frontier")
 PRECISIONS = ("fp32", "bf16")
@@ -115,7 +117,7 @@ SHIFTS: dict[str, dict[str, Any]] = {
     "short-sensor": {"sensor_range_m": 0.15},
 }
 NO_SHIFT = "none"
-CHOICES = {"method": METHODS, "penalty": PENALTIES, "action": ACTIONS, "policy": POLICIES,
+CHOICES = {"method": METHODS, "penalty": PENALTIES.keys(), "action": ACTIONS, "policy": POLICIES,
            "precision": PRECISIONS, "device": DEVICES, "select_criterion": SELECT_CRITERIA,
            "discount_by": DISCOUNTS, "shift": (NO_SHIFT, *SHIFTS)}  # str fields
 TEST_SEED = 9  # the paper's evaluation rooms: the test set, never used to choose anything
@@ -1378,35 +1380,35 @@ def turn_angle(start: float, target: float) -> float:
     return wrap_angle(target - start)
 
 
-def revisit_penalty(penalty: str, counts: np.ndarray, room_px: int, new_px: int = 0) -> float:
-    """Penalty of one action from the updated visit counts f of its re-seen pixels (and its new ones).
-
-    sigmoid: sum 2 / (1 + e^-f) (the paper's SAM-VFM-SIG). The incremental penalty in three readings:
-    incremental-sum: sum f, the "pixel size of revisited areas" the text describes (it can "explode"
-    past a collision's 15000); incremental: sum f / size(G), the printed formula (~1e-5 per pixel,
-    zero in effect); incremental-mean: sum of f over all pixels seen in the action / their number
-    (the authors' code; 0 when nothing was seen, where theirs was 0/0). none: 0.
-    """
-    f = counts.astype(np.float64)
-    if penalty == "sigmoid":
-        return float(np.sum(2.0 / (1.0 + np.exp(-f))))
-    if penalty == "incremental-sum":
-        return float(f.sum())
-    if penalty == "incremental":
-        return float(f.sum() / max(room_px, 1))
-    if penalty == "incremental-mean":
-        seen = f.size + new_px
-        return float((f.sum() + new_px) / seen) if seen else 0.0  # new pixels have f = 1
-    if penalty == "none":
-        return 0.0
-    raise ValueError(f"unknown penalty {penalty!r}")
-
-
-def step_reward(cfg: Config, new_px: int, reseen_counts: np.ndarray, room_px: int, failed_move: bool) -> float:
-    """Reward of one action: new pixels minus revisit penalty, or the collision/no-move penalty."""
-    if failed_move:
+def step_reward(cfg: Config, motion: Motion, new_px: int, reseen_counts: np.ndarray, room_px: int,
+                idle: bool = False) -> float:
+    """Reward of one command (Section 3.3): its new pixels minus the revisit penalty of its re-seen ones;
+    a collision or no movement (with idle_is_no_movement, an idle command too) gets -collision_penalty."""
+    if motion.collided or motion.no_move or (cfg.idle_is_no_movement and idle):
         return -float(cfg.collision_penalty)
     return float(new_px) - revisit_penalty(cfg.penalty, reseen_counts, room_px, new_px)
+
+
+def revisit_penalty(penalty: str, counts: np.ndarray, room_px: int, new_px: int = 0) -> float:
+    """Penalty of one action from the updated visit counts f of its re-seen pixels (and its new ones):
+    PENALTIES[penalty](f, room_px, new_px)."""
+    if penalty not in PENALTIES:
+        raise ValueError(f"unknown penalty {penalty!r}")
+    return PENALTIES[penalty](counts.astype(np.float64), room_px, new_px)
+
+
+# sigmoid: sum 2 / (1 + e^-f) (the paper's SAM-VFM-SIG). The incremental penalty in three readings:
+# incremental-sum: sum f, the "pixel size of revisited areas" the text describes (it can "explode" past a
+# collision's 15000); incremental: sum f / size(G), the printed formula (~1e-5 per pixel, zero in effect);
+# incremental-mean: sum of f over all pixels seen in the action / their number (the authors' code; new pixels
+# have f = 1; 0 when nothing was seen, where theirs was 0/0). none: 0.
+PENALTIES.update({
+    "sigmoid": lambda f, room, new: float(np.sum(2.0 / (1.0 + np.exp(-f)))),
+    "incremental-sum": lambda f, room, new: float(f.sum()),
+    "incremental": lambda f, room, new: float(f.sum() / max(room, 1)),
+    "incremental-mean": lambda f, room, new: float((f.sum() + new) / (f.size + new)) if f.size + new else 0.0,
+    "none": lambda f, room, new: 0.0,
+})
 
 
 def truncate_path(start: np.ndarray, waypoints: list[np.ndarray], shorten_m: float) -> list[np.ndarray]:
@@ -1444,6 +1446,11 @@ class Motion:
     since_scan_m: float = 0.0  # travel since the last scan (scans are spaced across waypoints)
     since_scan_deg: float = 0.0  # turning since the last scan
     scanned_here: bool = False  # the latest pose has been scanned (skip a duplicate final scan)
+
+    @property
+    def no_move(self) -> bool:
+        """No movement: it travelled under NO_MOVE_M and turned under NO_TURN_DEG."""
+        return self.moved_m < NO_MOVE_M and abs(self.turned_deg) < NO_TURN_DEG
 
 
 PE_MIN_DISTANCE_M = 1.0  # PE counts only episodes that travelled more than this (Section 4.2)
@@ -1937,21 +1944,19 @@ class VfmEnv(gym.Env):
         self.barren_streak = max(self.barren_streak, self.barren_now)
         self.distance_m += motion.moved_m
         self.found = self.found or motion.found
-        no_move = motion.moved_m < NO_MOVE_M and abs(motion.turned_deg) < NO_TURN_DEG
         # A turn on the spot that sees nothing new is as stuck as no movement (the corner loops of
         # the revisit penalties, README Deviations 22), but only the paper's reward is the default.
         idle = went_nowhere and new_px < IDLE_NEW_PX
         if idle:  # the same plan from the same pose is idle again (the world is fixed; fewer pixels are new)
             self.idle.remember(pose, int(action), plan)
-        failed_move = motion.collided or no_move or (self.cfg.idle_is_no_movement and idle)
-        reward = step_reward(self.cfg, new_px, reseen, self.maps.room_px, failed_move)
+        reward = step_reward(self.cfg, motion, new_px, reseen, self.maps.room_px, idle)
         self.refresh()
         terminated = self.found
         truncated = not terminated and self.commands >= self.cfg.command_budget
         self.done = terminated or truncated
         info: dict[str, Any] = {
             "new_px": new_px, "reseen_px": int(reseen.size), "collided": motion.collided,
-            "no_movement": no_move, "idle": idle, "moved_m": motion.moved_m, "found": self.found,
+            "no_movement": motion.no_move, "idle": idle, "moved_m": motion.moved_m, "found": self.found,
             "commands": self.commands,
         }
         if self.done:

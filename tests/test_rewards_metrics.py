@@ -31,16 +31,22 @@ def test_step_reward_cases():
     sig = vfm.load_config(None, "sam-vfm-sig")
     inc = vfm.load_config(None, "sam-vfm")
     sam = vfm.load_config(None, "sam")
-    counts = np.array([2, 2, 4])
-    assert vfm.step_reward(sig, 10, counts, 147456, False) == pytest.approx(
+    counts, moved = np.array([2, 2, 4]), vfm.Motion(moved_m=0.3)
+    assert vfm.step_reward(sig, moved, 10, counts, 147456) == pytest.approx(
         10 - 2 * 2 / (1 + math.exp(-2)) - 2 / (1 + math.exp(-4)))
     # The sam-vfm preset reads the incremental penalty as the text does: sum of f, unscaled.
-    assert vfm.step_reward(inc, 10, counts, 147456, False) == pytest.approx(10 - 8)
+    assert vfm.step_reward(inc, moved, 10, counts, 147456) == pytest.approx(10 - 8)
     literal = dataclasses.replace(inc, penalty="incremental")
-    assert vfm.step_reward(literal, 10, counts, 147456, False) == pytest.approx(10 - 8 / 147456)
-    assert vfm.step_reward(sam, 10, counts, 147456, False) == 10.0
-    # A collision or no movement replaces the step's reward, whatever was seen.
-    assert vfm.step_reward(sig, 5000, counts, 147456, True) == -15000.0
+    assert vfm.step_reward(literal, moved, 10, counts, 147456) == pytest.approx(10 - 8 / 147456)
+    assert vfm.step_reward(sam, moved, 10, counts, 147456) == 10.0
+    # A collision or no movement replaces the step's reward, whatever was seen; an idle command only
+    # with idle_is_no_movement (not the paper's).
+    assert vfm.step_reward(sig, vfm.Motion(moved_m=0.3, collided=True), 5000, counts, 147456) == -15000.0
+    assert vfm.step_reward(sig, vfm.Motion(moved_m=0.004, turned_deg=0.9), 5000, counts, 147456) == -15000.0
+    assert vfm.step_reward(sig, vfm.Motion(turned_deg=1.5), 5000, counts, 147456) > 0  # a turn is a movement
+    assert vfm.step_reward(sig, moved, 5, counts, 147456, idle=True) == vfm.step_reward(sig, moved, 5, counts, 147456)
+    assert vfm.step_reward(dataclasses.replace(sig, idle_is_no_movement=True), moved, 5, counts, 147456,
+                           idle=True) == -15000.0
 
 
 def test_env_reward_matches_vfm_change():
