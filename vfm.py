@@ -104,12 +104,8 @@ PENALTIES: dict[str, Callable[[np.ndarray, int, int], float]] = {}
 ACTIONS = ("spatial", "steering")
 POLICIES = ("learned", "random", "frontier")
 PRECISIONS = ("fp32", "bf16")
-DEVICES = ("auto", "cpu", "cuda")
-SELECT_CRITERIA = ("grer-clean", "grer-no-failures", "last")
-DISCOUNTS = ("command", "distance")
-# Shifted worlds: named changes of the world laid over a profile, to evaluate models one step outside
-# the rooms they trained in (the design: artifacts/README.md). shift_values() scales the command budget
-# with the room's area, so "failed" keeps its meaning.
+# Shifted worlds (design: artifacts/README.md): named world changes over a profile, to evaluate models one step outside
+# their training rooms; shift_values() scales the command budget with room area, so "failed" keeps its meaning.
 SHIFTS: dict[str, dict[str, Any]] = {
     "room-4.5m": {"room_size_m": 4.5, "obstacles_min": 1, "obstacles_max": 45},  # obstacles scale with area
     "room-6m": {"room_size_m": 6.0, "obstacles_min": 1, "obstacles_max": 80},
@@ -118,8 +114,9 @@ SHIFTS: dict[str, dict[str, Any]] = {
 }
 NO_SHIFT = "none"
 CHOICES = {"method": METHODS, "penalty": PENALTIES.keys(), "action": ACTIONS, "policy": POLICIES,
-           "precision": PRECISIONS, "device": DEVICES, "select_criterion": SELECT_CRITERIA,
-           "discount_by": DISCOUNTS, "shift": (NO_SHIFT, *SHIFTS)}  # str fields
+           "precision": PRECISIONS, "device": ("auto", "cpu", "cuda"),
+           "select_criterion": ("grer-clean", "grer-no-failures", "last"), "discount_by": ("command", "distance"),
+           "shift": (NO_SHIFT, *SHIFTS)}  # str fields
 TEST_SEED = 9  # the paper's evaluation rooms: the test set, never used to choose anything
 LABEL_CHARS = re.compile(r"[a-z0-9._-]{1,40}")  # a label names files and table rows
 
@@ -234,18 +231,15 @@ class Config:
         return LOCAL_PX * LOCAL_PX if self.action == "spatial" else self.steering_directions
 
 
-# The roles a field plays in the checks of provenance and of a checkpoint's fit: "name" says what records
-# and tables call a run (config_changes leaves it out); "run" tells apart the runs of one profile (a model
-# plays under its own); "network" shapes the Q-network a checkpoint holds (META_NETWORK: what must match);
-# "pipeline" says only which runs are made, where and how they are checked (never what a run learns or
-# plays, but for the float bytes that the thread count and the device give). Every other field is what a
-# run learns and plays: its world, its method, its training.
+# The roles a field plays in the checks of provenance and of a checkpoint's fit: "name" says what records and tables
+# call a run (config_changes leaves it out); "run" tells apart the runs of one profile (a model plays under its own);
+# "network" shapes the Q-network a checkpoint holds (META_NETWORK: what must match); "pipeline" says only which runs
+# are made, where and how they are checked (never what a run learns or plays, but for the float bytes that the thread
+# count and the device give). Every other field is what a run learns and plays: its world, its method, its training.
 FIELD_ROLES: dict[str, tuple[str, ...]] = {
-    "name": ("method", "label"),
-    "run": ("train_seed",),
+    "name": ("method", "label"), "run": ("train_seed",),
     "network": ("use_vfm", "action", "net_width", "net_input_px", "head_leak"),
-    "pipeline": ("shift", "device", "train_threads", "train_seeds", "gate_episodes"),
-}
+    "pipeline": ("shift", "device", "train_threads", "train_seeds", "gate_episodes")}
 
 
 def fields_of(*roles: str) -> tuple[str, ...]:
@@ -270,8 +264,7 @@ FIELD_RULES: list[tuple[tuple[str, ...], Callable[[Any], bool], str]] = [
     (("net_width", "total_updates", "replay_size", "batch_size", "target_update", "eps_steps",
       "checkpoint_every", "log_every", "qmap_every", "select_every", "select_episodes",
       "train_command_budget", "command_budget", "steering_directions", "train_seeds", "train_threads"),
-     lambda v: v >= 1,
-     "must be >= 1"),
+     lambda v: v >= 1, "must be >= 1"),
     (("obstacles_min", "train_seed", "select_seed", "gate_episodes"), lambda v: v >= 0, "must be >= 0"),
     (("sensor_rays",), lambda v: v >= 2, "must be >= 2"),
     (("net_input_px",), lambda v: v in (16, 32, 64, 128),
@@ -325,29 +318,13 @@ def validate_config(cfg: Config) -> Config:
     return cfg
 
 
-_FIELD_TYPES = {f.name: f.type for f in dataclasses.fields(Config)}
-
-
-def _coerce(name: str, value: Any) -> Any:
-    """Check one TOML value against the field's type (ints are accepted for floats)."""
-    type_name = _FIELD_TYPES[name]
-    kinds = {"float": (int, float), "int": int, "bool": bool, "str": str}[type_name]
-    if not isinstance(value, kinds) or (isinstance(value, bool) and type_name != "bool"):  # (a bool is an int)
-        raise KitError(f"config field '{name}' = {value!r}: expected {type_name}")
-    return float(value) if type_name == "float" else value
-
-
 def load_config(path: Path | None, method: str, overrides: dict[str, Any] | None = None,
                 run_config: bool = False) -> Config:
-    """Defaults <- method preset <- TOML file (its base profile first, its [METHOD] table last) <-
-    explicit overrides, validated. run_config: the file is a resolved config.toml saved beside a run,
-    whose method must be `method`."""
+    """Defaults <- method preset <- TOML file (its base profile first, its [METHOD] table last) <- explicit overrides,
+    validated. run_config: the file is a resolved config.toml saved beside a run, whose method must be `method`."""
     cfg = Config().with_method(method)
-    values: dict[str, Any] = {}
-    if path is not None:
-        data = _profile_data(path, method if run_config else None)
-        values = {key: value for key, value in data.items() if not isinstance(value, dict)}
-        values.update(data.get(method, {}))
+    data = {} if path is None else _profile_data(path, method if run_config else None)
+    values = {key: value for key, value in data.items() if not isinstance(value, dict)} | data.get(method, {})
     explicit = {key: _field_value(key, value, "override") for key, value in (overrides or {}).items()
                 if value is not None}
     base = dataclasses.replace(cfg, **values)
@@ -356,6 +333,7 @@ def load_config(path: Path | None, method: str, overrides: dict[str, Any] | None
 
 
 BASE_KEY = "base"  # a profile's line naming the profile it changes (a path relative to the file)
+_FIELD_TYPES = {f.name: f.type for f in dataclasses.fields(Config)}
 
 
 def profile_base(path: Path) -> Path | None:
@@ -366,9 +344,8 @@ def profile_base(path: Path) -> Path | None:
 
 
 def _profile_data(path: Path, run_method: str | None = None, chain: tuple[Path, ...] = ()) -> dict[str, Any]:
-    """A config file's fields, type-checked, over those of the profile its `base` line names
-    (recursively), its [METHOD] tables merged the same way. run_method: a resolved run config, whose
-    method line must be that."""
+    """A config file's fields, type-checked, over those of the profile its `base` line names (recursively), its
+    [METHOD] tables merged the same way. run_method: a resolved run config, whose method line must be that."""
     try:
         with open(path, "rb") as fh:
             data = tomllib.load(fh)
@@ -379,8 +356,7 @@ def _profile_data(path: Path, run_method: str | None = None, chain: tuple[Path, 
     if run_method is not None and (saved := data.pop("method", run_method)) != run_method:
         raise KitError(f"{path} is the config of a {saved} run, not of {run_method}")
     merged: dict[str, Any] = {}
-    if BASE_KEY in data:
-        base = data.pop(BASE_KEY)
+    if (base := data.pop(BASE_KEY, None)) is not None:  # (TOML has no null)
         if not isinstance(base, str):
             raise KitError(f"config file {path}: {BASE_KEY} must be a path to a profile, got {base!r}")
         if path.resolve() in chain:
@@ -410,15 +386,17 @@ def shift_values(name: str, base: Config) -> dict[str, Any]:
 
 
 def _field_value(key: str, value: Any, where: str) -> Any:
-    """A value for a named config field from a file, an option or --set, type-checked."""
+    """A value for a named config field from a file, an option or --set, type-checked against the field's type
+    (ints are accepted for floats); `where` (the file or option) leads each error."""
     if key not in _FIELD_TYPES:
         raise KitError(f"{where}: unknown field '{key}'")
     if key == "method":
         raise KitError(f"{where}: 'method' is chosen with --method, not in a config")
-    try:
-        return _coerce(key, value)
-    except KitError as exc:  # say which file (or option) holds the bad value
-        raise KitError(f"{where}: {exc}") from None
+    type_name = _FIELD_TYPES[key]
+    kinds = {"float": (int, float), "int": int, "bool": bool, "str": str}[type_name]
+    if not isinstance(value, kinds) or (isinstance(value, bool) and type_name != "bool"):  # (a bool is an int)
+        raise KitError(f"{where}: config field '{key}' = {value!r}: expected {type_name}")
+    return float(value) if type_name == "float" else value
 
 
 def parse_sets(items: list[str]) -> dict[str, Any]:
@@ -485,11 +463,8 @@ def atomic_output(path: Path) -> Iterator[Path]:
     tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
     try:
         yield tmp
-        fd = os.open(tmp, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
         os.replace(tmp, path)
     except OSError as exc:
         raise _naming(exc, path) from None
@@ -533,10 +508,9 @@ def copy_atomic(src: Path, dst: Path) -> None:
 
 @contextlib.contextmanager
 def hold_run_dir(out: Path) -> Iterator[None]:
-    """Hold a run folder for this process: flock on OUT/.lock, which the OS releases when the holder
-    dies (a crash leaves no stale lock). Another holder: KitError naming its pid. A folder is held
-    once at a time, by the function that writes it (train, then select_model; evaluate; a command writing
-    tables)."""
+    """Hold a run folder for this process: flock on OUT/.lock, which the OS releases when the holder dies (a
+    crash leaves no stale lock). Another holder: KitError naming its pid. A folder is held once at a time, by
+    the function that writes it (train, then select_model; evaluate; a command writing tables)."""
     make_dir(out)
     try:
         fd = os.open(out / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
@@ -557,7 +531,6 @@ def hold_run_dir(out: Path) -> Iterator[None]:
         os.close(fd)  # releases the lock
 
 
-# The run layout: every file name of a training run, an evaluation and an artifacts folder, in one place.
 class RunFolder:
     """A folder that one run writes (a training or an evaluation), its resolved config beside the rest."""
 
@@ -671,12 +644,8 @@ def _fds_to(target: int, fds: tuple[int, ...]) -> Iterator[None]:
 @contextlib.contextmanager
 def _quiet_stdout() -> Iterator[None]:
     """Silence C-level prints on fds 1 and 2 (pybullet's banner and 'argv[0]=' clutter every command)."""
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        with _fds_to(devnull, (1, 2)):
-            yield
-    finally:
-        os.close(devnull)
+    with open(os.devnull, "wb") as devnull, _fds_to(devnull.fileno(), (1, 2)):
+        yield
 
 
 with _quiet_stdout():
@@ -684,17 +653,14 @@ with _quiet_stdout():
     from pybullet_utils import bullet_client
 
 
-ROBOT_LENGTH_M = 0.10  # upstream robot footprint, along its heading
-ROBOT_WIDTH_M = 0.06
-ROBOT_HEIGHT_M = 0.07
+ROBOT_LENGTH_M, ROBOT_WIDTH_M, ROBOT_HEIGHT_M = 0.10, 0.06, 0.07  # upstream robot: length (heading), width, height
 ROBOT_RADIUS_M = 0.064  # bounding radius used for the configuration space and spawn clearance
 # Collision hull: the cylinder around the 0.10 x 0.06 footprint (a bumper ring). Rotation-symmetric,
 # so a robot stopped against a wall can still turn away (a box's corners would pin it there).
 ROBOT_HULL_RADIUS_M = math.hypot(ROBOT_LENGTH_M / 2, ROBOT_WIDTH_M / 2)
 ROBOT_Z_M = ROBOT_HEIGHT_M / 2 + 0.001  # hovering 1 mm: there is no floor body to touch
-WALL_THICKNESS_M = 0.10
+WALL_THICKNESS_M, WALL_HEIGHT_M = 0.10, 0.10
 CONTACT_CUSHION_M = 0.01  # geometric clearance beyond which PyBullet is not asked for contacts (World.collides)
-WALL_HEIGHT_M = 0.10
 SPAWN_CLEARANCE_M = 0.02  # extra gap around the robot at spawn, so it can turn on the spot
 RAY_HEIGHT_M = 0.02  # sensor rays run below the target's top (0.044 m), above the floor
 SENSOR_OFFSET_M = ROBOT_LENGTH_M / 2 + 0.001  # sensor sits on the robot's front face
@@ -725,8 +691,7 @@ def _square_distance(points: np.ndarray, centres: np.ndarray, half: float) -> np
 def sample_room(cfg: Config, seed: int, index: int) -> Room:
     """Room `index` of seed `seed`: a function of (seed, index) alone, collision-free by construction."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, index, ROOM_STREAM]))
-    half = cfg.room_size_m / 2
-    size = cfg.obstacle_size_m
+    half, size = cfg.room_size_m / 2, cfg.obstacle_size_m
     n = int(rng.integers(cfg.obstacles_min, cfg.obstacles_max + 1))
     lim = half - cfg.obstacle_gap_m - size / 2
     if n and lim <= 0:
@@ -742,27 +707,19 @@ def sample_room(cfg: Config, seed: int, index: int) -> Room:
         raise KitError(f"could not place {n} obstacles with gap {cfg.obstacle_gap_m} m; "
                        "lower obstacles_max or obstacle_gap_m")
 
-    def free_point(margin: float, clearance: float, away_from: np.ndarray | None, away: float) -> np.ndarray:
-        for _ in range(10000):
+    def free_point(margin: float, away_from: np.ndarray | None, away: float) -> np.ndarray:
+        for _ in range(10000):  # a point `margin` from the walls and the obstacles, `away` from away_from
             pt = rng.uniform(-(half - margin), half - margin, 2)
-            if len(obstacles) and _square_distance(pt[None], obstacles, size / 2).min() <= clearance:
-                continue
-            if away_from is not None and np.hypot(*(pt - away_from)) < away:
-                continue
-            return pt
+            clear = not len(obstacles) or _square_distance(pt[None], obstacles, size / 2).min() > margin
+            if clear and (away_from is None or np.hypot(*(pt - away_from)) >= away):
+                return pt
         raise KitError("could not place the robot and target in free space; "
                        "lower obstacles_max or min_target_distance_m")
 
-    robot_margin = ROBOT_RADIUS_M + SPAWN_CLEARANCE_M
-    robot_xy = free_point(robot_margin, robot_margin, None, 0.0)
+    robot_xy = free_point(ROBOT_RADIUS_M + SPAWN_CLEARANCE_M, None, 0.0)
     yaw = float(rng.uniform(-math.pi, math.pi))
-    t_half_diag = cfg.target_size_m / math.sqrt(2)
-    target = free_point(t_half_diag + 0.01, t_half_diag + 0.01, robot_xy, cfg.min_target_distance_m)
+    target = free_point(cfg.target_size_m / math.sqrt(2) + 0.01, robot_xy, cfg.min_target_distance_m)
     return Room(obstacles=obstacles, target=target, robot_xy=robot_xy, robot_yaw=yaw)
-
-
-def _quat(yaw: float) -> tuple[float, float, float, float]:
-    return (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
 
 
 class World:
@@ -772,38 +729,32 @@ class World:
         self.cfg = cfg
         with _quiet_stdout():
             self.client = bullet_client.BulletClient(connection_mode=pb.DIRECT)
-        self.xy = np.zeros(2)
-        self.yaw = 0.0
+        self.xy, self.yaw = np.zeros(2), 0.0
         self.body_stale = False  # the robot body lags the pose (synced before a contact query needs it)
-        n = cfg.sensor_rays
-        self.ray_offsets = np.deg2rad(np.linspace(-cfg.sensor_fov_deg / 2, cfg.sensor_fov_deg / 2, n))
+        self.ray_offsets = np.deg2rad(np.linspace(-cfg.sensor_fov_deg / 2, cfg.sensor_fov_deg / 2, cfg.sensor_rays))
 
     def load(self, room: Room) -> None:
         """Rebuild the scene for a room (resetSimulation keeps no state between episodes)."""
         c, cfg = self.client, self.cfg
         c.resetSimulation()
         half, t = cfg.room_size_m / 2, WALL_THICKNESS_M
-        span = half + t
-        wall_half = [[span, t / 2, WALL_HEIGHT_M / 2]] * 2 + [[t / 2, span, WALL_HEIGHT_M / 2]] * 2
+        wall_half = [[half + t, t / 2, WALL_HEIGHT_M / 2]] * 2 + [[t / 2, half + t, WALL_HEIGHT_M / 2]] * 2
         wall_pos = [[0, half + t / 2, WALL_HEIGHT_M / 2], [0, -half - t / 2, WALL_HEIGHT_M / 2],
                     [half + t / 2, 0, WALL_HEIGHT_M / 2], [-half - t / 2, 0, WALL_HEIGHT_M / 2]]
-        walls = c.createCollisionShapeArray([pb.GEOM_BOX] * 4, halfExtents=wall_half,
-                                            collisionFramePositions=wall_pos)
+        walls = c.createCollisionShapeArray([pb.GEOM_BOX] * 4, halfExtents=wall_half, collisionFramePositions=wall_pos)
         self.static_ids = [c.createMultiBody(0, walls)]
-        if len(room.obstacles):
+        if n := len(room.obstacles):
             h = cfg.obstacle_size_m / 2
-            shape = c.createCollisionShapeArray(
-                [pb.GEOM_BOX] * len(room.obstacles), halfExtents=[[h, h, h]] * len(room.obstacles),
-                collisionFramePositions=[[x, y, h] for x, y in room.obstacles])
+            shape = c.createCollisionShapeArray([pb.GEOM_BOX] * n, halfExtents=[[h, h, h]] * n,
+                                                collisionFramePositions=[[x, y, h] for x, y in room.obstacles])
             self.static_ids.append(c.createMultiBody(0, shape))
         # what the robot can touch, as axis-aligned squares (centre x, y, half side): see clearance_m
         self.squares = [(float(x), float(y), cfg.obstacle_size_m / 2) for x, y in room.obstacles]
         self.squares.append((float(room.target[0]), float(room.target[1]), cfg.target_size_m / 2))
         self.clear = (0.0, 0.0, -1.0)  # (x, y, r): no contact is possible within r of (x, y); none known yet
         th = cfg.target_size_m / 2
-        self.target_id = c.createMultiBody(
-            0, c.createCollisionShape(pb.GEOM_BOX, halfExtents=[th, th, th]),
-            basePosition=[room.target[0], room.target[1], th])
+        self.target_id = c.createMultiBody(0, c.createCollisionShape(pb.GEOM_BOX, halfExtents=[th, th, th]),
+                                           basePosition=[room.target[0], room.target[1], th])
         self.robot_id = c.createMultiBody(
             0, c.createCollisionShape(pb.GEOM_CYLINDER, radius=ROBOT_HULL_RADIUS_M, height=ROBOT_HEIGHT_M))
         # The sensor sits inside the robot's hull (0.051 m < 0.058 m): in some poses Bullet reports
@@ -817,14 +768,12 @@ class World:
     def set_pose(self, xy: np.ndarray, yaw: float) -> None:
         """Teleport the robot (kinematic driving: motion is a sequence of checked poses); the body
         follows when a contact query needs it (rays ignore the robot)."""
-        self.xy = np.asarray(xy, dtype=float).copy()
-        self.yaw = float(yaw)
-        self.body_stale = True
+        self.xy, self.yaw, self.body_stale = np.asarray(xy, dtype=float).copy(), float(yaw), True
 
     def _sync_body(self) -> None:
         if self.body_stale:
             self.client.resetBasePositionAndOrientation(self.robot_id, [self.xy[0], self.xy[1], ROBOT_Z_M],
-                                                        _quat(self.yaw))
+                                                        (0.0, 0.0, math.sin(self.yaw / 2), math.cos(self.yaw / 2)))
             self.body_stale = False
 
     def clearance_m(self) -> float:
@@ -848,8 +797,7 @@ class World:
         if free > 0:
             return False
         self._sync_body()
-        c = self.client
-        return any(c.getClosestPoints(self.robot_id, b, 0.0) for b in (*self.static_ids, self.target_id))
+        return any(self.client.getClosestPoints(self.robot_id, b, 0.0) for b in (*self.static_ids, self.target_id))
 
     def contact_points(self) -> np.ndarray:
         """World (x, y) of every point where the robot touches something (on the touched body), (K, 2)."""
@@ -863,11 +811,9 @@ class World:
         r = self.cfg.sensor_range_m
         angles = self.yaw + self.ray_offsets
         origin = self.xy + SENSOR_OFFSET_M * np.array([math.cos(self.yaw), math.sin(self.yaw)])
-        start = np.empty((len(angles), 3))
-        start[:, 0], start[:, 1], start[:, 2] = origin[0], origin[1], RAY_HEIGHT_M
+        start = np.tile([origin[0], origin[1], RAY_HEIGHT_M], (len(angles), 1))
         end = start.copy()
-        end[:, 0] += r * np.cos(angles)
-        end[:, 1] += r * np.sin(angles)
+        end[:, :2] += r * np.stack([np.cos(angles), np.sin(angles)], axis=1)
         hits = self.client.rayTestBatch(start, end, collisionFilterMask=SCENE_GROUP)  # (arrays: no list copies)
         frac = np.fromiter((h[2] for h in hits), float, len(hits))
         ids = np.fromiter((h[0] for h in hits), np.int64, len(hits))
@@ -907,16 +853,10 @@ def _disk_offsets(radius_px: float) -> tuple[np.ndarray, np.ndarray]:
     return dr[keep], dc[keep]
 
 
-def _footprint(offsets: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
-    """Pixel offsets (centred) as a boolean structuring element for ndimage."""
-    r = int(np.abs(offsets[0]).max())
-    fp = np.zeros((2 * r + 1, 2 * r + 1), bool)
-    fp[offsets[0] + r, offsets[1] + r] = True
-    return fp
-
-
 CSPACE_DISK = _disk_offsets(ROBOT_RADIUS_M * PIXELS_PER_M)
-ROBOT_FOOTPRINT = _footprint(CSPACE_DISK)  # the robot's disk, for dilating the reachable set
+# The robot's disk as a centred boolean structuring element for ndimage, for dilating the reachable set:
+ROBOT_FOOTPRINT = np.zeros((2 * int(np.abs(CSPACE_DISK[0]).max()) + 1,) * 2, bool)
+ROBOT_FOOTPRINT[CSPACE_DISK[0] + len(ROBOT_FOOTPRINT) // 2, CSPACE_DISK[1] + len(ROBOT_FOOTPRINT) // 2] = True
 
 # Local-frame coordinates of the local map's pixel centres: forward (up) and right, metres.
 _LOCAL_IDX = np.arange(LOCAL_PX)
@@ -942,13 +882,6 @@ def local_to_world(xy: np.ndarray, yaw: float, fwd: Any, right: Any) -> np.ndarr
     return np.stack([xy[0] + fwd * cy + right * sy, xy[1] + fwd * sy - right * cy], axis=-1)
 
 
-def world_to_local(xy: np.ndarray, yaw: float, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(forward, right) metres of world points (..., 2) seen from a pose: local_to_world's inverse."""
-    d = pts - xy
-    cy, sy = math.cos(yaw), math.sin(yaw)
-    return d[..., 0] * cy + d[..., 1] * sy, d[..., 0] * sy - d[..., 1] * cy
-
-
 def line_pixels(sr: int, sc: int, gr: np.ndarray, gc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The pixels of the straight line from (sr, sc) to each end (G,): Bresenham's, as skimage.draw.line
     draws them, in closed form for all ends at once: (rows, cols), (G, L), a shorter line's last pixel
@@ -966,19 +899,17 @@ def line_pixels(sr: int, sc: int, gr: np.ndarray, gc: np.ndarray) -> tuple[np.nd
 def octile_distance(size: int, start: tuple[int, int]) -> np.ndarray:
     """8-connected path length (px) from `start` to every pixel of an empty size x size window: the
     closed form of plan_costs' field with no obstacle (equal to it up to float rounding)."""
-    dr = np.abs(np.arange(size) - start[0])[:, None]
-    dc = np.abs(np.arange(size) - start[1])[None, :]
+    dr, dc = np.abs(np.arange(size) - start[0])[:, None], np.abs(np.arange(size) - start[1])[None, :]
     lo, hi = np.minimum(dr, dc), np.maximum(dr, dc)
     return (hi - lo) + math.sqrt(2) * lo
 
 
-# The planner, as specified: scikit-image's MCP_Geometric(costs, fully_connected=True) over the robot's
-# planning window, costs 1 on free pixels and inf on the configuration space (a step costs its offset's
-# length x 0.5 x (cost left + cost entered): 1 or sqrt 2), find_costs() from the robot's pixel for the
-# shortest-path channel and traceback() for a goal's path; a tie keeps the first parent its heap found.
-# Maps and its Plan call the compiled kernels at the end of this half (plan_costs, plan_distances,
-# plan_path, PlanSearch; dilate for ndimage's binary_dilation), which equal them bit for bit
-# (tests/test_planner.py).
+# The planner, as specified: scikit-image's MCP_Geometric(costs, fully_connected=True) over the robot's planning
+# window, costs 1 on free pixels and inf on the configuration space (a step costs its offset's length x 0.5 x (cost
+# left + cost entered): 1 or sqrt 2), find_costs() from the robot's pixel for the shortest-path channel and
+# traceback() for a goal's path; a tie keeps the first parent its heap found. Maps and its Plan call the compiled
+# kernels at the end of this half (plan_costs, plan_distances, plan_path, PlanSearch; dilate for ndimage's
+# binary_dilation), which equal them bit for bit (tests/test_planner.py).
 
 
 class Maps:
@@ -990,28 +921,23 @@ class Maps:
         self.extent_m = half + MAP_MARGIN_M
         self.n = int(math.ceil(2 * self.extent_m * PIXELS_PER_M))
         centres = -self.extent_m + (np.arange(self.n) + 0.5) / PIXELS_PER_M
-        self.col_x = centres  # x of each column's pixel centres
-        self.row_y = -centres  # y of each row's pixel centres (row 0 is the top, +y)
+        self.col_x, self.row_y = centres, -centres  # x of each column's pixel centres, y of each row's (row 0: top, +y)
         inside = np.abs(centres) < half
         self.room = inside[:, None] & inside[None, :]  # G: the room's interior pixels
         self.room_px = int(self.room.sum())
         first, last = int(np.argmax(inside)), int(len(inside) - 1 - np.argmax(inside[::-1]))
         self.room_span = (first, last + 1)  # rows (and cols) of G: the room is a centred square
-        self.seg = np.zeros((self.n, self.n), np.uint8)
-        self.cspace = np.zeros((self.n, self.n), bool)
-        self.vfm = np.zeros((self.n, self.n), np.uint16)
-        self.seen_action = np.zeros((self.n, self.n), bool)
-        self._box = [self.n, 0, self.n, 0]  # bounding box of seen_action: r0, r1, c0, c1
+        self.seg, self.vfm = np.zeros((self.n, self.n), np.uint8), np.zeros((self.n, self.n), np.uint16)
+        self.cspace, self.seen_action = np.zeros((self.n, self.n), bool), np.zeros((self.n, self.n), bool)
         self.plan = Plan(self, (0, 0), np.zeros((1, 1), bool), (0, 0), np.zeros((1, 1)), np.ones((1, 1), bool))
-        self.scans = 0
+        self.reset()
 
     def reset(self) -> None:
         """Forget everything: a new episode starts with no map."""
         self.seg.fill(UNKNOWN)
-        self.cspace.fill(False)
-        self.vfm.fill(0)
-        self.seen_action.fill(False)
-        self._box = [self.n, 0, self.n, 0]
+        for a in (self.cspace, self.vfm, self.seen_action):
+            a.fill(0)
+        self._box = [self.n, 0, self.n, 0]  # bounding box of seen_action: r0, r1, c0, c1
         self.scans = 0
 
     def to_grid(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -1031,13 +957,11 @@ class Maps:
     def integrate_scan(self, dist: np.ndarray, what: np.ndarray, angles: np.ndarray,
                        origin: np.ndarray, yaw: float) -> None:
         """Mark one scan: floor up to each ray's hit, hit pixels by class (`what`: HIT_*); only the touched window."""
-        cfg = self.cfg
         self.scans += 1
-        half_fov = math.radians(cfg.sensor_fov_deg) / 2
+        half_fov = math.radians(self.cfg.sensor_fov_deg) / 2
         step = 2 * half_fov / (len(dist) - 1)
         r0, r1, c0, c1 = self.sector_window(origin, yaw, half_fov + step / 2, float(dist.max()))
-        dy = self.row_y[r0:r1, None] - origin[1]
-        dx = self.col_x[None, c0:c1] - origin[0]
+        dy, dx = self.row_y[r0:r1, None] - origin[1], self.col_x[None, c0:c1] - origin[0]
         rho = np.hypot(dx, dy)
         bearing = wrap_angle(np.arctan2(dy, dx) - yaw)
         ray = clamp(np.rint((bearing + half_fov) / step).astype(np.int64), 0, len(dist) - 1)
@@ -1063,10 +987,9 @@ class Maps:
         self._box = [min(b[0], r0), max(b[1], r1), min(b[2], c0), max(b[3], c1)]
 
     def sector_window(self, origin: np.ndarray, yaw: float, half: float, radius: float) -> tuple[int, int, int, int]:
-        """Rows r0:r1, cols c0:c1 holding every pixel centre of a circular sector (apex `origin`, axis
-        `yaw`, half-angle `half`, `radius`), with 2 px to spare: the bounding box of its apex, the ends
-        of its arc and the arc's extreme points (a pixel outside is outside the sector, whatever the
-        rounding of its bearing)."""
+        """Rows r0:r1, cols c0:c1 holding every pixel centre of a circular sector (apex `origin`, axis `yaw`,
+        half-angle `half`, `radius`), with 2 px to spare: the bounding box of its apex, the ends of its arc and the
+        arc's extreme points (a pixel outside is outside the sector, whatever the rounding of its bearing)."""
         axes = [k * math.pi / 2 for k in range(4) if abs(wrap_angle(k * math.pi / 2 - yaw)) <= half]
         rims = [yaw - half, yaw + half, *axes]
         xs = [float(origin[0])] + [float(origin[0]) + radius * math.cos(a) for a in rims]
@@ -1079,8 +1002,7 @@ class Maps:
     def _stamp_cspace(self, rows: np.ndarray, cols: np.ndarray) -> None:
         """Dilate only the newly seen obstacle pixels by the robot radius (no whole-map dilation)."""
         dr, dc = CSPACE_DISK
-        rr = clamp(rows[:, None] + dr[None, :], 0, self.n - 1)
-        cc = clamp(cols[:, None] + dc[None, :], 0, self.n - 1)
+        rr, cc = clamp(rows[:, None] + dr[None, :], 0, self.n - 1), clamp(cols[:, None] + dc[None, :], 0, self.n - 1)
         self.cspace[rr, cc] = True
 
     def end_action(self) -> tuple[int, np.ndarray]:
@@ -1095,8 +1017,7 @@ class Maps:
         vfm[seen] = np.minimum(before.astype(np.int64) + 1, np.iinfo(np.uint16).max).astype(np.uint16)
         self.seen_action[win] = False
         self._box = [self.n, 0, self.n, 0]
-        new = int((before == 0).sum())
-        return new, before[before > 0] + 1
+        return int((before == 0).sum()), before[before > 0] + 1
 
     def mark_contact(self, points: np.ndarray) -> None:
         """A bump is perceived: the touched points become known obstacle in the overhead map and the
@@ -1110,8 +1031,7 @@ class Maps:
 
     def blocked_at(self, xy: np.ndarray) -> bool:
         """True when a point lies in the configuration space (the robot there would be too close)."""
-        row, col = self.to_px(xy)
-        return bool(self.cspace[row, col])
+        return bool(self.cspace[self.to_px(xy)])
 
     def escape_disk(self, row: int, col: int) -> tuple[np.ndarray, np.ndarray]:
         """Pixels of the robot's disk around (row, col) that are no closer to a known obstacle than
@@ -1121,14 +1041,11 @@ class Maps:
         r0, c0 = max(row - reach, 0), max(col - reach, 0)
         win = self.seg[r0:row + reach + 1, c0:col + reach + 1]
         orow, ocol = np.nonzero((win == OBSTACLE) | (win == TARGET))
-        rr = clamp(row + dr, 0, self.n - 1)
-        cc = clamp(col + dc, 0, self.n - 1)
+        rr, cc = clamp(row + dr, 0, self.n - 1), clamp(col + dc, 0, self.n - 1)
         if orow.size == 0:
             return rr, cc
         d2 = (rr[:, None] - orow[None, :] - r0) ** 2 + (cc[:, None] - ocol[None, :] - c0) ** 2
-        clearance = d2.min(axis=1)
-        own = ((row - orow - r0) ** 2 + (col - ocol - c0) ** 2).min()
-        keep = clearance >= own
+        keep = d2.min(axis=1) >= ((row - orow - r0) ** 2 + (col - ocol - c0) ** 2).min()
         return rr[keep], cc[keep]
 
     def passable(self, xy: np.ndarray, r0: int, r1: int, c0: int, c1: int) -> tuple[np.ndarray, tuple[int, int]]:
@@ -1144,13 +1061,11 @@ class Maps:
         return blocked, (row - r0, col - c0)
 
     def plan_from(self, xy: np.ndarray, goals: bool = True) -> "Plan":
-        """Shortest-path costs from the robot over a window that holds every reachable goal: the Plan
-        the step's state, mask and command read. goals: the actions name goal pixels (spatial), so
-        which of them the robot can reach is worked out too."""
+        """Shortest-path costs from the robot over a window holding every reachable goal: the Plan the step's state,
+        mask and command read (goals: spatial actions name goal pixels, so which are reachable is found too)."""
         row, col = (int(v) for v in self.to_px(xy))
         size = 2 * PLAN_HALF_PX + 1
-        r0 = min(max(row - PLAN_HALF_PX, 0), self.n - size)
-        c0 = min(max(col - PLAN_HALF_PX, 0), self.n - size)
+        r0, c0 = (min(max(v - PLAN_HALF_PX, 0), self.n - size) for v in (row, col))
         blocked, start = self.passable(xy, r0, r0 + size, c0, c0 + size)
         if not blocked.any():  # nothing known blocks: every straight line is clear, no search needed
             self.plan = Plan(self, (r0, c0), blocked, start, octile_distance(size, start), PLAN_ALL_REACHABLE)
@@ -1162,13 +1077,9 @@ class Maps:
         self.plan = Plan(self, (r0, c0), blocked, start, costs, reach)
         return self.plan
 
-    def local_indices(self, xy: np.ndarray, yaw: float) -> tuple[np.ndarray, np.ndarray]:
-        """Global (row, col) under every local-map pixel, rotated so the heading points up."""
-        return self.to_px(local_to_world(xy, yaw, LOCAL_FWD_M, LOCAL_RIGHT_M))
-
     def local_state(self, xy: np.ndarray, yaw: float) -> "LocalState":
         """The robot-centred, heading-up 128x128 crops, compactly: overhead codes, VFM, distance."""
-        rows, cols = self.local_indices(xy, yaw)
+        rows, cols = self.to_px(local_to_world(xy, yaw, LOCAL_FWD_M, LOCAL_RIGHT_M))
         overhead = self.seg[rows, cols]
         overhead[LOCAL_ROBOT_BOX] = ROBOT_CODE
         plan = self.plan
@@ -1189,17 +1100,14 @@ class Plan:
                  costs: np.ndarray, reach: np.ndarray):
         self.maps, self.window, self.blocked, self.start = maps, window, blocked, start
         self.costs, self.reach = costs, reach
-        self._search_state: PlanSearch | None = None  # the paths' search, started when one is asked
         self._finite: np.ndarray | None = None  # pixels with a path (nearest_finite, made when first needed)
         self._paths: dict[tuple[int, int], np.ndarray] = {}  # _corners of this plan
 
     def lines_clear(self, goals_xy: np.ndarray) -> np.ndarray:
         """For goals (G, 2): True where path_to drives straight there (no blocked pixel on the line of
         pixels from the robot's to the goal's: line_pixels, the one rule both use)."""
-        r0, c0 = self.window
-        gr, gc = self.maps.to_px(goals_xy)
-        rows, cols = line_pixels(*self.start, gr - r0, gc - c0)
-        return ~self.blocked[rows, cols].any(axis=1)
+        gr, gc = (v - o for v, o in zip(self.maps.to_px(goals_xy), self.window))
+        return ~self.blocked[line_pixels(*self.start, gr, gc)].any(axis=1)
 
     def short_plans(self, xy: np.ndarray, yaw: float, goals: np.ndarray,
                     shorter_than_m: float = math.inf) -> tuple[np.ndarray, list[list[tuple[float, float]]]]:
@@ -1210,8 +1118,7 @@ class Plan:
         centres, so the truncated one is shorter by at most two half-diagonals and a robot radius; and it
         is no shorter than the line from the robot to its end, less the truncation)."""
         r0, c0 = self.window
-        gr, gc = self.maps.to_px(goals)
-        gr, gc = gr - r0, gc - c0
+        gr, gc = (v - o for v, o in zip(self.maps.to_px(goals), (r0, c0)))
         reach = np.isfinite(self.costs[gr, gc])
         er, ec = gr.copy(), gc.copy()
         if not reach.all():
@@ -1223,16 +1130,14 @@ class Plan:
         planned = at_least_m < shorter_than_m
         travel, legs = np.full(len(goals), math.inf), []
         if planned.any():  # (one search as far as the farthest)
-            self._search().take(np.stack([er[planned], ec[planned]], axis=1))
+            self._search.take(np.stack([er[planned], ec[planned]], axis=1))
         for n, (g, end) in enumerate(zip(goals, zip(er.tolist(), ec.tolist()))):
-            if not planned[n]:
-                legs.append([])
-                continue
-            pts = self._corners(end)
-            last = g if reach[n] else pts[-1]
-            short_by = float(np.hypot(*(last - g)))
-            waypoints = truncate_path(xy, [*pts[:-1], last], max(ROBOT_RADIUS_M - short_by, 0.0))
-            travel[n], leg = planned_turns(xy, yaw, waypoints, g if not waypoints else None)
+            leg = []
+            if planned[n]:
+                pts = self._corners(end)
+                last = g if reach[n] else pts[-1]
+                wps = truncate_path(xy, [*pts[:-1], last], max(ROBOT_RADIUS_M - float(np.hypot(*(last - g))), 0.0))
+                travel[n], leg = planned_turns(xy, yaw, wps, g if not wps else None)
             legs.append(leg)
         return travel, legs
 
@@ -1240,7 +1145,7 @@ class Plan:
         """World points of the shortest path's turns to a planning pixel, its end included (kept per
         plan: the idle mask asks for the same ends many times)."""
         if end not in self._paths:
-            path = self._search().path(end)  # (K, 2), from the start to `end`
+            path = self._search.path(end)  # (K, 2), from the start to `end`
             if len(path) > 2:
                 turn = np.any(np.diff(path[1:], axis=0) != np.diff(path[:-1], axis=0), axis=1)
                 path = np.vstack([path[1:-1][turn], path[-1:]])
@@ -1250,11 +1155,10 @@ class Plan:
             self._paths[end] = self.maps.to_world(path[:, 0] + r0, path[:, 1] + c0)
         return self._paths[end]
 
+    @functools.cached_property
     def _search(self) -> PlanSearch:
         """The paths' search of this plan, started when first asked."""
-        if self._search_state is None:
-            self._search_state = PlanSearch(self.blocked, self.start)
-        return self._search_state
+        return PlanSearch(self.blocked, self.start)
 
     def nearest_finite(self, gr: np.ndarray, gc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """For planning pixels (G,): the pixel with a path nearest to each, the first in row-major order
@@ -1272,19 +1176,15 @@ class Plan:
     def path_to(self, goal_xy: np.ndarray) -> tuple[list[np.ndarray], float]:
         """Waypoints to the goal (straight if clear, else the 8-connected shortest path) and the
         distance from the path's end to the goal (non-zero when the goal itself is unreachable)."""
-        r0, c0 = self.window
-        gr, gc = (int(v) for v in self.maps.to_px(goal_xy))
-        gr, gc = gr - r0, gc - c0
+        gr, gc = (int(v) - o for v, o in zip(self.maps.to_px(goal_xy), self.window))
         size = self.blocked.shape[0]
         if not (0 <= gr < size and 0 <= gc < size):
             raise ValueError("goal outside the planning window")
-        lr, lc = line_pixels(*self.start, np.array([gr]), np.array([gc]))
-        if not self.blocked[lr, lc].any():
+        if not self.blocked[line_pixels(*self.start, np.array([gr]), np.array([gc]))].any():
             return [np.asarray(goal_xy, float)], 0.0
         end = (gr, gc)
-        if not np.isfinite(self.costs[gr, gc]):
-            er, ec = self.nearest_finite(np.array([gr]), np.array([gc]))
-            end = (int(er[0]), int(ec[0]))
+        if not np.isfinite(self.costs[end]):
+            end = tuple(int(v[0]) for v in self.nearest_finite(np.array([gr]), np.array([gc])))
         pts = self._corners(end).copy()
         end_xy = pts[-1] if end != (gr, gc) else np.asarray(goal_xy, float)
         pts[-1] = end_xy
@@ -1341,9 +1241,8 @@ LOCAL_NO_OP = ((np.hypot(LOCAL_FWD_M, LOCAL_RIGHT_M) < ROBOT_RADIUS_M + NO_MOVE_
 
 
 def valid_actions(overhead: np.ndarray, reachable: np.ndarray) -> np.ndarray:
-    """Spatial actions allowed in a state: pixels not on a known obstacle, wall or target, that the
-    planner can reach (a pixel sealed off behind known obstacles would leave the robot where it is),
-    and that command something (LOCAL_NO_OP)."""
+    """Spatial actions allowed in a state: pixels not on a known obstacle, wall or target, that the planner can reach
+    (one sealed off behind known obstacles leaves the robot where it is) and that command something (LOCAL_NO_OP)."""
     return (overhead != OBSTACLE) & (overhead != TARGET) & reachable & ~LOCAL_NO_OP
 
 
@@ -1351,15 +1250,13 @@ STEER_CHECK_M = 0.01  # a steering command's straight drive is checked against t
 
 
 def steering_free(maps: "Maps", xy: np.ndarray, yaw: float, directions: int, length_m: float) -> np.ndarray:
-    """Steering headings whose straight drive of `length_m` stays out of the known configuration
-    space (a drive into it bumps a known obstacle: -collision_penalty, and at a wall two such commands
-    in turn were a loop)."""
+    """Steering headings whose straight drive of `length_m` stays out of the known configuration space (a drive into
+    it bumps a known obstacle: -collision_penalty, and at a wall two such commands in turn were a loop)."""
     headings = yaw + 2 * np.pi * np.arange(directions) / directions
     checks = math.ceil(length_m / STEER_CHECK_M)
     along = np.arange(1, checks + 1) * (length_m / checks)  # metres ahead of each check
     pts = xy + along[None, :, None] * np.stack([np.cos(headings), np.sin(headings)], -1)[:, None, :]
-    rows, cols = maps.to_px(pts)
-    return ~maps.cspace[rows, cols].any(axis=1)
+    return ~maps.cspace[maps.to_px(pts)].any(axis=1)
 
 
 def plan_command(maps: "Maps", xy: np.ndarray, yaw: float, action: int,
@@ -1373,11 +1270,6 @@ def plan_command(maps: "Maps", xy: np.ndarray, yaw: float, action: int,
     path, short_by = maps.plan.path_to(goal)
     waypoints = truncate_path(xy, path, max(ROBOT_RADIUS_M - short_by, 0.0))
     return waypoints, (goal if not waypoints else None)
-
-
-def turn_angle(start: float, target: float) -> float:
-    """The signed turn (radians, the shorter way) from one heading to another, as the robot turns."""
-    return wrap_angle(target - start)
 
 
 def step_reward(cfg: Config, motion: Motion, new_px: int, reseen_counts: np.ndarray, room_px: int,
@@ -1519,7 +1411,7 @@ def planned_turns(xy: np.ndarray, yaw: float, waypoints: list[np.ndarray],
         d = p - here
         if np.hypot(*d) < 1e-9:
             continue
-        delta = turn_angle(heading, math.atan2(d[1], d[0]) - yaw)
+        delta = wrap_angle(math.atan2(d[1], d[0]) - yaw - heading)  # the signed turn, the shorter way
         turns.append((heading, delta))
         heading += delta
         if drive:
@@ -1620,11 +1512,10 @@ def unseen_near(maps: "Maps", xy: np.ndarray, yaw: float, cfg: Config, moved: bo
     win = (slice(r0, row + reach + 1), slice(c0, col + reach + 1))
     rows, cols = np.nonzero(maps.room[win] & (maps.vfm[win] == 0))
     solid = (maps.seg[win] == OBSTACLE) | (maps.seg[win] == TARGET)
-    known = dilate(solid, SQUARE_WIDTHS)
     d = maps.to_world(rows + r0, cols + c0) - xy
     rho = np.hypot(d[:, 0], d[:, 1])
     k = (rho / VIEW_RHO_STEP_M).astype(np.int64)
-    by_hit = known[rows, cols]
+    by_hit = dilate(solid, SQUARE_WIDTHS)[rows, cols]
     half = np.where(k < len(vis), vis[np.minimum(k, len(vis) - 1)], -1.0)
     half = np.where(by_hit & (k < len(hit)), np.maximum(half, hit[np.minimum(k, len(hit) - 1)]), half)
     keep = (half >= 0) | (rho <= reach_m)
@@ -1637,11 +1528,10 @@ def unseen_near(maps: "Maps", xy: np.ndarray, yaw: float, cfg: Config, moved: bo
 
 
 def reveal_bounds(u: Unseen, deltas: np.ndarray, travels: np.ndarray, cfg: Config) -> np.ndarray:
-    """For commands that turn on the spot by `deltas` (signed radians) and then drive `travels`
-    (< STUCK_MOVE_M) straight on: how many Unseen pixels their scans could mark, at most. The turn's
-    scans see what some heading it passes sees; the final scan, from up to `travel` further on, can add
-    a crescent beyond the range (points a shifted sector holds that the unshifted one does not lie
-    beyond its arc)."""
+    """For commands that turn on the spot by `deltas` (signed radians) and then drive `travels` (< STUCK_MOVE_M)
+    straight on: how many Unseen pixels their scans could mark, at most. The turn's scans see what some heading it
+    passes sees; the final scan, from up to `travel` further on, can add a crescent beyond the range (points a
+    shifted sector holds that the unshifted one does not lie beyond its arc)."""
     inside, never = np.abs(u.alpha) <= u.half, u.half < 0  # (never: only a drive's final scan reaches them)
     first_left = np.where(inside, 0.0, np.where(never, np.inf, (u.alpha - u.half) % (2 * math.pi)))
     first_right = np.where(inside, 0.0, np.where(never, np.inf, (-u.alpha - u.half) % (2 * math.pi)))
@@ -1673,10 +1563,9 @@ def reveal_bound(u: Unseen, turns: list[tuple[float, float]]) -> int:
 
 
 class IdleMask:
-    """The idle commands of one episode (README Deviations 23) off the valid ones: those the plan says
-    are idle (idle_pixels; a heading with no free drive, for steering), and those that were idle
-    before from the very pose with the same plan (the world is fixed). Where every valid action is
-    idle they are all kept, and counted (fallbacks)."""
+    """The idle commands of one episode (README Deviations 23) off the valid ones: those the plan says are idle
+    (idle_pixels; a heading with no free drive, for steering), and those that were idle before from the very pose with
+    the same plan (the world is fixed). If every valid action is idle, all are kept, and counted (fallbacks)."""
 
     def __init__(self) -> None:
         self.seen: dict[tuple[float, float, float], dict[int, bytes]] = {}  # pose -> idle command -> its plan
@@ -1715,7 +1604,7 @@ class IdleMask:
         # No full drive is free: keep the headings that can still move STUCK_MOVE_M (checked a step
         # beyond it) before the configuration space, and those whose turn could reveal enough.
         moving = steering_free(maps, xy, yaw, n, STUCK_MOVE_M + STEER_CHECK_M)
-        turns = np.array([turn_angle(0.0, 2 * math.pi * a / n) for a in range(n)])
+        turns = np.array([wrap_angle(2 * math.pi * a / n) for a in range(n)])
         revealing = reveal_bounds(unseen_near(maps, xy, yaw, cfg), turns, np.zeros(n), cfg) >= IDLE_NEW_PX
         keep = moving | revealing
         keep &= ~self.seen_idle(maps, xy, yaw, keep, cfg)
@@ -1746,8 +1635,7 @@ def idle_pixels(maps: "Maps", xy: np.ndarray, yaw: float, valid: np.ndarray, cfg
             else:
                 turn[k] = leg[0][1] if leg else 0.0
     still = travel < STUCK_MOVE_M - 1e-6
-    quiet = still.copy()
-    single = still.copy()
+    quiet, single = still.copy(), still.copy()
     single[list(legs)] = False
     if single.any():
         quiet[single] = reveal_bounds(unseen_near(maps, xy, yaw, cfg), turn[single], travel[single], cfg) < IDLE_NEW_PX
@@ -1761,8 +1649,7 @@ def idle_pixels(maps: "Maps", xy: np.ndarray, yaw: float, valid: np.ndarray, cfg
 
 
 def pose_key(xy: np.ndarray, yaw: float) -> tuple[float, float, float]:
-    """A pose to POSE_KEY_DIGITS, the heading in [0, 2 pi) (a turn there and back lands within float
-    rounding of it)."""
+    """A pose to POSE_KEY_DIGITS, heading in [0, 2 pi) (a turn there and back lands within float rounding of it)."""
     return tuple(round(float(v), POSE_KEY_DIGITS) for v in (*xy, yaw % (2 * math.pi)))  # type: ignore[return-value]
 
 
@@ -1773,15 +1660,13 @@ def pose_key(xy: np.ndarray, yaw: float) -> tuple[float, float, float]:
 # observe) as a gymnasium env (vfm/Explore-v0), and each episode's record when it ends.
 # Skip on a first read: Drive's contact and back-off details.
 
-
 ENV_ID = "vfm/Explore-v0"  # gym.make(ENV_ID, method=..., config=..., overrides=..., render_mode=...)
 RENDER_FPS = 8  # rgb_array frames per second (the GIFs show a frame for 120 ms)
 
 
 class Drive:
-    """One command's motion in an env's world: turn on the spot to face each waypoint, then drive to
-    it, in checked increments, scanning on the way (env.scan); it stops at a contact (backing off a
-    bump) or when the target is seen."""
+    """One command's motion in an env's world: turn on the spot to face each waypoint, then drive to it, in checked
+    increments, scanning on the way (env.scan); stops at a contact (backing off a bump) or when the target is seen."""
 
     def __init__(self, env: "VfmEnv"):
         self.env, self.world, self.maps, self.cfg = env, env.world, env.maps, env.cfg
@@ -1796,8 +1681,7 @@ class Drive:
             if not self._turn_to(math.atan2(delta[1], delta[0]), m) or not self._drive_to(wp, m):
                 break
         else:
-            if face is not None and np.hypot(*(face - self.world.xy)) > 1e-9:
-                d = face - self.world.xy
+            if face is not None and np.hypot(*(d := face - self.world.xy)) > 1e-9:
                 self._turn_to(math.atan2(d[1], d[0]), m)
         if not m.found and not m.scanned_here:
             m.found = self.env.scan()  # every action ends with a scan
@@ -1806,7 +1690,7 @@ class Drive:
     def _turn_to(self, target_yaw: float, m: Motion) -> bool:
         """Turn on the spot in checked increments; False when it collided or found the target."""
         xy, start = self.world.xy, self.world.yaw
-        delta = turn_angle(start, target_yaw)
+        delta = wrap_angle(target_yaw - start)  # the shorter way, as the robot turns
         n = int(math.ceil(abs(math.degrees(delta)) / TURN_STEP_DEG))
         poses = [(xy, start + delta * k / n) for k in range(1, n + 1)]
         return self._advance(poses, math.degrees(abs(delta) / n) if n else 0.0, m, away=None)
@@ -1819,12 +1703,10 @@ class Drive:
         poses = [(start + (goal - start) * k / n, yaw) for k in range(1, n + 1)]
         return self._advance(poses, length / n, m, away=start - goal)
 
-    def _advance(self, poses: list[tuple[np.ndarray, float]], step: float, m: Motion,
-                 away: np.ndarray | None) -> bool:
-        """Move through poses, each `step` (degrees when turning, `away` None; metres when driving)
-        past the last, checking every one for contact and scanning before the travel since the last
-        scan exceeds its spacing. A bump while driving is perceived and backed off from (`away`).
-        False when it collided or found the target."""
+    def _advance(self, poses: list[tuple[np.ndarray, float]], step: float, m: Motion, away: np.ndarray | None) -> bool:
+        """Move through poses, each `step` (degrees when turning, `away` None; metres when driving) past the last,
+        checking every one for contact and scanning before the travel since the last scan exceeds its spacing. A bump
+        while driving is perceived and backed off from (`away`). False when it collided or found the target."""
         turning = away is None
         for xy, yaw in poses:
             prev_xy, prev_yaw = self.world.xy.copy(), self.world.yaw
@@ -1883,27 +1765,22 @@ class VfmEnv(gym.Env):
         self.render_mode = render_mode
         self._renderer: Any = None  # a Renderer of the current room, made on the first render()
         self.cfg = validate_config(cfg or Config())
-        self.world = World(self.cfg)
-        self.maps = Maps(self.cfg)
+        self.world, self.maps = World(self.cfg), Maps(self.cfg)
         top = float(np.iinfo(np.uint16).max)  # the largest value of any channel (a VFM count)
         self.observation_space = gym.spaces.Box(0.0, top, (self.cfg.channels, LOCAL_PX, LOCAL_PX), np.float32)
         self.action_space = gym.spaces.Discrete(self.cfg.n_actions)
-        self.base_seed = 0
-        self.episode = -1
+        self.base_seed, self.episode = 0, -1
         self.room: Room | None = None
         self.on_scan: Callable[["VfmEnv"], None] | None = None  # called after every scan (rendering)
         self._reset_state()
 
     def _reset_state(self) -> None:
-        self.commands = 0
-        self.distance_m = 0.0
-        self.stuck_now = 0  # consecutive commands so far that went nowhere
-        self.stuck_streak = 0  # the longest such run this episode
+        self.commands, self.distance_m = 0, 0.0
+        self.stuck_now = self.stuck_streak = 0  # consecutive commands so far that went nowhere, the longest such run
         self.barren_now = self.barren_streak = 0  # consecutive barren commands (BARREN_NEW_PX), the longest run
         self.idle = IdleMask()
         self._mask: np.ndarray | None = None  # action_mask() of the current state
-        self.found = False
-        self.done = False
+        self.found = self.done = False
         self.state: LocalState | None = None
         self.trail: list[np.ndarray] = []
 
@@ -2012,7 +1889,6 @@ class VfmEnv(gym.Env):
         self.state = self.maps.local_state(self.world.xy, self.world.yaw)
         self._mask = None
 
-
     def record(self) -> dict[str, Any]:
         """This episode's metrics so far, as one episodes.jsonl record."""
         m = episode_metrics(self.maps.vfm[self.maps.room], self.commands, self.distance_m)
@@ -2064,13 +1940,6 @@ def random_policy(env: VfmEnv, rng: np.random.Generator) -> int:
     return int(rng.choice(valid)) if valid.size else int(rng.integers(env.cfg.n_actions))
 
 
-def greedy_action(q: np.ndarray, rng: np.random.Generator) -> int:
-    """argmax of Q-values, exact ties broken uniformly from the episode's policy stream (a plain
-    argmax sends a constant Q-map to pixel 0, 0.5 m forward-left, every time)."""
-    best = np.flatnonzero(q == q.max())
-    return int(best[0]) if best.size == 1 else int(rng.choice(best))
-
-
 class QPolicy:
     """Epsilon-greedy over a Q-network, restricted to valid actions; keeps the last Q-map."""
 
@@ -2088,7 +1957,10 @@ class QPolicy:
             q = q_values(self.net, env.observation()[None], self.cfg, self.device)[0]
             q = q.masked_fill(~torch.from_numpy(env.action_mask().copy()).to(q.device), -torch.inf)
             self.last_q = q.cpu().numpy()
-            action = greedy_action(self.last_q, rng)
+            # argmax, exact ties broken uniformly from the episode's policy stream (a plain argmax sends a constant
+            # Q-map to pixel 0, 0.5 m forward-left, every time)
+            best = np.flatnonzero(self.last_q == self.last_q.max())
+            action = int(best[0]) if best.size == 1 else int(rng.choice(best))
         self.last_action = action
         return action
 
@@ -2111,18 +1983,9 @@ class FrontierPolicy:
 
     def frontier(self, maps: Maps) -> np.ndarray:
         """Frontier pixels worth visiting: floor with an unknown 4-neighbour inside the room."""
-        unknown = (maps.seg == UNKNOWN) & maps.room
-        near = np.zeros_like(unknown)
-        near[1:] |= unknown[:-1]
-        near[:-1] |= unknown[1:]
-        near[:, 1:] |= unknown[:, :-1]
-        near[:, :-1] |= unknown[:, 1:]
-        front = (maps.seg == FLOOR) & maps.room & near
-        labels, n = ndimage.label(front, structure=np.ones((3, 3), bool))
-        if n == 0:
-            return front
-        sizes = np.bincount(labels.ravel())
-        keep = sizes >= FRONTIER_MIN_PX
+        near = ndimage.binary_dilation((maps.seg == UNKNOWN) & maps.room, ndimage.generate_binary_structure(2, 1))
+        labels, _ = ndimage.label((maps.seg == FLOOR) & maps.room & near, structure=np.ones((3, 3), bool))
+        keep = np.bincount(labels.ravel()) >= FRONTIER_MIN_PX
         keep[0] = False
         return keep[labels]
 
@@ -2139,8 +2002,7 @@ class FrontierPolicy:
             dr, dc = _disk_offsets(FRONTIER_BLACKLIST_PX)
             self.blocked[clamp(r + dr, 0, maps.n - 1), clamp(c + dc, 0, maps.n - 1)] = True
         self._explored = explored
-        front = self.frontier(maps) & ~self.blocked
-        fr, fc = np.nonzero(front)
+        fr, fc = np.nonzero(self.frontier(maps) & ~self.blocked)
         xy = maps.to_world(fr, fc)
         far = np.hypot(xy[:, 0] - env.world.xy[0], xy[:, 1] - env.world.xy[1]) >= FRONTIER_MIN_GOAL_M
         fr, fc = fr[far], fc[far]
@@ -2169,13 +2031,13 @@ class FrontierPolicy:
             return None
         k = int(np.argmin(reached))
         path = plan_path(via, int(ends[k, 0]), int(ends[k, 1]))
-        goal = (int(ends[k, 0] + r0), int(ends[k, 1] + c0))
-        return goal, maps.to_world(path[:, 0] + r0, path[:, 1] + c0)
+        return (int(ends[k, 0] + r0), int(ends[k, 1] + c0)), maps.to_world(path[:, 0] + r0, path[:, 1] + c0)
 
     @staticmethod
     def _local_action(env: VfmEnv, path_xy: np.ndarray) -> int:
         """The farthest point of the path that the local action map still holds, as an action."""
-        fwd, right = world_to_local(env.world.xy, env.world.yaw, path_xy)
+        d, cy, sy = path_xy - env.world.xy, math.cos(env.world.yaw), math.sin(env.world.yaw)
+        fwd, right = d[..., 0] * cy + d[..., 1] * sy, d[..., 0] * sy - d[..., 1] * cy  # local_to_world's inverse
         i = LOCAL_CENTRE_PX - np.rint(fwd * PIXELS_PER_M).astype(int)
         j = LOCAL_CENTRE_PX + np.rint(right * PIXELS_PER_M).astype(int)
         inside = (i >= 0) & (i < LOCAL_PX) & (j >= 0) & (j < LOCAL_PX)
@@ -2240,21 +2102,16 @@ class QNet(nn.Module):
     """ResNet-18 backbone (no BN, no conv biases; stem stride 2 + max-pool, stages stride 1) with
     a 1x1-conv head giving a 128x128 Q-map, or global pooling + linear for steering commands."""
 
-    def __init__(self, in_channels: int, n_actions: int, width: int = 64, head_leak: float = 0.0,
-                 spatial: bool = True):
+    def __init__(self, in_channels: int, n_actions: int, width: int = 64, head_leak: float = 0.0, spatial: bool = True):
         super().__init__()
         w = width
-        self.head_leak = head_leak
-        self.spatial = spatial  # the action space's kind picks the head, never its size
+        self.head_leak, self.spatial = head_leak, spatial  # the action space's kind picks the head, never its size
         if spatial and n_actions != LOCAL_PX * LOCAL_PX:
             raise ValueError(f"a spatial Q-map has {LOCAL_PX * LOCAL_PX} actions, not {n_actions}")
         self.stem = nn.Conv2d(in_channels, w, 7, stride=2, padding=3, bias=False)
         self.pool = nn.MaxPool2d(3, stride=2, padding=1)
-        blocks, c = [], w
-        for mult in (1, 2, 4, 8):
-            blocks += [BasicBlock(c, w * mult), BasicBlock(w * mult, w * mult)]
-            c = w * mult
-        self.backbone = nn.Sequential(*blocks)
+        ws = [w, w, 2 * w, 4 * w, 8 * w]  # the stem's width, then each stage's (two blocks a stage)
+        self.backbone = nn.Sequential(*[b for c, o in zip(ws, ws[1:]) for b in (BasicBlock(c, o), BasicBlock(o, o))])
         if self.spatial:
             self.head = nn.ModuleList([nn.Conv2d(8 * w, 2 * w, 1), nn.Conv2d(2 * w, w // 2, 1),
                                        nn.Conv2d(w // 2, 1, 1)])
@@ -2269,25 +2126,20 @@ class QNet(nn.Module):
             x = x.float()
             if not self.spatial:
                 return self.fc(x.mean(dim=(2, 3)))
-            h1, h2, h3 = self.head
-            x = F.interpolate(self._head_act(h1(x)), scale_factor=2, mode="bilinear", align_corners=False)
-            x = F.interpolate(self._head_act(h2(x)), scale_factor=2, mode="bilinear", align_corners=False)
-            x = h3(x)
+            for h in self.head[:2]:
+                x = F.interpolate(self._head_act(h(x)), scale_factor=2, mode="bilinear", align_corners=False)
+            x = self.head[2](x)
             if x.shape[-1] != LOCAL_PX:
                 x = F.interpolate(x, size=(LOCAL_PX, LOCAL_PX), mode="bilinear", align_corners=False)
             return x.flatten(1)
 
     def _head_act(self, x: torch.Tensor) -> torch.Tensor:
-        if self.head_leak == 0.0:
-            return F.relu(x, inplace=True)
-        return F.leaky_relu(x, self.head_leak, inplace=True)
+        return F.relu(x, inplace=True) if self.head_leak == 0.0 else F.leaky_relu(x, self.head_leak, inplace=True)
 
     def watched_layers(self) -> dict[str, nn.Module]:
         """Layers whose ReLU units the health check watches: a layer with none ever active makes the
         Q-map constant (the head's hidden 1x1 convs; the pooled features for steering)."""
-        if self.spatial:
-            return {"head1": self.head[0], "head2": self.head[1]}
-        return {"features": self.backbone}
+        return {"head1": self.head[0], "head2": self.head[1]} if self.spatial else {"features": self.backbone}
 
 
 def build_qnet(cfg: Config) -> QNet:
@@ -2322,13 +2174,11 @@ BF16_NATIVE_X86 = (("avx512_bw", "avx512_vl", "avx512_dq"), ("avx_ne_convert",))
 
 
 def cpu_bf16_native(caps: dict[str, Any] | None = None) -> bool:
-    """Whether torch runs bf16 convolutions natively on this CPU (oneDNN: AVX-512 BW/VL/DQ or
-    AVX-NE-CONVERT on x86); without, it takes its slow reference path. Other architectures: True
-    (not measured here, so no warning)."""
+    """Whether torch runs bf16 convolutions natively on this CPU (oneDNN: AVX-512 BW/VL/DQ or AVX-NE-CONVERT on x86);
+    without, it takes its slow reference path. Other architectures: True (not measured here, so no warning)."""
     caps = torch.cpu.get_capabilities() if caps is None else caps
-    if caps.get("architecture", "x86_64") != "x86_64":
-        return True
-    return any(all(caps.get(k) for k in need) for need in BF16_NATIVE_X86)
+    return (caps.get("architecture", "x86_64") != "x86_64"
+            or any(all(caps.get(k) for k in need) for need in BF16_NATIVE_X86))
 
 
 def slow_bf16_warning(cfgs: Iterable[Config], native: bool | None = None) -> str | None:
@@ -2405,8 +2255,7 @@ def meta_mismatch(meta: dict[str, Any], cfg: Config) -> list[str]:
 def check_meta(path: Path, meta: dict[str, Any], cfg: Config) -> None:
     """Refuse a checkpoint made for another method or network."""
     want = net_meta(cfg)
-    diff = meta_mismatch(meta, cfg)
-    if diff:
+    if diff := meta_mismatch(meta, cfg):
         have = ", ".join(f"{k}={meta.get(k)!r}" for k in diff)
         need = ", ".join(f"{k}={want[k]!r}" for k in diff)
         raise KitError(f"{path} holds a {meta.get('method')} network ({have}), "
@@ -2427,9 +2276,8 @@ def profile_hint(meta: dict[str, Any]) -> str:
 
 
 def model_profile(checkpoint: Path) -> Path | None:
-    """The resolved config.toml a model was trained with, where the kit keeps it: its run folder
-    (DIR/model.pt, DIR/checkpoint.pt, DIR/models/uNNNNNN.pt) or, for a shipped model
-    (OUT/models/METHOD-tK.pt), OUT/training/METHOD-tK/."""
+    """The resolved config.toml a model was trained with, kept in its run folder (DIR/model.pt, DIR/checkpoint.pt,
+    DIR/models/uNNNNNN.pt) or, for a shipped model (OUT/models/METHOD-tK.pt), in OUT/training/METHOD-tK/."""
     folder = checkpoint.parent
     places = [TrainingRun(folder).config]
     if folder.name == "models":
@@ -2461,33 +2309,27 @@ TRAIN_STREAM = 2  # random stream of the trainer's own choices (epsilon, replay 
 PROBE_STREAM = 3  # random stream of the health check's fixed probe states
 HEALTH_PROBE_ROOMS, HEALTH_PROBE_STEPS = 8, 8  # probe states: 8 random-policy states in each of 8 training rooms
 
-
 REPLAY_ARRAYS = ("inputs", "valid", "s", "s2", "action", "reward", "moved", "terminal")
 
 
 class Replay:
-    """Replay of what the network eats: each state is stored once, encoded (encode_states: resized,
-    log-VFM, in the first conv's dtype, channels last) with its valid-action mask as bits; a
-    transition points at two stored states. Sampling then only gathers. An episode of L commands stores
-    L + 1 states: the ring starts with room for episodes of 4 or more commands on average and grows
-    (rarely: shorter ones) before it would overwrite a state that a held transition points at."""
+    """Replay of what the network eats: each state is stored once, encoded (encode_states: resized, log-VFM, in the
+    first conv's dtype, channels last) with its valid-action mask as bits; a transition points at two stored states.
+    Sampling then only gathers. An episode of L commands stores L + 1 states: the ring starts with room for episodes of
+    4+ commands on average and grows (rarely: shorter ones) before overwriting a state a held transition points at."""
 
     def __init__(self, capacity: int, cfg: Config):
         self.cfg, self.capacity = cfg, capacity
         self.n_states = capacity + capacity // 4 + 2  # room for each episode's extra first state
-        px = cfg.net_input_px
         # bf16 has no numpy dtype: its bits are kept as uint16 and viewed back when sampled
-        store = np.uint16 if input_dtype(cfg) == torch.bfloat16 else np.float32
+        px, store = cfg.net_input_px, (np.uint16 if input_dtype(cfg) == torch.bfloat16 else np.float32)
         self.inputs = np.zeros((self.n_states, px, px, cfg.channels), store)  # NHWC = channels_last
         self.valid = np.zeros((self.n_states, -(-cfg.n_actions // 8)), np.uint8)  # packed valid-action masks
-        self.s = np.zeros(capacity, np.int64)  # absolute state numbers of state and next state
-        self.s2 = np.zeros(capacity, np.int64)
-        self.action = np.zeros(capacity, np.int64)
-        self.reward = np.zeros(capacity, np.float32)
-        self.moved = np.zeros(capacity, np.float32)  # metres travelled (the discount's exponent)
+        # s, s2: absolute state numbers of state and next state; moved: metres travelled (the discount's exponent)
+        self.s, self.s2, self.action = (np.zeros(capacity, np.int64) for _ in range(3))
+        self.reward, self.moved = (np.zeros(capacity, np.float32) for _ in range(2))
         self.terminal = np.zeros(capacity, bool)
-        self.states_written = 0
-        self.written = 0
+        self.states_written = self.written = 0
 
     def __len__(self) -> int:
         return min(self.written, self.capacity)
@@ -2534,9 +2376,7 @@ class Replay:
     def states(self, numbers: np.ndarray, device: torch.device) -> torch.Tensor:
         """Encoded states (B, C, P, P), channels_last on the device, for absolute state numbers."""
         x = torch.from_numpy(self.inputs[numbers % self.n_states])
-        if self.inputs.dtype == np.uint16:
-            x = x.view(torch.bfloat16)
-        return x.to(device).permute(0, 3, 1, 2)
+        return (x.view(torch.bfloat16) if self.inputs.dtype == np.uint16 else x).to(device).permute(0, 3, 1, 2)
 
     def masks(self, numbers: np.ndarray) -> np.ndarray:
         """Valid-action masks (B, n_actions) of stored states."""
@@ -2544,9 +2384,8 @@ class Replay:
 
     def state_dict(self) -> dict[str, Any]:
         """Everything, as tensors and ints (loadable with weights_only=True)."""
-        d: dict[str, Any] = {"states_written": self.states_written, "written": self.written,
-                             "capacity": self.capacity}
-        return d | {name: torch.from_numpy(getattr(self, name)) for name in REPLAY_ARRAYS}
+        return ({"states_written": self.states_written, "written": self.written, "capacity": self.capacity}
+                | {name: torch.from_numpy(getattr(self, name)) for name in REPLAY_ARRAYS})
 
     def load_state_dict(self, d: dict[str, Any]) -> None:
         """Restore from state_dict()."""
@@ -2575,14 +2414,6 @@ def q_values(net: nn.Module, states: np.ndarray, cfg: Config, device: torch.devi
     return q_of_inputs(net, encode_states(states, cfg, device), cfg)
 
 
-def argmax_random_ties(q: torch.Tensor) -> torch.Tensor:
-    """Row-wise argmax (B, 1), exact ties broken uniformly from torch's RNG (checkpointed)."""
-    tied = q == q.max(dim=1, keepdim=True).values
-    if int(tied.sum(dim=1).max()) == 1:
-        return q.argmax(dim=1, keepdim=True)
-    return torch.where(tied, torch.rand(q.shape, device=q.device), -1.0).argmax(dim=1, keepdim=True)
-
-
 def step_discount(cfg: Config, moved_m: np.ndarray, terminal: np.ndarray) -> np.ndarray:
     """Each transition's discount (float32), 0 at terminals. Per distance (the authors' code) a turn
     on the spot travels 0 m and is not discounted at all, so a loop of turns has no finite value."""
@@ -2592,32 +2423,25 @@ def step_discount(cfg: Config, moved_m: np.ndarray, terminal: np.ndarray) -> np.
 
 def double_dqn_targets(q2_online: torch.Tensor, q2_target: torch.Tensor, reward: torch.Tensor,
                        discount: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
-    """r + discount * Q_target(s', argmax over valid a' of Q_online(s', a')); discount is 0 at terminals."""
-    if valid is not None:
-        q2_online = q2_online.masked_fill(~valid, -torch.inf)
-    best = argmax_random_ties(q2_online)
-    return reward + discount * q2_target.gather(1, best).squeeze(1)
+    """r + discount * Q_target(s', argmax over valid a' of Q_online(s', a')); discount is 0 at terminals. Exact
+    ties of the argmax are broken uniformly from torch's RNG (checkpointed)."""
+    q2_online = q2_online if valid is None else q2_online.masked_fill(~valid, -torch.inf)
+    tied = q2_online == q2_online.max(dim=1, keepdim=True).values
+    if int(tied.sum(dim=1).max()) != 1:
+        q2_online = torch.where(tied, torch.rand(q2_online.shape, device=q2_online.device), -1.0)
+    return reward + discount * q2_target.gather(1, q2_online.argmax(dim=1, keepdim=True)).squeeze(1)
 
 
 def fill_replay(cfg: Config, n: int, room_seed: int, policy_seed: int = 0) -> Replay:
     """A replay of n random-policy transitions (each state stored once), for benchmarks and tests."""
-    replay = Replay(n, cfg)
-    env = VfmEnv(cfg)
-    rng = np.random.default_rng(policy_seed)
-    try:
-        obs, _ = env.reset(seed=room_seed)
-        s = replay.add_state(obs, env.action_mask())
+    replay, rng = Replay(n, cfg), np.random.default_rng(policy_seed)
+    with contextlib.closing(VfmEnv(cfg)) as env:
+        s = replay.add_state(env.reset(seed=room_seed)[0], env.action_mask())
         for _ in range(n):
-            a = random_policy(env, rng)
-            obs, r, term, trunc, info = env.step(a)
+            obs, r, term, trunc, info = env.step(a := random_policy(env, rng))
             s2 = replay.add_state(obs, env.action_mask())
             replay.add(s, a, r, info["moved_m"], term, s2)
-            s = s2
-            if term or trunc:
-                obs, _ = env.reset()
-                s = replay.add_state(obs, env.action_mask())
-    finally:
-        env.close()
+            s = replay.add_state(env.reset()[0], env.action_mask()) if term or trunc else s2
     return replay
 
 
@@ -2629,21 +2453,16 @@ def training_env(cfg: Config) -> VfmEnv:
 def health_probes(cfg: Config) -> tuple[np.ndarray, np.ndarray]:
     """Fixed states the health check reads (decoded, with their action masks): random-policy states
     of the first training rooms, the same for every run of a config."""
-    env = training_env(cfg)
-    rng = np.random.default_rng(np.random.SeedSequence([cfg.train_seed, PROBE_STREAM]))
-    states, masks = [], []
-    try:
+    probes, rng = [], np.random.default_rng(np.random.SeedSequence([cfg.train_seed, PROBE_STREAM]))
+    with contextlib.closing(training_env(cfg)) as env:
         for room in range(HEALTH_PROBE_ROOMS):
             env.reset(seed=cfg.train_seed, options={"episode": room})
             for _ in range(HEALTH_PROBE_STEPS):
-                states.append(env.observation())
-                masks.append(env.action_mask())
+                probes.append((env.observation(), env.action_mask()))
                 _, _, terminated, truncated, _ = env.step(random_policy(env, rng))
                 if terminated or truncated:
                     break
-    finally:
-        env.close()
-    return np.stack(states), np.stack(masks)
+    return np.stack([state for state, _ in probes]), np.stack([mask for _, mask in probes])
 
 
 def plateau_share(q: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -2662,12 +2481,10 @@ def network_health(net: "QNet", cfg: Config, device: torch.device,
     states) and the share of never-active ReLU units in each watched layer; `healthy` sums it up."""
     active: dict[str, torch.Tensor] = {}
 
-    def watch(name: str) -> Callable[..., None]:
-        def hook(module: nn.Module, inputs: Any, output: torch.Tensor) -> None:
-            active[name] = (output > 0).flatten(2).any(dim=2).any(dim=0)  # per channel, over batch and pixels
-        return hook
+    def hook(name: str, module: nn.Module, inputs: Any, output: torch.Tensor) -> None:
+        active[name] = (output > 0).flatten(2).any(dim=2).any(dim=0)  # per channel, over batch and pixels
 
-    hooks = [m.register_forward_hook(watch(name)) for name, m in net.watched_layers().items()]
+    hooks = [m.register_forward_hook(functools.partial(hook, name)) for name, m in net.watched_layers().items()]
     try:
         q = q_values(net, probes[0], cfg, device).cpu().numpy().astype(np.float64)
     finally:
@@ -2686,8 +2503,7 @@ class Learner:
 
     def __init__(self, cfg: Config, device: torch.device):
         self.cfg, self.device = cfg, device
-        self.net = build_qnet(cfg).to(device).to(memory_format=torch.channels_last)
-        self.target = build_qnet(cfg).to(device).to(memory_format=torch.channels_last)
+        self.net, self.target = (build_qnet(cfg).to(device).to(memory_format=torch.channels_last) for _ in range(2))
         self.target.load_state_dict(self.net.state_dict())
         self.target.requires_grad_(False)
         self.opt = torch.optim.SGD(self.net.parameters(), lr=cfg.lr, momentum=cfg.momentum,
@@ -2733,24 +2549,20 @@ class Trainer:
     def __init__(self, cfg: Config, out: Path, device: torch.device):
         self.cfg, self.out, self.run, self.device = cfg, out, TrainingRun(out), device
         torch.manual_seed(cfg.train_seed)
-        self.learner = Learner(cfg, device)
-        self.replay = Replay(cfg.replay_size, cfg)
+        self.learner, self.replay = Learner(cfg, device), Replay(cfg.replay_size, cfg)
         self.rng = np.random.default_rng(np.random.SeedSequence([cfg.train_seed, TRAIN_STREAM]))
         self.policy = QPolicy(self.learner.net, cfg, device, 1.0)
-        self.env = training_env(cfg)
-        self.probes = health_probes(cfg)
+        self.env, self.probes = training_env(cfg), health_probes(cfg)
         self.step = self.updates = self.episode = 0  # environment steps taken, updates made, training rooms begun
         self.episode_actions, self.episode_reward, self.episode_losses, self.episode_q = [], 0.0, [], []
-        self.slot = -1  # absolute replay number of the current state
-        self.last_good = -1  # update count of the last checkpoint written
+        self.slot = self.last_good = -1  # the current state's replay number; the last checkpoint's update count
 
     # -- episode bookkeeping --
     def begin_episode(self) -> None:
         """Reset the env into the next training room and store its first state."""
         obs, _ = self.env.reset(seed=self.cfg.train_seed, options={"episode": self.episode})
         self.slot = self.replay.add_state(obs, self.env.action_mask())
-        self.episode_actions, self.episode_reward = [], 0.0
-        self.episode_losses, self.episode_q = [], []
+        self.episode_actions, self.episode_reward, self.episode_losses, self.episode_q = [], 0.0, [], []
 
     def remember(self, obs: np.ndarray, action: int, reward: float, moved_m: float, terminated: bool) -> None:
         """Store the transition from the current state to the env's new one, `obs` (one environment step)."""
@@ -2765,9 +2577,8 @@ class Trainer:
         """One double-DQN update on a replay batch; a non-finite loss stops the run (KitError)."""
         loss, q_max = self.learner.update(self.replay, self.replay.sample(self.rng, self.cfg.batch_size))
         if not (math.isfinite(loss) and math.isfinite(q_max)):
-            raise KitError(f"non-finite loss or Q-value at update {self.updates + 1} (loss {loss}, "
-                           f"max Q {q_max}); the last good checkpoint "
-                           f"(update {self.last_good}) is kept in {self.out}")
+            raise KitError(f"non-finite loss or Q-value at update {self.updates + 1} (loss {loss}, max Q {q_max}); "
+                           f"the last good checkpoint (update {self.last_good}) is kept in {self.out}")
         self.updates += 1
         self.episode_losses.append(loss)
         self.episode_q.append(q_max)
@@ -2783,34 +2594,22 @@ class Trainer:
         self.begin_episode()
         return line
 
-    @property
-    def finished(self) -> bool:
-        """All updates done."""
-        return self.updates >= self.cfg.total_updates
-
     # -- checkpoints --
     def state_dict(self) -> dict[str, Any]:
         """The whole run: networks, optimizer, counters, RNGs, replay, the episode so far."""
-        return {
-            "meta": net_meta(self.cfg), "config": config_to_toml(self.cfg),
-            "model": self.learner.net.state_dict(), "target": self.learner.target.state_dict(),
-            "optimizer": self.learner.opt.state_dict(), "replay": self.replay.state_dict(),
-            "step": self.step, "updates": self.updates, "episode": self.episode,
-            "episode_actions": list(self.episode_actions), "episode_reward": self.episode_reward,
-            "episode_losses": list(self.episode_losses), "episode_q": list(self.episode_q),
-            "slot": self.slot, "rng": json.dumps(self.rng.bit_generator.state), "torch_rng": torch.get_rng_state(),
-        }
-
-    def health(self) -> dict[str, Any]:
-        """network_health() of the online network on the run's probe states."""
-        return network_health(self.learner.net, self.cfg, self.device, self.probes)
+        return {"meta": net_meta(self.cfg), "config": config_to_toml(self.cfg), "model": self.learner.net.state_dict(),
+                "target": self.learner.target.state_dict(), "optimizer": self.learner.opt.state_dict(),
+                "replay": self.replay.state_dict(), "step": self.step, "updates": self.updates, "episode": self.episode,
+                "episode_actions": list(self.episode_actions), "episode_reward": self.episode_reward,
+                "episode_losses": list(self.episode_losses), "episode_q": list(self.episode_q), "slot": self.slot,
+                "rng": json.dumps(self.rng.bit_generator.state), "torch_rng": torch.get_rng_state()}
 
     def save(self) -> None:
         """Write models/uNNNNNN.pt (meta, weights, health: a candidate to ship) and checkpoint.pt
         (everything, to resume), each atomically."""
-        state = self.state_dict()
+        state, health = self.state_dict(), network_health(self.learner.net, self.cfg, self.device, self.probes)
         atomic_torch_save({"meta": state["meta"], "model": state["model"], "updates": self.updates,
-                           "health": self.health()}, self.run.saved_model(self.updates))
+                           "health": health}, self.run.saved_model(self.updates))
         atomic_torch_save(state, self.run.checkpoint)
         self.last_good = self.updates
 
@@ -2821,10 +2620,9 @@ class Trainer:
         if data.get("config") != config_to_toml(self.cfg):
             raise KitError(f"{path} was trained with a different config; use another --out")
         try:
-            self.learner.net.load_state_dict(data["model"])
-            self.learner.target.load_state_dict(data["target"])
-            self.learner.opt.load_state_dict(data["optimizer"])
-            self.replay.load_state_dict(data["replay"])
+            for part, key in ((self.learner.net, "model"), (self.learner.target, "target"),
+                              (self.learner.opt, "optimizer"), (self.replay, "replay")):
+                part.load_state_dict(data[key])
             self.step, self.updates, self.episode = int(data["step"]), int(data["updates"]), int(data["episode"])
             self.rng.bit_generator.state = json.loads(data["rng"])
             torch.set_rng_state(data["torch_rng"])
@@ -2833,8 +2631,7 @@ class Trainer:
                 self.env.step(int(a))
             self.episode_actions = [int(a) for a in data["episode_actions"]]
             self.episode_reward = float(data["episode_reward"])
-            self.episode_losses = [float(v) for v in data["episode_losses"]]
-            self.episode_q = [float(v) for v in data["episode_q"]]
+            self.episode_losses, self.episode_q = ([float(v) for v in data[k]] for k in ("episode_losses", "episode_q"))
             self.slot = int(data["slot"])
         except (KeyError, RuntimeError, ValueError, TypeError) as exc:
             raise KitError(f"{path} is damaged or from another kit version ({type(exc).__name__})") from None
@@ -2842,9 +2639,8 @@ class Trainer:
 
 
 def atomic_torch_save(obj: Any, path: Path) -> None:
-    """torch.save atomically: a crash never leaves a half-written checkpoint. Saved through a file
-    object: given a path, torch names the archive inside after the temp file (pid included), and the
-    same weights would not give the same bytes."""
+    """torch.save atomically (a crash never leaves a half-written checkpoint) through a file object: given a path, torch
+    names the archive inside after the temp file (pid included), and the same weights would not give the same bytes."""
     with atomic_output(path) as tmp, open(tmp, "wb") as fh:
         torch.save(obj, fh)
 
@@ -2872,28 +2668,22 @@ def drop_checkpoint(run: TrainingRun) -> None:
             "model_sha256": file_digest(run.model), "kept": sorted(validated),
             "dropped": [run.checkpoint.name] + [p for p in saved if p not in validated]}, indent=2) + "\n")
     for name in json.loads(run.finished.read_text())["dropped"]:
-        with contextlib.suppress(FileNotFoundError):
-            (run.root / name).unlink()
+        (run.root / name).unlink(missing_ok=True)
 
 
 def _open_run(cfg: Config, out: Path) -> tuple["Trainer", bool]:
     """A Trainer for a run directory: resumed from its checkpoint when there is one."""
     if cfg.policy != "learned":
         raise KitError(f"method '{cfg.method}' has nothing to train")
-    device = pick_device(cfg.device)
-    run = TrainingRun(out)
+    device, run = pick_device(cfg.device), TrainingRun(out)
     run.claim(cfg)
     resumed = run.checkpoint.exists()
     if not resumed and run.finished.exists():
         raise KitError(f"{out} holds a finished run whose resume checkpoint was dropped ({run.finished}); "
                        f"its model is {run.model}; train into another --out")
     trainer = Trainer(cfg, out, device)
-    if resumed:
-        trainer.load(run.checkpoint)
-    else:
-        trainer.begin_episode()
-    # Lines and events written after the checkpoint (or by a run that died before its first one)
-    # would be repeated: drop them.
+    trainer.load(run.checkpoint) if resumed else trainer.begin_episode()
+    # lines written after the checkpoint (or by a run that died before its first one) would be repeated: drop them
     _rewrite_log_upto(run.log, trainer.step)
     atomic_write_text(run.config, config_to_toml(cfg))
     return trainer, resumed
@@ -2904,7 +2694,7 @@ class TrainLog:
 
     def __init__(self, trainer: "Trainer", on_log: Callable[[dict[str, Any]], None] | None):
         from torch.utils.tensorboard import SummaryWriter
-        self.trainer, self.on_log = trainer, on_log
+        self.trainer, self.on_log = trainer, (lambda info: None) if on_log is None else on_log
         self.file = open(trainer.run.log, "ab", buffering=0)
         self.tb = SummaryWriter(str(trainer.run.tb), purge_step=trainer.step)
         self.window = (time.perf_counter(), trainer.step)  # steps/s over the last log interval
@@ -2915,8 +2705,7 @@ class TrainLog:
 
     def after_step(self, episode_line: dict[str, Any] | None) -> None:
         """Log what this step finished: an episode, a health check, a Q-map image."""
-        t, cfg = self.trainer, self.trainer.cfg
-        now = time.perf_counter()
+        t, cfg, now = self.trainer, self.trainer.cfg, time.perf_counter()
         rate = (t.step - self.window[1]) / max(now - self.window[0], 1e-9)
         if episode_line is not None:
             self.write({**episode_line, "steps_per_s": rate})
@@ -2927,16 +2716,14 @@ class TrainLog:
                     "steps_per_s": rate, "loss": t.episode_losses[-1] if t.episode_losses else None,
                     "q_max": t.episode_q[-1] if t.episode_q else None}
             if t.updates:
-                health = t.health()
+                info["health"] = health = network_health(t.learner.net, cfg, t.device, t.probes)
                 self.write({"kind": "health", "step": t.step, "updates": t.updates, **health})
-                info["health"] = health
                 for k, v in health.items():
                     self.tb.add_scalar(f"health/{k}", float(v), t.step)
             for k in ("loss", "q_max", "epsilon", "steps_per_s"):
                 if info[k] is not None:
                     self.tb.add_scalar(f"train/{k}", info[k], t.step)
-            if self.on_log is not None:
-                self.on_log(info)
+            self.on_log(info)
             self.window = (now, t.step)
         if t.step % cfg.qmap_every == 0 and t.learner.net.spatial:
             q = q_values(t.learner.net, t.env.observation()[None], cfg, t.device)[0].reshape(1, LOCAL_PX, LOCAL_PX)
@@ -2954,10 +2741,8 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)  # Ctrl-C; docker stop, SLURM and
 def signals_caught(caught: dict[str, int | None]) -> Iterator[None]:
     """For the block, SIGINT and SIGTERM only set caught["signal"], so that the training loop saves a
     checkpoint and stops between two steps; outside the main thread (no handlers there) nothing changes."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = {sig: signal.signal(sig, lambda signum, frame: caught.update(signal=signum)) for sig in STOP_SIGNALS}
+    previous = {sig: signal.signal(sig, lambda signum, frame: caught.update(signal=signum)) for sig in STOP_SIGNALS
+                if threading.current_thread() is threading.main_thread()}
     try:
         yield
     finally:
@@ -2968,16 +2753,14 @@ def signals_caught(caught: dict[str, int | None]) -> Iterator[None]:
 def train(cfg: Config, out: Path, on_log: Callable[[dict[str, Any]], None] | None = None,
           stop: Callable[[int], bool] = lambda updates: False) -> dict[str, Any]:
     """Train a method into a run directory (resuming it when it holds a checkpoint); a finished run's
-    model to ship is then the caller's to choose (select_model). The loop is the algorithm (act, store,
-    learn, sync the target); the Trainer holds the run's state, TrainLog reports it. stop(updates),
-    Ctrl-C or SIGTERM end the loop early with a checkpoint ("interrupted"; result["signal"] names the
-    signal). Torch runs cfg.train_threads threads, whatever the machine: the same seed gives the same
-    bytes."""
+    model to ship is then the caller's to choose (select_model). The loop is the algorithm (act, store, learn, sync
+    the target); the Trainer holds the run's state, TrainLog reports it. stop(updates), Ctrl-C or SIGTERM end the
+    loop early with a checkpoint ("interrupted"; result["signal"] names the signal). Torch runs cfg.train_threads
+    threads, whatever the machine: the same seed gives the same bytes."""
     caught: dict[str, int | None] = {"signal": None}
-    with hold_run_dir(out), torch_threads(cfg.train_threads):
-        with signals_caught(caught):
-            result = _train_loop(cfg, out, on_log, lambda updates: caught["signal"] is not None or stop(updates))
-        result["signal"] = caught["signal"] if result["status"] == "interrupted" else None
+    with hold_run_dir(out), torch_threads(cfg.train_threads), signals_caught(caught):
+        result = _train_loop(cfg, out, on_log, lambda updates: caught["signal"] is not None or stop(updates))
+    result["signal"] = caught["signal"] if result["status"] == "interrupted" else None
     return result
 
 
@@ -2985,10 +2768,9 @@ def _train_loop(cfg: Config, out: Path, on_log: Callable[[dict[str, Any]], None]
                 stop: Callable[[int], bool]) -> dict[str, Any]:
     """train()'s loop: until total_updates or stop(updates); a checkpoint at the end either way."""
     t, resumed = _open_run(cfg, out)
-    log = TrainLog(t, on_log)
-    status = "finished"
+    log, status = TrainLog(t, on_log), "finished"
     try:
-        while not t.finished:
+        while t.updates < cfg.total_updates:
             if stop(t.updates):
                 status = "interrupted"
                 break
@@ -3052,10 +2834,8 @@ def select_model(cfg: Config, out: Path, workers: int = 1) -> dict[str, Any]:
         due = [p for p in paths if int(p.stem[1:]) % cfg.select_every == 0 or int(p.stem[1:]) == cfg.total_updates]
         entries = [validate_saved_model(cfg, out, p, workers) for p in due]
         atomic_write_text(run.validation, "".join(json.dumps(e) + "\n" for e in entries))
-        chosen = choose_model(entries, cfg.select_criterion)
-        if chosen is None:
-            with contextlib.suppress(FileNotFoundError):
-                run.model.unlink()
+        if (chosen := choose_model(entries, cfg.select_criterion)) is None:
+            run.model.unlink(missing_ok=True)
             raise KitError(f"{out}: no healthy network among the validated models "
                            f"({', '.join(e['model'] for e in entries)}); nothing shipped (see {run.validation.name})")
         copy_atomic(run.root / chosen["model"], run.model)
@@ -3096,12 +2876,11 @@ def parse_records(path: Path, repair_tail: bool = False) -> list[dict[str, Any]]
         raise KitError(f"cannot read {path}: {exc.strerror}") from None
     lines = raw.split(b"\n")
     tail = lines.pop()  # the bytes after the last newline: empty for a whole file
-    if tail.strip():
-        if not repair_tail:
-            lines.append(tail)
-        else:
-            with open(path, "r+b") as fh:  # drop the torn line so appends continue cleanly
-                fh.truncate(len(raw) - len(tail))
+    if tail.strip() and not repair_tail:
+        lines.append(tail)
+    elif tail.strip():
+        with open(path, "r+b") as fh:  # drop the torn line so appends continue cleanly
+            fh.truncate(len(raw) - len(tail))
     records, first_line = [], {}
     for no, text in enumerate(lines, 1):
         if not text.strip():
@@ -3110,10 +2889,7 @@ def parse_records(path: Path, repair_tail: bool = False) -> list[dict[str, Any]]
             rec = json.loads(text)
         except (json.JSONDecodeError, UnicodeDecodeError):
             raise KitError(f"{path}:{no}: not a JSON line") from None
-        if not isinstance(rec, dict):
-            raise KitError(f"{path}:{no}: expected a JSON object")
-        problem = _record_problem(rec)
-        if problem:
+        if problem := ("expected a JSON object" if not isinstance(rec, dict) else _record_problem(rec)):
             raise KitError(f"{path}:{no}: {problem}")
         # the same room twice would count twice in every mean and narrow every interval
         key = (row_name(rec), rec.get("seed"), rec["episode"], rec.get("train_seed"))  # (a shifted world: its own row)
@@ -3126,8 +2902,7 @@ def parse_records(path: Path, repair_tail: bool = False) -> list[dict[str, Any]]
 
 
 RECORD_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {  # what a value must be: test, words
-    "label": (lambda v: isinstance(v, str), "a string"),
-    "flag": (lambda v: isinstance(v, bool), "true or false"),
+    "label": (lambda v: isinstance(v, str), "a string"), "flag": (lambda v: isinstance(v, bool), "true or false"),
     "count": (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0, "a whole number >= 0"),
     "amount": (lambda v: _finite_number(v) and v >= 0, "a finite number >= 0"),
     "number": (lambda v: _finite_number(v), "a finite number"),
@@ -3137,26 +2912,19 @@ RECORD_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {  # what a value m
 def _record_problem(rec: dict[str, Any]) -> str | None:
     """Why a record cannot be used (RECORD_SCHEMA: a required field absent, a value of the wrong
     kind), or None. An optional field may be absent or null."""
-    missing = [k for k, (_, required) in RECORD_SCHEMA.items() if required and k not in rec]
-    if missing:
+    if missing := [k for k, (_, required) in RECORD_SCHEMA.items() if required and k not in rec]:
         return f"missing field(s) {', '.join(missing)}"
     for key, (rule, required) in RECORD_SCHEMA.items():
-        if key not in rec or (rec[key] is None and not required):
-            continue
         test, words = RECORD_RULES[rule]
-        if not test(rec[key]):
+        if key in rec and (rec[key] is not None or required) and not test(rec[key]):
             return f"'{key}' must be {words}" + ("" if required else " or null")
     return None
 
 
 def complete_record(rec: dict[str, Any]) -> dict[str, Any]:
-    """Derive CE and PE from commands, explored_px and distance_m where a record lacks them
-    (the authors' released file has neither)."""
-    rec = dict(rec)
+    """Fill in missing CE and PE from commands, explored_px and distance_m (the authors' released file has neither)."""
     ce, pe = efficiency(rec["explored_px"], rec["commands"], rec["distance_m"])
-    rec.setdefault("ce", ce)
-    rec.setdefault("pe", pe)
-    return rec
+    return {**rec, "ce": rec.get("ce", ce), "pe": rec.get("pe", pe)}
 
 
 def _stats(values: Any, missing: float | None = None) -> dict[str, float | int | None]:
@@ -3203,8 +2971,7 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def model_factories(cfg: Config, checkpoints: list[Path]) -> list[PolicyFactory]:
-    """One policy per model (each evaluated under its own training seed, read from the model), or
-    the one policy of RAND and FRONTIER."""
+    """A policy per model (evaluated under the training seed it records), or the one policy of RAND and FRONTIER."""
     if cfg.policy != "learned" or not checkpoints:  # (PolicyFactory names a missing or surplus model)
         return [PolicyFactory(cfg, checkpoints[0] if checkpoints else None)]
     seeds = [load_checkpoint_file(p)["meta"].get("train_seed", Config.train_seed) for p in checkpoints]
@@ -3212,13 +2979,6 @@ def model_factories(cfg: Config, checkpoints: list[Path]) -> list[PolicyFactory]
         raise KitError(f"models of the same training seed given twice: {', '.join(map(str, checkpoints))}")
     # (a model saved before training seeds were recorded was trained with the default seed)
     return [PolicyFactory(dataclasses.replace(cfg, train_seed=int(k)), p) for k, p in zip(seeds, checkpoints)]
-
-
-def model_sources(factories: list["PolicyFactory"]) -> list[dict[str, Any]]:
-    """What source.json says of each model a run directory evaluates: its training seed and file hash."""
-    return [{"train_seed": f.cfg.train_seed if f.checkpoint else None,
-             "checkpoint": str(f.checkpoint) if f.checkpoint else None,
-             "sha256": file_digest(f.checkpoint) if f.checkpoint else None} for f in factories]
 
 
 def expected_room(index: int, parts: int, episodes: int, first: int = 0) -> tuple[int, int]:
@@ -3236,7 +2996,10 @@ def prepare_run_dir(out: Path, factories: list["PolicyFactory"], seed: int, epis
     run = EvalRun(out)
     run.claim(cfg)
     cfg_path, rec_path, src_path = run.config, run.records, run.source
-    sources = model_sources(factories)
+    # what source.json says of each model: its training seed and file hash
+    sources = [{"train_seed": f.cfg.train_seed if f.checkpoint else None,
+                "checkpoint": str(f.checkpoint) if f.checkpoint else None,
+                "sha256": file_digest(f.checkpoint) if f.checkpoint else None} for f in factories]
     if src_path.exists():
         held = [m.get("sha256") for m in json.loads(src_path.read_text()).get("models", [{}])]
         if held != [m["sha256"] for m in sources][:len(held)]:
@@ -3279,10 +3042,8 @@ def evaluate(factories: list["PolicyFactory"], seed: int, episodes: int, out: Pa
             on_start(len(records))
         for part, factory in enumerate(factories):
             have = sum(expected_room(i, len(factories), episodes)[0] == part for i in range(len(records)))
-            _play_rooms(factory, [(seed, first + i) for i in range(have, episodes)], out, records, on_episode,
-                        workers)
-        if len(factories) == 1:
-            records = records[:episodes]
+            _play_rooms(factory, [(seed, first + i) for i in range(have, episodes)], out, records, on_episode, workers)
+        records = records[:episodes] if len(factories) == 1 else records
         atomic_write_text(EvalRun(out).summary, json.dumps(summarize(records), indent=2) + "\n")
     return records
 
@@ -3406,12 +3167,10 @@ def iqm(values: np.ndarray, axis: int = -1) -> np.ndarray:
 
 def bootstrap(matrices: list[np.ndarray], stat: Callable[[np.ndarray], np.ndarray],
               resamples: int = BOOTSTRAP_RESAMPLES) -> np.ndarray:
-    """(resamples, methods) bootstrap replicates of stat over (runs, rooms) matrices. Each replicate
-    draws rooms with replacement, the same rooms for every method (they played the same rooms: a
-    paired design), and, per method and independently, training runs with replacement: the
-    interval covers both the luck of the rooms and the luck of the training runs."""
-    rng = np.random.default_rng(BOOTSTRAP_SEED)
-    n_rooms = matrices[0].shape[1]
+    """(resamples, methods) bootstrap replicates of stat over (runs, rooms) matrices. Each replicate draws rooms with
+    replacement, the same for every method (they played the same rooms: a paired design), and, independently per method,
+    training runs with replacement: the interval covers the luck of both the rooms and the training runs."""
+    rng, n_rooms = np.random.default_rng(BOOTSTRAP_SEED), matrices[0].shape[1]
     out = np.empty((resamples, len(matrices)))
     for b0 in range(0, resamples, BOOTSTRAP_BLOCK):
         b = min(BOOTSTRAP_BLOCK, resamples - b0)
@@ -3472,8 +3231,7 @@ def compare(a: list[dict[str, Any]], b: list[dict[str, Any]], key: str) -> dict[
     if len(seeds) > 1:  # rooms 0-99 of seed 1 and of seed 9 share their numbers, not their rooms
         raise KitError(f"{names}: records of room seeds {', '.join(map(str, seeds))}; a paired comparison is on one "
                        "seed's rooms")
-    ma, _, rooms_a = score_matrix(a, key)
-    mb, _, rooms_b = score_matrix(b, key)
+    (ma, _, rooms_a), (mb, _, rooms_b) = score_matrix(a, key), score_matrix(b, key)
     if rooms_a != rooms_b:
         raise KitError(f"{names} played different rooms; a paired comparison needs the same")
     reps = bootstrap([ma, mb], _nanmean_rows)
@@ -3482,8 +3240,7 @@ def compare(a: list[dict[str, Any]], b: list[dict[str, Any]], key: str) -> dict[
     x, y = sign * ma[:, None, :], sign * mb[None, :, :]  # higher is better now; (runs a, runs b, rooms)
     with np.errstate(invalid="ignore"):
         wins = np.where(np.isnan(x) | np.isnan(y), np.nan, (x > y) + 0.5 * (x == y))
-    better_side = (hi < 0) if sign < 0 else (lo > 0)
-    worse_side = (lo > 0) if sign < 0 else (hi < 0)
+    better_side, worse_side = (hi < 0, lo > 0) if sign < 0 else (lo > 0, hi < 0)
     diff, p_better = float(_nanmean(ma) - _nanmean(mb)), float(_nanmean(wins))  # (NaN: a side with no defined value)
     return {"key": key, "diff": diff, "low": lo, "high": hi, "p_better": p_better,
             "verdict": "holds" if better_side else ("does not hold" if worse_side else "inconclusive"),
@@ -3494,10 +3251,9 @@ Z_95, Z_80 = 1.959964, 0.841621  # a two-sided 5% test (z_0.975) with 80% power 
 
 
 def power(diff: float, low: float, high: float, runs: int) -> dict[str, Any]:
-    """What a paired interval can detect: the smallest difference a test at 5% would find 80% of the
-    time (detectable), and the training runs per method at which a difference the size of this one
-    would be conclusive (runs_needed), both from the interval's own half-width, assuming it shrinks as
-    1 / sqrt(runs) (the rooms' share of it does not: an optimistic count)."""
+    """What a paired interval can detect: the smallest difference a test at 5% would find 80% of the time (detectable),
+    and the training runs per method at which a difference this size would be conclusive (runs_needed), both from the
+    interval's half-width, assuming it shrinks as 1/sqrt(runs) (the rooms' share does not: an optimistic count)."""
     half = (high - low) / 2
     needed = math.ceil(runs * (half / abs(diff)) ** 2) if diff != 0 and math.isfinite(half / diff) else None
     return {"runs": runs, "detectable": (Z_95 + Z_80) / Z_95 * half, "runs_needed": needed}
@@ -3511,8 +3267,7 @@ def combine(verdicts: list[str]) -> str:
 
 
 def row_name(rec: dict[str, Any]) -> str:
-    """The table row a record belongs to: its method (label), and its shifted world if any, so
-    records of two worlds never share a row."""
+    """A record's table row: its method (label), plus its shifted world if any (two worlds never share a row)."""
     return rec["method"] if rec.get("shift") in (None, NO_SHIFT) else f"{rec['method']}@{rec['shift']}"
 
 
@@ -3571,17 +3326,14 @@ def paper_claims(by_method: dict[str, list[dict[str, Any]]]) -> list[tuple[str, 
     """The paper's four claims, each tested on the same rooms: (claim, verdict, the comparisons
     behind it). verdict: holds, does not hold, inconclusive; None when a method it needs has no runs."""
     sig, others = "sam-vfm-sig", ("sam-vfm", "sam", "st-com")  # the paper's four, named: not the kit's list
-    specs = [
-        ("SAM-VFM-SIG has the lowest GRER and the highest CE and PE of the four learned methods",
-         [(sig, m, k) for k in HEADLINE_KEYS for m in others]),
-        ("SAM-VFM and SAM-VFM-SIG have lower GRER than SAM", [(sig, "sam", "grer"), ("sam-vfm", "sam", "grer")]),
-        ("every learned method beats RAND on GRER and CE",
-         [(m, "rand", k) for m in (sig, *others) for k in ("grer", "ce")]),
-    ]
+    specs = [("SAM-VFM-SIG has the lowest GRER and the highest CE and PE of the four learned methods",
+              [(sig, m, k) for k in HEADLINE_KEYS for m in others]),
+             ("SAM-VFM and SAM-VFM-SIG have lower GRER than SAM", [(sig, "sam", "grer"), ("sam-vfm", "sam", "grer")]),
+             ("every learned method beats RAND on GRER and CE",
+              [(m, "rand", k) for m in (sig, *others) for k in ("grer", "ce")])]
     out: list[tuple[str, str | None, list[str]]] = []
     for text, pairs in specs:
-        missing = sorted({m for a, b, _ in pairs for m in (a, b) if m not in by_method}, key=METHODS.index)
-        if missing:
+        if missing := sorted({m for a, b, _ in pairs for m in (a, b) if m not in by_method}, key=METHODS.index):
             out.append((text, None, [f"not checked: no runs for {', '.join(m.upper() for m in missing)}"]))
             continue
         done = [(a, b, compare(by_method[a], by_method[b], k)) for a, b, k in pairs]
@@ -3591,8 +3343,7 @@ def paper_claims(by_method: dict[str, list[dict[str, Any]]]) -> list[tuple[str, 
         return out + [(text, None, ["not checked: no runs for SAM-VFM-SIG"])]
     recs = by_method[sig]
     fails = count_failures(recs)
-    runs = ", ".join(f"t{k}: {count_failures(rs)}" for k, rs in by_training_run(recs).items()
-                     if k is not None)
+    runs = ", ".join(f"t{k}: {count_failures(rs)}" for k, rs in by_training_run(recs).items() if k is not None)
     return out + [(text, "holds" if fails == 0 else "does not hold",
                    [f"{fails} of {len(recs)} episodes failed" + (f" ({runs})" if runs else "")])]
 
@@ -3721,8 +3472,7 @@ def plot_figure_4_1(by_method: dict[str, list[dict[str, Any]]], out: Path) -> No
             line, = ax.plot(share, curves.mean(axis=0), label=m.upper() + runs, lw=1.5)
             if len(curves) > 1:
                 ax.fill_between(share, curves.min(axis=0), curves.max(axis=0), color=line.get_color(), alpha=0.2)
-    for ax, key in zip(axes, FIGURE_KEYS):
-        metric = METRIC_TABLE[key]
+    for ax, metric in zip(axes, (METRIC_TABLE[key] for key in FIGURE_KEYS)):
         ax.set(title=metric.figure, xlabel="share of episodes (sorted by score)", ylabel=metric.name)
         ax.grid(alpha=0.3)
     axes[0].legend()
@@ -3748,16 +3498,14 @@ def write_tables(inputs: list[Path], out: Path) -> tuple[dict[str, dict[str, Any
 # =====================================================================================
 # rendering
 # =====================================================================================
-# In: a policy and a room, or training logs. Out: an off-screen GIF of an episode (the room with its
-# explored area and path, the VFM, the state channels, the Q-map) and training-curve PNGs.
-# Skip on a first read: all of it.
+# In: a policy and a room, or training logs. Out: an off-screen GIF of an episode (the room with its explored area
+# and path, the VFM, the state channels, the Q-map) and training-curve PNGs. Skip on a first read: all of it.
 
 PANEL_PX = 320  # side of the top-down panels in a GIF frame
 CHANNEL_PX = 160  # side of each state-channel panel
 HEADER_PX = 16
 GIF_HOLD_FRAMES = 8  # frames' worth of time the last frame of an episode stays on screen
-TRUTH_COLORS = np.array([[245, 245, 245], [70, 70, 70], [20, 20, 20], [220, 40, 40]],
-                        np.uint8)  # floor, obstacle, wall, target
+TRUTH_COLORS = np.array([[245] * 3, [70] * 3, [20] * 3, [220, 40, 40]], np.uint8)  # floor, obstacle, wall, target
 EXPLORED_TINT = np.array([150, 200, 255], np.uint8)
 SEG_COLORS = np.array([[0, 0, 0], [235, 235, 235], [110, 110, 110], [220, 40, 40], [30, 90, 230]], np.uint8)
 
@@ -3765,8 +3513,7 @@ SEG_COLORS = np.array([[0, 0, 0], [235, 235, 235], [110, 110, 110], [220, 40, 40
 def _colormap(values: np.ndarray, name: str, vmax: float) -> np.ndarray:
     from matplotlib import colormaps
     lut = (colormaps[name](np.linspace(0, 1, 256))[:, :3] * 255).astype(np.uint8)
-    idx = np.clip(values / max(vmax, 1e-9) * 255, 0, 255).astype(np.uint8)
-    return lut[idx]
+    return lut[np.clip(values / max(vmax, 1e-9) * 255, 0, 255).astype(np.uint8)]
 
 
 def _resize(img: np.ndarray, size: int) -> "Image.Image":
@@ -3782,33 +3529,26 @@ class Renderer:
         maps, room, cfg = env.maps, env.room, env.cfg
         self.room = room  # the room this renderer's ground truth was drawn from
         assert room is not None
-        half = cfg.room_size_m / 2
-        pad = WALL_THICKNESS_M
-        rows = np.nonzero(np.abs(maps.row_y) < half + pad)[0]
-        cols = np.nonzero(np.abs(maps.col_x) < half + pad)[0]
+        half, pad = cfg.room_size_m / 2, WALL_THICKNESS_M
+        rows, cols = (np.nonzero(np.abs(v) < half + pad)[0] for v in (maps.row_y, maps.col_x))
         self.win = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
         x, y = maps.col_x[self.win[1]][None, :], maps.row_y[self.win[0]][:, None]
-        truth = np.where((np.abs(x) < half) & (np.abs(y) < half), 0, 2).astype(np.uint8)
-        h = cfg.obstacle_size_m / 2
+        self.truth = truth = np.where((np.abs(x) < half) & (np.abs(y) < half), 0, 2).astype(np.uint8)
+        h, th = cfg.obstacle_size_m / 2, cfg.target_size_m / 2
         for ox, oy in room.obstacles:  # at most obstacles_max squares, each a vectorised mask
             truth[(np.abs(x - ox) <= h) & (np.abs(y - oy) <= h)] = 1
-        th = cfg.target_size_m / 2
         truth[(np.abs(x - room.target[0]) <= th) & (np.abs(y - room.target[1]) <= th)] = 3
-        self.truth = truth
-        self.extent = (cols[0], rows[0], len(cols))  # for world -> panel coordinates
+        self.extent = (cols[0], rows[0], PANEL_PX / len(cols))  # for world -> panel coordinates: origin, scale
 
     def _to_panel(self, xy: np.ndarray) -> list[tuple[float, float]]:
-        c0, r0, n = self.extent
-        scale = PANEL_PX / n
-        rows, cols = self.env.maps.to_grid(xy)
+        (c0, r0, scale), (rows, cols) = self.extent, self.env.maps.to_grid(xy)
         return list(zip(((cols - c0) * scale).tolist(), ((rows - r0) * scale).tolist()))
 
     def caption(self) -> str:
         """What a picture says on top: method, room, progress."""
         env = self.env
-        return (f"{env.cfg.label}  seed {env.base_seed}  room {env.episode}  command {env.commands}  "
-                f"explored {int((env.maps.vfm[env.maps.room] > 0).sum())} px"
-                + ("  TARGET FOUND" if env.found else ""))
+        return (f"{env.cfg.label}  seed {env.base_seed}  room {env.episode}  command {env.commands}  explored "
+                f"{int((env.maps.vfm[env.maps.room] > 0).sum())} px" + ("  TARGET FOUND" if env.found else ""))
 
     def image(self, qmap: np.ndarray | None = None, action: int | None = None) -> np.ndarray:
         """One RGB frame of the env's current state (with the Q-map and chosen pixel, if given)."""
@@ -3831,15 +3571,12 @@ class Renderer:
     def _room_panel(self) -> "Image.Image":
         """The room as it is, the explored floor tinted, the robot's path and pose on top."""
         from PIL import ImageDraw
-        env = self.env
-        truth = TRUTH_COLORS[self.truth]
+        env, truth = self.env, TRUTH_COLORS[self.truth]
         truth[(env.maps.vfm[self.win] > 0) & (self.truth == 0)] = EXPLORED_TINT
-        gt = _resize(truth, PANEL_PX)
-        draw = ImageDraw.Draw(gt)
+        draw = ImageDraw.Draw(gt := _resize(truth, PANEL_PX))
         if len(env.trail) > 1:
             draw.line(self._to_panel(np.array(env.trail)), fill=(255, 140, 0), width=2)
-        xy, yaw = env.world.xy, env.world.yaw
-        fwd = np.array([math.cos(yaw), math.sin(yaw)])
+        xy, fwd = env.world.xy, np.array([math.cos(env.world.yaw), math.sin(env.world.yaw)])
         left = np.array([-fwd[1], fwd[0]])
         corners = np.array([xy + sx * ROBOT_LENGTH_M / 2 * fwd + sy * ROBOT_WIDTH_M / 2 * left
                             for sx, sy in ((1, 1), (1, -1), (-1, -1), (-1, 1))])
@@ -3888,8 +3625,7 @@ class FrameSink:
     the capture stride doubles (so a 500-command episode still fits a small GIF)."""
 
     def __init__(self, limit: int):
-        self.limit, self.stride, self.offered = limit, 1, 0
-        self.frames: list[np.ndarray] = []
+        self.limit, self.stride, self.offered, self.frames = limit, 1, 0, []
 
     def offer(self, draw: Callable[[], np.ndarray], force: bool = False) -> None:
         """Draw and keep a frame if it falls on the stride (or is forced)."""
@@ -3904,9 +3640,8 @@ def render_episode(cfg: Config, policy: Policy, seed: int, episode: int, out: Pa
                    max_frames: int = 200, frame_ms: int = 120) -> dict[str, Any]:
     """Play one episode and write it as a GIF: a frame per command and a few scans in between."""
     import imageio.v3 as iio
-    env = VfmEnv(cfg)
     sink = FrameSink(max_frames)
-    with contextlib.closing(env), torch_threads(EVAL_THREADS):  # the action choices of the eval records
+    with contextlib.closing(VfmEnv(cfg)) as env, torch_threads(EVAL_THREADS):  # the action choices of the eval records
         rng = np.random.default_rng(np.random.SeedSequence([seed, episode, POLICY_STREAM]))
         env.reset(seed=seed, options={"episode": episode})
         renderer = Renderer(env, show_q=isinstance(policy, QPolicy))
@@ -3915,12 +3650,8 @@ def render_episode(cfg: Config, policy: Policy, seed: int, episode: int, out: Pa
             q = getattr(policy, "last_q", None)
             return renderer.image(q, getattr(policy, "last_action", None) if q is not None else None)
 
-        def on_scan(e: VfmEnv) -> None:
-            if e.maps.scans % 4 == 0:
-                sink.offer(draw)
-
         sink.offer(renderer.image, force=True)
-        env.on_scan = on_scan
+        env.on_scan = lambda e: sink.offer(draw) if e.maps.scans % 4 == 0 else None
         while True:
             _, _, terminated, truncated, info = env.step(policy(env, rng))
             sink.offer(draw, force=terminated or truncated)
@@ -3940,8 +3671,7 @@ def render_episode(cfg: Config, policy: Policy, seed: int, episode: int, out: Pa
 def read_train_log(path: Path) -> list[dict[str, Any]]:
     """The episode lines of a train.jsonl, with the file and line named on a malformed one; a torn last
     line (a run killed mid-write before lines were whole, which a resumed run drops) is read past, said once."""
-    rows = []
-    lines = path.read_text().split("\n")
+    rows, lines = [], path.read_text().split("\n")
     for no, text in enumerate(lines, 1):
         if not text.strip():
             continue
@@ -3949,15 +3679,12 @@ def read_train_log(path: Path) -> list[dict[str, Any]]:
             row = json.loads(text)
             if isinstance(row, dict) and row.get("kind") == "health":
                 continue
-            rows.append({"step": int(row["step"]), "reward": float(row["reward"]),
-                         "length": int(row["length"])})
-        except json.JSONDecodeError:
-            if no < len(lines):  # a whole line: not a torn tail
+            rows.append({"step": int(row["step"]), "reward": float(row["reward"]), "length": int(row["length"])})
+        except (KeyError, TypeError, ValueError) as exc:  # (json.JSONDecodeError is a ValueError)
+            if not isinstance(exc, json.JSONDecodeError) or no < len(lines):  # a whole line: not a torn tail
                 raise KitError(f"{path}:{no}: not a train.jsonl episode line") from None
             err.print(f"warning: {path}:{no}: a torn last line (the run stopped mid-write), left out",
                       markup=False, highlight=False)
-        except (KeyError, TypeError, ValueError):
-            raise KitError(f"{path}:{no}: not a train.jsonl episode line") from None
     return rows
 
 
@@ -3968,38 +3695,30 @@ def plot_training(runs: list[Path], out: Path, window: int = 20) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
-    seen: dict[str, list[Any]] = {}
-    colors: dict[str, str] = {}
+    seen: dict[str, int] = {}  # label: its runs so far
     for run in runs:
         log = TrainingRun(run).log
         if not log.is_file():
             raise KitError(f"{run} holds no train.jsonl")
-        rows = read_train_log(log)
-        if not rows:
+        if not (rows := read_train_log(log)):
             continue
         label, seed = run.name, None
         with contextlib.suppress(KitError, OSError, tomllib.TOMLDecodeError):
             saved = tomllib.loads(TrainingRun(run).config.read_text())
             label, seed = saved.get("label", saved.get("method", run.name)), saved.get("train_seed")
-        # one colour per method, one line style per training seed of it
-        runs_of = seen.setdefault(label, [])
-        runs_of.append(seed)
-        color = colors.setdefault(label, f"C{len(colors) % 10}")
-        style = ("-", "--", ":", "-.")[(len(runs_of) - 1) % 4]
+        seen[label] = seen.get(label, 0) + 1  # one colour per method, one line style per training seed of it
+        color, style = f"C{list(seen).index(label) % 10}", ("-", "--", ":", "-.")[(seen[label] - 1) % 4]
         steps = np.array([r["step"] for r in rows])
         for ax, key in zip(axes, ("reward", "length")):
             vals = np.array([r[key] for r in rows], float)
-            # A trailing mean that starts at the first episode (a short run, like ST-COM's few long
-            # episodes, would otherwise have no smoothed line at all).
-            c = np.concatenate([[0.0], np.cumsum(vals)])
-            i = np.arange(1, len(vals) + 1)
+            # a trailing mean from the first episode on (else a short run, like ST-COM's few long episodes, has none)
+            c, i = np.concatenate([[0.0], np.cumsum(vals)]), np.arange(1, len(vals) + 1)
             lo = np.maximum(i - window, 0)
             ax.plot(steps, (c[i] - c[lo]) / (i - lo), color=color, ls=style,
                     label=label if seed is None else f"{label} t{seed}")
             ax.plot(steps, vals, color=color, alpha=0.12, lw=0.6)
-    axes[0].set(title=f"episode reward (mean of {window})", xlabel="environment step", ylabel="reward")
-    axes[1].set(title=f"episode length (mean of {window})", xlabel="environment step", ylabel="commands")
-    for ax in axes:
+    for ax, key, unit in zip(axes, ("reward", "length"), ("reward", "commands")):
+        ax.set(title=f"episode {key} (mean of {window})", xlabel="environment step", ylabel=unit)
         ax.grid(alpha=0.3)
         ax.legend(fontsize="small", ncol=2 if len(runs) > 6 else 1)
     save_figure(fig, out)
@@ -4031,8 +3750,6 @@ CheckpointOpt = typer.Option(None, "--checkpoint", help="model.pt or checkpoint.
 CheckpointsOpt = typer.Option([], "--checkpoint", help="model.pt of a learned method; repeat for its other "
                                                      "training seeds (all go into one run directory)")
 DeviceOpt = typer.Option(None, "--device", help="cpu, cuda or auto (overrides the config)")
-
-
 SetOpt = typer.Option([], "--set", help="override a config field, KEY=VALUE (repeat), e.g. --set penalty=none "
                                         "--set label=sig-no-penalty")
 
@@ -4054,8 +3771,7 @@ def _model_config(config: Path | None, method: str, models: list[Path], budget: 
     for model, profile in zip(models[1:], profiles[1:]):
         other = None if profile is None else _config(profile, method, budget, device, sets, run_config=True)
         if other is None or dataclasses.replace(other, **{k: getattr(cfg, k) for k in fields_of("run")}) != cfg:
-            raise KitError(f"{model} was not trained with the profile of {models[0]} ({profiles[0]}); "
-                           "pass --config")
+            raise KitError(f"{model} was not trained with the profile of {models[0]} ({profiles[0]}); pass --config")
     err.print(f"no --config: using {profiles[0]}, the config {models[0]} was trained with")
     return cfg
 
@@ -4081,24 +3797,21 @@ def _summary_table(summary: dict[str, Any]) -> Table:
 
 def _progress_bar() -> Progress:
     """A rich progress bar on stderr; off when stderr is no terminal (the callers print plain lines)."""
-    columns = [TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-               TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[note]}")]
-    return Progress(*columns, console=err, disable=not err.is_terminal)
+    return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    TimeRemainingColumn(), TextColumn("{task.fields[note]}"), console=err, disable=not err.is_terminal)
 
 
 def _evaluate_with_progress(factories: list[PolicyFactory], seed: int, episodes: int, out: Path,
                             workers: int, first: int = 0) -> list[dict[str, Any]]:
     """evaluate() with a rich progress bar, or plain lines every 10% when stderr is no terminal."""
-    interactive, cfg = err.is_terminal, factories[0].cfg
-    total = episodes * len(factories)
+    interactive, cfg, total = err.is_terminal, factories[0].cfg, episodes * len(factories)
     with _progress_bar() as progress:
         task = progress.add_task(f"eval {cfg.label} ({workers} worker(s), {EVAL_THREADS} torch thread each)",
                                  total=total, note="")
         t0, count = [time.perf_counter()], [0, 0]  # started at; done at the start, done now
 
         def on_start(prior: int) -> None:
-            done = min(prior, total)
-            if done:
+            if done := min(prior, total):
                 err.print(f"resuming {out}: {done} of {total} episode(s) already done")
             progress.update(task, completed=done)
             t0[0], count[:] = time.perf_counter(), [done, done]
@@ -4123,9 +3836,7 @@ def eval_cmd(
     first: int = typer.Option(0, "--first-room", "-f", min=0, help="F, the first room (the final gate's: "
                               "select_episodes, the first room selection never played)"),
     out: Path = typer.Option(..., "--out", "-o", help="run directory (rerun to resume)"),
-    config: Path | None = ConfigOpt,
-    budget: int | None = BudgetOpt,
-    checkpoints: list[Path] = CheckpointsOpt,
+    config: Path | None = ConfigOpt, budget: int | None = BudgetOpt, checkpoints: list[Path] = CheckpointsOpt,
     device: str | None = DeviceOpt,
     workers: int = typer.Option(1, "--workers", "-w", min=1, help="episodes in parallel processes"),
     sets: list[str] = SetOpt,
@@ -4144,13 +3855,10 @@ def render_cmd(
     seed: int = typer.Option(9, "--seed", "-s", min=0, help="room seed"),
     episode: int = typer.Option(0, "--episode", "-e", min=0, help="room index"),
     out: Path = typer.Option(..., "--out", "-o", help="GIF file to write"),
-    config: Path | None = ConfigOpt,
-    budget: int | None = BudgetOpt,
+    config: Path | None = ConfigOpt, budget: int | None = BudgetOpt,
     max_frames: int = typer.Option(200, "--max-frames", min=2,
                                    help="at most this many frames, spread over the episode"),
-    checkpoint: Path | None = CheckpointOpt,
-    device: str | None = DeviceOpt,
-    sets: list[str] = SetOpt,
+    checkpoint: Path | None = CheckpointOpt, device: str | None = DeviceOpt, sets: list[str] = SetOpt,
 ) -> None:
     """Render one episode off-screen as a GIF (room, VFM, state channels, Q-map for learned methods).
     Without --config, a model is played with the config it was trained with."""
@@ -4179,8 +3887,7 @@ def _train_log(cfg: Config, progress: Progress, task: Any) -> Callable[[dict[str
     total_steps, interactive = cfg.learning_starts + cfg.total_updates, err.is_terminal
 
     def on_log(info: dict[str, Any]) -> None:
-        loss = "-" if info["loss"] is None else f"{info['loss']:.4g}"
-        health = info.get("health")
+        loss, health = ("-" if info["loss"] is None else f"{info['loss']:.4g}"), info.get("health")
         alive = "" if health is None else (f"  Q spread {health['q_spread']:.3g}"
                                            + ("" if health["healthy"] else " [bold red]UNHEALTHY[/]"))
         text = (f"eps {info['epsilon']:.2f}  loss {loss}{alive}  episodes {info['episode']}  "
@@ -4215,8 +3922,7 @@ def _train_with_progress(cfg: Config, out: Path, workers: int = 2) -> dict[str, 
 def train_cmd(
     method: str = MethodOpt,
     out: Path = typer.Option(..., "--out", "-o", help="run directory (rerun to resume)"),
-    config: Path | None = ConfigOpt,
-    device: str | None = DeviceOpt,
+    config: Path | None = ConfigOpt, device: str | None = DeviceOpt,
     updates: int | None = typer.Option(None, "--updates", min=1, help="override total_updates"),
     workers: int = typer.Option(2, "--workers", "-w", min=1, help="processes for the validation episodes"),
     train_seed: int | None = typer.Option(None, "--train-seed", min=0,
@@ -4270,9 +3976,8 @@ def compare_cmd(
 ) -> None:
     """Paired comparisons of A against B on the same rooms (an ablation against its base, say): A - B
     with its 95% bootstrap interval over rooms and training runs, P(A better), a verdict; then every run."""
-    for key in keys:
-        if key not in TABLE_KEYS:
-            raise KitError(f"--key: unknown metric '{key}'; one of: {', '.join(TABLE_KEYS)}")
+    if unknown := [key for key in keys if key not in TABLE_KEYS]:
+        raise KitError(f"--key: unknown metric '{unknown[0]}'; one of: {', '.join(TABLE_KEYS)}")
     ra, rb = one_method_records(a), one_method_records(b)
     name_a, name_b = row_name(ra[0]), row_name(rb[0])
     if name_a == name_b:
@@ -4299,13 +4004,6 @@ def main(argv: list[str] | None = None) -> int:
     """Run the CLI; user errors become one line on stderr and exit code 2, never a traceback."""
     previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
-        return _main(argv)
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
-def _main(argv: list[str] | None) -> int:
-    try:
         rv = app(args=argv, prog_name="vfm.py", standalone_mode=False)
         return rv if isinstance(rv, int) else 0
     except click.exceptions.Exit as exc:
@@ -4313,11 +4011,9 @@ def _main(argv: list[str] | None) -> int:
     except click.exceptions.Abort:
         err.print("vfm.py: interrupted")
         return 130
-    except click.ClickException as exc:
-        print(f"vfm.py: error: {exc.format_message()}", file=sys.stderr)
-        return 2
-    except KitError as exc:
-        print(f"vfm.py: error: {exc}", file=sys.stderr)
+    except (click.ClickException, KitError) as exc:
+        text = exc.format_message() if isinstance(exc, click.ClickException) else exc
+        print(f"vfm.py: error: {text}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("vfm.py: interrupted", file=sys.stderr)
@@ -4329,6 +4025,8 @@ def _main(argv: list[str] | None) -> int:
         where = f"{exc.filename}: " if exc.filename else ""
         print(f"vfm.py: error: {where}{exc.strerror or exc}", file=sys.stderr)
         return 1
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 # -------------------------------------------------------------------------------------
@@ -4399,9 +4097,8 @@ NO_ENDS = np.zeros((0, 2), np.int64)  # plan_costs over the whole window
 
 @_jit
 def _heap_fix(values: np.ndarray, levels: int, i: int, settle: bool) -> None:
-    """The pairwise minima on the path from leaf i up to the top (BinaryHeap._update_one); settle: the
-    only leaf changed was i, so the path stops at the first minimum that stays (those above it depend
-    on it alone)."""
+    """The pairwise minima on the path from leaf i up to the top (BinaryHeap._update_one); settle: the only
+    leaf changed was i, so the path stops at the first minimum that stays (those above it depend on it alone)."""
     if i % 2 == 0:
         i -= 1
     for _ in range(levels - 1):
@@ -4588,8 +4285,8 @@ class PipelineFiles(Artifacts):
     """An artifacts folder as reproduce writes it: Artifacts, its ledger and the final gate's runs, and
     reproduce's work folder (the training runs with their checkpoints, and the stages' logs)."""
 
-    def __init__(self, root: Path, work: Path | None = None, models: Path | None = None):
-        super().__init__(root, models)
+    def __init__(self, root: Path, work: Path | None = None):
+        super().__init__(root)
         self.work, self.ledger = work, root / "report.json"
 
     def work_run(self, model: Path) -> TrainingRun:
@@ -4618,8 +4315,7 @@ PROFILE_CONFIG = CONFIG_DIR / "cpu.toml"
 
 @dataclass(frozen=True)
 class Stage:
-    """One step of `reproduce`: its ledger name, what it runs (run_stage(kind, args), its kind's typed
-    arguments, sent to a child process or a Ray worker as a dict of primitives), the stages it needs done
+    """One step of `reproduce`: its ledger name, what it runs (run_stage(kind, args)), the stages it needs done
     first, and what it takes of a node. A stage that trains or plays carries its config, resolved."""
 
     name: str  # the ledger's name: "train METHOD-tK", "eval METHOD", "tables", "gif METHOD", "curves"
@@ -4763,8 +4459,7 @@ class StageKind:
 
 
 STAGE_KINDS: dict[str, StageKind] = {
-    "train": StageKind(_run_train, TrainArgs, "train"),
-    "eval": StageKind(_run_eval, PlayArgs, "eval"),
+    "train": StageKind(_run_train, TrainArgs, "train"), "eval": StageKind(_run_eval, PlayArgs, "eval"),
     "gate": StageKind(_run_gate, PlayArgs, "eval"),
     "tables": StageKind(lambda a: write_tables([Path(p) for p in a.runs], Path(a.out)), GatherArgs, "outputs", True),
     "gif": StageKind(_run_gif, PlayArgs, "outputs"),
@@ -4807,8 +4502,7 @@ def eval_stage_name(method: str) -> str:
 
 
 def method_configs(config: Path, overrides: dict[str, Any], methods: tuple[str, ...] = METHODS) -> dict[str, Config]:
-    """Each method's config under one profile and the same overrides, resolved and validated once: what
-    every stage of the method carries."""
+    """Each method's config under one profile and overrides, resolved and validated once: what its stages carry."""
     return {m: load_config(config, m, overrides) for m in methods}
 
 
@@ -4819,9 +4513,8 @@ def _play_args(cfg: Config, checkpoints: list[Path], **more: Any) -> PlayArgs:
 
 def eval_stages(cfgs: dict[str, Config], files: Artifacts, seed: int, episodes: int, workers: int,
                 chosen: dict[str, list[Path]] | None = None) -> list[Stage]:
-    """One evaluation stage per method of `cfgs` that can be evaluated into OUT/METHOD-seedS (learned
-    ones need MODELS/METHOD-tK.pt or the `chosen` models; all of a method's training seeds go into one
-    run); a learned method without models is left out."""
+    """One evaluation stage per method of `cfgs`, into OUT/METHOD-seedS (learned ones need MODELS/METHOD-tK.pt or the
+    `chosen` models; all of a method's training seeds in one run); a learned method without models is left out."""
     stages = []
     for method, cfg in cfgs.items():
         checkpoints = [] if method not in LEARNED_METHODS else (
@@ -4837,14 +4530,11 @@ def eval_stages(cfgs: dict[str, Config], files: Artifacts, seed: int, episodes: 
 
 def gate_stages(cfgs: dict[str, Config], files: PipelineFiles, workers: int,
                 chosen: dict[str, list[Path]]) -> list[Stage]:
-    """One gate stage per learned method whose profile asks for one (gate_episodes > 0): all its models
-    on gate_episodes rooms of select_seed from room select_episodes on (none that selection played), into
-    OUT/gate/METHOD-seedS, after its trainings."""
+    """A gate stage per learned method with gate_episodes > 0: all its models on gate_episodes rooms of select_seed
+    from room select_episodes on (none that selection played), into OUT/gate/METHOD-seedS, after its trainings."""
     stages = []
-    for method, models in chosen.items():
+    for method, models in ((m, ms) for m, ms in chosen.items() if cfgs[m].gate_episodes):
         cfg = cfgs[method]
-        if cfg.gate_episodes == 0:
-            continue
         args = _play_args(cfg, models, seed=cfg.select_seed, episodes=cfg.gate_episodes, workers=workers,
                           run_dir=str(files.gate(method, cfg.select_seed).root))
         stages.append(Stage(f"gate {method}", "gate", args, tuple(train_stage_name(p) for p in models), cpus=workers))
@@ -4874,9 +4564,8 @@ def train_stages(cfgs: dict[str, Config], files: PipelineFiles, train_gpus: floa
 
 def reproduce_stages(cfgs: dict[str, Config], files: PipelineFiles, seed: int, episodes: int, workers: int,
                      train_gpus: float) -> list[Stage]:
-    """reproduce's stages in the order a local run takes them, for the methods of `cfgs`: every
-    training run of the learned ones, their gates, every evaluation, the tables, a GIF per method
-    (room 0, its first training seed's model), the training curves."""
+    """reproduce's stages for `cfgs`' methods in a local run's order: the learned ones' training runs, their gates,
+    each evaluation, the tables, a GIF per method (room 0, its first training seed's model), the training curves."""
     trains = train_stages(cfgs, files, train_gpus)
     chosen: dict[str, list[Path]] = {}  # each method's models, whatever else OUT/models holds
     for s in trains:
@@ -4886,10 +4575,9 @@ def reproduce_stages(cfgs: dict[str, Config], files: PipelineFiles, seed: int, e
     evals = [dataclasses.replace(s, needs=s.needs + tuple(g.name for g in gates if g.args.method == s.args.method))
              for s in evals]  # no seed-9 evaluation of a method before its models passed the gate
     stages = trains + gates + evals + [tables_stage(evals, files)]
-    for method, cfg in cfgs.items():
-        args = _play_args(cfg, chosen.get(method, [])[:1], seed=seed, gif=str(files.gif(method)))
-        # after the method's seed-9 evaluation, so no model plays a room of seed 9 before its gate
-        stages.append(Stage(f"gif {method}", "gif", args, (eval_stage_name(method),)))
+    # a GIF after its method's seed-9 evaluation, so no model plays a room of seed 9 before its gate
+    stages += [Stage(f"gif {m}", "gif", _play_args(c, chosen.get(m, [])[:1], seed=seed, gif=str(files.gif(m))),
+                     (eval_stage_name(m),)) for m, c in cfgs.items()]
     if trains:
         stages.append(Stage("curves", "curves", GatherArgs(runs=[s.args.logs for s in trains], out=str(files.curves)),
                             tuple(s.name for s in trains)))
@@ -4939,10 +4627,8 @@ def paper_tables_cmd(
 def read_ledger(out: Path) -> dict[str, Any] | None:
     """OUT/report.json, the ledger of an earlier reproduce into OUT (None when there is none)."""
     path = PipelineFiles(out).ledger
-    if not path.exists():
-        return None
     try:
-        return json.loads(path.read_text())
+        return json.loads(path.read_text()) if path.exists() else None
     except json.JSONDecodeError:
         raise KitError(f"{path} is damaged; remove it to start the pipeline over") from None
 
@@ -4963,7 +4649,7 @@ class Reproduction:
     OUT/report.json, so a rerun skips finished stages and resumes an interrupted one."""
 
     def __init__(self, files: PipelineFiles, config: Path, stages: list[Stage], cores: int | None = None):
-        self.path, self.cores = files.ledger, cores
+        self.path = files.ledger
         make_dir(files.root)
         self.report: dict[str, Any] = read_ledger(files.root) or {"stages": {}}
         self.report["profile"] = str(config)
@@ -5009,20 +4695,16 @@ class Reproduction:
             m["stages"] = [n for n in m["stages"] if n != name]
         if (here := next((m for m in machines if m["machine"] == self.machine), None)) is None:
             machines.append(here := {"machine": self.machine, "stages": []})
-        order = list(self.report["stages"])
-        here["stages"] = sorted([*here["stages"], name], key=order.index)
+        here["stages"] = sorted([*here["stages"], name], key=list(self.report["stages"]).index)
         self.report["machines"] = [m for m in machines if m["stages"]]
 
     def wall_seconds(self) -> dict[str, float]:
-        """Wall-clock seconds of the whole run and of each phase (the time in which at least one of
-        its stages ran), summed over the invocations that resumed it: parallel stages lower these,
-        not the stages' own seconds."""
-        now = time.perf_counter()
-        wall = {"total": now - self.started}
+        """Wall-clock seconds of the whole run and of each phase (the time in which at least one of its stages ran),
+        summed over the invocations that resumed it: parallel stages lower these, not the stages' own seconds."""
+        wall = {"total": time.perf_counter() - self.started}
         for phase in PHASES:
-            spans = sorted((a, b) for p, a, b in self.spans if p == phase)
             covered, reach = 0.0, -math.inf
-            for a, b in spans:  # the union of the phase's stage spans
+            for a, b in sorted((a, b) for p, a, b in self.spans if p == phase):  # the union of its stages' spans
                 covered += max(b - max(a, reach), 0.0)
                 reach = max(reach, b)
             wall[phase] = covered
@@ -5038,9 +4720,8 @@ class Reproduction:
 
     def pending(self, stages: list[Stage]) -> list[Stage]:
         """The stages still to run, in order; the finished ones are named as done."""
-        for s in stages:
-            if self.done(s.name):
-                err.print(f"[done] {s.name}", markup=False)
+        for s in (s for s in stages if self.done(s.name)):
+            err.print(f"[done] {s.name}", markup=False)
         return [s for s in stages if not self.done(s.name)]
 
     @property
@@ -5052,8 +4733,7 @@ class Reproduction:
         """Record package versions, config hashes and the machine (this invocation's; `machines` says
         which machine finished which stage)."""
         self.report["total_seconds"] = round(self.total_s, 2)
-        packages = ("torch", "numpy", "pybullet", "scikit-image", "numba", "llvmlite", "gymnasium", "typer", "rich",
-                    "imageio", "matplotlib")
+        packages = "torch numpy pybullet scikit-image numba llvmlite gymnasium typer rich imageio matplotlib".split()
         self.report["packages"] = {p: importlib.metadata.version(p) for p in packages}
         self.report["python"] = platform.python_version()
         self.report["config_sha256"] = {m: hashlib.sha256(config_to_toml(c).encode()).hexdigest()
@@ -5074,9 +4754,8 @@ class StageProcess:
         self.stage, self.log, self.started, self.last = s, log, time.perf_counter(), ""
         make_dir(log.parent)
         env = {**os.environ, "PYTHONUNBUFFERED": "1", "COLUMNS": "200"}  # whole lines, as they come
-        self.proc = subprocess.Popen([sys.executable, str(KIT_DIR / "vfm.py"), "stage", s.kind,
-                                      json.dumps(dataclasses.asdict(s.args))],
-                                     stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        argv = [sys.executable, str(KIT_DIR / "vfm.py"), "stage", s.kind, json.dumps(dataclasses.asdict(s.args))]
+        self.proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                      text=True, env=env, start_new_session=True)
         self.reader = threading.Thread(target=self._read, args=(lines,), daemon=True)
         self.reader.start()
@@ -5107,60 +4786,6 @@ class StageProcess:
 
 
 STAGE_STOP_S = 120  # a stopped stage gets this long to save its state before it is killed
-
-
-class StageBoard:
-    """What a side-by-side run shows: in a terminal one line per running stage (its name, its
-    minutes, its last output line); elsewhere every output line, prefixed with its stage's name."""
-
-    def __init__(self) -> None:
-        self.rows: dict[str, list[Any]] = {}
-        self.live: Any = None
-
-    def __enter__(self) -> "StageBoard":
-        if err.is_terminal:
-            from rich.live import Live
-            self.live = Live(self._table(), console=err, refresh_per_second=4, transient=True)
-            self.live.__enter__()
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        if self.live is not None:
-            self.live.__exit__(*exc)
-
-    def started(self, name: str) -> None:
-        self.rows[name] = [time.perf_counter(), "starting"]
-        err.print(f"[started] {name}", markup=False)
-
-    def line(self, name: str, text: str) -> None:
-        if name in self.rows:
-            self.rows[name][1] = text
-        if self.live is None:
-            err.print(f"[{name}] {text}", markup=False, highlight=False)
-
-    def ended(self, name: str, seconds: float, ok: bool) -> None:
-        self.rows.pop(name, None)
-        err.print(f"[{'finished' if ok else 'FAILED'}] {name} in {seconds:.1f} s", markup=False)
-
-    def refresh(self) -> None:
-        if self.live is not None:
-            self.live.update(self._table())
-
-    def _table(self) -> Table:
-        from rich.text import Text
-        table = Table.grid(padding=(0, 2))
-        for name, (t0, last) in self.rows.items():
-            table.add_row(Text(name, style="bold"), f"{(time.perf_counter() - t0) / 60:4.1f} min", Text(last[-120:]))
-        return table
-
-
-def _show_lines(board: StageBoard, lines: Any, wait_s: float = 0.0) -> None:
-    """Show the stages' output lines queued so far (waiting up to wait_s for the first one)."""
-    with contextlib.suppress(queue.Empty):
-        board.line(*(lines.get(timeout=wait_s) if wait_s else lines.get_nowait()))
-        while True:
-            board.line(*lines.get_nowait())
-    board.refresh()
 
 
 def ray_connect(address: str) -> Any:
@@ -5196,22 +4821,20 @@ def _error_lines(exc: BaseException) -> list[str]:
 
 def ray_capacity(ray: Any, stages: list[Stage], address: str) -> dict[str, Any]:
     """The cluster's nodes and totals; KitError naming the first stage that no node could hold."""
-    nodes = [n for n in ray.nodes() if n.get("Alive")]
-    cpu = max((n["Resources"].get("CPU", 0.0) for n in nodes), default=0.0)
-    gpu = max((n["Resources"].get("GPU", 0.0) for n in nodes), default=0.0)
+    nodes = [n["Resources"] for n in ray.nodes() if n.get("Alive")]
+    cpu, gpu = (max((n.get(r, 0.0) for n in nodes), default=0.0) for r in ("CPU", "GPU"))
     for s in stages:
         if s.cpus > cpu or s.gpus > gpu:
             raise KitError(f"stage '{s.name}' asks for {s.cpus} CPUs and {s.gpus:g} GPUs, but the largest node "
                            f"of the Ray cluster ({address}) has {cpu:g} CPUs and {gpu:g} GPUs; lower "
                            f"--train-cpus / --train-gpus / --workers")
-    return {"address": address, "nodes": len(nodes), "cpus": sum(n["Resources"].get("CPU", 0.0) for n in nodes),
-            "gpus": sum(n["Resources"].get("GPU", 0.0) for n in nodes)}
+    return {"address": address, "nodes": len(nodes), "cpus": sum(n.get("CPU", 0.0) for n in nodes),
+            "gpus": sum(n.get("GPU", 0.0) for n in nodes)}
 
 
 class Executor:
-    """Where run_stages runs stages: has_room (for one more beside those running), start, finished
-    (the stages that ended since: stage, seconds, why it failed) and stop (on an error: the stages
-    cut short, with their seconds)."""
+    """Where run_stages runs stages: has_room (for one more beside those running), start, finished (the stages that
+    ended since: stage, seconds, why it failed) and stop (on an error: the stages cut short, with their seconds)."""
 
     def __enter__(self) -> "Executor":
         return self
@@ -5227,8 +4850,7 @@ class Executor:
 
 
 class InProcess(Executor):
-    """The executor of `--cores 1`: one stage at a time, in this process (a stage's own error
-    propagates as it is)."""
+    """The executor of `--cores 1`: one stage at a time, in this process (a stage's own error propagates as it is)."""
 
     def __init__(self) -> None:
         self.ended: list[tuple[Stage, float | None, str | None]] = []
@@ -5254,37 +4876,44 @@ class InProcess(Executor):
 
 
 class ChildProcesses(Executor):
-    """The executor of `--cores N`: each stage in a child process (StageProcess), as many at once
-    as their CPUs fit in the cores (a stage bigger than the machine runs alone), their output on a
-    StageBoard and in WORK/logs/NAME.log."""
+    """The executor of `--cores N`: stages in child processes (StageProcess), as many at once as their CPUs fit the
+    cores (one bigger than the machine runs alone), their output in WORK/logs/NAME.log and on a board: in a terminal
+    a line per running stage (name, minutes, last output line), elsewhere each output line after its stage's name."""
 
     def __init__(self, cores: int, files: PipelineFiles):
         self.cores, self.files, self.lines, self.procs = cores, files, queue.Queue(), []
-        self.board = StageBoard()
+        self.rows: dict[str, list[Any]] = {}  # the board: each running stage's start and last output line
+        self.live: Any = None
 
     def __enter__(self) -> "ChildProcesses":
-        self.board.__enter__()
+        if err.is_terminal:
+            from rich.live import Live
+            self.live = Live(self._table(), console=err, refresh_per_second=4, transient=True)
+            self.live.__enter__()
         return self
 
     def __exit__(self, *exc: Any) -> None:
-        self.board.__exit__(*exc)
+        if self.live is not None:
+            self.live.__exit__(*exc)
 
     def has_room(self, s: Stage, running: list[Stage]) -> bool:
         return sum(min(r.cpus, self.cores) for r in running) + min(s.cpus, self.cores) <= self.cores
 
     def start(self, s: Stage) -> None:
         self.procs.append(StageProcess(s, self.files.log(s.name), self.lines))
-        self.board.started(s.name)
+        self.rows[s.name] = [time.perf_counter(), "starting"]
+        err.print(f"[started] {s.name}", markup=False)
 
     def finished(self) -> list[tuple[Stage, float | None, str | None]]:
-        _show_lines(self.board, self.lines, wait_s=0.25)
+        self._show_lines(wait_s=0.25)
         ended = []
         for p in [p for p in self.procs if p.proc.poll() is not None]:
             p.reader.join()
-            _show_lines(self.board, self.lines)
+            self._show_lines()
             self.procs.remove(p)
             ok = p.proc.returncode == 0
-            self.board.ended(p.stage.name, p.seconds, ok)
+            self.rows.pop(p.stage.name, None)
+            err.print(f"[{'finished' if ok else 'FAILED'}] {p.stage.name} in {p.seconds:.1f} s", markup=False)
             why = f" ({p.last or f'exit code {p.proc.returncode}'}); its output: {p.log}"
             ended.append((p.stage, p.seconds, None if ok else why))
         return ended
@@ -5295,6 +4924,28 @@ class ChildProcesses(Executor):
         for p in self.procs:
             p.stop(sig)
         return [(p.stage, p.seconds) for p in self.procs]
+
+    def _show_lines(self, wait_s: float = 0.0) -> None:
+        """Show the stages' output lines queued so far (waiting up to wait_s for the first one)."""
+        with contextlib.suppress(queue.Empty):
+            self._line(*(self.lines.get(timeout=wait_s) if wait_s else self.lines.get_nowait()))
+            while True:
+                self._line(*self.lines.get_nowait())
+        if self.live is not None:
+            self.live.update(self._table())
+
+    def _line(self, name: str, text: str) -> None:
+        if name in self.rows:
+            self.rows[name][1] = text
+        if self.live is None:
+            err.print(f"[{name}] {text}", markup=False, highlight=False)
+
+    def _table(self) -> Table:
+        from rich.text import Text
+        table = Table.grid(padding=(0, 2))
+        for name, (t0, last) in self.rows.items():
+            table.add_row(Text(name, style="bold"), f"{(time.perf_counter() - t0) / 60:4.1f} min", Text(last[-120:]))
+        return table
 
 
 class RayTasks(Executor):
@@ -5338,11 +4989,10 @@ class RayTasks(Executor):
 
 
 def run_stages(stages: list[Stage], report: Reproduction, executor: Executor) -> None:
-    """The one scheduler: start each stage not done once the stages it needs are done and the
-    executor has room for it (first in ledger order), and record each in the ledger as it ends.
-    Each stage's files depend only on its arguments, so the artifacts are those of a one-at-a-time
-    run whatever the executor. A failed stage stops the others (they keep what they finished) and
-    the run, with its error."""
+    """The one scheduler: start each stage not done once the stages it needs are done and the executor has room for
+    it (first in ledger order), and record each in the ledger as it ends. Each stage's files depend only on its
+    arguments, so the artifacts are those of a one-at-a-time run whatever the executor. A failed stage stops the
+    others (they keep what they finished) and the run, with its error."""
     todo, running = report.pending(stages), []
     with executor:
         try:
@@ -5352,14 +5002,12 @@ def run_stages(stages: list[Stage], report: Reproduction, executor: Executor) ->
                         todo.remove(s)
                         running.append(s)
                         executor.start(s)
-                failed = []
-                for s, seconds, failure in executor.finished():  # (seconds None: nothing to record)
+                ended = executor.finished()
+                for s, seconds, failure in ended:  # (seconds None: nothing to record)
                     running.remove(s)
                     if seconds is not None:  # every stage that ended is recorded, done or not
                         report.record(s.name, seconds, failure is None)
-                    if failure is not None:
-                        failed.append((s, failure))
-                if failed:
+                if failed := [(s, failure) for s, _, failure in ended if failure is not None]:
                     raise KitError(f"stage '{failed[0][0].name}' failed{failed[0][1]}; rerun to resume")
         except BaseException as exc:
             for s, seconds in executor.stop(exc):
@@ -5406,19 +5054,16 @@ def reproduce_cmd(
     stages = reproduce_stages(cfgs, files, seed, episodes, workers, train_gpus)
     if ray_address is None and (warning := slow_bf16_warning(c for m, c in cfgs.items() if m in LEARNED_METHODS)):
         err.print(warning, markup=False)
-    ray = info = None
-    if ray_address is not None:  # connect and check the cluster before anything is written
-        ray = ray_connect(ray_address)
-        info = ray_capacity(ray, stages, ray_address)
+    ray = None if ray_address is None else ray_connect(ray_address)  # connected and checked before anything is written
+    info = None if ray is None else ray_capacity(ray, stages, ray_address)
     with hold_run_dir(out):
         report = Reproduction(files, config, stages, cores if ray is None else None)
         run_stages(stages, report, RayTasks(ray, info) if ray else InProcess() if cores == 1 else
                    ChildProcesses(cores, files))
         report.finish(cfgs)
     print_tables(files, wrote=False)
-    wall = report.report["wall_seconds"]["total"]
-    out_console.print(f"reproduced in {wall / 60:.1f} min of wall-clock time ({report.total_s / 60:.1f} min of "
-                      f"stage time); wrote {out}/")
+    out_console.print(f"reproduced in {report.report['wall_seconds']['total'] / 60:.1f} min of wall-clock time "
+                      f"({report.total_s / 60:.1f} min of stage time); wrote {out}/")
 
 
 @app.command("stage", hidden=True)
@@ -5547,8 +5192,7 @@ def base_world(runs: dict[str, EvalRun], episodes: int) -> dict[str, list[dict[s
     worlds = {}
     for m, run in runs.items():
         recs = [r for r in parse_records(run.records) if r["episode"] < episodes]
-        per_run = by_training_run(recs)
-        if any(len(rs) != episodes for rs in per_run.values()) or not per_run:
+        if not (per_run := by_training_run(recs)) or any(len(rs) != episodes for rs in per_run.values()):
             raise KitError(f"{run.records} does not hold rooms 0-{episodes - 1} of every model")
         worlds[m] = recs
     return worlds
@@ -5602,8 +5246,7 @@ SCALE_POINTS = ("S0=artifacts", "S1=artifacts/scale/S1", "S2=artifacts/scale/S2"
 
 @dataclass
 class ScalePoint:
-    """One point of the scale study: a reproduce folder's seed-9 evaluations of SCALE_METHODS and what
-    its training cost."""
+    """One scale point: a reproduce folder's seed-9 evaluations of SCALE_METHODS and what its training cost."""
     name: str
     folder: Path
     records: dict[str, list[dict[str, Any]]]  # method -> seed-9 records (the methods it holds)
@@ -5629,7 +5272,6 @@ def load_point(name: str, folder: Path, seed: int) -> ScalePoint:
     its records (an evaluation stopped, or extended and stopped, has none or an older one)."""
     report = read_ledger(folder) or {}
     stages = report.get("stages", {})
-
     files = Artifacts(folder)
 
     def finished(m: str) -> list[dict[str, Any]] | None:
@@ -5762,12 +5404,9 @@ def scale_markdown(points: list[ScalePoint], shares: dict[str, float], flops: di
 def scale_csv(points: list[ScalePoint], shares: dict[str, float],
               comps: dict[str, dict[tuple[str, str, str], dict[str, Any]]]) -> str:
     """Every paired comparison of the study, one line per point, pair and metric."""
-    lines = ["point,compute_share,a,b,metric,runs,diff,low,high,p_better,verdict"]
-    for p in points:
-        for (a, b, key), c in comps[p.name].items():
-            lines.append(f"{p.name},{shares[p.name]:.6g},{a},{b},{key},{c['runs']},{c['diff']:.6g},{c['low']:.6g},"
-                         f"{c['high']:.6g},{c['p_better']:.4f},{c['verdict']}")
-    return "\n".join(lines) + "\n"
+    lines = [f"{p.name},{shares[p.name]:.6g},{a},{b},{key},{c['runs']},{c['diff']:.6g},{c['low']:.6g},{c['high']:.6g},"
+             f"{c['p_better']:.4f},{c['verdict']}" for p in points for (a, b, key), c in comps[p.name].items()]
+    return "\n".join(["point,compute_share,a,b,metric,runs,diff,low,high,p_better,verdict", *lines]) + "\n"
 
 
 def plot_scale(points: list[ScalePoint], shares: dict[str, float],
@@ -5851,10 +5490,8 @@ def scale_cmd(
 
 def bench_env(cfg: Config, steps: int, seed: int = 0) -> dict[str, float]:
     """Median step and reset times of the env under the random policy, in one process."""
-    env = VfmEnv(cfg)
-    step_s, reset_s = [], []
-    scans, n_steps, episode = 0, 0, 0
-    rng = np.random.default_rng(seed)
+    env, rng = VfmEnv(cfg), np.random.default_rng(seed)
+    step_s, reset_s, scans, n_steps, episode = [], [], 0, 0, 0
     try:
         while n_steps < steps:
             t = time.perf_counter()
@@ -5878,11 +5515,9 @@ def bench_env(cfg: Config, steps: int, seed: int = 0) -> dict[str, float]:
 
 def bench_update(cfg: Config, repeats: int) -> float:
     """Median seconds of one double-DQN update (batch and train_threads from the config) after a warm-up update."""
-    device = pick_device(cfg.device)
-    learner = Learner(cfg, device)
+    learner = Learner(cfg, pick_device(cfg.device))
     replay = fill_replay(cfg, max(2 * cfg.batch_size, 64), room_seed=0)
-    rng = np.random.default_rng(0)
-    times = []
+    rng, times = np.random.default_rng(0), []
     with torch_threads(cfg.train_threads):
         for _ in range(repeats + 1):
             idx = replay.sample(rng, cfg.batch_size)
@@ -5899,10 +5534,8 @@ def update_flops(cfg: Config) -> float:
     batch and its count does not depend on the precision, so a paper-size update costs seconds."""
     from torch.utils.flop_counter import FlopCounterMode
     one = dataclasses.replace(cfg, batch_size=1, precision="fp32", device="cpu", replay_size=8)
-    learner = Learner(one, torch.device("cpu"))
-    replay = fill_replay(one, 2, room_seed=0)
-    counter = FlopCounterMode(display=False)
-    with torch_threads(cfg.train_threads), counter:
+    learner, replay = Learner(one, torch.device("cpu")), fill_replay(one, 2, room_seed=0)
+    with torch_threads(cfg.train_threads), FlopCounterMode(display=False) as counter:
         learner.update(replay, np.array([0]))
     return float(counter.get_total_flops() * cfg.batch_size)
 
@@ -5911,10 +5544,9 @@ BENCH_WARMUP_UPDATES = 3  # first updates (allocation, kernel choice) are not st
 
 
 def bench_train_step(cfg: Config, steps: int, ready: Callable[[], Any] = lambda: None) -> float:
-    """Median wall time of one steady-state training step of a profile: train() itself (act at the
-    final epsilon, env step, store, sample, update, and its share of target syncs and health
-    logging), timed between its loop iterations in a scratch run directory. `ready` is called
-    once, just before the timed steps (runs side by side wait there for each other)."""
+    """Median wall time of a profile's steady-state training step: train() itself (act at the final epsilon, env
+    step, store, sample, update, its share of target syncs and health logging), timed between loop iterations in a
+    scratch run folder. `ready` runs once, just before the timed steps (runs side by side wait there for each other)."""
     cfg = dataclasses.replace(cfg, learning_starts=max(2 * cfg.batch_size, 64), eps_steps=1,
                               total_updates=steps + BENCH_WARMUP_UPDATES + 1)
     times: list[float] = []
@@ -5962,12 +5594,9 @@ def bench_train_side_by_side(cfg: Config, steps: int, runs: int) -> list[float]:
     return sorted(medians)
 
 
-GEMM_N = 1024  # the matrix side of bench's GEMM: the core's own rate, to hold an update's GFLOPS against
-
-
-def gemm_gflops(dtype: torch.dtype, threads: int, n: int = GEMM_N, repeats: int = 5) -> float:
-    """The rate (GFLOPS, 2 per multiply-add) of an n x n x n matrix product in `dtype` on `threads`
-    torch threads: median of `repeats` after a warm-up."""
+def gemm_gflops(dtype: torch.dtype, threads: int, n: int = 1024, repeats: int = 5) -> float:
+    """The core's own rate, to hold an update's GFLOPS against: GFLOPS (2 per multiply-add) of an n x n x n matrix
+    product in `dtype` on `threads` torch threads, median of `repeats` after a warm-up."""
     gen = torch.Generator().manual_seed(0)
     a, b = (torch.randn(n, n, generator=gen).to(dtype) for _ in range(2))
     times = []
@@ -6021,9 +5650,8 @@ def bench_networks(cpu_cfg: Config, paper: Config | None, updates: int, slots: i
 def bench_cmd(
     as_json: bool = typer.Option(False, "--json", help="print one JSON object only"),
     steps: int = typer.Option(300, "--steps", min=10, help="env steps per measurement"),
-    updates: int = typer.Option(2, "--updates", min=0,
-                                help="timed updates per paper network, 5x as many for the cpu one and 10x "
-                                     "as many training steps of the cpu profile (0: skip)"),
+    updates: int = typer.Option(2, "--updates", min=0, help="timed updates per paper network, 5x as many for the "
+                                "cpu one and 10x as many training steps of the cpu profile (0: skip)"),
     paper_size: bool = typer.Option(False, "--paper", help="also time the paper-size network's update (fp32, "
                                     "and bf16 where native): minutes on a 2-core machine"),
 ) -> None:
@@ -6033,16 +5661,10 @@ def bench_cmd(
     sam = bench_env(load_config(None, "sam-vfm-sig"), steps)
     stcom = bench_env(load_config(None, "st-com"), steps)
     result: dict[str, Any] = {
-        "env_sam_step_ms": round(sam["step_ms"], 3),
-        "env_stcom_step_ms": round(stcom["step_ms"], 3),
-        "env_reset_ms": round(sam["reset_ms"], 3),
-        "scans_per_step": round(sam["scans_per_step"], 3),
-        "scans_per_step_stcom": round(stcom["scans_per_step"], 3),
-        "steps": sam["steps"],
-        "cpu_count": os.cpu_count(),
-        "cores": available_cores(),
-        **cpu_facts(),
-    }
+        "env_sam_step_ms": round(sam["step_ms"], 3), "env_stcom_step_ms": round(stcom["step_ms"], 3),
+        "env_reset_ms": round(sam["reset_ms"], 3), "scans_per_step": round(sam["scans_per_step"], 3),
+        "scans_per_step_stcom": round(stcom["scans_per_step"], 3), "steps": sam["steps"],
+        "cpu_count": os.cpu_count(), "cores": available_cores(), **cpu_facts()}
     paper = load_config(None, "sam-vfm-sig")
     cpu_cfg = load_config(CONFIG_DIR / "cpu.toml", "sam-vfm-sig")
     slots = max(available_cores() // cpu_cfg.train_threads, 1)
