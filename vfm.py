@@ -261,10 +261,9 @@ FIELD_RULES: list[tuple[tuple[str, ...], Callable[[Any], bool], str]] = [
       "grad_clip"), lambda v: _finite_number(v) and v >= 0, "must be a finite number >= 0"),
     (("head_leak",), lambda v: _finite_number(v) and 0 <= v < 1, "must lie in [0, 1)"),
     (("gamma", "eps_start", "eps_end", "eval_epsilon"), lambda v: 0.0 <= v <= 1.0, "must lie in [0, 1]"),
-    (("net_width", "total_updates", "replay_size", "batch_size", "target_update", "eps_steps",
-      "checkpoint_every", "log_every", "qmap_every", "select_every", "select_episodes",
-      "train_command_budget", "command_budget", "steering_directions", "train_seeds", "train_threads"),
-     lambda v: v >= 1, "must be >= 1"),
+    (("net_width", "total_updates", "replay_size", "batch_size", "target_update", "eps_steps", "checkpoint_every",
+      "log_every", "qmap_every", "select_every", "select_episodes", "train_command_budget", "command_budget",
+      "steering_directions", "train_seeds", "train_threads"), lambda v: v >= 1, "must be >= 1"),
     (("obstacles_min", "train_seed", "select_seed", "gate_episodes"), lambda v: v >= 0, "must be >= 0"),
     (("sensor_rays",), lambda v: v >= 2, "must be >= 2"),
     (("net_input_px",), lambda v: v in (16, 32, 64, 128),
@@ -302,19 +301,11 @@ def training_seeds(cfg: Config) -> list[int]:
 
 def validate_config(cfg: Config) -> Config:
     """Raise KitError naming the first field whose value makes no sense (FIELD_RULES, CHOICES, CROSS_RULES)."""
-    def bad(name: str, why: str) -> KitError:
-        return KitError(f"config field '{name}' = {getattr(cfg, name)!r}: {why}")
-
-    for name, allowed in CHOICES.items():
-        if getattr(cfg, name) not in allowed:
-            raise bad(name, f"choose from {', '.join(allowed)}")
-    for names, test, why in FIELD_RULES:
-        for name in names:
-            if not test(getattr(cfg, name)):
-                raise bad(name, why)
-    for name, test, why_of in CROSS_RULES:
-        if not test(cfg):
-            raise bad(name, why_of(cfg))
+    choices = ((n, f"choose from {', '.join(a)}") for n, a in CHOICES.items() if getattr(cfg, n) not in a)
+    fields = ((n, why) for names, test, why in FIELD_RULES for n in names if not test(getattr(cfg, n)))
+    cross = ((n, why_of(cfg)) for n, test, why_of in CROSS_RULES if not test(cfg))
+    for name, why in (f for fs in (choices, fields, cross) for f in fs):  # (lazy: the first failure raises)
+        raise KitError(f"config field '{name}' = {getattr(cfg, name)!r}: {why}")
     return cfg
 
 
@@ -325,8 +316,7 @@ def load_config(path: Path | None, method: str, overrides: dict[str, Any] | None
     cfg = Config().with_method(method)
     data = {} if path is None else _profile_data(path, method if run_config else None)
     values = {key: value for key, value in data.items() if not isinstance(value, dict)} | data.get(method, {})
-    explicit = {key: _field_value(key, value, "override") for key, value in (overrides or {}).items()
-                if value is not None}
+    explicit = {k: _field_value(k, v, "override") for k, v in (overrides or {}).items() if v is not None}
     base = dataclasses.replace(cfg, **values)
     shifted = shift_values(str(explicit.get("shift", base.shift)), base)
     return validate_config(dataclasses.replace(base, **{**shifted, **explicit}))
@@ -338,8 +328,7 @@ _FIELD_TYPES = {f.name: f.type for f in dataclasses.fields(Config)}
 
 def profile_base(path: Path) -> Path | None:
     """The profile a config file's base line names, resolved (None without one)."""
-    with open(path, "rb") as fh:
-        base = tomllib.load(fh).get(BASE_KEY)
+    base = tomllib.loads(path.read_bytes().decode()).get(BASE_KEY)
     return (path.parent / base).resolve() if isinstance(base, str) else None
 
 
@@ -347,8 +336,7 @@ def _profile_data(path: Path, run_method: str | None = None, chain: tuple[Path, 
     """A config file's fields, type-checked, over those of the profile its `base` line names (recursively), its
     [METHOD] tables merged the same way. run_method: a resolved run config, whose method line must be that."""
     try:
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh)
+        data = tomllib.loads(path.read_bytes().decode())
     except FileNotFoundError:
         raise KitError(f"config file not found: {path}" + (f" (the base of {chain[-1]})" if chain else "")) from None
     except tomllib.TOMLDecodeError as exc:
@@ -417,11 +405,9 @@ def parse_sets(items: list[str]) -> dict[str, Any]:
 
 def config_to_toml(cfg: Config) -> str:
     """The resolved config as TOML (what is saved beside every run)."""
-    lines = ["# resolved config written by vfm.py; every field, defaults included"]
-    for f in dataclasses.fields(cfg):
-        value = getattr(cfg, f.name)  # (JSON's true, false and quoted strings are TOML's too)
-        lines.append(f"{f.name} = {json.dumps(value) if isinstance(value, (bool, str)) else repr(value)}")
-    return "\n".join(lines) + "\n"
+    values = dataclasses.asdict(cfg).items()  # (JSON's true, false and quoted strings are TOML's too)
+    lines = [f"{k} = {json.dumps(v) if isinstance(v, (bool, str)) else repr(v)}" for k, v in values]
+    return "\n".join(["# resolved config written by vfm.py; every field, defaults included", *lines]) + "\n"
 
 
 def config_from_toml(text: str, where: str) -> Config:
@@ -483,8 +469,7 @@ def append_line(fh: Any, path: Path, text: str) -> None:
     """Append one line to a log opened with open(path, "ab", buffering=0) and fsync it; a failed
     write (disk full, a signal) is cut back off, so the file never ends in a torn line."""
     fd = fh.fileno()
-    size = os.lseek(fd, 0, os.SEEK_END)
-    whole = False
+    size, whole = os.lseek(fd, 0, os.SEEK_END), False
     try:
         data = memoryview((text + "\n").encode())
         while data:  # a full disk may take part of a write before it refuses the rest
@@ -577,9 +562,8 @@ class EvalRun(RunFolder):
 
 
 class Artifacts:
-    """The files of an artifacts folder (reproduce and paper-tables write it; eval, shifts and scale read
-    it) and of a tables folder (its tables.md, tables.csv, figure-4-1.png); what only reproduce adds is
-    PipelineFiles, after the divider."""
+    """The files of an artifacts folder (reproduce and paper-tables write it; eval, shifts and scale read it) and
+    of a tables folder (tables, tables_csv, figure); what only reproduce adds is PipelineFiles, after the divider."""
 
     def __init__(self, root: Path, models: Path | None = None):
         self.root = root
@@ -716,8 +700,7 @@ def sample_room(cfg: Config, seed: int, index: int) -> Room:
         raise KitError("could not place the robot and target in free space; "
                        "lower obstacles_max or min_target_distance_m")
 
-    robot_xy = free_point(ROBOT_RADIUS_M + SPAWN_CLEARANCE_M, None, 0.0)
-    yaw = float(rng.uniform(-math.pi, math.pi))
+    robot_xy, yaw = free_point(ROBOT_RADIUS_M + SPAWN_CLEARANCE_M, None, 0.0), float(rng.uniform(-math.pi, math.pi))
     target = free_point(cfg.target_size_m / math.sqrt(2) + 0.01, robot_xy, cfg.min_target_distance_m)
     return Room(obstacles=obstacles, target=target, robot_xy=robot_xy, robot_yaw=yaw)
 
@@ -748,7 +731,7 @@ class World:
             shape = c.createCollisionShapeArray([pb.GEOM_BOX] * n, halfExtents=[[h, h, h]] * n,
                                                 collisionFramePositions=[[x, y, h] for x, y in room.obstacles])
             self.static_ids.append(c.createMultiBody(0, shape))
-        # what the robot can touch, as axis-aligned squares (centre x, y, half side): see clearance_m
+        # what the robot can touch, as axis-aligned squares (centre x, y, half side): see collides
         self.squares = [(float(x), float(y), cfg.obstacle_size_m / 2) for x, y in room.obstacles]
         self.squares.append((float(room.target[0]), float(room.target[1]), cfg.target_size_m / 2))
         self.clear = (0.0, 0.0, -1.0)  # (x, y, r): no contact is possible within r of (x, y); none known yet
@@ -776,15 +759,6 @@ class World:
                                                         (0.0, 0.0, math.sin(self.yaw / 2), math.cos(self.yaw / 2)))
             self.body_stale = False
 
-    def clearance_m(self) -> float:
-        """Distance from the robot's centre to the nearest wall face, obstacle or target (the robot
-        is a cylinder: its yaw does not matter)."""
-        x, y = float(self.xy[0]), float(self.xy[1])
-        gap = self.cfg.room_size_m / 2 - max(abs(x), abs(y))
-        for cx, cy, h in self.squares:
-            gap = min(gap, math.hypot(max(abs(x - cx) - h, 0.0), max(abs(y - cy) - h, 0.0)))
-        return gap
-
     def collides(self) -> bool:
         """True when the robot touches a wall, an obstacle or the target (a PyBullet contact). A pose
         inside a disk known to be CONTACT_CUSHION_M clear of touching anything skips the query: the
@@ -792,8 +766,13 @@ class World:
         cx, cy, r = self.clear
         if math.hypot(self.xy[0] - cx, self.xy[1] - cy) < r:
             return False
-        free = self.clearance_m() - ROBOT_HULL_RADIUS_M - CONTACT_CUSHION_M
-        self.clear = (float(self.xy[0]), float(self.xy[1]), free)
+        # gap: from the centre to the nearest wall face, obstacle or target (a cylinder: the yaw does not matter)
+        x, y = float(self.xy[0]), float(self.xy[1])
+        gap = self.cfg.room_size_m / 2 - max(abs(x), abs(y))
+        for sx, sy, h in self.squares:
+            gap = min(gap, math.hypot(max(abs(x - sx) - h, 0.0), max(abs(y - sy) - h, 0.0)))
+        free = gap - ROBOT_HULL_RADIUS_M - CONTACT_CUSHION_M
+        self.clear = (x, y, free)
         if free > 0:
             return False
         self._sync_body()
@@ -845,18 +824,12 @@ ROBOT_CODE = 4  # overhead code of the robot's own footprint in the local state
 OVERHEAD_LEVELS = np.array([0.0, 0.25, 0.5, 0.75, 1.0], dtype=np.float32)  # channel value per code
 VFM_CHANNEL = 2  # decoded state channels: overhead, robot disk, [VFM], distance
 
-
-def _disk_offsets(radius_px: float) -> tuple[np.ndarray, np.ndarray]:
-    r = int(math.ceil(radius_px))
-    dr, dc = np.mgrid[-r:r + 1, -r:r + 1]
-    keep = dr ** 2 + dc ** 2 <= radius_px ** 2
-    return dr[keep], dc[keep]
-
-
-CSPACE_DISK = _disk_offsets(ROBOT_RADIUS_M * PIXELS_PER_M)
-# The robot's disk as a centred boolean structuring element for ndimage, for dilating the reachable set:
-ROBOT_FOOTPRINT = np.zeros((2 * int(np.abs(CSPACE_DISK[0]).max()) + 1,) * 2, bool)
-ROBOT_FOOTPRINT[CSPACE_DISK[0] + len(ROBOT_FOOTPRINT) // 2, CSPACE_DISK[1] + len(ROBOT_FOOTPRINT) // 2] = True
+# The robot's disk as a centred boolean structuring element for ndimage (for dilating the reachable set), and as
+# the (row, col) offsets of its pixels from its centre.
+_DISK_R = int(ROBOT_RADIUS_M * PIXELS_PER_M)  # px from the centre to the disk's farthest pixels in a row or column
+_DISK_DR, _DISK_DC = np.mgrid[-_DISK_R:_DISK_R + 1, -_DISK_R:_DISK_R + 1]
+ROBOT_FOOTPRINT = _DISK_DR ** 2 + _DISK_DC ** 2 <= (ROBOT_RADIUS_M * PIXELS_PER_M) ** 2
+CSPACE_DISK = _DISK_DR[ROBOT_FOOTPRINT], _DISK_DC[ROBOT_FOOTPRINT]
 
 # Local-frame coordinates of the local map's pixel centres: forward (up) and right, metres.
 _LOCAL_IDX = np.arange(LOCAL_PX)
@@ -891,9 +864,8 @@ def line_pixels(sr: int, sc: int, gr: np.ndarray, gc: np.ndarray) -> tuple[np.nd
     major, minor = np.where(steep, np.abs(dr), np.abs(dc)), np.where(steep, np.abs(dc), np.abs(dr))
     i = np.minimum(np.arange(int(major.max(initial=0)) + 1)[None, :], major[:, None])
     off = (2 * minor[:, None] * i + major[:, None]) // np.maximum(2 * major[:, None], 1)
-    rows = sr + np.sign(dr)[:, None] * np.where(steep[:, None], i, off)
-    cols = sc + np.sign(dc)[:, None] * np.where(steep[:, None], off, i)
-    return rows, cols
+    return (sr + np.sign(dr)[:, None] * np.where(steep[:, None], i, off),  # rows
+            sc + np.sign(dc)[:, None] * np.where(steep[:, None], off, i))  # cols
 
 
 def octile_distance(size: int, start: tuple[int, int]) -> np.ndarray:
@@ -904,12 +876,11 @@ def octile_distance(size: int, start: tuple[int, int]) -> np.ndarray:
     return (hi - lo) + math.sqrt(2) * lo
 
 
-# The planner, as specified: scikit-image's MCP_Geometric(costs, fully_connected=True) over the robot's planning
-# window, costs 1 on free pixels and inf on the configuration space (a step costs its offset's length x 0.5 x (cost
-# left + cost entered): 1 or sqrt 2), find_costs() from the robot's pixel for the shortest-path channel and
-# traceback() for a goal's path; a tie keeps the first parent its heap found. Maps and its Plan call the compiled
-# kernels at the end of this half (plan_costs, plan_distances, plan_path, PlanSearch; dilate for ndimage's
-# binary_dilation), which equal them bit for bit (tests/test_planner.py).
+# The planner, as specified: scikit-image's MCP_Geometric(costs, fully_connected=True) over the robot's planning window,
+# costs 1 on free pixels and inf on the configuration space (a step: 1 or sqrt 2), find_costs() from the robot's pixel
+# for the shortest-path channel and traceback() for a goal's path; a tie keeps the first parent its heap found. Maps and
+# its Plan call the compiled kernels at the end of this half (plan_costs, plan_distances, plan_path, PlanSearch; dilate
+# for ndimage's binary_dilation), which equal them bit for bit (tests/test_planner.py).
 
 
 class Maps:
@@ -923,10 +894,9 @@ class Maps:
         centres = -self.extent_m + (np.arange(self.n) + 0.5) / PIXELS_PER_M
         self.col_x, self.row_y = centres, -centres  # x of each column's pixel centres, y of each row's (row 0: top, +y)
         inside = np.abs(centres) < half
-        self.room = inside[:, None] & inside[None, :]  # G: the room's interior pixels
+        self.room = inside[:, None] & inside[None, :]  # G: the room's interior pixels, a centred square
         self.room_px = int(self.room.sum())
-        first, last = int(np.argmax(inside)), int(len(inside) - 1 - np.argmax(inside[::-1]))
-        self.room_span = (first, last + 1)  # rows (and cols) of G: the room is a centred square
+        self.room_span = (int(np.argmax(inside)), len(inside) - int(np.argmax(inside[::-1])))  # rows (= cols) of G
         self.seg, self.vfm = np.zeros((self.n, self.n), np.uint8), np.zeros((self.n, self.n), np.uint16)
         self.cspace, self.seen_action = np.zeros((self.n, self.n), bool), np.zeros((self.n, self.n), bool)
         self.plan = Plan(self, (0, 0), np.zeros((1, 1), bool), (0, 0), np.zeros((1, 1)), np.ones((1, 1), bool))
@@ -1033,29 +1003,23 @@ class Maps:
         """True when a point lies in the configuration space (the robot there would be too close)."""
         return bool(self.cspace[self.to_px(xy)])
 
-    def escape_disk(self, row: int, col: int) -> tuple[np.ndarray, np.ndarray]:
-        """Pixels of the robot's disk around (row, col) that are no closer to a known obstacle than
-        (row, col) itself: the moves out of the configuration space that do not graze it further."""
-        dr, dc = CSPACE_DISK
-        reach = 2 * int(math.ceil(ROBOT_RADIUS_M * PIXELS_PER_M)) + 1
-        r0, c0 = max(row - reach, 0), max(col - reach, 0)
-        win = self.seg[r0:row + reach + 1, c0:col + reach + 1]
-        orow, ocol = np.nonzero((win == OBSTACLE) | (win == TARGET))
-        rr, cc = clamp(row + dr, 0, self.n - 1), clamp(col + dc, 0, self.n - 1)
-        if orow.size == 0:
-            return rr, cc
-        d2 = (rr[:, None] - orow[None, :] - r0) ** 2 + (cc[:, None] - ocol[None, :] - c0) ** 2
-        keep = d2.min(axis=1) >= ((row - orow - r0) ** 2 + (col - ocol - c0) ** 2).min()
-        return rr[keep], cc[keep]
-
     def passable(self, xy: np.ndarray, r0: int, r1: int, c0: int, c1: int) -> tuple[np.ndarray, tuple[int, int]]:
         """The configuration space over rows r0:r1, cols c0:c1 as `blocked`, and the robot's pixel in
         that window. A robot standing in it (after a bump) may only leave by pixels that get no closer
         to the obstacle: clearing its whole disk would let the next path graze the same face."""
         row, col = (int(v) for v in self.to_px(xy))
         blocked = self.cspace[r0:r1, c0:c1].copy()
-        if self.blocked_at(xy):
-            rr, cc = self.escape_disk(row, col)
+        if self.blocked_at(xy):  # free the pixels of its disk no closer to a known obstacle than its own
+            dr, dc = CSPACE_DISK
+            reach = 2 * int(math.ceil(ROBOT_RADIUS_M * PIXELS_PER_M)) + 1
+            a0, b0 = max(row - reach, 0), max(col - reach, 0)
+            win = self.seg[a0:row + reach + 1, b0:col + reach + 1]
+            orow, ocol = np.nonzero((win == OBSTACLE) | (win == TARGET))
+            rr, cc = clamp(row + dr, 0, self.n - 1), clamp(col + dc, 0, self.n - 1)
+            if orow.size:
+                d2 = (rr[:, None] - orow[None, :] - a0) ** 2 + (cc[:, None] - ocol[None, :] - b0) ** 2
+                keep = d2.min(axis=1) >= ((row - orow - a0) ** 2 + (col - ocol - b0) ** 2).min()
+                rr, cc = rr[keep], cc[keep]
             inside = (rr >= r0) & (rr < r1) & (cc >= c0) & (cc < c1)
             blocked[rr[inside] - r0, cc[inside] - c0] = False
         return blocked, (row - r0, col - c0)
@@ -1067,13 +1031,11 @@ class Maps:
         size = 2 * PLAN_HALF_PX + 1
         r0, c0 = (min(max(v - PLAN_HALF_PX, 0), self.n - size) for v in (row, col))
         blocked, start = self.passable(xy, r0, r0 + size, c0, c0 + size)
-        if not blocked.any():  # nothing known blocks: every straight line is clear, no search needed
-            self.plan = Plan(self, (r0, c0), blocked, start, octile_distance(size, start), PLAN_ALL_REACHABLE)
-            return self.plan
-        costs = plan_distances(blocked, *start)
+        searched = blocked.any()  # else nothing known blocks: every straight line is clear, no search needed
+        costs = plan_distances(blocked, *start) if searched else octile_distance(size, start)
         # A goal is reachable when the robot's disk can cover it from a pixel with a path: the face of
         # a known obstacle is, what lies behind a wall or inside an obstacle is not.
-        reach = dilate(np.isfinite(costs), ROBOT_DISK_WIDTHS) if goals else PLAN_ALL_REACHABLE
+        reach = dilate(np.isfinite(costs), ROBOT_DISK_WIDTHS) if goals and searched else PLAN_ALL_REACHABLE
         self.plan = Plan(self, (r0, c0), blocked, start, costs, reach)
         return self.plan
 
@@ -1087,8 +1049,7 @@ class Maps:
         wr, wc = clamp(rows - r0, 0, size - 1), clamp(cols - c0, 0, size - 1)
         dist = plan.costs[wr, wc]
         dist = np.where(np.isfinite(dist), np.minimum(dist / PIXELS_PER_M, DIST_CAP_M), DIST_CAP_M)
-        return LocalState(overhead=overhead, vfm=self.vfm[rows, cols], distance=dist.astype(np.float16),
-                          reachable=plan.reach[wr, wc])
+        return LocalState(overhead, self.vfm[rows, cols], dist.astype(np.float16), plan.reach[wr, wc])
 
 
 class Plan:
@@ -1128,17 +1089,14 @@ class Plan:
         at_least_m = np.maximum((self.costs[er, ec] - SHORT_PLAN_SLACK_PX) / PIXELS_PER_M - ROBOT_RADIUS_M,
                                 line_m - SHORT_PLAN_SLACK_M)
         planned = at_least_m < shorter_than_m
-        travel, legs = np.full(len(goals), math.inf), []
+        travel, legs = np.full(len(goals), math.inf), [[] for _ in goals]
         if planned.any():  # (one search as far as the farthest)
             self._search.take(np.stack([er[planned], ec[planned]], axis=1))
-        for n, (g, end) in enumerate(zip(goals, zip(er.tolist(), ec.tolist()))):
-            leg = []
-            if planned[n]:
-                pts = self._corners(end)
-                last = g if reach[n] else pts[-1]
-                wps = truncate_path(xy, [*pts[:-1], last], max(ROBOT_RADIUS_M - float(np.hypot(*(last - g))), 0.0))
-                travel[n], leg = planned_turns(xy, yaw, wps, g if not wps else None)
-            legs.append(leg)
+        for n in np.flatnonzero(planned).tolist():
+            g, pts = goals[n], self._corners((int(er[n]), int(ec[n])))
+            last = g if reach[n] else pts[-1]
+            wps = truncate_path(xy, [*pts[:-1], last], max(ROBOT_RADIUS_M - float(np.hypot(*(last - g))), 0.0))
+            travel[n], legs[n] = planned_turns(xy, yaw, wps, g if not wps else None)
         return travel, legs
 
     def _corners(self, end: tuple[int, int]) -> np.ndarray:
@@ -1151,8 +1109,7 @@ class Plan:
                 path = np.vstack([path[1:-1][turn], path[-1:]])
             else:
                 path = path[-1:]
-            r0, c0 = self.window
-            self._paths[end] = self.maps.to_world(path[:, 0] + r0, path[:, 1] + c0)
+            self._paths[end] = self.maps.to_world(path[:, 0] + self.window[0], path[:, 1] + self.window[1])
         return self._paths[end]
 
     @functools.cached_property
@@ -1177,8 +1134,7 @@ class Plan:
         """Waypoints to the goal (straight if clear, else the 8-connected shortest path) and the
         distance from the path's end to the goal (non-zero when the goal itself is unreachable)."""
         gr, gc = (int(v) - o for v, o in zip(self.maps.to_px(goal_xy), self.window))
-        size = self.blocked.shape[0]
-        if not (0 <= gr < size and 0 <= gc < size):
+        if not (0 <= gr < self.blocked.shape[0] and 0 <= gc < self.blocked.shape[1]):
             raise ValueError("goal outside the planning window")
         if not self.blocked[line_pixels(*self.start, np.array([gr]), np.array([gc]))].any():
             return [np.asarray(goal_xy, float)], 0.0
@@ -1364,9 +1320,8 @@ RECORD_FIELDS = tuple(RECORD_SCHEMA)
 
 def efficiency(explored_px: int, commands: int, distance_m: float) -> tuple[float | None, float | None]:
     """CE (explored px per command) and PE (per metre; None unless the robot went over 1 m)."""
-    ce = float(explored_px / commands) if commands > 0 else None
-    pe = float(explored_px / distance_m) if distance_m > PE_MIN_DISTANCE_M else None
-    return ce, pe
+    return (float(explored_px / commands) if commands > 0 else None,
+            float(explored_px / distance_m) if distance_m > PE_MIN_DISTANCE_M else None)
 
 
 def episode_metrics(vfm_room: np.ndarray, commands: int, distance_m: float) -> dict[str, Any]:
@@ -1379,10 +1334,9 @@ def episode_metrics(vfm_room: np.ndarray, commands: int, distance_m: float) -> d
 
 
 # --- Deviations 23: idle commands (mask_idle = false is the paper, which masks nothing of the kind) ---
-# A command the plan says ends within STUCK_MOVE_M of its start and whose scans cannot reveal IDLE_NEW_PX
-# new pixels changes nothing but the visit counts, so it is not an action. The bound is conservative: it
-# never masks a command that can move or reveal. VfmEnv.action_mask takes the valid actions above and,
-# with mask_idle, leaves out the idle ones (IdleMask).
+# A command the plan says ends within STUCK_MOVE_M of its start and whose scans cannot reveal IDLE_NEW_PX new pixels
+# changes nothing but the visit counts, so it is not an action. The bound is conservative: it never masks a command
+# that can move or reveal. VfmEnv.action_mask leaves them out of the valid actions above with mask_idle (IdleMask).
 IDLE_NEAR_M = ROBOT_RADIUS_M + STUCK_MOVE_M + 1.0 / PIXELS_PER_M  # farther goals always move the robot
 # (a plan travels at least |goal| - max(radius, its shortfall), and the shortfall of a reachable goal
 # is under a radius plus half a pixel diagonal)
@@ -1552,16 +1506,6 @@ def reveal_bounds(u: Unseen, deltas: np.ndarray, travels: np.ndarray, cfg: Confi
     return counts
 
 
-def reveal_bound(u: Unseen, turns: list[tuple[float, float]]) -> int:
-    """How many Unseen pixels (with moved=True) a command's turns could bring into view: those within
-    `half` of some heading it passes, its first and last included."""
-    hit = np.abs(u.alpha) <= u.half
-    for start, delta in turns:
-        centre, width = start + delta / 2, abs(delta) / 2
-        hit |= np.abs(wrap_angle(u.alpha - centre)) - width <= u.half
-    return int(hit.sum())
-
-
 class IdleMask:
     """The idle commands of one episode (README Deviations 23) off the valid ones: those the plan says are idle
     (idle_pixels; a heading with no free drive, for steering), and those that were idle before from the very pose with
@@ -1584,25 +1528,21 @@ class IdleMask:
         return idle
 
     def filter(self, valid: np.ndarray, maps: "Maps", xy: np.ndarray, yaw: float, cfg: Config) -> np.ndarray:
-        """The paper's valid actions less the idle ones: spatial pixels (flat), or steering headings whose
-        drive is free. Where every valid action is idle they are all kept (counted in fallbacks); a
-        steering mask left empty lets the env try any heading."""
-        if cfg.action == "steering":
-            return self._steering(valid.copy(), maps, xy, yaw, cfg)
-        idle = idle_pixels(maps, xy, yaw, valid, cfg)
-        idle |= self.seen_idle(maps, xy, yaw, valid & ~idle, cfg)
-        if idle.any() and not (valid & ~idle).any():
-            self.fallbacks += 1
-            return valid
-        return valid & ~idle
-
-    def _steering(self, free: np.ndarray, maps: "Maps", xy: np.ndarray, yaw: float, cfg: Config) -> np.ndarray:
-        n = cfg.steering_directions
-        free &= ~self.seen_idle(maps, xy, yaw, free, cfg)
+        """The paper's valid actions less the idle ones: spatial pixels (flat), or steering headings whose drive is
+        free; all kept where all are idle (counted in fallbacks; an empty steering mask lets the env try any one)."""
+        if cfg.action != "steering":
+            idle = idle_pixels(maps, xy, yaw, valid, cfg)
+            idle |= self.seen_idle(maps, xy, yaw, valid & ~idle, cfg)
+            if idle.any() and not (valid & ~idle).any():
+                self.fallbacks += 1
+                return valid
+            return valid & ~idle
+        free = valid & ~self.seen_idle(maps, xy, yaw, valid, cfg)
         if free.any():
             return free
         # No full drive is free: keep the headings that can still move STUCK_MOVE_M (checked a step
         # beyond it) before the configuration space, and those whose turn could reveal enough.
+        n = cfg.steering_directions
         moving = steering_free(maps, xy, yaw, n, STUCK_MOVE_M + STEER_CHECK_M)
         turns = np.array([wrap_angle(2 * math.pi * a / n) for a in range(n)])
         revealing = reveal_bounds(unseen_near(maps, xy, yaw, cfg), turns, np.zeros(n), cfg) >= IDLE_NEW_PX
@@ -1639,11 +1579,14 @@ def idle_pixels(maps: "Maps", xy: np.ndarray, yaw: float, valid: np.ndarray, cfg
     single[list(legs)] = False
     if single.any():
         quiet[single] = reveal_bounds(unseen_near(maps, xy, yaw, cfg), turn[single], travel[single], cfg) < IDLE_NEW_PX
-    if still[list(legs)].any():
+    if still[list(legs)].any():  # pixels within `half` of some heading their turns pass (ends included) come into view
         u = unseen_near(maps, xy, yaw, cfg, moved=True)
         for k, leg in legs.items():
             if still[k]:
-                quiet[k] = reveal_bound(u, leg) < IDLE_NEW_PX
+                hit = np.abs(u.alpha) <= u.half
+                for start, delta in leg:
+                    hit |= np.abs(wrap_angle(u.alpha - (start + delta / 2))) - abs(delta) / 2 <= u.half
+                quiet[k] = int(hit.sum()) < IDLE_NEW_PX
     idle[cand[quiet]] = True
     return idle
 
@@ -1741,8 +1684,7 @@ class Drive:
     def _back_off(self, away: np.ndarray, m: Motion) -> None:
         """After a bump, reverse (no turning) in checked steps until the robot stands outside the
         configuration space, so the next plan starts from a pose the planner accepts."""
-        u = away / max(float(np.hypot(*away)), 1e-12)
-        backed = 0.0
+        u, backed = away / max(float(np.hypot(*away)), 1e-12), 0.0
         while self.maps.blocked_at(self.world.xy) and backed < BACKOFF_MAX_M - 1e-9:
             prev = self.world.xy.copy()
             self.world.set_pose(prev + BACKOFF_STEP_M * u, self.world.yaw)
@@ -1784,7 +1726,6 @@ class VfmEnv(gym.Env):
         self.state: LocalState | None = None
         self.trail: list[np.ndarray] = []
 
-    # -- gymnasium API --
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         """Start room `options['episode']` (default: the next one) of the seed, or `options['room']`."""
         super().reset(seed=seed)
@@ -1831,11 +1772,9 @@ class VfmEnv(gym.Env):
         terminated = self.found
         truncated = not terminated and self.commands >= self.cfg.command_budget
         self.done = terminated or truncated
-        info: dict[str, Any] = {
-            "new_px": new_px, "reseen_px": int(reseen.size), "collided": motion.collided,
-            "no_movement": motion.no_move, "idle": idle, "moved_m": motion.moved_m, "found": self.found,
-            "commands": self.commands,
-        }
+        info: dict[str, Any] = {"new_px": new_px, "reseen_px": int(reseen.size), "collided": motion.collided,
+                                "no_movement": motion.no_move, "idle": idle, "moved_m": motion.moved_m,
+                                "found": self.found, "commands": self.commands}
         if self.done:
             info["episode_record"] = self.record()
         return self.observation(), reward, terminated, truncated, info
@@ -1854,7 +1793,6 @@ class VfmEnv(gym.Env):
         """Release the PyBullet client."""
         self.world.close()
 
-    # -- helpers --
     def observation(self) -> np.ndarray:
         """The current state as the network sees it (C, 128, 128), decoded from the stored one."""
         s = self.state
@@ -1865,14 +1803,12 @@ class VfmEnv(gym.Env):
         obstacle or wall, or steering commands that do not drive into one; with mask_idle, none the
         plan says is idle, unless no other is left (counted in mask_fallbacks)."""
         if self._mask is None:
-            xy, yaw, cfg = self.world.xy, self.world.yaw, self.cfg
-            if cfg.action == "steering":
-                mask = steering_free(self.maps, xy, yaw, cfg.steering_directions, cfg.steering_step_m)
-            else:
-                mask = valid_actions(self.state.overhead, self.state.reachable).reshape(-1)
+            xy, yaw, cfg, steering = self.world.xy, self.world.yaw, self.cfg, self.cfg.action == "steering"
+            mask = (steering_free(self.maps, xy, yaw, cfg.steering_directions, cfg.steering_step_m) if steering
+                    else valid_actions(self.state.overhead, self.state.reachable).reshape(-1))
             if cfg.mask_idle:  # Deviations 23 (the paper masks nothing more)
                 mask = self.idle.filter(mask, self.maps, xy, yaw, cfg)
-            if cfg.action == "steering" and not mask.any():
+            if steering and not mask.any():
                 mask = np.ones(cfg.steering_directions, bool)  # no heading drives free: any may be tried
             mask.setflags(write=False)
             self._mask = mask
@@ -1991,15 +1927,13 @@ class FrontierPolicy:
 
     def __call__(self, env: VfmEnv, rng: np.random.Generator) -> int:
         """The local spatial action that heads for the nearest frontier."""
-        maps = env.maps
-        key = (env.base_seed, env.episode)
+        maps, key = env.maps, (env.base_seed, env.episode)
         if self._episode != key:
             self._episode, self._last, self._explored = key, None, -1
             self.blocked = np.zeros_like(maps.room)
         explored = int(np.count_nonzero(maps.vfm))
         if self._last is not None and explored <= self._explored:  # the last trip showed nothing new
-            r, c = self._last
-            dr, dc = _disk_offsets(FRONTIER_BLACKLIST_PX)
+            (r, c), (dr, dc) = self._last, _disk_offsets(FRONTIER_BLACKLIST_PX)
             self.blocked[clamp(r + dr, 0, maps.n - 1), clamp(c + dc, 0, maps.n - 1)] = True
         self._explored = explored
         fr, fc = np.nonzero(self.frontier(maps) & ~self.blocked)
@@ -2011,7 +1945,14 @@ class FrontierPolicy:
             self._last = self.goal = None
             return random_policy(env, rng)
         self.goal = self._last = found[0]
-        return self._local_action(env, found[1])
+        # the action: the farthest point of the path that the local action map still holds
+        d, cy, sy = found[1] - env.world.xy, math.cos(env.world.yaw), math.sin(env.world.yaw)
+        fwd, right = d[..., 0] * cy + d[..., 1] * sy, d[..., 0] * sy - d[..., 1] * cy  # local_to_world's inverse
+        i = LOCAL_CENTRE_PX - np.rint(fwd * PIXELS_PER_M).astype(int)
+        j = LOCAL_CENTRE_PX + np.rint(right * PIXELS_PER_M).astype(int)
+        inside = (i >= 0) & (i < LOCAL_PX) & (j >= 0) & (j < LOCAL_PX)
+        k = len(inside) - 1 if inside.all() else max(int(np.argmin(inside)) - 1, 0)
+        return int(i[k] * LOCAL_PX + j[k])
 
     @staticmethod
     def _nearest(env: VfmEnv, fr: np.ndarray, fc: np.ndarray) -> tuple[tuple[int, int], np.ndarray] | None:
@@ -2032,17 +1973,6 @@ class FrontierPolicy:
         k = int(np.argmin(reached))
         path = plan_path(via, int(ends[k, 0]), int(ends[k, 1]))
         return (int(ends[k, 0] + r0), int(ends[k, 1] + c0)), maps.to_world(path[:, 0] + r0, path[:, 1] + c0)
-
-    @staticmethod
-    def _local_action(env: VfmEnv, path_xy: np.ndarray) -> int:
-        """The farthest point of the path that the local action map still holds, as an action."""
-        d, cy, sy = path_xy - env.world.xy, math.cos(env.world.yaw), math.sin(env.world.yaw)
-        fwd, right = d[..., 0] * cy + d[..., 1] * sy, d[..., 0] * sy - d[..., 1] * cy  # local_to_world's inverse
-        i = LOCAL_CENTRE_PX - np.rint(fwd * PIXELS_PER_M).astype(int)
-        j = LOCAL_CENTRE_PX + np.rint(right * PIXELS_PER_M).astype(int)
-        inside = (i >= 0) & (i < LOCAL_PX) & (j >= 0) & (j < LOCAL_PX)
-        k = len(inside) - 1 if inside.all() else max(int(np.argmin(inside)) - 1, 0)
-        return int(i[k] * LOCAL_PX + j[k])
 
 
 def policy_for(cfg: Config, checkpoint: Path | None = None) -> Policy:
@@ -2127,19 +2057,13 @@ class QNet(nn.Module):
             if not self.spatial:
                 return self.fc(x.mean(dim=(2, 3)))
             for h in self.head[:2]:
-                x = F.interpolate(self._head_act(h(x)), scale_factor=2, mode="bilinear", align_corners=False)
+                x = h(x)
+                x = F.relu(x, inplace=True) if self.head_leak == 0.0 else F.leaky_relu(x, self.head_leak, inplace=True)
+                x = F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=False)
             x = self.head[2](x)
             if x.shape[-1] != LOCAL_PX:
                 x = F.interpolate(x, size=(LOCAL_PX, LOCAL_PX), mode="bilinear", align_corners=False)
             return x.flatten(1)
-
-    def _head_act(self, x: torch.Tensor) -> torch.Tensor:
-        return F.relu(x, inplace=True) if self.head_leak == 0.0 else F.leaky_relu(x, self.head_leak, inplace=True)
-
-    def watched_layers(self) -> dict[str, nn.Module]:
-        """Layers whose ReLU units the health check watches: a layer with none ever active makes the
-        Q-map constant (the head's hidden 1x1 convs; the pooled features for steering)."""
-        return {"head1": self.head[0], "head2": self.head[1]} if self.spatial else {"features": self.backbone}
 
 
 def build_qnet(cfg: Config) -> QNet:
@@ -2156,9 +2080,6 @@ def net_meta(cfg: Config) -> dict[str, Any]:
     """What a checkpoint must match to be loaded into a config's network."""
     return {"kit": "vfm", "format": QNET_FORMAT, "method": cfg.method,
             **{k: getattr(cfg, k) for k in META_NETWORK}, "train_seed": cfg.train_seed}
-
-
-META_DEFAULTS = {"head_leak": 0.0}  # a network field a checkpoint's meta lacks: the value it was made with
 
 
 def pick_device(name: str) -> torch.device:
@@ -2248,16 +2169,14 @@ def load_checkpoint_file(path: Path) -> dict[str, Any]:
 
 def meta_mismatch(meta: dict[str, Any], cfg: Config) -> list[str]:
     """The fields of net_meta in which a checkpoint's network differs from the one a config builds."""
-    want = net_meta(cfg)
-    return [k for k in META_NETWORK if meta.get(k, META_DEFAULTS.get(k)) != want[k]]
+    want, made_with = net_meta(cfg), {"head_leak": 0.0}  # a field a checkpoint's meta lacks: the value it was made with
+    return [k for k in META_NETWORK if meta.get(k, made_with.get(k)) != want[k]]
 
 
 def check_meta(path: Path, meta: dict[str, Any], cfg: Config) -> None:
     """Refuse a checkpoint made for another method or network."""
-    want = net_meta(cfg)
     if diff := meta_mismatch(meta, cfg):
-        have = ", ".join(f"{k}={meta.get(k)!r}" for k in diff)
-        need = ", ".join(f"{k}={want[k]!r}" for k in diff)
+        have, need = (", ".join(f"{k}={d.get(k)!r}" for k in diff) for d in (meta, net_meta(cfg)))
         raise KitError(f"{path} holds a {meta.get('method')} network ({have}), "
                        f"not one for {cfg.method} with this config ({need}){profile_hint(meta)}")
 
@@ -2342,8 +2261,15 @@ class Replay:
     def add_state(self, observation: np.ndarray, mask: np.ndarray) -> int:
         """Store a decoded state (C, 128, 128) and its action mask; returns its absolute state number."""
         oldest = 0 if self.written < self.capacity else self.written % self.capacity  # the oldest transition's slot
-        if self.written and self.states_written - self.n_states >= self.s[oldest]:  # its state would go
-            self._grow()
+        if self.written and self.states_written - self.n_states >= self.s[oldest]:  # its state would go: grow
+            n = self.n_states + self.capacity // 4 + 1  # room for capacity // 4 + 1 more states
+            held = np.arange(max(self.states_written - self.n_states, 0), self.states_written)
+            for name in ("inputs", "valid"):  # every held state moves to its number's new slot
+                old = getattr(self, name)
+                new = np.zeros((n, *old.shape[1:]), old.dtype)
+                new[held % n] = old[held % self.n_states]
+                setattr(self, name, new)
+            self.n_states = n
         k = self.states_written % self.n_states
         x = encode_states(observation[None], self.cfg, torch.device("cpu"))[0].permute(1, 2, 0)
         self.inputs[k] = (x.view(torch.int16) if x.dtype == torch.bfloat16 else x).numpy()
@@ -2357,17 +2283,6 @@ class Replay:
         self.s[k], self.s2[k], self.action[k] = s, s2, action
         self.reward[k], self.moved[k], self.terminal[k] = reward, moved_m, terminal
         self.written += 1
-
-    def _grow(self) -> None:
-        """Room for capacity // 4 + 1 more states; every held state moves to its number's new slot."""
-        n = self.n_states + self.capacity // 4 + 1
-        held = np.arange(max(self.states_written - self.n_states, 0), self.states_written)
-        for name in ("inputs", "valid"):
-            old = getattr(self, name)
-            new = np.zeros((n, *old.shape[1:]), old.dtype)
-            new[held % n] = old[held % self.n_states]
-            setattr(self, name, new)
-        self.n_states = n
 
     def sample(self, rng: np.random.Generator, batch: int) -> np.ndarray:
         """Slots of `batch` transitions, uniform over those held (add_state keeps every one's states)."""
@@ -2484,7 +2399,10 @@ def network_health(net: "QNet", cfg: Config, device: torch.device,
     def hook(name: str, module: nn.Module, inputs: Any, output: torch.Tensor) -> None:
         active[name] = (output > 0).flatten(2).any(dim=2).any(dim=0)  # per channel, over batch and pixels
 
-    hooks = [m.register_forward_hook(functools.partial(hook, name)) for name, m in net.watched_layers().items()]
+    # a watched layer with no unit ever active makes the Q-map constant (the head's hidden 1x1 convs; steering: the
+    # pooled features)
+    watched = {"head1": net.head[0], "head2": net.head[1]} if net.spatial else {"features": net.backbone}
+    hooks = [m.register_forward_hook(functools.partial(hook, name)) for name, m in watched.items()]
     try:
         q = q_values(net, probes[0], cfg, device).cpu().numpy().astype(np.float64)
     finally:
@@ -2530,10 +2448,6 @@ class Learner:
         self.opt.step()
         return float(loss.detach()), float(q_sa.detach().max())
 
-    def sync_target(self) -> None:
-        """Copy the online weights into the target network."""
-        self.target.load_state_dict(self.net.state_dict())
-
 
 def epsilon_at(cfg: Config, step: int) -> float:
     """1 during the random phase, then linear from eps_start to eps_end over eps_steps steps."""
@@ -2557,7 +2471,6 @@ class Trainer:
         self.episode_actions, self.episode_reward, self.episode_losses, self.episode_q = [], 0.0, [], []
         self.slot = self.last_good = -1  # the current state's replay number; the last checkpoint's update count
 
-    # -- episode bookkeeping --
     def begin_episode(self) -> None:
         """Reset the env into the next training room and store its first state."""
         obs, _ = self.env.reset(seed=self.cfg.train_seed, options={"episode": self.episode})
@@ -2594,7 +2507,6 @@ class Trainer:
         self.begin_episode()
         return line
 
-    # -- checkpoints --
     def state_dict(self) -> dict[str, Any]:
         """The whole run: networks, optimizer, counters, RNGs, replay, the episode so far."""
         return {"meta": net_meta(self.cfg), "config": config_to_toml(self.cfg), "model": self.learner.net.state_dict(),
@@ -2645,18 +2557,6 @@ def atomic_torch_save(obj: Any, path: Path) -> None:
         torch.save(obj, fh)
 
 
-def _rewrite_log_upto(path: Path, step: int) -> None:
-    """Drop log lines written after the checkpoint a resumed run starts from."""
-    if not path.exists():
-        return
-    keep = []
-    for line in path.read_text().splitlines():
-        with contextlib.suppress(json.JSONDecodeError):
-            if json.loads(line).get("step", 0) <= step:
-                keep.append(line)
-    atomic_write_text(path, "".join(k + "\n" for k in keep))
-
-
 def drop_checkpoint(run: TrainingRun) -> None:
     """A finished run keeps what its artifacts need (model.pt, the validated models, the records)
     and gives up what only a resume needs: checkpoint.pt (the paper profile's is 2.1 GB, mostly the
@@ -2684,7 +2584,13 @@ def _open_run(cfg: Config, out: Path) -> tuple["Trainer", bool]:
     trainer = Trainer(cfg, out, device)
     trainer.load(run.checkpoint) if resumed else trainer.begin_episode()
     # lines written after the checkpoint (or by a run that died before its first one) would be repeated: drop them
-    _rewrite_log_upto(run.log, trainer.step)
+    if run.log.exists():
+        keep = []
+        for line in run.log.read_text().splitlines():
+            with contextlib.suppress(json.JSONDecodeError):
+                if json.loads(line).get("step", 0) <= trainer.step:
+                    keep.append(line)
+        atomic_write_text(run.log, "".join(k + "\n" for k in keep))
     atomic_write_text(run.config, config_to_toml(cfg))
     return trainer, resumed
 
@@ -2780,8 +2686,8 @@ def _train_loop(cfg: Config, out: Path, on_log: Callable[[dict[str, Any]], None]
             t.remember(obs, action, reward, info["moved_m"], terminated)  # store (s, a, r, moved, done, s')
             if t.step > cfg.learning_starts:
                 t.learn()  # one double-DQN update per step once the random phase is over
-            if t.step % cfg.target_update == 0:
-                t.learner.sync_target()
+            if t.step % cfg.target_update == 0:  # sync: the online weights into the target network
+                t.learner.target.load_state_dict(t.learner.net.state_dict())
             log.after_step(t.end_episode(terminated) if terminated or truncated else None)
             if t.updates % cfg.checkpoint_every == 0 and t.updates not in (0, t.last_good):
                 t.save()
@@ -2847,10 +2753,9 @@ def select_model(cfg: Config, out: Path, workers: int = 1) -> dict[str, Any]:
 # =====================================================================================
 # evaluation and tables
 # =====================================================================================
-# In: models (or RAND and FRONTIER) and seeded rooms. Out: episodes.jsonl (a whole, fsynced record per
-# episode, resumable, the same bytes with any --workers), summaries, paired bootstrap comparisons
-# (compare), the paper's four claims, Tables 4.1-4.4 and Figure 4.1. Skip on a first read: the
-# record checks in parse_records and the bootstrap's blocks.
+# In: models (or RAND and FRONTIER) and seeded rooms. Out: episodes.jsonl (a whole, fsynced record per episode,
+# resumable, the same bytes with any --workers), summaries, paired bootstrap comparisons (compare), the paper's four
+# claims, Tables 4.1-4.4 and Figure 4.1. Skip on a first read: parse_records' record checks, the bootstrap's blocks.
 
 def file_digest(path: Path) -> str:
     """sha256 of a file, hex."""
@@ -2874,8 +2779,7 @@ def parse_records(path: Path, repair_tail: bool = False) -> list[dict[str, Any]]
         raw = path.read_bytes()
     except OSError as exc:
         raise KitError(f"cannot read {path}: {exc.strerror}") from None
-    lines = raw.split(b"\n")
-    tail = lines.pop()  # the bytes after the last newline: empty for a whole file
+    *lines, tail = raw.split(b"\n")  # tail: the bytes after the last newline, empty for a whole file
     if tail.strip() and not repair_tail:
         lines.append(tail)
     elif tail.strip():
@@ -2915,9 +2819,8 @@ def _record_problem(rec: dict[str, Any]) -> str | None:
     if missing := [k for k, (_, required) in RECORD_SCHEMA.items() if required and k not in rec]:
         return f"missing field(s) {', '.join(missing)}"
     for key, (rule, required) in RECORD_SCHEMA.items():
-        test, words = RECORD_RULES[rule]
-        if key in rec and (rec[key] is not None or required) and not test(rec[key]):
-            return f"'{key}' must be {words}" + ("" if required else " or null")
+        if key in rec and (rec[key] is not None or required) and not RECORD_RULES[rule][0](rec[key]):
+            return f"'{key}' must be {RECORD_RULES[rule][1]}" + ("" if required else " or null")
     return None
 
 
@@ -2995,25 +2898,23 @@ def prepare_run_dir(out: Path, factories: list["PolicyFactory"], seed: int, epis
     cfg = factories[0].cfg  # (the models' configs differ in train_seed at most: records name each one's)
     run = EvalRun(out)
     run.claim(cfg)
-    cfg_path, rec_path, src_path = run.config, run.records, run.source
     # what source.json says of each model: its training seed and file hash
-    sources = [{"train_seed": f.cfg.train_seed if f.checkpoint else None,
-                "checkpoint": str(f.checkpoint) if f.checkpoint else None,
-                "sha256": file_digest(f.checkpoint) if f.checkpoint else None} for f in factories]
-    if src_path.exists():
-        held = [m.get("sha256") for m in json.loads(src_path.read_text()).get("models", [{}])]
+    sources = [{"train_seed": f.cfg.train_seed, "checkpoint": str(f.checkpoint), "sha256": file_digest(f.checkpoint)}
+               if f.checkpoint else dict.fromkeys(("train_seed", "checkpoint", "sha256")) for f in factories]
+    if run.source.exists():
+        held = [m.get("sha256") for m in json.loads(run.source.read_text()).get("models", [{}])]
         if held != [m["sha256"] for m in sources][:len(held)]:
-            raise KitError(f"{out} holds episodes of other models ({src_path}); use another --out")
-    records = parse_records(rec_path, repair_tail=True) if rec_path.exists() else []
+            raise KitError(f"{out} holds episodes of other models ({run.source}); use another --out")
+    records = parse_records(run.records, repair_tail=True) if run.records.exists() else []
     for no, rec in enumerate(records, 1):
         part, episode = expected_room(no - 1, len(factories), episodes, first)
         want = sources[part]["train_seed"] if part < len(factories) else "none"
         if (rec["method"], rec.get("seed"), rec.get("train_seed"), rec["episode"]) != (cfg.label, seed, want, episode):
-            raise KitError(f"{rec_path}:{no}: holds {rec['method']} seed {rec.get('seed')} train_seed "
+            raise KitError(f"{run.records}:{no}: holds {rec['method']} seed {rec.get('seed')} train_seed "
                            f"{rec.get('train_seed')} episode {rec['episode']}, not {cfg.label} seed {seed} "
                            f"train_seed {want} episode {episode}; use another --out")
-    atomic_write_text(cfg_path, config_to_toml(cfg))
-    atomic_write_text(src_path, json.dumps({"models": sources}, indent=2) + "\n")
+    atomic_write_text(run.config, config_to_toml(cfg))
+    atomic_write_text(run.source, json.dumps({"models": sources}, indent=2) + "\n")
     return records
 
 
@@ -3031,28 +2932,26 @@ def _worker_episode(job: tuple[int, int]) -> dict[str, Any]:
 
 
 def evaluate(factories: list["PolicyFactory"], seed: int, episodes: int, out: Path,
-             on_episode: Callable[[dict[str, Any]], None] | None = None, workers: int = 1,
-             on_start: Callable[[int], None] | None = None, first: int = 0) -> list[dict[str, Any]]:
+             on_episode: Callable[[dict[str, Any]], None] = lambda rec: None, workers: int = 1,
+             on_start: Callable[[int], None] = lambda done: None, first: int = 0) -> list[dict[str, Any]]:
     """Evaluate rooms first..first+episodes-1 of `seed` for each model in turn into out/episodes.jsonl
     (one line per episode, flushed), resumable. With workers > 1 episodes run in parallel processes and
     are written in order: the same file. on_start(n): the records already there, before the first room."""
     with hold_run_dir(out):
         records = prepare_run_dir(out, factories, seed, episodes, first)
-        if on_start is not None:
-            on_start(len(records))
+        on_start(len(records))
         for part, factory in enumerate(factories):
             have = sum(expected_room(i, len(factories), episodes)[0] == part for i in range(len(records)))
-            _play_rooms(factory, [(seed, first + i) for i in range(have, episodes)], out, records, on_episode, workers)
+            if todo := [(seed, first + i) for i in range(have, episodes)]:
+                _play_rooms(factory, todo, out, records, on_episode, workers)
         records = records[:episodes] if len(factories) == 1 else records
         atomic_write_text(EvalRun(out).summary, json.dumps(summarize(records), indent=2) + "\n")
     return records
 
 
 def _play_rooms(make_policy: "PolicyFactory", todo: list[tuple[int, int]], out: Path, records: list[dict[str, Any]],
-                on_episode: Callable[[dict[str, Any]], None] | None, workers: int) -> None:
+                on_episode: Callable[[dict[str, Any]], None], workers: int) -> None:
     """Play (seed, room) jobs with one model, appending each record to out/episodes.jsonl and `records`."""
-    if not todo:
-        return
     with contextlib.ExitStack() as stack:
         if workers > 1 and len(todo) > 1:
             pool = stack.enter_context(multiprocessing.get_context("spawn").Pool(
@@ -3063,25 +2962,21 @@ def _play_rooms(make_policy: "PolicyFactory", todo: list[tuple[int, int]], out: 
             env, policy = VfmEnv(make_policy.cfg), make_policy()
             stack.callback(env.close)
             results = (run_episode(env, policy, s, i) for s, i in todo)
-        path = EvalRun(out).records
-        with open(path, "ab", buffering=0) as fh:
+        with open(path := EvalRun(out).records, "ab", buffering=0) as fh:
             for rec in results:
                 append_line(fh, path, json.dumps(rec))
                 records.append(rec)
-                if on_episode is not None:
-                    on_episode(rec)
+                on_episode(rec)
 
 
-# The paper's Tables 4.1-4.4 (mean, std; failures of 200), printed beside ours for comparison.
-PAPER_TABLES: dict[str, dict[str, Any]] = {
+PAPER_TABLES: dict[str, dict[str, Any]] = {  # the paper's Tables 4.1-4.4 (mean, std; failures of 200), beside ours
     "sam-vfm-sig": {"grer": (0.502, 0.452), "ce": (2906.379, 890.254), "pe": (6479.335, 2380.952), "failures": 0},
     "sam-vfm": {"grer": (0.839, 0.470), "ce": (1847.799, 377.058), "pe": (5402.662, 2076.554), "failures": 0},
     "sam": {"grer": (1.659, 1.738), "ce": (1882.847, 995.570), "pe": (4326.754, 2914.199), "failures": 2},
     "st-com": {"grer": (1.151, 1.421), "ce": (1437.152, 406.720), "pe": (5480.642, 2281.578), "failures": 4},
     "rand": {"grer": (3.420, 2.603), "ce": (834.312, 576.124), "pe": (3083.404, 1763.122), "failures": 7},
 }
-BOOTSTRAP_RESAMPLES = 10000
-BOOTSTRAP_SEED = 0  # every interval is seeded: the same records give the same tables
+BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED = 10000, 0  # every interval is seeded: the same records give the same tables
 BOOTSTRAP_BLOCK = 500  # resamples drawn at once (bounded memory)
 IQM_TRIM = 0.25  # the interquartile mean drops the lowest and highest quarter (Agarwal et al. 2021)
 
@@ -3261,9 +3156,7 @@ def power(diff: float, low: float, high: float, runs: int) -> dict[str, Any]:
 
 def combine(verdicts: list[str]) -> str:
     """A claim made of several comparisons holds when all hold, fails when any fails."""
-    if "does not hold" in verdicts:
-        return "does not hold"
-    return "holds" if all(v == "holds" for v in verdicts) else "inconclusive"
+    return "does not hold" if "does not hold" in verdicts else "holds" if set(verdicts) <= {"holds"} else "inconclusive"
 
 
 def row_name(rec: dict[str, Any]) -> str:
@@ -3274,17 +3167,14 @@ def row_name(rec: dict[str, Any]) -> str:
 def load_runs(inputs: list[Path]) -> tuple[dict[str, list[dict[str, Any]]], dict[str, Path]]:
     """Records per method from run directories or .jsonl files; a method may come from one input."""
     by_method: dict[str, list[dict[str, Any]]] = {}
-    source: dict[str, Path] = {}
-    for item in inputs:
+    source: dict[str, tuple[int, Path]] = {}  # the input a method came from: its place, its file
+    for n, item in enumerate(inputs):
         path = records_path(item)
-        groups: dict[str, list[dict[str, Any]]] = {}
         for rec in parse_records(path):
-            groups.setdefault(row_name(rec), []).append(rec)
-        for method, recs in groups.items():
-            if method in by_method:
-                raise KitError(f"method '{method}' is in both {source[method]} and {path}")
-            by_method[method], source[method] = recs, path
-    return by_method, source
+            if source.setdefault(method := row_name(rec), (n, path)) != (n, path):
+                raise KitError(f"method '{method}' is in both {source[method][1]} and {path}")
+            by_method.setdefault(method, []).append(rec)
+    return by_method, {m: p for m, (_, p) in source.items()}
 
 
 def records_path(item: Path) -> Path:
@@ -3341,8 +3231,7 @@ def paper_claims(by_method: dict[str, list[dict[str, Any]]]) -> list[tuple[str, 
     text = "SAM-VFM-SIG fails 0 of its episodes"
     if sig not in by_method:
         return out + [(text, None, ["not checked: no runs for SAM-VFM-SIG"])]
-    recs = by_method[sig]
-    fails = count_failures(recs)
+    recs, fails = by_method[sig], count_failures(by_method[sig])
     runs = ", ".join(f"t{k}: {count_failures(rs)}" for k, rs in by_training_run(recs).items() if k is not None)
     return out + [(text, "holds" if fails == 0 else "does not hold",
                    [f"{fails} of {len(recs)} episodes failed" + (f" ({runs})" if runs else "")])]
@@ -3501,9 +3390,7 @@ def write_tables(inputs: list[Path], out: Path) -> tuple[dict[str, dict[str, Any
 # In: a policy and a room, or training logs. Out: an off-screen GIF of an episode (the room with its explored area
 # and path, the VFM, the state channels, the Q-map) and training-curve PNGs. Skip on a first read: all of it.
 
-PANEL_PX = 320  # side of the top-down panels in a GIF frame
-CHANNEL_PX = 160  # side of each state-channel panel
-HEADER_PX = 16
+PANEL_PX, CHANNEL_PX, HEADER_PX = 320, 160, 16  # in a GIF frame: the side of a top-down panel, of a state channel
 GIF_HOLD_FRAMES = 8  # frames' worth of time the last frame of an episode stays on screen
 TRUTH_COLORS = np.array([[245] * 3, [70] * 3, [20] * 3, [220, 40, 40]], np.uint8)  # floor, obstacle, wall, target
 EXPLORED_TINT = np.array([150, 200, 255], np.uint8)
@@ -3526,11 +3413,10 @@ class Renderer:
 
     def __init__(self, env: VfmEnv, show_q: bool = False):
         self.env, self.show_q = env, show_q and env.cfg.action == "spatial"
-        maps, room, cfg = env.maps, env.room, env.cfg
-        self.room = room  # the room this renderer's ground truth was drawn from
+        self.room = room = env.room  # the room this renderer's ground truth was drawn from
         assert room is not None
-        half, pad = cfg.room_size_m / 2, WALL_THICKNESS_M
-        rows, cols = (np.nonzero(np.abs(v) < half + pad)[0] for v in (maps.row_y, maps.col_x))
+        maps, cfg, half = env.maps, env.cfg, env.cfg.room_size_m / 2
+        rows, cols = (np.nonzero(np.abs(v) < half + WALL_THICKNESS_M)[0] for v in (maps.row_y, maps.col_x))
         self.win = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
         x, y = maps.col_x[self.win[1]][None, :], maps.row_y[self.win[0]][:, None]
         self.truth = truth = np.where((np.abs(x) < half) & (np.abs(y) < half), 0, 2).astype(np.uint8)
@@ -3544,28 +3430,29 @@ class Renderer:
         (c0, r0, scale), (rows, cols) = self.extent, self.env.maps.to_grid(xy)
         return list(zip(((cols - c0) * scale).tolist(), ((rows - r0) * scale).tolist()))
 
-    def caption(self) -> str:
-        """What a picture says on top: method, room, progress."""
-        env = self.env
-        return (f"{env.cfg.label}  seed {env.base_seed}  room {env.episode}  command {env.commands}  explored "
-                f"{int((env.maps.vfm[env.maps.room] > 0).sum())} px" + ("  TARGET FOUND" if env.found else ""))
-
     def image(self, qmap: np.ndarray | None = None, action: int | None = None) -> np.ndarray:
         """One RGB frame of the env's current state (with the Q-map and chosen pixel, if given)."""
         from PIL import Image, ImageDraw
-        chans, names = self._state_panels(qmap, action)
-        width = max(2 * PANEL_PX, CHANNEL_PX * len(chans))
-        canvas = Image.new("RGB", (width, HEADER_PX * 3 + PANEL_PX + CHANNEL_PX), (255, 255, 255))
+        env, maps, panels = self.env, self.env.maps, self._state_panels(qmap, action)
+        size = (max(2 * PANEL_PX, CHANNEL_PX * len(panels)), HEADER_PX * 3 + PANEL_PX + CHANNEL_PX)
+        canvas = Image.new("RGB", size, (255, 255, 255))
+        vfm = maps.vfm[self.win].astype(float)  # the global VFM, known obstacles in red
+        img = _colormap(vfm, "viridis", 8.0)
+        img[vfm == 0] = 0
+        img[maps.seg[self.win] >= OBSTACLE] = (200, 60, 60)
         canvas.paste(self._room_panel(), (0, 2 * HEADER_PX))
-        canvas.paste(_resize(self._vfm_panel(), PANEL_PX), (PANEL_PX, 2 * HEADER_PX))
-        for k, img in enumerate(chans):
-            canvas.paste(_resize(img, CHANNEL_PX), (k * CHANNEL_PX, HEADER_PX * 3 + PANEL_PX))
+        canvas.paste(_resize(img, PANEL_PX), (PANEL_PX, 2 * HEADER_PX))
+        for k, (_, chan) in enumerate(panels):
+            canvas.paste(_resize(chan, CHANNEL_PX), (k * CHANNEL_PX, HEADER_PX * 3 + PANEL_PX))
+        # what the picture says on top (method, room, progress), above each panel its name
+        caption = (f"{env.cfg.label}  seed {env.base_seed}  room {env.episode}  command {env.commands}  explored "
+                   f"{int((maps.vfm[maps.room] > 0).sum())} px" + ("  TARGET FOUND" if env.found else ""))
+        texts = [((4, 2), caption), ((4, HEADER_PX + 2), "room (truth), explored, path"),
+                 ((PANEL_PX + 4, HEADER_PX + 2), "visit frequency map (global)"),
+                 *(((k * CHANNEL_PX + 4, 2 * HEADER_PX + PANEL_PX + 2), name) for k, (name, _) in enumerate(panels))]
         d = ImageDraw.Draw(canvas)
-        d.text((4, 2), self.caption(), fill=(0, 0, 0))
-        d.text((4, HEADER_PX + 2), "room (truth), explored, path", fill=(0, 0, 0))
-        d.text((PANEL_PX + 4, HEADER_PX + 2), "visit frequency map (global)", fill=(0, 0, 0))
-        for k, name in enumerate(names):
-            d.text((k * CHANNEL_PX + 4, 2 * HEADER_PX + PANEL_PX + 2), name, fill=(0, 0, 0))
+        for xy, text in texts:
+            d.text(xy, text, fill=(0, 0, 0))
         return np.asarray(canvas)
 
     def _room_panel(self) -> "Image.Image":
@@ -3584,27 +3471,17 @@ class Renderer:
         draw.line(self._to_panel(np.array([xy, xy + 0.07 * fwd])), fill=(255, 255, 0), width=2)
         return gt
 
-    def _vfm_panel(self) -> np.ndarray:
-        """The global VFM, known obstacles in red."""
-        maps = self.env.maps
-        vfm = maps.vfm[self.win].astype(float)
-        img = _colormap(vfm, "viridis", 8.0)
-        img[vfm == 0] = 0
-        img[maps.seg[self.win] >= OBSTACLE] = (200, 60, 60)
-        return img
-
-    def _state_panels(self, qmap: np.ndarray | None, action: int | None) -> tuple[list[np.ndarray], list[str]]:
-        """The state channels the network sees, and the Q-map with the chosen pixel (learned methods)."""
+    def _state_panels(self, qmap: np.ndarray | None, action: int | None) -> list[tuple[str, np.ndarray]]:
+        """The state channels the network sees, and the Q-map with the chosen pixel (learned methods): (name, image)."""
         s = self.env.state
-        chans = [SEG_COLORS[s.overhead], _colormap(LOCAL_ROBOT_DISK.astype(float), "gray", 1.0),
-                 _colormap(s.vfm.astype(float), "viridis", 8.0),
-                 _colormap(s.distance.astype(float), "magma_r", DIST_CAP_M)]
-        names = ["overhead (state)", "robot (state)", "VFM (state)", "shortest path (state)"]
+        panels = [("overhead (state)", SEG_COLORS[s.overhead]),
+                  ("robot (state)", _colormap(LOCAL_ROBOT_DISK.astype(float), "gray", 1.0)),
+                  ("VFM (state)", _colormap(s.vfm.astype(float), "viridis", 8.0)),
+                  ("shortest path (state)", _colormap(s.distance.astype(float), "magma_r", DIST_CAP_M))]
         if not self.env.cfg.use_vfm:
-            del chans[2], names[2]
+            del panels[2]
         if self.show_q and qmap is None:  # an epsilon-random action, or the reset: no Q-map to show
-            chans.append(np.full((LOCAL_PX, LOCAL_PX, 3), 200, np.uint8))
-            names.append("Q-map (random action)")
+            panels.append(("Q-map (random action)", np.full((LOCAL_PX, LOCAL_PX, 3), 200, np.uint8)))
         elif self.show_q:
             q = qmap.reshape(LOCAL_PX, LOCAL_PX).astype(float)
             finite = np.isfinite(q)
@@ -3615,9 +3492,8 @@ class Renderer:
             if action is not None:
                 i, j = divmod(int(action), LOCAL_PX)
                 img[max(i - 2, 0):i + 3, max(j - 2, 0):j + 3] = (0, 255, 0)
-            chans.append(img)
-            names.append("Q-map (spatial action)")
-        return chans, names
+            panels.append(("Q-map (spatial action)", img))
+        return panels
 
 
 class FrameSink:
@@ -3652,11 +3528,10 @@ def render_episode(cfg: Config, policy: Policy, seed: int, episode: int, out: Pa
 
         sink.offer(renderer.image, force=True)
         env.on_scan = lambda e: sink.offer(draw) if e.maps.scans % 4 == 0 else None
-        while True:
+        done = False
+        while not done:
             _, _, terminated, truncated, info = env.step(policy(env, rng))
-            sink.offer(draw, force=terminated or truncated)
-            if terminated or truncated:
-                break
+            sink.offer(draw, force=(done := terminated or truncated))
     durations_ms = [frame_ms] * len(sink.frames)
     durations_ms[-1] *= 1 + GIF_HOLD_FRAMES  # one frame: Pillow merges repeated frames into one the same way
     # Encoded in memory, then written as one file: a writer that failed at the disk (full, quota)
@@ -3727,9 +3602,8 @@ def plot_training(runs: list[Path], out: Path, window: int = 20) -> None:
 # =====================================================================================
 # CLI
 # =====================================================================================
-# In: the command line. Out: the core commands (train, eval, render, tables, compare, curves) and main(),
-# which turns bad input into one line and exit 2, an OS error into one line and exit 1, a signal into
-# 130 or 143. Skip on a first read: the progress bars.
+# In: the command line. Out: the core commands (train, eval, render, tables, compare, curves) and main(): bad input
+# is one line and exit 2, an OS error one line and exit 1, a signal 130 or 143. Skip on a first read: the progress bars.
 
 import click  # noqa: E402  (typer's own dependency; imported here, where the CLI starts)
 import typer  # noqa: E402
@@ -3740,8 +3614,7 @@ from rich.table import Table  # noqa: E402
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="VFM exploration kit: spatial action maps with visit frequency maps (PyBullet).")
-err = Console(stderr=True, soft_wrap=True)
-out_console = Console(soft_wrap=True)
+err, out_console = Console(stderr=True, soft_wrap=True), Console(soft_wrap=True)
 
 MethodOpt = typer.Option(..., "--method", "-m", help=f"one of: {', '.join(METHODS)}")
 ConfigOpt = typer.Option(None, "--config", "-c", help="TOML config (defaults: the paper)")
@@ -3750,6 +3623,7 @@ CheckpointOpt = typer.Option(None, "--checkpoint", help="model.pt or checkpoint.
 CheckpointsOpt = typer.Option([], "--checkpoint", help="model.pt of a learned method; repeat for its other "
                                                      "training seeds (all go into one run directory)")
 DeviceOpt = typer.Option(None, "--device", help="cpu, cuda or auto (overrides the config)")
+RunDirOpt = typer.Option(..., "--out", "-o", help="run directory (rerun to resume)")
 SetOpt = typer.Option([], "--set", help="override a config field, KEY=VALUE (repeat), e.g. --set penalty=none "
                                         "--set label=sig-no-penalty")
 
@@ -3780,18 +3654,14 @@ def _summary_table(summary: dict[str, Any]) -> Table:
     table = Table(title=f"{summary['method']}  seed {summary['seed']}  {summary['episodes']} episodes")
     for col in ("metric", "mean", "std", "n"):
         table.add_column(col, justify="right" if col != "metric" else "left")
-    for key in ("grer", "ce", "pe", "commands", "explored_px", "distance_m"):
-        st = summary[key]
-        fmt = (lambda v: "-" if v is None else f"{v:.3f}")
+    fmt = (lambda v: "-" if v is None else f"{v:.3f}")
+    for key, st in ((k, summary[k]) for k in ("grer", "ce", "pe", "commands", "explored_px", "distance_m")):
         table.add_row(key, fmt(st["mean"]), fmt(st["std"]), str(st["n"]))
-    pe_sum = summary["pe_sum_over_n"]
-    table.add_row("pe (sum / N)", "-" if pe_sum is None else f"{pe_sum:.3f}", "", "")
+    table.add_row("pe (sum / N)", fmt(summary["pe_sum_over_n"]), "", "")
     table.add_row("failures", str(summary["failures"]), "", str(summary["episodes"]))
-    for key in RUN_KEYS:
-        run, metric = summary[key], METRIC_TABLE[key]
-        if run["longest"] is not None:
-            table.add_row(f"longest {metric.name}", str(run["longest"]), "", str(run["n"]))
-            table.add_row(f"{metric.name} of {metric.run_of}+", str(run["runs"]), "", str(run["n"]))
+    for run, metric in ((summary[k], METRIC_TABLE[k]) for k in RUN_KEYS if summary[k]["longest"] is not None):
+        table.add_row(f"longest {metric.name}", str(run["longest"]), "", str(run["n"]))
+        table.add_row(f"{metric.name} of {metric.run_of}+", str(run["runs"]), "", str(run["n"]))
     return table
 
 
@@ -3835,9 +3705,8 @@ def eval_cmd(
     seed: int = typer.Option(9, "--seed", "-s", min=0, help="room seed (the paper's evaluation: 9)"),
     first: int = typer.Option(0, "--first-room", "-f", min=0, help="F, the first room (the final gate's: "
                               "select_episodes, the first room selection never played)"),
-    out: Path = typer.Option(..., "--out", "-o", help="run directory (rerun to resume)"),
-    config: Path | None = ConfigOpt, budget: int | None = BudgetOpt, checkpoints: list[Path] = CheckpointsOpt,
-    device: str | None = DeviceOpt,
+    out: Path = RunDirOpt, config: Path | None = ConfigOpt, budget: int | None = BudgetOpt,
+    checkpoints: list[Path] = CheckpointsOpt, device: str | None = DeviceOpt,
     workers: int = typer.Option(1, "--workers", "-w", min=1, help="episodes in parallel processes"),
     sets: list[str] = SetOpt,
 ) -> None:
@@ -3851,8 +3720,7 @@ def eval_cmd(
 
 @app.command("render")
 def render_cmd(
-    method: str = MethodOpt,
-    seed: int = typer.Option(9, "--seed", "-s", min=0, help="room seed"),
+    method: str = MethodOpt, seed: int = typer.Option(9, "--seed", "-s", min=0, help="room seed"),
     episode: int = typer.Option(0, "--episode", "-e", min=0, help="room index"),
     out: Path = typer.Option(..., "--out", "-o", help="GIF file to write"),
     config: Path | None = ConfigOpt, budget: int | None = BudgetOpt,
@@ -3882,31 +3750,27 @@ def _raise_terminated(signum: int, frame: Any) -> None:
     raise Terminated
 
 
-def _train_log(cfg: Config, progress: Progress, task: Any) -> Callable[[dict[str, Any]], None]:
-    """A training's on_log: its progress bar (a plain line per log when stderr is no terminal)."""
-    total_steps, interactive = cfg.learning_starts + cfg.total_updates, err.is_terminal
-
-    def on_log(info: dict[str, Any]) -> None:
-        loss, health = ("-" if info["loss"] is None else f"{info['loss']:.4g}"), info.get("health")
-        alive = "" if health is None else (f"  Q spread {health['q_spread']:.3g}"
-                                           + ("" if health["healthy"] else " [bold red]UNHEALTHY[/]"))
-        text = (f"eps {info['epsilon']:.2f}  loss {loss}{alive}  episodes {info['episode']}  "
-                f"{info['steps_per_s']:.2f} steps/s")
-        progress.update(task, completed=info["step"], note=text)
-        if not interactive:
-            err.print(f"train {cfg.label}: step {info['step']}/{total_steps}, updates {info['updates']}, {text}")
-    return on_log
-
-
 def _train_with_progress(cfg: Config, out: Path, workers: int = 2) -> dict[str, Any]:
-    """train() with a rich progress bar; a run stopped by Ctrl-C or SIGTERM (its checkpoint saved)
-    exits 130 or 143, a finished one says which model it shipped."""
+    """train() with a rich progress bar (a plain line per log when stderr is no terminal); a run stopped by
+    Ctrl-C or SIGTERM (its checkpoint saved) exits 130 or 143, a finished one says which model it shipped."""
     if TrainingRun(out).checkpoint.exists():
         err.print(f"resuming {out} from its checkpoint")
     with _progress_bar() as progress:
+        total_steps, interactive = cfg.learning_starts + cfg.total_updates, err.is_terminal
         task = progress.add_task(f"train {cfg.label} ({pick_device(cfg.device).type}, {cfg.train_threads} "
-                                 "threads)", total=cfg.learning_starts + cfg.total_updates, note="")
-        result = train(cfg, out, _train_log(cfg, progress, task))
+                                 "threads)", total=total_steps, note="")
+
+        def on_log(info: dict[str, Any]) -> None:
+            loss, health = ("-" if info["loss"] is None else f"{info['loss']:.4g}"), info.get("health")
+            alive = "" if health is None else (f"  Q spread {health['q_spread']:.3g}"
+                                               + ("" if health["healthy"] else " [bold red]UNHEALTHY[/]"))
+            text = (f"eps {info['epsilon']:.2f}  loss {loss}{alive}  episodes {info['episode']}  "
+                    f"{info['steps_per_s']:.2f} steps/s")
+            progress.update(task, completed=info["step"], note=text)
+            if not interactive:
+                err.print(f"train {cfg.label}: step {info['step']}/{total_steps}, updates {info['updates']}, {text}")
+
+        result = train(cfg, out, on_log)
     if result["status"] == "interrupted":
         err.print(f"interrupted at update {result['updates']}: checkpoint saved in {out}; "
                   "rerun the same command to resume")
@@ -3920,9 +3784,7 @@ def _train_with_progress(cfg: Config, out: Path, workers: int = 2) -> dict[str, 
 
 @app.command("train")
 def train_cmd(
-    method: str = MethodOpt,
-    out: Path = typer.Option(..., "--out", "-o", help="run directory (rerun to resume)"),
-    config: Path | None = ConfigOpt, device: str | None = DeviceOpt,
+    method: str = MethodOpt, out: Path = RunDirOpt, config: Path | None = ConfigOpt, device: str | None = DeviceOpt,
     updates: int | None = typer.Option(None, "--updates", min=1, help="override total_updates"),
     workers: int = typer.Option(2, "--workers", "-w", min=1, help="processes for the validation episodes"),
     train_seed: int | None = typer.Option(None, "--train-seed", min=0,
@@ -3933,8 +3795,7 @@ def train_cmd(
     (episodes and health), TensorBoard; then validate on seed 1 and ship the chosen DIR/model.pt.
     Rerun to resume; without --config, a resumed run keeps its own DIR/config.toml."""
     run = TrainingRun(out)
-    resumed = config is None and run.config.is_file()
-    if resumed:
+    if resumed := config is None and run.config.is_file():
         err.print(f"no --config: resuming with {run.config}, the config the run was started with")
     cfg = _config(run.config if resumed else config, method, device=device, sets=sets,
                   total_updates=updates, train_seed=train_seed, run_config=resumed)
@@ -3982,9 +3843,8 @@ def compare_cmd(
     name_a, name_b = row_name(ra[0]), row_name(rb[0])
     if name_a == name_b:
         raise KitError(f"--a and --b both hold {name_a}; compare two methods (give an ablation a label of its own)")
-    lines = [_comparison_line(name_a, name_b, compare(ra, rb, key)) for key in keys]
-    text = "\n".join(lines + [""] + appendix_markdown({name_a: ra, name_b: rb}))
-    out_console.print(text, markup=False, highlight=False)
+    lines = [_comparison_line(name_a, name_b, compare(ra, rb, key)) for key in keys] + [""]
+    out_console.print("\n".join(lines + appendix_markdown({name_a: ra, name_b: rb})), markup=False, highlight=False)
 
 
 @app.command("curves")
@@ -4030,9 +3890,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 # -------------------------------------------------------------------------------------
-# compiled kernels (skip on a first read): the planner and the dilation, compiled with numba, bit for
-# bit the libraries they replace (their specification stands beside Maps). In: a window of costs or
-# a mask; out: cumulative costs, tracebacks, paths, dilated masks.
+# compiled kernels (skip on a first read): the planner and the dilation in numba, bit for bit the libraries they replace
+# (specified beside Maps). In: a window of costs or a mask; out: cumulative costs, tracebacks, paths, dilated masks.
 # -------------------------------------------------------------------------------------
 
 
@@ -4084,11 +3943,9 @@ def dilate(mask: np.ndarray, widths: np.ndarray) -> np.ndarray:
 ROBOT_DISK_WIDTHS, SQUARE_WIDTHS = run_widths(ROBOT_FOOTPRINT), run_widths(np.ones((3, 3), bool))
 
 
-# The planner: scikit-image's MCP_Geometric (fully connected, 2-D) compiled, bit for bit. Its heap
-# (skimage.graph.heap.BinaryHeap) keeps values in slots 0..n-1 under a tree of pairwise minima: a pop
-# takes the lowest slot holding the minimum and moves the last slot into it, a push appends, a cheaper
-# path lowers a held value in place. Ties follow the slots, so the same heap gives the same
-# tracebacks; a step costs length * 0.5 * (cost left + cost entered), summed in the same order.
+# The planner: scikit-image's MCP_Geometric (fully connected, 2-D) compiled, bit for bit. Its heap keeps values in
+# slots 0..n-1 under a tree of pairwise minima (skimage.graph.heap.BinaryHeap; pop, push, lowering: see _plan_search);
+# ties follow the slots, so the same heap gives the same tracebacks; each step's cost is summed in the same order.
 PLAN_OFFSETS = np.array([(r, c) for r in (-1, 0, 1) for c in (-1, 0, 1) if (r, c) != (0, 0)])  # make_offsets' order
 PLAN_STEP_LENGTHS = np.sqrt((PLAN_OFFSETS ** 2).sum(axis=1).astype(np.float64))
 PLAN_HEAP_LEVELS = 7  # BinaryHeap(initial_capacity=128); a full heap grows a level, its slots kept
@@ -4280,6 +4137,8 @@ def plan_path(via: np.ndarray, end_r: int, end_c: int) -> np.ndarray:
 # tables, GIFs, curves), the final gate, the ledger report.json (time per stage, the machines that ran
 # it) and the executors (this process, child processes side by side, Ray tasks).
 
+PROFILE_CONFIG = CONFIG_DIR / "cpu.toml"
+
 
 class PipelineFiles(Artifacts):
     """An artifacts folder as reproduce writes it: Artifacts, its ledger and the final gate's runs, and
@@ -4293,10 +4152,6 @@ class PipelineFiles(Artifacts):
         """The training run that makes a model, checkpoints and all: WORK/METHOD-tK."""
         return TrainingRun(self.work / model.stem)
 
-    def log(self, stage: str) -> Path:
-        """A stage's output, when it runs in a child process: WORK/logs/NAME.log."""
-        return self.work / "logs" / f"{stage.replace(' ', '-')}.log"
-
     def gate(self, method: str, seed: int) -> EvalRun:
         """The final gate's evaluation of a method's models: OUT/gate/METHOD-seedS."""
         return EvalRun(self.root / "gate" / f"{method}-seed{seed}")
@@ -4308,9 +4163,6 @@ def cpu_facts() -> dict[str, Any]:
     so a training's bytes are those of its thread count and this capability)."""
     return {"cpu_name": torch.cpu.get_capabilities().get("cpu_name"), "bf16_native": cpu_bf16_native(),
             "cpu_capability": torch.backends.cpu.get_cpu_capability()}
-
-
-PROFILE_CONFIG = CONFIG_DIR / "cpu.toml"
 
 
 @dataclass(frozen=True)
@@ -4384,10 +4236,6 @@ def _run_train(a: TrainArgs) -> None:
     drop_checkpoint(run)
 
 
-def _run_eval(a: PlayArgs) -> None:
-    _evaluate_with_progress(model_factories(a.cfg(), a.paths()), a.seed, a.episodes, Path(a.run_dir), a.workers)
-
-
 def gate_verdicts(cfg: Config, checkpoints: list[Path], records: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """The gate on each model: its failures, longest stuck run and plateau share on select_seed's
     rooms, whether it is loop-free (stuck < GATE_MAX_STREAK, plateau <= GATE_PLATEAU_MAX) and whether it
@@ -4459,7 +4307,8 @@ class StageKind:
 
 
 STAGE_KINDS: dict[str, StageKind] = {
-    "train": StageKind(_run_train, TrainArgs, "train"), "eval": StageKind(_run_eval, PlayArgs, "eval"),
+    "train": StageKind(_run_train, TrainArgs, "train"), "eval": StageKind(lambda a: _evaluate_with_progress(
+        model_factories(a.cfg(), a.paths()), a.seed, a.episodes, Path(a.run_dir), a.workers), PlayArgs, "eval"),
     "gate": StageKind(_run_gate, PlayArgs, "eval"),
     "tables": StageKind(lambda a: write_tables([Path(p) for p in a.runs], Path(a.out)), GatherArgs, "outputs", True),
     "gif": StageKind(_run_gif, PlayArgs, "outputs"),
@@ -4532,13 +4381,10 @@ def gate_stages(cfgs: dict[str, Config], files: PipelineFiles, workers: int,
                 chosen: dict[str, list[Path]]) -> list[Stage]:
     """A gate stage per learned method with gate_episodes > 0: all its models on gate_episodes rooms of select_seed
     from room select_episodes on (none that selection played), into OUT/gate/METHOD-seedS, after its trainings."""
-    stages = []
-    for method, models in ((m, ms) for m, ms in chosen.items() if cfgs[m].gate_episodes):
-        cfg = cfgs[method]
-        args = _play_args(cfg, models, seed=cfg.select_seed, episodes=cfg.gate_episodes, workers=workers,
-                          run_dir=str(files.gate(method, cfg.select_seed).root))
-        stages.append(Stage(f"gate {method}", "gate", args, tuple(train_stage_name(p) for p in models), cpus=workers))
-    return stages
+    return [Stage(f"gate {m}", "gate", _play_args(cfg, models, seed=cfg.select_seed, episodes=cfg.gate_episodes,
+                                                  workers=workers, run_dir=str(files.gate(m, cfg.select_seed).root)),
+                  tuple(train_stage_name(p) for p in models), cpus=workers)
+            for m, models in chosen.items() for cfg in [cfgs[m]] if cfg.gate_episodes]
 
 
 def tables_stage(evals: list[Stage], files: Artifacts) -> Stage:
@@ -4584,17 +4430,6 @@ def reproduce_stages(cfgs: dict[str, Config], files: PipelineFiles, seed: int, e
     return stages
 
 
-def parse_methods(text: str) -> tuple[str, ...]:
-    """--methods: comma-separated method names, kept in the kit's order; KitError on an unknown one."""
-    names = [t.strip() for t in text.split(",") if t.strip()] or [text]
-    for name in names:
-        try:
-            Config().with_method(name)  # the one check (and message) of a method's name
-        except KitError as exc:
-            raise KitError(f"--methods: {exc}") from None
-    return tuple(m for m in METHODS if m in names)
-
-
 @app.command("paper-tables")
 def paper_tables_cmd(
     out: Path = typer.Option(Path("artifacts"), "--out", "-o", help="artifacts folder (models/ inside)"),
@@ -4633,15 +4468,21 @@ def read_ledger(out: Path) -> dict[str, Any] | None:
         raise KitError(f"{path} is damaged; remove it to start the pipeline over") from None
 
 
-def with_ledger_methods(methods: tuple[str, ...], out: Path) -> tuple[str, ...]:
-    """`methods` and those an earlier reproduce into OUT took on (its ledger lists their evaluations),
-    in the kit's order: a point run a part at a time keeps its earlier parts in the run (their finished
-    stages are skipped), so its tables and curves cover them all."""
+def reproduce_methods(text: str, out: Path) -> tuple[str, ...]:
+    """--methods (comma-separated method names; KitError on an unknown one) and those an earlier reproduce into OUT
+    took on (its ledger lists their evaluations), in the kit's order: a point run a part at a time keeps its earlier
+    parts in the run (their finished stages are skipped), so its tables and curves cover them all."""
+    names = [t.strip() for t in text.split(",") if t.strip()] or [text]
+    for name in names:
+        try:
+            Config().with_method(name)  # the one check (and message) of a method's name
+        except KitError as exc:
+            raise KitError(f"--methods: {exc}") from None
     stages = (read_ledger(out) or {}).get("stages", {})
-    if earlier := [m for m in METHODS if eval_stage_name(m) in stages and m not in methods]:
+    if earlier := [m for m in METHODS if eval_stage_name(m) in stages and m not in names]:
         err.print(f"{PipelineFiles(out).ledger} holds {', '.join(earlier)} too: kept in the run (finished stages are "
                   "skipped), so its tables and curves cover every method of the ledger", markup=False)
-    return tuple(m for m in METHODS if m in methods or m in earlier)
+    return tuple(m for m in METHODS if m in names or m in earlier)
 
 
 class Reproduction:
@@ -4774,18 +4615,16 @@ class StageProcess:
         """Wall-clock seconds since it started."""
         return time.perf_counter() - self.started
 
-    def stop(self, sig: int) -> None:
-        """Ask it to stop (a training saves a checkpoint, an evaluation keeps its whole records) and wait."""
+    def stop(self, sig: int, timeout_s: float = 120) -> None:
+        """Ask it to stop (a training saves a checkpoint, an evaluation keeps its whole records) and wait: it gets
+        timeout_s to save its state before it is killed."""
         with contextlib.suppress(ProcessLookupError):
             self.proc.send_signal(sig)
         try:
-            self.proc.wait(timeout=STAGE_STOP_S)
+            self.proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait()
-
-
-STAGE_STOP_S = 120  # a stopped stage gets this long to save its state before it is killed
 
 
 def ray_connect(address: str) -> Any:
@@ -4832,12 +4671,9 @@ def ray_capacity(ray: Any, stages: list[Stage], address: str) -> dict[str, Any]:
             "gpus": sum(n.get("GPU", 0.0) for n in nodes)}
 
 
-class Executor:
+class Executor(contextlib.AbstractContextManager):
     """Where run_stages runs stages: has_room (for one more beside those running), start, finished (the stages that
     ended since: stage, seconds, why it failed) and stop (on an error: the stages cut short, with their seconds)."""
-
-    def __enter__(self) -> "Executor":
-        return self
 
     def __exit__(self, *exc: Any) -> None:
         pass
@@ -4881,9 +4717,8 @@ class ChildProcesses(Executor):
     a line per running stage (name, minutes, last output line), elsewhere each output line after its stage's name."""
 
     def __init__(self, cores: int, files: PipelineFiles):
-        self.cores, self.files, self.lines, self.procs = cores, files, queue.Queue(), []
+        self.cores, self.files, self.lines, self.procs, self.live = cores, files, queue.Queue(), [], None
         self.rows: dict[str, list[Any]] = {}  # the board: each running stage's start and last output line
-        self.live: Any = None
 
     def __enter__(self) -> "ChildProcesses":
         if err.is_terminal:
@@ -4900,7 +4735,7 @@ class ChildProcesses(Executor):
         return sum(min(r.cpus, self.cores) for r in running) + min(s.cpus, self.cores) <= self.cores
 
     def start(self, s: Stage) -> None:
-        self.procs.append(StageProcess(s, self.files.log(s.name), self.lines))
+        self.procs.append(StageProcess(s, self.files.work / "logs" / f"{s.name.replace(' ', '-')}.log", self.lines))
         self.rows[s.name] = [time.perf_counter(), "starting"]
         err.print(f"[started] {s.name}", markup=False)
 
@@ -4928,17 +4763,15 @@ class ChildProcesses(Executor):
     def _show_lines(self, wait_s: float = 0.0) -> None:
         """Show the stages' output lines queued so far (waiting up to wait_s for the first one)."""
         with contextlib.suppress(queue.Empty):
-            self._line(*(self.lines.get(timeout=wait_s) if wait_s else self.lines.get_nowait()))
+            name, text = self.lines.get(timeout=wait_s) if wait_s else self.lines.get_nowait()
             while True:
-                self._line(*self.lines.get_nowait())
+                if name in self.rows:
+                    self.rows[name][1] = text
+                if self.live is None:
+                    err.print(f"[{name}] {text}", markup=False, highlight=False)
+                name, text = self.lines.get_nowait()
         if self.live is not None:
             self.live.update(self._table())
-
-    def _line(self, name: str, text: str) -> None:
-        if name in self.rows:
-            self.rows[name][1] = text
-        if self.live is None:
-            err.print(f"[{name}] {text}", markup=False, highlight=False)
 
     def _table(self) -> Table:
         from rich.text import Text
@@ -5049,7 +4882,7 @@ def reproduce_cmd(
                  **parse_sets(sets)}
     if train_gpus and ray_address is None:
         raise KitError("--train-gpus needs --ray (a local run trains on the config's device)")
-    cfgs = method_configs(config, overrides, with_ledger_methods(parse_methods(methods_opt), out))
+    cfgs = method_configs(config, overrides, reproduce_methods(methods_opt, out))
     files = PipelineFiles(out, work)
     stages = reproduce_stages(cfgs, files, seed, episodes, workers, train_gpus)
     if ray_address is None and (warning := slow_bf16_warning(c for m, c in cfgs.items() if m in LEARNED_METHODS)):
@@ -5111,8 +4944,7 @@ def shift_markdown(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str
 
     out = ["# Shifted worlds", "", note, ""]
     for key in HEADLINE_KEYS:
-        d = METRIC_TABLE[key].digits
-        out += table(METRIC_TABLE[key].title, lambda c, key=key, d=d:
+        out += table(METRIC_TABLE[key].title, lambda c, key=key, d=METRIC_TABLE[key].digits:
                      f"{_fmt(c[key]['mean'], d)} [{_fmt(c[key]['low'], d)}, {_fmt(c[key]['high'], d)}]")
     out += table("Failures (command budget reached)", lambda c: f"{c['failures']} / {c['n']}")
     out += table("Longest stuck run (commands in a row that went nowhere)", lambda c: str(c["stuck"]["longest"] or 0))
@@ -5134,15 +4966,15 @@ def plot_shifts(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str], 
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    panels = [(k, METRIC_TABLE[k].panel, 0) for k in HEADLINE_KEYS] + [("failures", "failed episodes (%)", 0),
-                                                                ("stuck", "longest stuck run (commands)", 0)]
+    panels = [(k, METRIC_TABLE[k].panel) for k in HEADLINE_KEYS] + [("failures", "failed episodes (%)"),
+                                                             ("stuck", "longest stuck run (commands)")]
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 4.2))
     methods = shift_methods(cells)
     x = np.arange(len(worlds), dtype=float)
     for j, m in enumerate(methods):
         dx = (j - (len(methods) - 1) / 2) * 0.08
         have = [i for i, w in enumerate(worlds) if m in cells[w]]
-        for ax, (key, title, _) in zip(axes, panels):
+        for ax, (key, title) in zip(axes, panels):
             if key in ("failures", "stuck"):
                 y = [100 * cells[worlds[i]][m]["failures"] / cells[worlds[i]][m]["n"] if key == "failures"
                      else cells[worlds[i]][m]["stuck"]["longest"] or 0 for i in have]
@@ -5158,16 +4990,6 @@ def plot_shifts(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str], 
     axes[0].legend(fontsize=8)
     fig.suptitle("Shifted worlds: mean and 95% interval over training runs and rooms (the same rooms in every world)")
     save_figure(fig, out)
-
-
-def write_shift_tables(worlds: dict[str, dict[str, list[dict[str, Any]]]], out: Path, note: str) -> None:
-    """shifts.md, shifts.csv and shifts.png from {world: {method: records}}, the base world first."""
-    names = list(worlds)
-    cells = {w: {m: shift_cells(recs) for m, recs in worlds[w].items()} for w in names}
-    make_dir(out)
-    atomic_write_text(out / "shifts.md", shift_markdown(cells, names, note))
-    atomic_write_text(out / "shifts.csv", shift_csv(cells, names))
-    plot_shifts(cells, names, out / "shifts.png")
 
 
 def run_models(run: EvalRun) -> list[Path]:
@@ -5226,8 +5048,12 @@ def shifts_cmd(
             f"{base}/METHOD-seed{seed}/, each shift the same models and configs with SHIFTS[name] over them "
             f"(the command budget scaled by the room's area). Mean [95% bootstrap interval over training runs "
             f"and rooms].")
-    with hold_run_dir(out):
-        write_shift_tables(worlds, out, note)
+    with hold_run_dir(out):  # the cells of {world: {method: records}}, the base world first
+        cells = {w: {m: shift_cells(recs) for m, recs in by_method.items()} for w, by_method in worlds.items()}
+        make_dir(out)
+        atomic_write_text(out / "shifts.md", shift_markdown(cells, list(cells), note))
+        atomic_write_text(out / "shifts.csv", shift_csv(cells, list(cells)))
+        plot_shifts(cells, list(cells), out / "shifts.png")
     out_console.print((out / "shifts.md").read_text(), markup=False, highlight=False)
     out_console.print(f"wrote {out / 'shifts.md'}, {out / 'shifts.csv'}, {out / 'shifts.png'}")
 
@@ -5306,30 +5132,10 @@ def config_changes(cfg: Config, base: Config) -> list[str]:
     return [f"{k} {a[k]} -> {b[k]}" for k in a if a[k] != b[k] and k not in same]
 
 
-def point_health(p: ScalePoint) -> list[dict[str, Any]]:
-    """Every training run of a point: its shipped model's health and seed-1 validation (selected.json)
-    and the final gate's verdict on it (where it has one), with the rooms it played (gates differ)."""
-    out = []
-    for m, recs in p.records.items():
-        gate = PipelineFiles(p.folder).gate(m, p.train_cfg.select_seed)
-        gates = {g["train_seed"]: g for g in json.loads(gate.gate.read_text())} if gate.gate.is_file() else {}
-        played = by_training_run(parse_records(gate.records)) if gates else {}
-        for k in (k for k in by_training_run(recs) if k is not None):
-            chosen = Artifacts(p.folder).training(Artifacts(p.folder).model(m, k)).selected
-            rooms = [r["episode"] for r in played.get(k, [])]
-            out.append({"run": f"{m}-t{k}", "selected": json.loads(chosen.read_text()) if chosen.is_file() else {},
-                        "gate": gates.get(k) and {**gates[k], "room_span": f"{min(rooms)}-{max(rooms)}"}})
-    return out
-
-
 def scale_comparisons(p: ScalePoint) -> dict[tuple[str, str, str], dict[str, Any]]:
     """The paired comparisons of claims 1-2 at one point, for the pairs it holds both methods of."""
     return {(a, b, k): compare(p.records[a], p.records[b], k) for a, b in SCALE_PAIRS
             if a in p.records and b in p.records for k in HEADLINE_KEYS}
-
-
-def _share(x: float) -> str:
-    return f"1/{1 / x:,.0f}" if x < 1 else f"{x:.2f}x"
 
 
 def _point_time(report: dict[str, Any]) -> str:
@@ -5350,21 +5156,30 @@ def _points_table(points: list[ScalePoint], shares: dict[str, float], flops: dic
         runs = sorted({len(by_training_run(r)) for r in p.records.values()})
         rooms = sorted({len(rs) for r in p.records.values() for rs in by_training_run(r).values()})
         rows.append([p.name, f"`{p.folder}`", changes, f"{flops[p.name] / 1e9:.1f}", p.train_cfg.total_updates,
-                     _share(shares[p.name]), "/".join(map(str, runs)), "/".join(map(str, rooms)),
-                     _point_time(p.report)])
+                     f"1/{1 / x:,.0f}" if (x := shares[p.name]) < 1 else f"{x:.2f}x", "/".join(map(str, runs)),
+                     "/".join(map(str, rooms)), _point_time(p.report)])
     return md_table(["point", "folder", f"changes from {base.name}", "GFLOP per update", "updates",
                      "training compute, share of the paper's", "runs per method", "rooms per run", "time"], rows)
 
 
 def _health_table(points: list[ScalePoint]) -> list[str]:
+    """Every training run of the points: its shipped model's health and seed-1 validation (selected.json) and the
+    final gate's verdict on it (where it has one), with the rooms it played (gates differ)."""
     rows = []
     for p in (p for p in points if p.train_cfg is not None):
-        for h in point_health(p):
-            s, g = h["selected"], h["gate"]
-            gate = ([f"{g['rooms']} ({g['room_span']})", g["failures"], g["stuck"]["longest"] or 0,
-                     f"{g['plateau']:.4f}", "yes" if g["passed"] else "NO"] if g else ["-"] * 4 + ["no gate run"])
-            rows.append([p.name, h["run"], f"{s.get('updates', '-')} updates", s.get("healthy", "-"),
-                         _fmt(s.get("q_spread"), 3), _fmt(s.get("plateau"), 4), *gate])
+        files = PipelineFiles(p.folder)
+        for m, recs in p.records.items():
+            gate = files.gate(m, p.train_cfg.select_seed)
+            gates = {g["train_seed"]: g for g in json.loads(gate.gate.read_text())} if gate.gate.is_file() else {}
+            played = by_training_run(parse_records(gate.records)) if gates else {}
+            for k in (k for k in by_training_run(recs) if k is not None):
+                chosen, g = files.training(files.model(m, k)).selected, gates.get(k)
+                s = json.loads(chosen.read_text()) if chosen.is_file() else {}
+                rooms = [r["episode"] for r in played.get(k, [])]
+                cells = ([f"{g['rooms']} ({min(rooms)}-{max(rooms)})", g["failures"], g["stuck"]["longest"] or 0,
+                          f"{g['plateau']:.4f}", "yes" if g["passed"] else "NO"] if g else ["-"] * 4 + ["no gate run"])
+                rows.append([p.name, f"{m}-t{k}", f"{s.get('updates', '-')} updates", s.get("healthy", "-"),
+                             _fmt(s.get("q_spread"), 3), _fmt(s.get("plateau"), 4), *cells])
     return md_table(["point", "run", "model", "healthy", "Q spread", "plateau share", "gate rooms", "gate failures",
                      "gate longest stuck", "gate plateau", "gate passed"], rows)
 
@@ -5378,24 +5193,19 @@ def scale_markdown(points: list[ScalePoint], shares: dict[str, float], flops: di
            *_points_table(points, shares, flops), "", "## Paired comparisons on the same rooms", "",
            "A - B: the difference of the means [95% paired bootstrap interval over runs and rooms], and the verdict "
            "on \"A is better than B\" (GRER: lower is better; CE, PE: higher).", ""]
-    comparisons = []
-    for key in HEADLINE_KEYS:
-        label, d = METRIC_TABLE[key].name, METRIC_TABLE[key].digits
-        for a, b in SCALE_PAIRS:
-            comparisons.append([f"{label}: {a.upper()} - {b.upper()}", *(
-                f"{c['diff']:+.{d}f} [{c['low']:+.{d}f}, {c['high']:+.{d}f}] {c['verdict']}"
-                if (c := comps[n].get((a, b, key))) else "-" for n in names)])
-    out += md_table(["comparison", *names], comparisons)
+    out += md_table(["comparison", *names], ([f"{METRIC_TABLE[key].name}: {a.upper()} - {b.upper()}", *(
+        f"{c['diff']:+.{d}f} [{c['low']:+.{d}f}, {c['high']:+.{d}f}] {c['verdict']}"
+        if (c := comps[n].get((a, b, key))) else "-" for n in names)]
+        for key in HEADLINE_KEYS for d in [METRIC_TABLE[key].digits] for a, b in SCALE_PAIRS))
     out += ["", "## Each method: mean [95% interval] over training runs and rooms", ""]
     rows = [(p.name, m, recs) for p in points for m, recs in p.records.items()]
     rows += [(f"{base.name} (every point)", m, recs) for m, recs in base.baselines.items()]
-    cells = [(name, m, recs, shift_cells(recs)) for name, m, recs in rows]
     out += md_table(["point", "method", "runs", "N", "GRER", "CE", "PE (tables)", "failures", "longest stuck run"],
                     ([name, m.upper(), len(by_training_run(recs)), c["n"],
                       *(f"{_fmt(c[k]['mean'], d)} [{_fmt(c[k]['low'], d)}, {_fmt(c[k]['high'], d)}]"
                         for k in HEADLINE_KEYS for d in [METRIC_TABLE[k].digits]), c["failures"],
                       c["stuck"]["longest"] or 0]
-                     for name, m, recs, c in cells))
+                     for name, m, recs in rows for c in [shift_cells(recs)]))
     out += ["", "## Each training run: its shipped model's health, and the final gate on seed 1", "",
             *_health_table(points)]
     return "\n".join(out) + "\n"
@@ -5441,21 +5251,6 @@ def plot_scale(points: list[ScalePoint], shares: dict[str, float],
     save_figure(fig, out)
 
 
-def write_scale(points: list[ScalePoint], paper: Config, out: Path, note: str) -> None:
-    """scale.md, scale.csv and claims-vs-scale.png of the study's points (the first is the base)."""
-    flops = {p.name: update_flops(p.train_cfg) for p in points if p.train_cfg is not None}
-    paper_flops = update_flops(paper)
-    shares = {p.name: flops[p.name] * p.train_cfg.total_updates / (paper_flops * paper.total_updates)
-              for p in points if p.name in flops}
-    comps = {p.name: scale_comparisons(p) for p in points}
-    note += (f" Training compute: FLOPs per update (torch's FLOP counter, 2 per multiply-add) x updates; the paper's "
-             f"profile: {paper_flops / 1e12:.2f} TFLOP per update x {paper.total_updates} updates.")
-    make_dir(out)
-    atomic_write_text(out / "scale.md", scale_markdown(points, shares, flops, comps, note))
-    atomic_write_text(out / "scale.csv", scale_csv(points, shares, comps))
-    plot_scale(points, shares, comps, out / "claims-vs-scale.png")
-
-
 @app.command("scale")
 def scale_cmd(
     points: list[str] = typer.Option(list(SCALE_POINTS), "--point", "-p",
@@ -5476,7 +5271,18 @@ def scale_cmd(
             f"point's profile; every point is reported. Rooms: seed {seed}. RAND and FRONTIER do not depend on the "
             f"network: the base point's records stand for every point.")
     with hold_run_dir(out):
-        write_scale(loaded, load_config(paper, SCALE_METHODS[0]), out, note)
+        paper_cfg = load_config(paper, SCALE_METHODS[0])
+        flops = {p.name: update_flops(p.train_cfg) for p in loaded if p.train_cfg is not None}
+        paper_flops = update_flops(paper_cfg)
+        shares = {p.name: flops[p.name] * p.train_cfg.total_updates / (paper_flops * paper_cfg.total_updates)
+                  for p in loaded if p.name in flops}
+        comps = {p.name: scale_comparisons(p) for p in loaded}
+        note += (f" Training compute: FLOPs per update (torch's FLOP counter, 2 per multiply-add) x updates; the "
+                 f"paper's profile: {paper_flops / 1e12:.2f} TFLOP per update x {paper_cfg.total_updates} updates.")
+        make_dir(out)
+        atomic_write_text(out / "scale.md", scale_markdown(loaded, shares, flops, comps, note))
+        atomic_write_text(out / "scale.csv", scale_csv(loaded, shares, comps))
+        plot_scale(loaded, shares, comps, out / "claims-vs-scale.png")
     out_console.print((out / "scale.md").read_text(), markup=False, highlight=False)
     out_console.print(f"wrote {out / 'scale.md'}, {out / 'scale.csv'}, {out / 'claims-vs-scale.png'}")
 
@@ -5490,9 +5296,8 @@ def scale_cmd(
 
 def bench_env(cfg: Config, steps: int, seed: int = 0) -> dict[str, float]:
     """Median step and reset times of the env under the random policy, in one process."""
-    env, rng = VfmEnv(cfg), np.random.default_rng(seed)
-    step_s, reset_s, scans, n_steps, episode = [], [], 0, 0, 0
-    try:
+    with contextlib.closing(VfmEnv(cfg)) as env:
+        rng, step_s, reset_s, scans, n_steps, episode = np.random.default_rng(seed), [], [], 0, 0, 0
         while n_steps < steps:
             t = time.perf_counter()
             env.reset(seed=seed, options={"episode": episode})
@@ -5507,8 +5312,6 @@ def bench_env(cfg: Config, steps: int, seed: int = 0) -> dict[str, float]:
                 n_steps += 1
             scans += env.maps.scans - 1  # the reset's own scan belongs to no step
             episode += 1
-    finally:
-        env.close()
     return {"step_ms": 1e3 * float(np.median(step_s)), "reset_ms": 1e3 * float(np.median(reset_s)),
             "scans_per_step": scans / max(n_steps, 1), "steps": n_steps, "episodes": episode}
 
@@ -5608,25 +5411,21 @@ def gemm_gflops(dtype: torch.dtype, threads: int, n: int = 1024, repeats: int = 
     return 2 * n ** 3 / float(np.median(times[1:])) / 1e9
 
 
-def bench_hardware(cfg: Config, update_s: float) -> dict[str, Any]:
-    """How close the cpu profile's update comes to the machine: its GFLOPS (update_flops / time) beside
-    the fp32 GEMM rate on the same threads, and the bf16 one where bf16 is native."""
-    gflops = update_flops(cfg) / update_s / 1e9
-    fp32 = gemm_gflops(torch.float32, cfg.train_threads)
-    bf16 = gemm_gflops(torch.bfloat16, cfg.train_threads) if cpu_bf16_native() else None
-    own = bf16 if cfg.precision == "bf16" else fp32
-    return {"update_gflops_cpu": round(gflops, 1), "gemm_fp32_gflops": round(fp32, 1),
-            "gemm_bf16_gflops": None if bf16 is None else round(bf16, 1),
-            "update_share_of_gemm": None if own is None else round(gflops / own, 3)}
-
-
 def bench_networks(cpu_cfg: Config, paper: Config | None, updates: int, slots: int,
                    env_step_ms: float) -> dict[str, Any]:
-    """bench's network timings: the cpu profile's update (and its GFLOPS beside the machine's GEMM
-    rate), its training step alone and `slots` runs side by side (what reproduce runs), the predicted
-    run length, and (paper given) the paper network's update, seconds each on one thread."""
+    """bench's network timings: the cpu profile's update (and its GFLOPS, update_flops / time, beside the machine's
+    fp32 GEMM rate on the same threads, and the bf16 one where bf16 is native), its training step alone and `slots`
+    runs side by side (what reproduce runs), the predicted run length, and (paper given) the paper network's
+    update, seconds each on one thread."""
     update_s = bench_update(cpu_cfg, 5 * updates)
-    result: dict[str, Any] = {"update_s_cpu": round(update_s, 4), **bench_hardware(cpu_cfg, update_s)}
+    gflops = update_flops(cpu_cfg) / update_s / 1e9
+    fp32 = gemm_gflops(torch.float32, cpu_cfg.train_threads)
+    bf16 = gemm_gflops(torch.bfloat16, cpu_cfg.train_threads) if cpu_bf16_native() else None
+    own = bf16 if cpu_cfg.precision == "bf16" else fp32
+    result: dict[str, Any] = {"update_s_cpu": round(update_s, 4), "update_gflops_cpu": round(gflops, 1),
+                              "gemm_fp32_gflops": round(fp32, 1),
+                              "gemm_bf16_gflops": None if bf16 is None else round(bf16, 1),
+                              "update_share_of_gemm": None if own is None else round(gflops / own, 3)}
     step_s = bench_train_step(cpu_cfg, 10 * updates)
     result.update(train_step_s=round(step_s, 4), train_updates_per_s_alone=round(1 / step_s, 3))
     if slots > 1:
