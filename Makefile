@@ -7,6 +7,8 @@ SEED   ?= 9
 EPISODES ?= 200
 OUT    ?= artifacts
 MODELS ?=
+# Every core: pytest-xdist workers and evaluation processes (the files' bytes do not depend on how many).
+NPROC  ?= $(shell nproc 2>/dev/null || echo 2)
 
 .PHONY: install test bench paper-tables clean
 
@@ -22,7 +24,7 @@ $(STAMP): requirements.txt
 	touch $(STAMP)
 
 test: $(STAMP)
-	$(PY) -m pytest -q -p no:cacheprovider -W ignore::DeprecationWarning -n 2 --dist loadgroup --durations=15 tests
+	$(PY) -m pytest -q -p no:cacheprovider -W ignore::DeprecationWarning -n $(NPROC) --dist loadgroup --durations=15 tests
 
 bench: $(STAMP)
 	$(PY) vfm.py bench --json
@@ -31,7 +33,7 @@ bench: $(STAMP)
 # (or MODELS); a missing model is named and left out.
 # `make paper-tables OUT=runs/fresh MODELS=artifacts/models` re-evaluates the shipped models from scratch.
 paper-tables: $(STAMP)
-	$(PY) vfm.py paper-tables --out $(OUT) $(if $(MODELS),--models $(MODELS)) --seed $(SEED) --episodes $(EPISODES) --workers 2
+	$(PY) vfm.py paper-tables --out $(OUT) $(if $(MODELS),--models $(MODELS)) --seed $(SEED) --episodes $(EPISODES) --workers $(NPROC)
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

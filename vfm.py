@@ -176,7 +176,7 @@ class Config:
     net_width: int = 64  # channels of the first ResNet-18 stage (64 = the paper; stages are 1x,2x,4x,8x)
     net_input_px: int = 128  # the 128 px state is resized to this for the network (128 = the paper)
     head_leak: float = 0.0  # negative slope of the spatial head's hidden ReLUs (0 = the paper's ReLU); > 0 keeps a
-    # region where every unit of a narrow head is off from being one exact value, the head's bias (README Deviations 24)
+    # region where every unit of a narrow head is off from being one exact value, the head's bias (Deviations 24)
     precision: str = "fp32"  # "fp32" or "bf16" (autocast; master weights stay fp32)
     device: str = "auto"  # "cpu", "cuda" or "auto" (cuda when available)
     train_threads: int = 1  # torch threads of a training run: its bytes depend on it, so it is config, not the
@@ -1507,7 +1507,7 @@ def reveal_bounds(u: Unseen, deltas: np.ndarray, travels: np.ndarray, cfg: Confi
 
 
 class IdleMask:
-    """The idle commands of one episode (README Deviations 23) off the valid ones: those the plan says are idle
+    """The idle commands of one episode (Deviations 23) off the valid ones: those the plan says are idle
     (idle_pixels; a heading with no free drive, for steering), and those that were idle before from the very pose with
     the same plan (the world is fixed). If every valid action is idle, all are kept, and counted (fallbacks)."""
 
@@ -1763,7 +1763,7 @@ class VfmEnv(gym.Env):
         self.distance_m += motion.moved_m
         self.found = self.found or motion.found
         # A turn on the spot that sees nothing new is as stuck as no movement (the corner loops of
-        # the revisit penalties, README Deviations 22), but only the paper's reward is the default.
+        # the revisit penalties, Deviations 22), but only the paper's reward is the default.
         idle = went_nowhere and new_px < IDLE_NEW_PX
         if idle:  # the same plan from the same pose is idle again (the world is fixed; fewer pixels are new)
             self.idle.remember(pose, int(action), plan)
@@ -2159,7 +2159,8 @@ def load_checkpoint_file(path: Path) -> dict[str, Any]:
     if not path.is_file():
         raise KitError(f"checkpoint not found: {path}")
     try:
-        data = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings(action="ignore"):  # (a refusal is one line: no library warning first)
+            data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many kinds for a damaged or foreign file
         raise KitError(f"{path} is not a readable vfm checkpoint ({type(exc).__name__})") from None
     if not isinstance(data, dict) or not isinstance(data.get("meta"), dict) or data["meta"].get("kit") != "vfm":
@@ -2604,6 +2605,7 @@ class TrainLog:
         self.file = open(trainer.run.log, "ab", buffering=0)
         self.tb = SummaryWriter(str(trainer.run.tb), purge_step=trainer.step)
         self.window = (time.perf_counter(), trainer.step)  # steps/s over the last log interval
+        self.first_update: tuple[float, int] | None = None  # (when, updates) at the first update this process made
 
     def write(self, line: dict[str, Any]) -> None:
         """One whole line (append_line: a crash or a full disk never leaves half of one)."""
@@ -2613,6 +2615,8 @@ class TrainLog:
         """Log what this step finished: an episode, a health check, a Q-map image."""
         t, cfg, now = self.trainer, self.trainer.cfg, time.perf_counter()
         rate = (t.step - self.window[1]) / max(now - self.window[0], 1e-9)
+        if t.updates and self.first_update is None:
+            self.first_update = (now, t.updates)
         if episode_line is not None:
             self.write({**episode_line, "steps_per_s": rate})
             self.tb.add_scalar("episode/reward", episode_line["reward"], t.step)
@@ -2621,6 +2625,9 @@ class TrainLog:
             info = {"step": t.step, "updates": t.updates, "episode": t.episode, "epsilon": t.policy.epsilon,
                     "steps_per_s": rate, "loss": t.episode_losses[-1] if t.episode_losses else None,
                     "q_max": t.episode_q[-1] if t.episode_q else None}
+            if self.first_update and t.updates > self.first_update[1]:  # the wall-clock still to go, at this pace
+                (began, done), left = self.first_update, cfg.total_updates - t.updates
+                info["projected_s"] = left * (now - began) / (t.updates - done)
             if t.updates:
                 info["health"] = health = network_health(t.learner.net, cfg, t.device, t.probes)
                 self.write({"kind": "health", "step": t.step, "updates": t.updates, **health})
@@ -3373,6 +3380,8 @@ def plot_figure_4_1(by_method: dict[str, list[dict[str, Any]]], out: Path) -> No
 def write_tables(inputs: list[Path], out: Path) -> tuple[dict[str, dict[str, Any]], list[str]]:
     """tables.md, tables.csv and figure-4-1.png from episode files; returns rows and missing methods."""
     by_method, source = load_runs(inputs)
+    if not by_method:  # (refused before anything is written)
+        raise KitError("no episodes in the given runs")
     order = [m for m in METHODS if m in by_method] + sorted(set(by_method) - set(METHODS))
     by_method = {m: by_method[m] for m in order}
     rows = {m: method_table_row(recs) for m, recs in by_method.items()}
@@ -3612,18 +3621,23 @@ from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, 
                            TimeElapsedColumn, TimeRemainingColumn)
 from rich.table import Table  # noqa: E402
 
+EXIT_CODES = ("exit codes: 0 done; 1 an OS error (disk full, permissions) or an exception in user code; 2 bad "
+              "input (one line on stderr); 130 / 143 stopped by Ctrl-C / SIGTERM (a rerun resumes)")
+KIT_HELP = "VFM exploration kit: spatial action maps with visit frequency maps (PyBullet)."
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  help="VFM exploration kit: spatial action maps with visit frequency maps (PyBullet).")
+                  help=f"{KIT_HELP}\n\n{EXIT_CODES}")
 err, out_console = Console(stderr=True, soft_wrap=True), Console(soft_wrap=True)
 
 MethodOpt = typer.Option(..., "--method", "-m", help=f"one of: {', '.join(METHODS)}")
-ConfigOpt = typer.Option(None, "--config", "-c", help="TOML config (defaults: the paper)")
+ConfigOpt = typer.Option(None, "--config", "-c", help="TOML profile, e.g. configs/cpu.toml (default: the paper's)")
 BudgetOpt = typer.Option(None, "--budget", min=1, help="override command_budget (commands per episode)")
 CheckpointOpt = typer.Option(None, "--checkpoint", help="model.pt or checkpoint.pt of a learned method")
 CheckpointsOpt = typer.Option([], "--checkpoint", help="model.pt of a learned method; repeat for its other "
                                                      "training seeds (all go into one run directory)")
 DeviceOpt = typer.Option(None, "--device", help="cpu, cuda or auto (overrides the config)")
 RunDirOpt = typer.Option(..., "--out", "-o", help="run directory (rerun to resume)")
+WorkersOpt = typer.Option(2, "--workers", "-w", min=1, help="processes that play episodes side by side (the same "
+                          "bytes with any number)")
 SetOpt = typer.Option([], "--set", help="override a config field, KEY=VALUE (repeat), e.g. --set penalty=none "
                                         "--set label=sig-no-penalty")
 
@@ -3707,8 +3721,7 @@ def eval_cmd(
                               "select_episodes, the first room selection never played)"),
     out: Path = RunDirOpt, config: Path | None = ConfigOpt, budget: int | None = BudgetOpt,
     checkpoints: list[Path] = CheckpointsOpt, device: str | None = DeviceOpt,
-    workers: int = typer.Option(1, "--workers", "-w", min=1, help="episodes in parallel processes"),
-    sets: list[str] = SetOpt,
+    workers: int = WorkersOpt, sets: list[str] = SetOpt,
 ) -> None:
     """Evaluate a method on seeded rooms: DIR/episodes.jsonl, DIR/summary.json, a summary table.
     Without --config, a model is played with the config it was trained with."""
@@ -3760,7 +3773,13 @@ def _train_with_progress(cfg: Config, out: Path, workers: int = 2) -> dict[str, 
         task = progress.add_task(f"train {cfg.label} ({pick_device(cfg.device).type}, {cfg.train_threads} "
                                  "threads)", total=total_steps, note="")
 
+        projected = []
+
         def on_log(info: dict[str, Any]) -> None:
+            if "projected_s" in info and not projected:  # once, after the first updates: no day-long run unsaid
+                projected.append(hours := info["projected_s"] / 3600)
+                err.print(f"train {cfg.label}: projected {hours:.1f} h of wall-clock to finish at the first updates' "
+                          "pace" + (" - more than a day" if hours > 24 else ""), markup=False)
             loss, health = ("-" if info["loss"] is None else f"{info['loss']:.4g}"), info.get("health")
             alive = "" if health is None else (f"  Q spread {health['q_spread']:.3g}"
                                                + ("" if health["healthy"] else " [bold red]UNHEALTHY[/]"))
@@ -3786,19 +3805,24 @@ def _train_with_progress(cfg: Config, out: Path, workers: int = 2) -> dict[str, 
 def train_cmd(
     method: str = MethodOpt, out: Path = RunDirOpt, config: Path | None = ConfigOpt, device: str | None = DeviceOpt,
     updates: int | None = typer.Option(None, "--updates", min=1, help="override total_updates"),
-    workers: int = typer.Option(2, "--workers", "-w", min=1, help="processes for the validation episodes"),
+    workers: int = WorkersOpt,
     train_seed: int | None = typer.Option(None, "--train-seed", min=0,
                                           help="training seed (network init, replay, exploration, rooms)"),
     sets: list[str] = SetOpt,
 ) -> None:
     """Train a learned method (double DQN) into DIR: checkpoints, a model per checkpoint, train.jsonl
     (episodes and health), TensorBoard; then validate on seed 1 and ship the chosen DIR/model.pt.
-    Rerun to resume; without --config, a resumed run keeps its own DIR/config.toml."""
+    Rerun to resume; without --config, a resumed run keeps its own DIR/config.toml, and a new one is the paper's
+    profile, refused where there is no CUDA (days on a CPU). Prints the projected wall-clock after the first updates."""
     run = TrainingRun(out)
     if resumed := config is None and run.config.is_file():
         err.print(f"no --config: resuming with {run.config}, the config the run was started with")
     cfg = _config(run.config if resumed else config, method, device=device, sets=sets,
                   total_updates=updates, train_seed=train_seed, run_config=resumed)
+    if config is None and not resumed and pick_device(cfg.device).type != "cuda":
+        raise KitError("without --config, train runs the paper's profile (35,000 updates of the width-64 network: "
+                       "days on a CPU) and this machine has no CUDA; pass --config configs/cpu.toml for the CPU "
+                       "proxy, or --config configs/paper.toml to run the paper's anyway")
     if warning := slow_bf16_warning([cfg]):
         err.print(warning, markup=False)
     result = _train_with_progress(cfg, out, workers)
@@ -3814,8 +3838,6 @@ def tables_cmd(
     """The paper's Tables 4.1-4.4 and Figure 4.1 from episode records, ours beside the paper's."""
     with hold_run_dir(out):
         rows, missing = write_tables(runs, out)
-    if not rows:
-        raise KitError("no episodes in the given runs")
     if missing:
         err.print(f"no runs for: {', '.join(missing)} (left out)")
     print_tables(Artifacts(out))
@@ -3860,10 +3882,43 @@ def curves_cmd(
     out_console.print(f"wrote {out}")
 
 
+KIT_PACKAGES = "torch numpy pybullet scikit-image numba llvmlite gymnasium typer rich imageio matplotlib".split()
+
+
+def _print_version(value: bool) -> None:
+    """--version: the versions that matter for a run's bytes, and the instruction set torch dispatches to."""
+    if value:
+        versions = " ".join(f"{p} {importlib.metadata.version(p)}" for p in KIT_PACKAGES)
+        out_console.print(f"vfm.py: python {platform.python_version()} {versions}; torch CPU capability "
+                          f"{torch.backends.cpu.get_cpu_capability()}", markup=False, highlight=False)
+        raise typer.Exit()
+
+
+@app.callback()
+def _cli(version: bool = typer.Option(False, "--version", is_eager=True, callback=_print_version,
+                                      help="print the package versions and torch's CPU capability, and exit")) -> None:
+    """The kit's own options, before a command."""
+
+
+# Options renamed so that one name means one thing across commands: (command, old) -> new. The old
+# spelling is refused in one line naming the new one.
+RENAMED_OPTIONS = {("bench", "--updates"): "--timed-updates", ("scale", "--paper"): "--paper-profile",
+                   ("reproduce", "--train-cpus"): "--train-threads"}
+
+
+def check_renamed(argv: list[str]) -> None:
+    """KitError for an option this command spells otherwise now (RENAMED_OPTIONS)."""
+    command = next((a for a in argv if not a.startswith("-")), None)
+    for name in (a.split("=", 1)[0] for a in argv if a.startswith("--")):
+        if (new := RENAMED_OPTIONS.get((command, name))) is not None:
+            raise KitError(f"{command} {name} is now {new} (the same value); {name} means another thing elsewhere")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; user errors become one line on stderr and exit code 2, never a traceback."""
     previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
+        check_renamed(sys.argv[1:] if argv is None else list(argv))
         rv = app(args=argv, prog_name="vfm.py", standalone_mode=False)
         return rv if isinstance(rv, int) else 0
     except click.exceptions.Exit as exc:
@@ -4432,11 +4487,12 @@ def reproduce_stages(cfgs: dict[str, Config], files: PipelineFiles, seed: int, e
 
 @app.command("paper-tables")
 def paper_tables_cmd(
-    out: Path = typer.Option(Path("artifacts"), "--out", "-o", help="artifacts folder (models/ inside)"),
+    out: Path = typer.Option(Path("artifacts"), "--out", "-o", help="artifacts folder (models/ inside); the default "
+                             "is the committed one: its tables and figure are rewritten"),
     config: Path = typer.Option(PROFILE_CONFIG, "--config", "-c", help="the profile the models were trained with"),
     seed: int = typer.Option(9, "--seed", "-s", min=0, help="room seed (the paper's: 9)"),
     episodes: int = typer.Option(200, "--episodes", "-n", min=1, help="episodes per method"),
-    workers: int = typer.Option(2, "--workers", "-w", min=1, help="episodes in parallel processes"),
+    workers: int = WorkersOpt,
     budget: int | None = BudgetOpt,
     models: Path | None = typer.Option(None, "--models", help="folder of METHOD-tK.pt models (default: OUT/models)"),
     sets: list[str] = SetOpt,
@@ -4574,8 +4630,7 @@ class Reproduction:
         """Record package versions, config hashes and the machine (this invocation's; `machines` says
         which machine finished which stage)."""
         self.report["total_seconds"] = round(self.total_s, 2)
-        packages = "torch numpy pybullet scikit-image numba llvmlite gymnasium typer rich imageio matplotlib".split()
-        self.report["packages"] = {p: importlib.metadata.version(p) for p in packages}
+        self.report["packages"] = {p: importlib.metadata.version(p) for p in KIT_PACKAGES}
         self.report["python"] = platform.python_version()
         self.report["config_sha256"] = {m: hashlib.sha256(config_to_toml(c).encode()).hexdigest()
                                         for m, c in cfgs.items()}
@@ -4666,7 +4721,7 @@ def ray_capacity(ray: Any, stages: list[Stage], address: str) -> dict[str, Any]:
         if s.cpus > cpu or s.gpus > gpu:
             raise KitError(f"stage '{s.name}' asks for {s.cpus} CPUs and {s.gpus:g} GPUs, but the largest node "
                            f"of the Ray cluster ({address}) has {cpu:g} CPUs and {gpu:g} GPUs; lower "
-                           f"--train-cpus / --train-gpus / --workers")
+                           f"--train-threads / --train-gpus / --workers")
     return {"address": address, "nodes": len(nodes), "cpus": sum(n.get("CPU", 0.0) for n in nodes),
             "gpus": sum(n.get("GPU", 0.0) for n in nodes)}
 
@@ -4852,20 +4907,22 @@ def run_stages(stages: list[Stage], report: Reproduction, executor: Executor) ->
 @app.command("reproduce")
 def reproduce_cmd(
     config: Path = typer.Option(PROFILE_CONFIG, "--config", "-c", help="profile: configs/cpu.toml or paper.toml"),
-    out: Path = typer.Option(Path("artifacts"), "--out", "-o", help="artifacts folder"),
+    out: Path = typer.Option(Path("artifacts"), "--out", "-o", help="artifacts folder; the default is the "
+                             "committed one (a clone's finished ledger: nothing to train; use a fresh folder)"),
     work: Path = typer.Option(Path("runs/reproduce"), "--work", help="training runs (large checkpoints)"),
     seed: int = typer.Option(9, "--seed", "-s", min=0, help="evaluation room seed (the paper's: 9)"),
     episodes: int = typer.Option(200, "--episodes", "-n", min=1, help="evaluation episodes per method"),
-    workers: int = typer.Option(2, "--workers", "-w", min=1, help="evaluation processes"),
+    workers: int = WorkersOpt,
     device: str | None = DeviceOpt,
     updates: int | None = typer.Option(None, "--updates", min=1, help="override total_updates"),
     budget: int | None = BudgetOpt,
     sets: list[str] = SetOpt,
     ray_address: str | None = typer.Option(None, "--ray", help="run the stages as Ray tasks: ADDRESS of a "
                                            "cluster, 'auto' (the running one) or 'local' (start one here)"),
-    train_cpus: int | None = typer.Option(None, "--train-cpus", min=1,
-                                          help="torch threads per training stage: sets the config's train_threads "
-                                               "(so the models' bytes follow it); default: the profile's"),
+    train_threads: int | None = typer.Option(None, "--train-threads", min=1,
+                                             help="torch threads per training stage (with --ray, the CPUs it asks "
+                                                  "for): sets the config's train_threads (so the models' bytes "
+                                                  "follow it); default: the profile's"),
     train_gpus: float = typer.Option(0.0, "--train-gpus", min=0.0, help="GPUs per training stage (Ray only)"),
     cores: int = typer.Option(available_cores(), "--cores", min=1,
                               help="cores a local run keeps busy: stages run side by side while their CPUs fit "
@@ -4878,7 +4935,7 @@ def reproduce_cmd(
     evaluate all six (or those of --methods), write tables, figure, GIFs, training curves and
     report.json. A rerun skips finished stages. Stages run side by side where the cores allow (or
     as Ray tasks with --ray): the same files whatever the parallelism."""
-    overrides = {"device": device, "total_updates": updates, "command_budget": budget, "train_threads": train_cpus,
+    overrides = {"device": device, "total_updates": updates, "command_budget": budget, "train_threads": train_threads,
                  **parse_sets(sets)}
     if train_gpus and ray_address is None:
         raise KitError("--train-gpus needs --ray (a local run trains on the config's device)")
@@ -5024,11 +5081,11 @@ def base_world(runs: dict[str, EvalRun], episodes: int) -> dict[str, list[dict[s
 def shifts_cmd(
     base: Path = typer.Option(Path("artifacts"), "--from", help="folder of a finished run's METHOD-seedS/ evaluations"),
     out: Path = typer.Option(Path("artifacts/shifts"), "--out", "-o",
-                             help="folder for SHIFT/METHOD/ runs and the tables"),
+                             help="folder for SHIFT/METHOD/ runs and the tables; the default is the committed one"),
     names: list[str] = typer.Option([], "--shift", help=f"a shifted world (repeat; default all: {', '.join(SHIFTS)})"),
-    episodes: int = typer.Option(50, "--episodes", "-n", min=1, help="rooms 0..N-1 in every world"),
+    episodes: int = typer.Option(50, "--episodes", "-n", min=1, help="episodes per method and world: rooms 0..N-1"),
     seed: int = typer.Option(TEST_SEED, "--seed", "-s", min=0, help="room seed of the finished run"),
-    workers: int = typer.Option(2, "--workers", "-w", min=1, help="episodes in parallel processes"),
+    workers: int = WorkersOpt,
 ) -> None:
     """Play every method of a finished run (its models, its config) in shifted worlds on the same rooms;
     one table per metric (the base world and each shift) and a figure. Rerun to resume."""
@@ -5256,8 +5313,10 @@ def scale_cmd(
     points: list[str] = typer.Option(list(SCALE_POINTS), "--point", "-p",
                                      help="NAME=DIR: a point's reproduce folder (repeat; the first is the base)"),
     seed: int = typer.Option(TEST_SEED, "--seed", "-s", min=0, help="room seed of the points' evaluations"),
-    out: Path = typer.Option(Path("artifacts/scale"), "--out", "-o", help="folder for the study's tables and figure"),
-    paper: Path = typer.Option(CONFIG_DIR / "paper.toml", "--paper", help="the profile whose training compute is 1"),
+    out: Path = typer.Option(Path("artifacts/scale"), "--out", "-o", help="folder for the study's tables and figure; "
+                             "the default is the committed one"),
+    paper: Path = typer.Option(CONFIG_DIR / "paper.toml", "--paper-profile",
+                               help="the profile whose training compute is 1"),
 ) -> None:
     """The scale study's tables and figure: claims 1-2 (the paired comparisons of SAM-VFM-SIG, SAM-VFM
     and SAM) at each point, against its training compute as a share of the paper's."""
@@ -5449,8 +5508,8 @@ def bench_networks(cpu_cfg: Config, paper: Config | None, updates: int, slots: i
 def bench_cmd(
     as_json: bool = typer.Option(False, "--json", help="print one JSON object only"),
     steps: int = typer.Option(300, "--steps", min=10, help="env steps per measurement"),
-    updates: int = typer.Option(2, "--updates", min=0, help="timed updates per paper network, 5x as many for the "
-                                "cpu one and 10x as many training steps of the cpu profile (0: skip)"),
+    updates: int = typer.Option(2, "--timed-updates", min=0, help="timed updates per paper network, 5x as many for "
+                                "the cpu one and 10x as many training steps of the cpu profile (0: skip)"),
     paper_size: bool = typer.Option(False, "--paper", help="also time the paper-size network's update (fp32, "
                                     "and bf16 where native): minutes on a 2-core machine"),
 ) -> None:

@@ -148,14 +148,14 @@ def test_a_training_writes_the_same_model_bytes_on_one_core_and_on_all(tmp_path,
 
 
 def test_bench_json_has_the_fields():
-    p = run("bench", "--json", "--steps", "20", "--updates", "0")
+    p = run("bench", "--json", "--steps", "20", "--timed-updates", "0")
     assert p.returncode == 0, p.stderr
     data = json.loads(p.stdout)
     for key in ("env_sam_step_ms", "env_stcom_step_ms", "env_reset_ms", "scans_per_step"):
         assert data[key] > 0
     # the paper's 128 px fp32 inputs take more room than the cpu profile's 64 px bf16 ones
     assert 0 < data["replay_bytes_per_transition_cpu"] < data["replay_bytes_per_transition"] / 4
-    assert "train_step_s" not in data  # --updates 0 skips every network timing
+    assert "train_step_s" not in data  # --timed-updates 0 skips every network timing
     assert data["train_threads"] == 1 and data["eval_threads"] == 1  # what the trainings and evaluations use
     assert data["train_slots"] == max(data["cores"] // data["train_threads"], 1)
     assert data["bf16_native"] == vfm.cpu_bf16_native()  # without it, bench skips the paper's bf16 update
@@ -333,3 +333,72 @@ def test_atomic_output_keeps_the_old_file_when_a_write_fails(tmp_path):
     assert target.read_text() == "old\n" and sorted(p.name for p in tmp_path.iterdir()) == ["tables.md"]
     vfm.atomic_write_text(target, "new\n")
     assert target.read_text() == "new\n"
+
+
+# An option name that several commands take, and the words its help must hold there: one meaning per name.
+OPTION_MEANINGS = {"--budget": "command_budget", "--checkpoint": "of a learned method", "--config": "profile",
+                   "--device": "cpu, cuda or auto", "--episodes": "episodes", "--method": "one of:",
+                   "--runs": "run directories", "--seed": "room seed", "--set": "override a config field",
+                   "--updates": "total_updates", "--workers": "processes that play episodes"}
+WRITES_TO = ("directory", "folder", "file")  # --out: where the command writes, whatever it writes
+
+
+def test_every_option_name_means_one_thing_in_every_command_that_takes_it():
+    import typer
+    uses: dict[str, list] = {}
+    for command, sub in typer.main.get_command(vfm.app).commands.items():
+        for p in (p for p in sub.params if p.param_type_name == "option"):
+            long = next(o for o in p.opts if o.startswith("--"))
+            uses.setdefault(long, []).append((command, sorted(set(p.opts) - {long}), p.is_flag, p.type.name, p.help))
+    for name, each in ((n, u) for n, u in uses.items() if len(u) > 1):
+        commands = ", ".join(u[0] for u in each)
+        assert len({(str(s), f, t) for _, s, f, t, _ in each}) == 1, f"{name} ({commands}): one kind of value"
+        if name == "--out":
+            assert all(any(w in h for w in WRITES_TO) for *_, h in each), commands
+        else:
+            assert name in OPTION_MEANINGS, f"{name} ({commands}) is shared: say its one meaning in OPTION_MEANINGS"
+            assert all(OPTION_MEANINGS[name] in h for *_, h in each), f"{name}: {commands}"
+
+
+def test_a_renamed_option_is_refused_in_one_line_naming_the_new_one(capsys):
+    for argv, new in ((["bench", "--updates", "0"], "--timed-updates"), (["scale", "--paper=x.toml"], "--paper-profile"),
+                      (["reproduce", "--train-cpus", "2"], "--train-threads")):
+        assert vfm.main(argv) == 2
+        said = capsys.readouterr().err.strip().splitlines()
+        assert len(said) == 1 and f"is now {new}" in said[0], said
+
+
+def test_version_names_the_packages_and_the_cpu_capability(capsys):
+    assert vfm.main(["--version"]) == 0
+    out = capsys.readouterr().out
+    assert "torch 2.13.0" in out and "numpy" in out and "CPU capability" in out and out.count("\n") == 1
+    assert vfm.main(["--help"]) == 0 and "exit codes: 0 done" in capsys.readouterr().out
+
+
+def test_a_refused_input_is_its_one_line_and_no_library_warning(tmp_path, capsys):
+    import torch
+    crafted = tmp_path / "crafted.pt"  # pickle protocol 5: torch warns of it before the weights-only load fails
+    torch.save({"meta": {"kit": "vfm"}}, crafted, pickle_protocol=5)
+    assert vfm.main(["eval", "-m", "sam", "--checkpoint", str(crafted), "-n", "1", "-o", str(tmp_path / "e")]) == 2
+    said = capsys.readouterr().err.strip().splitlines()
+    assert said == [f"vfm.py: error: {crafted} is not a readable vfm checkpoint (UnpicklingError)"]
+    empty = tmp_path / "empty.jsonl"
+    empty.write_text("")
+    assert vfm.main(["tables", "--runs", str(empty), "--out", str(tmp_path / "t")]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == ["vfm.py: error: no episodes in the given runs"]
+    assert not (tmp_path / "t" / "tables.md").exists() and not (tmp_path / "t" / "figure-4-1.png").exists()
+
+
+def test_train_says_the_projected_wall_clock_after_its_first_updates(tmp_path, capsys):
+    assert vfm.main(["train", "-m", "sam", "-c", str(SMOKE), "--updates", "40", "-w", "1", "-o", str(tmp_path)]) == 0
+    said = [line for line in capsys.readouterr().err.splitlines() if line.startswith("train sam: projected ")]
+    assert len(said) == 1 and "h of wall-clock to finish" in said[0] and "more than a day" not in said[0]
+
+
+def test_train_without_a_config_on_a_machine_without_cuda_is_refused_before_anything_is_written(tmp_path, capsys,
+                                                                                              monkeypatch):
+    monkeypatch.setattr(vfm.torch.cuda, "is_available", lambda: False)
+    assert vfm.main(["train", "-m", "sam-vfm-sig", "-o", str(tmp_path / "run")]) == 2
+    said = capsys.readouterr().err.strip().splitlines()
+    assert len(said) == 1 and "the paper's profile" in said[0] and "--config configs/cpu.toml" in said[0]
+    assert not (tmp_path / "run").exists()

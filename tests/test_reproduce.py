@@ -224,7 +224,7 @@ def test_reproduce_on_ray_writes_what_the_local_run_writes(smoke_run, ray_instan
 
 
 def test_a_stage_no_ray_node_can_hold_is_refused_before_anything_is_written(ray_instance, tmp_path, capsys):
-    assert run_in(tmp_path, SMOKE_ARGS + ["--ray", "auto", "--train-cpus", "4"]) == 2
+    assert run_in(tmp_path, SMOKE_ARGS + ["--ray", "auto", "--train-threads", "4"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "asks for 4 CPUs" in err and "has 2 CPUs" in err
     assert not (tmp_path / "art").exists()

@@ -129,7 +129,7 @@ def test_an_unknown_method_is_refused_before_anything_is_written(tmp_path, capsy
 
 def test_the_scale_study_tables_every_point_against_its_training_compute(points, capsys):
     out = points / "study"
-    args = ["scale", "-p", "S0=art", "-p", "S1=s1", "-p", "S2=s2", "-o", "study", "--paper", str(CPU)]
+    args = ["scale", "-p", "S0=art", "-p", "S1=s1", "-p", "S2=s2", "-o", "study", "--paper-profile", str(CPU)]
     assert run_in(points, args) == 0
     md = (out / "scale.md").read_text()
     s0, s1 = vfm.load_point("S0", points / "art", 9), vfm.load_point("S1", points / "s1", 9)
@@ -203,7 +203,7 @@ def test_the_health_table_says_which_rooms_each_gate_played(points, tmp_path):
 ])
 def test_bad_scale_points_are_one_line(points, capsys, args, message):
     capsys.readouterr()
-    assert run_in(points, ["scale", *args, "-o", "bad", "--paper", str(CPU)]) == 2
+    assert run_in(points, ["scale", *args, "-o", "bad", "--paper-profile", str(CPU)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and message in err and not (points / "bad").exists()
 
