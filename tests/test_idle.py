@@ -1,4 +1,4 @@
-"""No command that changes nothing: the idle mask (README Deviations 23). A command the plan says ends
+"""No command that changes nothing: the idle mask (Deviations 23). A command the plan says ends
 within STUCK_MOVE_M of its start and whose scans cannot reveal IDLE_NEW_PX never-seen room pixels is
 not a valid action; a command that was idle from the very same pose with the same plan is not either."""
 import math

@@ -72,3 +72,36 @@ def test_the_readme_is_a_page_that_leads_with_the_kit_and_links_the_record():
     assert "](artifacts/README.md)" in README and (ROOT / "artifacts" / "README.md").is_file()
     for target in re.findall(r"\]\(([^)#]+)\)", README):  # every picture and link resolves
         assert (ROOT / target).exists(), target
+
+
+def readme_command_lines() -> list[str]:
+    """Every command of every bash block (continuations joined, `&&` chains split, comments dropped)."""
+    lines = []
+    for block in re.findall(r"```bash\n(.*?)```", README, re.S):
+        for line in block.replace("\\\n", " ").splitlines():
+            lines += [part.strip() for part in line.split("#", 1)[0].split("&&") if part.strip()]
+    return lines
+
+
+def test_every_readme_command_names_a_kit_command_and_only_options_it_takes():
+    """The long runs are not run here: each line's command and options are checked against vfm.py's own
+    (the ablation's lines run above), `make` targets against the Makefile."""
+    import typer
+    commands = typer.main.get_command(vfm.app).commands
+    targets = set(re.findall(r"^([\w-]+):", (ROOT / "Makefile").read_text(), re.M))
+    checked = 0
+    for line in readme_command_lines():
+        args = shlex.split(line)
+        if args[0] == "make":
+            assert set(a for a in args[1:] if "=" not in a) <= targets, line
+        elif args[:2] == [".venv/bin/python", "vfm.py"] or args[:2] == ["docker", "run"]:
+            rest = args[2:] if args[0] != "docker" else args[args.index("vfm") + 1:]
+            if rest in (["--help"], ["--version"]):
+                continue
+            params = {o for p in commands[rest[0]].params for o in p.opts} | {"--help"}
+            options = {a.split("=", 1)[0] for a in rest[1:] if a.startswith("-")}
+            assert options <= params, f"{line}: {sorted(options - params)}"
+            checked += 1
+        else:  # the few lines that are not the kit's: Ray's own CLI, docker build, pip
+            assert args[0] in (".venv/bin/ray", "docker", "python3.11", ".venv/bin/pip"), line
+    assert checked >= 15
