@@ -3636,8 +3636,8 @@ CheckpointsOpt = typer.Option([], "--checkpoint", help="model.pt of a learned me
                                                      "training seeds (all go into one run directory)")
 DeviceOpt = typer.Option(None, "--device", help="cpu, cuda or auto (overrides the config)")
 RunDirOpt = typer.Option(..., "--out", "-o", help="run directory (rerun to resume)")
-WorkersOpt = typer.Option(2, "--workers", "-w", min=1, help="processes that play episodes side by side (the same "
-                          "bytes with any number)")
+WORKERS_HELP = "processes that play episodes side by side (the same bytes with any number)"
+WorkersOpt = typer.Option(2, "--workers", "-w", min=1, help=WORKERS_HELP)
 SetOpt = typer.Option([], "--set", help="override a config field, KEY=VALUE (repeat), e.g. --set penalty=none "
                                         "--set label=sig-no-penalty")
 
@@ -3721,7 +3721,8 @@ def eval_cmd(
                               "select_episodes, the first room selection never played)"),
     out: Path = RunDirOpt, config: Path | None = ConfigOpt, budget: int | None = BudgetOpt,
     checkpoints: list[Path] = CheckpointsOpt, device: str | None = DeviceOpt,
-    workers: int = WorkersOpt, sets: list[str] = SetOpt,
+    workers: int = typer.Option(1, "--workers", "-w", min=1, help=WORKERS_HELP + "; 1: in this process"),
+    sets: list[str] = SetOpt,
 ) -> None:
     """Evaluate a method on seeded rooms: DIR/episodes.jsonl, DIR/summary.json, a summary table.
     Without --config, a model is played with the config it was trained with."""
