@@ -15,14 +15,14 @@ The paper's system, in data-flow order (a reader who wants the algorithm stops a
   actions, rewards and metrics  spatial goals, idle commands, revisit penalties, GRER / CE / PE, stuck and
                                 barren runs, the record schema
   environment                   VfmEnv (gymnasium, registered as vfm/Explore-v0): one command per step
-  policies                      RAND, epsilon-greedy over a Q-network, FRONTIER
+  policies                      RAND, epsilon-greedy over a Q-network, FRONTIER; plug-in agents (eval --agent)
   network                       the input encoding, the ResNet-18 Q-network and its checkpoints
   replay and training           replay of encoded states, double DQN, health checks, the training
                                 loop, selection
   evaluation and tables         seeded evaluation, records, paired comparisons (compare), the paper's
                                 claims, Tables 4.1-4.4 and Figure 4.1
   rendering                     GIFs of episodes, training curves
-  CLI                           train, eval, render, tables, compare, curves; main()
+  CLI                           train, eval (and plug-in agents), render, tables, compare, curves, schema; main()
   compiled kernels              the planner and ndimage's dilation compiled with numba, bit for bit (its
                                 costs by Dial's buckets, its paths by its own heap, searched only as far
                                 as asked): skip on a first read
@@ -48,6 +48,7 @@ import fcntl
 import functools
 import hashlib
 import importlib.metadata
+import importlib.util
 import io
 import json
 import math
@@ -64,6 +65,7 @@ import tempfile
 import threading
 import time
 import tomllib
+import traceback
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -102,7 +104,7 @@ METHODS = ("sam-vfm-sig", "sam-vfm", "sam", "st-com", "rand", "frontier")
 # room's size and the new pixels, written beside the reward (revisit_penalty); a new one is one entry there.
 PENALTIES: dict[str, Callable[[np.ndarray, int, int], float]] = {}
 ACTIONS = ("spatial", "steering")
-POLICIES = ("learned", "random", "frontier")
+POLICIES = ("learned", "random", "frontier", "agent")  # agent: a plug-in's, set by eval --agent
 PRECISIONS = ("fp32", "bf16")
 # Shifted worlds (design: artifacts/README.md): named world changes over a profile, to evaluate models one step outside
 # their training rooms; shift_values() scales the command budget with room area, so "failed" keeps its meaning.
@@ -170,7 +172,7 @@ class Config:
     shift: str = "none"  # a shifted world (SHIFTS) laid over the rest of the config; "none": the profile's own
     train_command_budget: int = 500  # commands before a training episode is cut (bootstrapped, not terminal)
     # --- policy ---
-    policy: str = "learned"  # "learned" (Q-network) or "random" (uniform over valid actions)
+    policy: str = "learned"  # learned (Q-network), random (uniform over valid actions), frontier, agent (a plug-in)
     eval_epsilon: float = 0.01  # epsilon-greedy exploration of a learned policy in evaluation
     # --- network ---
     net_width: int = 64  # channels of the first ResNet-18 stage (64 = the paper; stages are 1x,2x,4x,8x)
@@ -1303,17 +1305,28 @@ class Motion:
 
 PE_MIN_DISTANCE_M = 1.0  # PE counts only episodes that travelled more than this (Section 4.2)
 
-# One line of episodes.jsonl per episode, fields in file order: field -> (what its value must be,
-# required when read). "method" holds the config's label (the method's name unless an ablation
-# sets one). train_seed names the training run of a learned method's model (null for RAND and
-# FRONTIER); shift names a shifted world (absent in the profile's own). The authors' released file
-# has no seed, train_seed, ce, pe, stuck_streak or barren_streak.
-RECORD_SCHEMA: dict[str, tuple[str, bool]] = {
-    "method": ("label", True), "seed": ("count", False), "train_seed": ("count", False), "episode": ("count", True),
-    "found": ("flag", True), "failed": ("flag", True), "commands": ("count", True),
-    "explored_px": ("count", True), "distance_m": ("amount", True), "grer": ("amount", True),
-    "ce": ("number", False), "pe": ("number", False), "stuck_streak": ("count", False),
-    "barren_streak": ("count", False), "mask_fallbacks": ("count", False), "shift": ("label", False),
+# One line of episodes.jsonl per episode, fields in file order: field -> (what its value must be, required when
+# read, unit, what it is); `vfm.py schema` prints it. The authors' released file has no seed, train_seed, ce, pe,
+# stuck_streak or barren_streak.
+RECORD_SCHEMA: dict[str, tuple[str, bool, str, str]] = {
+    "method": ("label", True, "-", "the config's label: the method's name, an ablation's or a plug-in agent's"),
+    "seed": ("count", False, "-", "the room seed (9: the test set, 1: the validation set)"),
+    "train_seed": ("count", False, "-", "the training run of a learned method's model (null: RAND, FRONTIER, agents)"),
+    "episode": ("count", True, "-", "the room: room i of seed s depends on (s, i) alone"),
+    "found": ("flag", True, "-", "a scan saw the target"),
+    "failed": ("flag", True, "-", "the command budget was reached without seeing the target"),
+    "commands": ("count", True, "commands", "commands executed"),
+    "explored_px": ("count", True, "px", "room pixels seen at least once (128 px per m)"),
+    "distance_m": ("amount", True, "m", "metres driven"),
+    "grer": ("amount", True, "-", "sum over explored pixels of (visits - 1) / explored_px (lower is better)"),
+    "ce": ("number", False, "px / command", "explored_px / commands"),
+    "pe": ("number", False, "px / m", "explored_px / distance_m (null: 1 m or less)"),
+    "stuck_streak": ("count", False, "commands",
+                     f"the longest run of commands that each ended < {STUCK_MOVE_M * 100:g} cm from their start"),
+    "barren_streak": ("count", False, "commands", f"the longest run of commands that each marked < {BARREN_NEW_PX} "
+                      "new room pixels"),
+    "mask_fallbacks": ("count", False, "commands", "commands where the idle mask left nothing and all valid stayed"),
+    "shift": ("label", False, "-", "the shifted world it was played in (absent: the profile's own)"),
 }
 RECORD_FIELDS = tuple(RECORD_SCHEMA)
 
@@ -1863,8 +1876,8 @@ if ENV_ID not in gym.registry:  # registered on import; a second import (e.g. as
 # policies
 # =====================================================================================
 # In: the env and the episode's policy stream. Out: an action: RAND (uniform over valid actions),
-# epsilon-greedy over a Q-network, or the classical FRONTIER explorer; PolicyFactory builds one per
-# worker process. Skip on a first read: how FRONTIER picks and drops its goals.
+# epsilon-greedy over a Q-network, the classical FRONTIER explorer, or a plug-in agent; PolicyFactory builds one per
+# worker process. Skip on a first read: how FRONTIER picks and drops its goals, the plug-in agents.
 
 Policy = Callable[[VfmEnv, np.random.Generator], int]  # (env, the episode's policy stream) -> action
 
@@ -1975,8 +1988,93 @@ class FrontierPolicy:
         return (int(ends[k, 0] + r0), int(ends[k, 1] + c0)), maps.to_world(path[:, 0] + r0, path[:, 1] + c0)
 
 
-def policy_for(cfg: Config, checkpoint: Path | None = None) -> Policy:
-    """The acting policy: RAND, or epsilon-greedy (eval_epsilon) over a trained checkpoint."""
+# --- Plug-in agents (not the paper: anyone's explorer on the kit's rooms, `eval --agent SPEC`) ---
+# SPEC is package.module:factory or path/to/file.py:factory. factory(cfg, device) returns an object with
+# act(observation, action_mask) -> int, the observation and mask exactly as vfm/Explore-v0 gives them, and optionally
+# reset(seed), called before every episode with a seed from that episode's policy stream (so a stochastic agent writes
+# the same bytes with any --workers). The kit adds no epsilon; where no action is valid it acts as for RAND; an action
+# outside the mask is refused. Each worker process builds its own agent from SPEC (on CUDA: one copy per worker).
+
+class AgentError(Exception):
+    """An exception inside a plug-in agent: one line (its message, the file and line it came from), exit 1."""
+
+
+def agent_file(spec: str) -> Path:
+    """The file that defines a SPEC's factory (a path, or the module's file); KitError when there is none."""
+    where, _, name = spec.rpartition(":")
+    if not where or not name:
+        raise KitError(f"--agent {spec!r}: expected package.module:factory or path/to/file.py:factory")
+    if where.endswith(".py") and not Path(where).is_file():
+        raise KitError(f"--agent {spec}: no file {where}")
+    try:
+        found = None if where.endswith(".py") else importlib.util.find_spec(where)
+    except (ImportError, ValueError) as exc:
+        raise KitError(f"--agent {spec}: cannot import {where} ({exc})") from None
+    if not where.endswith(".py") and (found is None or found.origin is None):
+        raise KitError(f"--agent {spec}: no module {where}")
+    return Path(where).resolve() if found is None else Path(found.origin)
+
+
+def load_agent_factory(spec: str) -> Callable[[Config, torch.device], Any]:
+    """Import a SPEC's factory (the code runs: the user named it on the command line)."""
+    (where, _, name), path = spec.rpartition(":"), agent_file(spec)
+    try:
+        loader = importlib.util.spec_from_file_location(f"vfm_agent_{path.stem}", path)
+        module = importlib.util.module_from_spec(loader) if where.endswith(".py") else importlib.import_module(where)
+        if where.endswith(".py"):
+            loader.loader.exec_module(module)
+    except Exception as exc:  # the agent's own import failed: its error, where it came from
+        raise agent_error(spec, exc) from None
+    if not callable(factory := getattr(module, name, None)):
+        raise KitError(f"--agent {spec}: {path} defines no factory {name!r}")
+    return factory
+
+
+def agent_error(spec: str, exc: BaseException) -> AgentError:
+    """The agent's exception as one line: its type and message, and the agent's frame it came from."""
+    frames = [f for f in traceback.extract_tb(exc.__traceback__) if Path(f.filename).resolve() != Path(__file__)]
+    at = f" ({frames[-1].filename}:{frames[-1].lineno})" if frames else ""
+    return AgentError(f"agent {spec}: {type(exc).__name__}: {exc}{at}")
+
+
+class AgentPolicy:
+    """A plug-in agent as a Policy: reset before each episode, act on the env's observation and mask, checked."""
+
+    def __init__(self, spec: str, cfg: Config, device: torch.device):
+        factory = load_agent_factory(spec)
+        self.spec = spec
+        try:
+            self.agent = factory(cfg, device)
+        except Exception as exc:
+            raise agent_error(spec, exc) from None
+        if not callable(getattr(self.agent, "act", None)):
+            raise KitError(f"--agent {spec}: the factory's object has no act(observation, action_mask)")
+
+    def __call__(self, env: VfmEnv, rng: np.random.Generator) -> int:
+        """The agent's action for the env's state (RAND's where no action is valid)."""
+        try:
+            if env.commands == 0 and callable(getattr(self.agent, "reset", None)):
+                self.agent.reset(int(rng.integers(2 ** 63)))
+            mask = env.action_mask()
+            if not mask.any():
+                return random_policy(env, rng)
+            action = self.agent.act(env.observation(), mask.copy())
+        except Exception as exc:
+            raise agent_error(self.spec, exc) from None
+        if not isinstance(action, (int, np.integer)) or not 0 <= action < mask.size or not mask[action]:
+            raise KitError(f"agent {self.spec}: room {env.episode}, command {env.commands + 1}: action {action!r} "
+                           "is not a valid action (see action_mask)")
+        return int(action)
+
+
+def policy_for(cfg: Config, checkpoint: Path | None = None, agent: str | None = None) -> Policy:
+    """The acting policy: RAND, FRONTIER, a plug-in agent, or epsilon-greedy (eval_epsilon) over a checkpoint."""
+    if (agent is None) == (cfg.policy == "agent"):
+        raise KitError("policy 'agent' is a plug-in's: eval --agent SPEC --label NAME sets it, with no --checkpoint")
+    if agent is not None:
+        if checkpoint is not None:
+            raise KitError("--agent plays its own policy; give no --checkpoint with it")
+        return AgentPolicy(agent, cfg, pick_device(cfg.device))
     if cfg.policy in ("random", "frontier"):
         if checkpoint is not None:
             raise KitError(f"--checkpoint is for learned methods; '{cfg.method}' takes none")
@@ -1995,12 +2093,13 @@ class PolicyFactory:
 
     cfg: Config
     checkpoint: Path | None = None
+    agent: str | None = None  # a plug-in agent's SPEC (each process imports it)
 
     def __post_init__(self) -> None:
         self()
 
     def __call__(self) -> Policy:
-        return policy_for(self.cfg, self.checkpoint)
+        return policy_for(self.cfg, self.checkpoint, self.agent)
 
 
 # =====================================================================================
@@ -2823,9 +2922,9 @@ RECORD_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {  # what a value m
 def _record_problem(rec: dict[str, Any]) -> str | None:
     """Why a record cannot be used (RECORD_SCHEMA: a required field absent, a value of the wrong
     kind), or None. An optional field may be absent or null."""
-    if missing := [k for k, (_, required) in RECORD_SCHEMA.items() if required and k not in rec]:
+    if missing := [k for k, (_, required, *_) in RECORD_SCHEMA.items() if required and k not in rec]:
         return f"missing field(s) {', '.join(missing)}"
-    for key, (rule, required) in RECORD_SCHEMA.items():
+    for key, (rule, required, *_) in RECORD_SCHEMA.items():
         if key in rec and (rec[key] is not None or required) and not RECORD_RULES[rule][0](rec[key]):
             return f"'{key}' must be {RECORD_RULES[rule][1]}" + ("" if required else " or null")
     return None
@@ -2898,6 +2997,16 @@ def expected_room(index: int, parts: int, episodes: int, first: int = 0) -> tupl
     return part, first + i
 
 
+def model_source(f: "PolicyFactory") -> dict[str, Any]:
+    """What source.json says of a policy: a model's training seed and file hash, or a plug-in agent's SPEC and the
+    hash of the file defining its factory (a rerun with another file is refused)."""
+    if f.agent is not None:
+        return {"train_seed": None, "agent": f.agent, "sha256": file_digest(agent_file(f.agent))}
+    if f.checkpoint is None:
+        return dict.fromkeys(("train_seed", "checkpoint", "sha256"))
+    return {"train_seed": f.cfg.train_seed, "checkpoint": str(f.checkpoint), "sha256": file_digest(f.checkpoint)}
+
+
 def prepare_run_dir(out: Path, factories: list["PolicyFactory"], seed: int, episodes: int,
                     first: int = 0) -> list[dict[str, Any]]:
     """Create or resume a run directory for one method's models (one for RAND and FRONTIER, one per
@@ -2905,9 +3014,7 @@ def prepare_run_dir(out: Path, factories: list["PolicyFactory"], seed: int, epis
     cfg = factories[0].cfg  # (the models' configs differ in train_seed at most: records name each one's)
     run = EvalRun(out)
     run.claim(cfg)
-    # what source.json says of each model: its training seed and file hash
-    sources = [{"train_seed": f.cfg.train_seed, "checkpoint": str(f.checkpoint), "sha256": file_digest(f.checkpoint)}
-               if f.checkpoint else dict.fromkeys(("train_seed", "checkpoint", "sha256")) for f in factories]
+    sources = [model_source(f) for f in factories]
     if run.source.exists():
         held = [m.get("sha256") for m in json.loads(run.source.read_text()).get("models", [{}])]
         if held != [m["sha256"] for m in sources][:len(held)]:
@@ -2954,6 +3061,21 @@ def evaluate(factories: list["PolicyFactory"], seed: int, episodes: int, out: Pa
         records = records[:episodes] if len(factories) == 1 else records
         atomic_write_text(EvalRun(out).summary, json.dumps(summarize(records), indent=2) + "\n")
     return records
+
+
+def evaluate_agent(spec: str, cfg: Config, seed: int, episodes: int, out: Path, label: str, workers: int = 1,
+                   first: int = 0) -> list[dict[str, Any]]:
+    """A plug-in agent (SPEC: package.module:factory or path/to/file.py:factory; the contract is above
+    AgentError) on rooms first..first+episodes-1 of `seed`, with the method's world and action space (cfg),
+    recorded under `label` as a built-in method's episodes are: what `eval --agent SPEC --label NAME` runs."""
+    return evaluate([agent_factory(spec, cfg, label)], seed, episodes, out, workers=workers, first=first)
+
+
+def agent_factory(spec: str, cfg: Config, label: str) -> "PolicyFactory":
+    """A plug-in agent's PolicyFactory under its own label (one that names a built-in method is refused)."""
+    if label in METHODS:
+        raise KitError(f"--label {label}: names a built-in method; a plug-in agent needs a label of its own")
+    return PolicyFactory(validate_config(dataclasses.replace(cfg, label=label, policy="agent")), None, spec)
 
 
 def _play_rooms(make_policy: "PolicyFactory", todo: list[tuple[int, int]], out: Path, records: list[dict[str, Any]],
@@ -3611,8 +3733,9 @@ def plot_training(runs: list[Path], out: Path, window: int = 20) -> None:
 # =====================================================================================
 # CLI
 # =====================================================================================
-# In: the command line. Out: the core commands (train, eval, render, tables, compare, curves) and main(): bad input
-# is one line and exit 2, an OS error one line and exit 1, a signal 130 or 143. Skip on a first read: the progress bars.
+# In: the command line. Out: the core commands (train, eval, render, tables, compare, curves, schema) and main(): bad
+# input is one line and exit 2, an OS error or an agent's exception one line and exit 1, a signal 130 or 143. Skip on
+# a first read: the progress bars.
 
 import click  # noqa: E402  (typer's own dependency; imported here, where the CLI starts)
 import typer  # noqa: E402
@@ -3723,13 +3846,31 @@ def eval_cmd(
     checkpoints: list[Path] = CheckpointsOpt, device: str | None = DeviceOpt,
     workers: int = typer.Option(1, "--workers", "-w", min=1, help=WORKERS_HELP + "; 1: in this process"),
     sets: list[str] = SetOpt,
+    agent: str | None = typer.Option(None, "--agent", help="a plug-in agent, package.module:factory or "
+                                     "path/to/file.py:factory (its code runs), played in the method's world"),
+    label: str | None = typer.Option(None, "--label", help="the records' name of a plug-in agent (not a method's)"),
 ) -> None:
     """Evaluate a method on seeded rooms: DIR/episodes.jsonl, DIR/summary.json, a summary table.
-    Without --config, a model is played with the config it was trained with."""
+    Without --config, a model is played with the config it was trained with. With --agent, anyone's
+    explorer plays the same rooms under --label (the contract: vfm.py, "Plug-in agents")."""
+    if (agent is None) != (label is None):
+        raise KitError("--agent and --label go together: a plug-in agent and the name its records carry")
     cfg = _model_config(config, method, checkpoints, budget, device, sets)
-    records = _evaluate_with_progress(model_factories(cfg, checkpoints), seed, episodes, out, workers, first)
+    if agent is not None and checkpoints:
+        raise KitError("--agent plays its own policy; give no --checkpoint with it")
+    factories = [agent_factory(agent, cfg, label)] if agent is not None else model_factories(cfg, checkpoints)
+    records = _evaluate_with_progress(factories, seed, episodes, out, workers, first)
     out_console.print(_summary_table(summarize(records)))
     out_console.print(f"wrote {out / 'episodes.jsonl'} and {out / 'summary.json'}")
+
+
+@app.command("schema")
+def schema_cmd() -> None:
+    """The fields of an episode record (episodes.jsonl, one line per episode): value, unit, what each is."""
+    rows = ([f"`{k}`", RECORD_RULES[rule][1], "yes" if required else "no (or null)", unit, what]
+            for k, (rule, required, unit, what) in RECORD_SCHEMA.items())
+    out_console.print("\n".join(md_table(["field", "value", "required", "unit", "what"], rows)), markup=False,
+                      highlight=False)
 
 
 @app.command("render")
@@ -3927,6 +4068,9 @@ def main(argv: list[str] | None = None) -> int:
     except click.exceptions.Abort:
         err.print("vfm.py: interrupted")
         return 130
+    except AgentError as exc:  # the user's code failed: its own message, where it came from
+        print(f"vfm.py: error: {exc}", file=sys.stderr)
+        return 1
     except (click.ClickException, KitError) as exc:
         text = exc.format_message() if isinstance(exc, click.ClickException) else exc
         print(f"vfm.py: error: {text}", file=sys.stderr)

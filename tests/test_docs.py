@@ -10,6 +10,11 @@ REPO_ROOTS = ("artifacts/", "configs/", "tests/", ".ci/")
 PLACEHOLDER = re.compile(r"[A-Z]{2,}|\btK\b|\btS\b|\.\.\.|\*|^runs/|/runs/")  # METHOD-tK, SHIFT/, ...: not a path
 
 
+def prose(path: Path) -> str:
+    """A doc without its code blocks (a call in a code block is not a citation)."""
+    return re.sub(r"```.*?```", "", path.read_text(), flags=re.S)
+
+
 def headings(path: Path) -> list[str]:
     return [line.lstrip("#").strip() for line in path.read_text().splitlines() if re.match(r"#{1,6} ", line)]
 
@@ -54,5 +59,5 @@ def test_every_section_a_doc_or_config_cites_by_name_is_a_heading_of_that_doc():
 def test_every_section_named_in_parentheses_is_a_heading_of_the_docs():
     every = {h for doc in DOCS.values() for h in headings(doc)}
     for name in ("README.md", "artifacts/README.md"):
-        for section in (" ".join(s.split()) for s in re.findall(r"\(\"([^\"]+)\"\)", DOCS[name].read_text())):
+        for section in (" ".join(s.split()) for s in re.findall(r"\(\"([^\"]+)\"\)", prose(DOCS[name]))):
             assert section in every, f"{name} cites (\"{section}\")"

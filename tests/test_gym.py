@@ -1,4 +1,5 @@
 """The env as other libraries see it: gym.make, rgb_array rendering, vector envs, an SB3 learner."""
+import contextlib
 import re
 from pathlib import Path
 
@@ -74,13 +75,16 @@ def test_async_vector_env_plays_each_env_in_its_own_process_with_its_own_seed():
     assert np.array_equal(vec_obs[1], lone_obs) and not np.array_equal(vec_obs[0], vec_obs[1])
 
 
-def test_the_readme_stable_baselines3_example_runs_as_written():
+def test_the_readme_stable_baselines3_example_runs_as_written(tmp_path):
     readme = (ROOT / "README.md").read_text()
     section = readme.split("## Use the environment from another library", 1)[1]
     code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
     scope: dict = {}
-    exec(compile(code, "README example", "exec"), scope)
-    model, action = scope["model"], scope["action"]
+    with contextlib.chdir(tmp_path):  # (it saves its model under runs/)
+        exec(compile(code, "README example", "exec"), scope)
+    assert (tmp_path / "runs" / "sb3-dqn.zip").is_file()
+    model = scope["model"]
     assert model.num_timesteps == 300 and model._n_updates > 0  # it learned, not only stepped
+    action, _ = model.predict(scope["env"].reset(seed=1)[0], deterministic=True)
     assert 0 <= int(action) < 18
     scope["env"].close()

@@ -1,6 +1,7 @@
 """The README is true to the kit: its ablation example runs as written (at smoke scale), its paths stay
 inside the repository, and it stays a page a newcomer can read."""
 import contextlib
+import json
 import re
 import shlex
 import subprocess
@@ -105,3 +106,21 @@ def test_every_readme_command_names_a_kit_command_and_only_options_it_takes():
         else:  # the few lines that are not the kit's: Ray's own CLI, docker build, pip
             assert args[0] in (".venv/bin/ray", "docker", "python3.11", ".venv/bin/pip"), line
     assert checked >= 15
+
+
+def test_the_agent_example_trains_an_sb3_dqn_and_evaluates_compares_it_through_eval_agent_as_written(tmp_path, capsys):
+    """The README's agent block at smoke scale: its DQN trained and saved, its my_agent.py written as shown, its
+    three lines run (2 rooms for 20, and a 40-command budget), the agent's records compared with RAND's."""
+    section = README.split("### Use the environment from another library", 1)[1].split("\n### ", 1)[0]
+    train, agent = re.findall(r"```python\n(.*?)```", section, re.S)
+    with contextlib.chdir(tmp_path):
+        exec(compile(train, "README example", "exec"), {})
+        (tmp_path / "my_agent.py").write_text(agent)
+        lines = re.search(r"```bash\n(.*?)```", section, re.S).group(1).strip().splitlines()
+        assert len(lines) == 3
+        for line in lines:
+            args = at_smoke_scale(line, tmp_path)[2:]
+            assert vfm.main(args + (["--budget", "40"] if args[0] == "eval" else [])) == 0, line
+    records = [json.loads(l) for l in (tmp_path / "runs" / "sb3-seed1" / "episodes.jsonl").read_text().splitlines()]
+    assert [(r["method"], r["train_seed"], r["episode"]) for r in records] == [("sb3-dqn", None, 0), ("sb3-dqn", None, 1)]
+    assert "GRER: SB3-DQN - RAND = " in capsys.readouterr().out
