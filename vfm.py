@@ -87,9 +87,8 @@ class KitError(Exception):
 # =====================================================================================
 # config
 # =====================================================================================
-# In: the method's name, a TOML profile (configs/*.toml), --set overrides. Out: one validated, frozen
-# Config, every other section's only source of settings, and its resolved TOML (saved beside every run).
-# Skip on a first read: FIELD_RULES and CROSS_RULES (what a field must be) and the profile loader.
+# In: the method's name, a TOML profile (configs/*.toml), --set overrides. Out: one validated, frozen Config (the other
+# sections' only settings) and its resolved TOML. Skip on a first read: *_RULES and the profile loader.
 
 # The map geometry every section shares (the config's limits and the action space depend on it).
 PIXELS_PER_M = 128  # all maps: 1 px = 7.8 mm
@@ -156,9 +155,8 @@ class Config:
     sensor_rays: int = 91  # rays per scan (1 deg apart at the defaults: 4.4 mm at full range)
     scan_every_m: float = 0.05  # a scan at least every this much travel (and at every action's end)
     scan_every_deg: float = 45.0  # a scan at least every this much turning on the spot
-    # --- state ---
+    # --- state, actions and rewards ---
     use_vfm: bool = True  # include the visit frequency map channel (4 channels; 3 without)
-    # --- actions and rewards ---
     action: str = "spatial"  # "spatial" (128x128 pixel map) or "steering" (fixed headings)
     steering_directions: int = 18  # number of steering headings, evenly spaced, straight ahead first
     steering_step_m: float = 0.25  # length of one steering command
@@ -210,8 +208,7 @@ class Config:
     select_seed: int = 1  # room seed of the validation episodes (seed 1: the validation set)
     select_episodes: int = 20  # validation rooms per validated model: rooms 0..select_episodes-1 of select_seed
     gate_episodes: int = 100  # reproduce's final gate: rooms of select_seed after the validation's, which every shipped
-    # model plays before any seed-9 evaluation (0 failures, stuck run < GATE_MAX_STREAK, plateau <= GATE_PLATEAU_MAX,
-    # or the run stops); 0: none
+    # model plays before any seed-9 evaluation (0 failures, GATE_MAX_STREAK, GATE_PLATEAU_MAX, or the run stops); 0: off
     select_criterion: str = "grer-clean"  # among healthy validated models: lowest GRER of the clean ones (no
     # failure, longest stuck run < SELECT_MAX_STREAK; else fewest failures, then the shorter such run, then GRER;
     # ties go to the later model); "grer-no-failures": the same without the streak; "last": the last healthy
@@ -370,9 +367,8 @@ def shift_values(name: str, base: Config) -> dict[str, Any]:
         return {}
     if name not in SHIFTS:
         raise KitError(f"unknown shift '{name}' (choose from: {', '.join(SHIFTS)})")
-    values = {"shift": name, **SHIFTS[name]}
-    area = (values.get("room_size_m", base.room_size_m) / base.room_size_m) ** 2
-    return {**values, "command_budget": round(base.command_budget * area)}
+    area = (SHIFTS[name].get("room_size_m", base.room_size_m) / base.room_size_m) ** 2
+    return {"shift": name, **SHIFTS[name], "command_budget": round(base.command_budget * area)}
 
 
 def _field_value(key: str, value: Any, where: str) -> Any:
@@ -390,8 +386,7 @@ def _field_value(key: str, value: Any, where: str) -> Any:
 
 
 def parse_sets(items: list[str]) -> dict[str, Any]:
-    """`--set KEY=VALUE` options as config overrides: VALUE is read as a TOML value (3, 0.5, true,
-    "text"); a bare word is text. A one-field ablation needs no file."""
+    """`--set KEY=VALUE` as overrides (a one-field ablation, no file): VALUE as TOML (3, 0.5, true, "text") or text."""
     values: dict[str, Any] = {}
     for item in items:
         key, eq, text = (part.strip() for part in item.partition("="))
@@ -426,9 +421,8 @@ def config_from_toml(text: str, where: str) -> Config:
 # =====================================================================================
 # files and run layouts
 # =====================================================================================
-# In: a path and what to write there. Out: files that are whole or absent (atomic writes, fsynced
-# whole-line appends), one process per run folder (an OS lock), and every path of a training run, an
-# evaluation and an artifacts folder named in one place. Skip on a first read: all of it.
+# In: a path and what to write. Out: files whole or absent (atomic writes, fsynced whole-line appends), one process per
+# run folder (an OS lock), training, evaluation and artifacts paths in one place. Skip on a first read: all of it.
 
 def _naming(exc: OSError, path: Path) -> OSError:
     """The OSError with the path being written, when it names none (a writer's "no space left")."""
@@ -525,8 +519,7 @@ class RunFolder:
         self.root, self.config = root, root / "config.toml"
 
     def claim(self, cfg: Config) -> None:
-        """Create it, or accept one made with this very config (the caller writes config.toml once the
-        rest of the folder checks out)."""
+        """Create it, or accept one made with this config (the caller writes config.toml once the rest checks out)."""
         make_dir(self.root)
         if self.config.exists() and self.config.read_text() != config_to_toml(cfg):
             raise KitError(f"{self.root} holds a run with a different config ({self.config}); use another --out")
@@ -568,10 +561,9 @@ class Artifacts:
     of a tables folder (tables, tables_csv, figure); what only reproduce adds is PipelineFiles, after the divider."""
 
     def __init__(self, root: Path, models: Path | None = None):
-        self.root = root
+        self.root, self.curves = root, root / "training-curves.png"
         self.models = root / "models" if models is None else models  # METHOD-tK.pt, each trained with seed K
         self.tables, self.tables_csv, self.figure = root / "tables.md", root / "tables.csv", root / "figure-4-1.png"
-        self.curves = root / "training-curves.png"
 
     def model(self, method: str, train_seed: int) -> Path:
         """Where a learned method's model of one training seed ships: MODELS/METHOD-tK.pt."""
@@ -599,10 +591,9 @@ class Artifacts:
 # =====================================================================================
 # world
 # =====================================================================================
-# In: the config's world fields and a (seed, room) pair. Out: a Room (obstacles, target, the robot's
-# pose) drawn from that pair alone, the PyBullet scene built from it on the env's own client, the
-# robot's drives with their contacts, and depth scans (each ray's distance and what it hit).
-# Skip on a first read: the file-descriptor plumbing that keeps PyBullet's C output off the terminal.
+# In: the config's world fields and a (seed, room) pair. Out: a Room (obstacles, target, the robot's pose) drawn from
+# that pair alone, its PyBullet scene on the env's own client, the robot's drives with their contacts, and depth scans
+# (each ray's distance and what it hit). Skip on a first read: the fd plumbing that mutes PyBullet's C output.
 
 @contextlib.contextmanager
 def _fds_to(target: int, fds: tuple[int, ...]) -> Iterator[None]:
@@ -742,17 +733,15 @@ class World:
                                            basePosition=[room.target[0], room.target[1], th])
         self.robot_id = c.createMultiBody(
             0, c.createCollisionShape(pb.GEOM_CYLINDER, radius=ROBOT_HULL_RADIUS_M, height=ROBOT_HEIGHT_M))
-        # The sensor sits inside the robot's hull (0.051 m < 0.058 m): in some poses Bullet reports
-        # rays leaving the hull as hits at distance 0, i.e. phantom obstacles under the robot. Rays
-        # test the scene only; contacts (getClosestPoints between two bodies) ignore the filter.
+        # The sensor sits inside the robot's hull (0.051 < 0.058 m): in some poses Bullet takes rays leaving it for hits
+        # at 0 m (phantom obstacles under the robot), so rays test the scene only; getClosestPoints ignores the filter.
         for body in (*self.static_ids, self.target_id):
             c.setCollisionFilterGroupMask(body, -1, SCENE_GROUP, SCENE_GROUP | ROBOT_GROUP)
         c.setCollisionFilterGroupMask(self.robot_id, -1, ROBOT_GROUP, SCENE_GROUP)
         self.set_pose(room.robot_xy, room.robot_yaw)
 
     def set_pose(self, xy: np.ndarray, yaw: float) -> None:
-        """Teleport the robot (kinematic driving: motion is a sequence of checked poses); the body
-        follows when a contact query needs it (rays ignore the robot)."""
+        """Teleport the robot (kinematic driving: motion is a sequence of checked poses); its body lags (body_stale)."""
         self.xy, self.yaw, self.body_stale = np.asarray(xy, dtype=float).copy(), float(yaw), True
 
     def _sync_body(self) -> None:
@@ -762,15 +751,13 @@ class World:
             self.body_stale = False
 
     def collides(self) -> bool:
-        """True when the robot touches a wall, an obstacle or the target (a PyBullet contact). A pose
-        inside a disk known to be CONTACT_CUSHION_M clear of touching anything skips the query: the
-        answer is the same, no contact, and a command's ~60 checked poses mostly lie in one such disk."""
+        """True when the robot touches a wall, an obstacle or the target (a PyBullet contact). A pose in the disk
+        `clear` skips the query (no contact): a command's ~60 checked poses mostly lie in one such disk."""
         cx, cy, r = self.clear
         if math.hypot(self.xy[0] - cx, self.xy[1] - cy) < r:
             return False
-        # gap: from the centre to the nearest wall face, obstacle or target (a cylinder: the yaw does not matter)
         x, y = float(self.xy[0]), float(self.xy[1])
-        gap = self.cfg.room_size_m / 2 - max(abs(x), abs(y))
+        gap = self.cfg.room_size_m / 2 - max(abs(x), abs(y))  # to the nearest wall face, obstacle or target (any yaw)
         for sx, sy, h in self.squares:
             gap = min(gap, math.hypot(max(abs(x - sx) - h, 0.0), max(abs(y - sy) - h, 0.0)))
         free = gap - ROBOT_HULL_RADIUS_M - CONTACT_CUSHION_M
@@ -811,9 +798,8 @@ class World:
 # =====================================================================================
 # sensing and maps
 # =====================================================================================
-# In: depth scans and the robot's pose. Out: the global overhead map, configuration space and VFM, the
-# planner's shortest-path distances from the robot, and the local state (the network's 128 x 128 px
-# channels). Skip on a first read: the planning window's bookkeeping (Plan).
+# In: depth scans and the robot's pose. Out: the global overhead map, configuration space and VFM, the shortest-path
+# distances from the robot, and the local state (the network's 128 x 128 px channels). Skip on a first read: Plan.
 
 LOCAL_CENTRE_PX = LOCAL_PX // 2  # the robot sits at local pixel (64, 64), heading up
 MAP_MARGIN_M = 0.75  # grid margin outside the room, so every rotated local crop stays inside it
@@ -826,12 +812,11 @@ ROBOT_CODE = 4  # overhead code of the robot's own footprint in the local state
 OVERHEAD_LEVELS = np.array([0.0, 0.25, 0.5, 0.75, 1.0], dtype=np.float32)  # channel value per code
 VFM_CHANNEL = 2  # decoded state channels: overhead, robot disk, [VFM], distance
 
-# The robot's disk as a centred boolean structuring element for ndimage (for dilating the reachable set), and as
-# the (row, col) offsets of its pixels from its centre.
+# The robot's disk as a centred boolean structuring element for ndimage (to dilate the reachable set), and as offsets.
 _DISK_R = int(ROBOT_RADIUS_M * PIXELS_PER_M)  # px from the centre to the disk's farthest pixels in a row or column
 _DISK_DR, _DISK_DC = np.mgrid[-_DISK_R:_DISK_R + 1, -_DISK_R:_DISK_R + 1]
 ROBOT_FOOTPRINT = _DISK_DR ** 2 + _DISK_DC ** 2 <= (ROBOT_RADIUS_M * PIXELS_PER_M) ** 2
-CSPACE_DISK = _DISK_DR[ROBOT_FOOTPRINT], _DISK_DC[ROBOT_FOOTPRINT]
+CSPACE_DISK = _DISK_DR[ROBOT_FOOTPRINT], _DISK_DC[ROBOT_FOOTPRINT]  # (row, col) offsets of its pixels from its centre
 
 # Local-frame coordinates of the local map's pixel centres: forward (up) and right, metres.
 _LOCAL_IDX = np.arange(LOCAL_PX)
@@ -871,8 +856,7 @@ def line_pixels(sr: int, sc: int, gr: np.ndarray, gc: np.ndarray) -> tuple[np.nd
 
 
 def octile_distance(size: int, start: tuple[int, int]) -> np.ndarray:
-    """8-connected path length (px) from `start` to every pixel of an empty size x size window: the
-    closed form of plan_costs' field with no obstacle (equal to it up to float rounding)."""
+    """Closed-form plan_costs field (up to rounding) of an empty size x size window: 8-connected px from `start`."""
     dr, dc = np.abs(np.arange(size) - start[0])[:, None], np.abs(np.arange(size) - start[1])[None, :]
     lo, hi = np.minimum(dr, dc), np.maximum(dr, dc)
     return (hi - lo) + math.sqrt(2) * lo
@@ -906,8 +890,7 @@ class Maps:
 
     def reset(self) -> None:
         """Forget everything: a new episode starts with no map."""
-        self.seg.fill(UNKNOWN)
-        for a in (self.cspace, self.vfm, self.seen_action):
+        for a in (self.seg, self.cspace, self.vfm, self.seen_action):  # (seg: all UNKNOWN, 0)
             a.fill(0)
         self._box = [self.n, 0, self.n, 0]  # bounding box of seen_action: r0, r1, c0, c1
         self.scans = 0
@@ -943,8 +926,7 @@ class Maps:
         self.seen_action[r0:r1, c0:c1] |= visible
         struck = what != HIT_NONE
         if struck.any():
-            # A hit point, pushed half a pixel along its ray, lies inside the thing it hit.
-            d = dist[struck] + 0.5 / PIXELS_PER_M
+            d = dist[struck] + 0.5 / PIXELS_PER_M  # a hit, pushed half a pixel along its ray, lies inside what it hit
             pts = origin + d[:, None] * np.stack([np.cos(angles[struck]), np.sin(angles[struck])], axis=1)
             hr, hc = self.to_px(pts)
             cls = np.where(what[struck] == HIT_TARGET, TARGET, OBSTACLE).astype(np.uint8)  # walls: obstacles
@@ -992,8 +974,7 @@ class Maps:
         return int((before == 0).sum()), before[before > 0] + 1
 
     def mark_contact(self, points: np.ndarray) -> None:
-        """A bump is perceived: the touched points become known obstacle in the overhead map and the
-        configuration space (they may lie outside the sensor's view, e.g. beside the robot)."""
+        """A bump: the touched points, seen or not (e.g. beside the robot), become known obstacle in seg and cspace."""
         if len(points) == 0:
             return
         rows, cols = self.to_px(points)
@@ -1006,9 +987,8 @@ class Maps:
         return bool(self.cspace[self.to_px(xy)])
 
     def passable(self, xy: np.ndarray, r0: int, r1: int, c0: int, c1: int) -> tuple[np.ndarray, tuple[int, int]]:
-        """The configuration space over rows r0:r1, cols c0:c1 as `blocked`, and the robot's pixel in
-        that window. A robot standing in it (after a bump) may only leave by pixels that get no closer
-        to the obstacle: clearing its whole disk would let the next path graze the same face."""
+        """The configuration space over rows r0:r1, cols c0:c1 as `blocked`, and the robot's pixel in it. A robot in it
+        (bumped) leaves by pixels no closer to the obstacle: freeing all its disk lets the next path graze the face."""
         row, col = (int(v) for v in self.to_px(xy))
         blocked = self.cspace[r0:r1, c0:c1].copy()
         if self.blocked_at(xy):  # free the pixels of its disk no closer to a known obstacle than its own
@@ -1035,8 +1015,7 @@ class Maps:
         blocked, start = self.passable(xy, r0, r0 + size, c0, c0 + size)
         searched = blocked.any()  # else nothing known blocks: every straight line is clear, no search needed
         costs = plan_distances(blocked, *start) if searched else octile_distance(size, start)
-        # A goal is reachable when the robot's disk can cover it from a pixel with a path: the face of
-        # a known obstacle is, what lies behind a wall or inside an obstacle is not.
+        # reach: goals the robot's disk covers from a pixel with a path: a known obstacle's face, not behind or inside
         reach = dilate(np.isfinite(costs), ROBOT_DISK_WIDTHS) if goals and searched else PLAN_ALL_REACHABLE
         self.plan = Plan(self, (r0, c0), blocked, start, costs, reach)
         return self.plan
@@ -1055,31 +1034,28 @@ class Maps:
 
 
 class Plan:
-    """Planning from one pose (Maps.plan_from): the window (its corner in the global grid), its blocked
-    pixels, the robot's pixel in it, the shortest-path costs from there and the goal pixels the robot can
-    reach; the paths themselves are searched only as far as the pixels asked for need (PlanSearch)."""
+    """Planning from one pose (Maps.plan_from): its window (corner in the global grid), blocked pixels, robot's pixel,
+    shortest-path costs from there and reachable goal pixels; paths are searched only as far as asked (PlanSearch)."""
 
     def __init__(self, maps: "Maps", window: tuple[int, int], blocked: np.ndarray, start: tuple[int, int],
                  costs: np.ndarray, reach: np.ndarray):
         self.maps, self.window, self.blocked, self.start = maps, window, blocked, start
         self.costs, self.reach = costs, reach
         self._finite: np.ndarray | None = None  # pixels with a path (nearest_finite, made when first needed)
-        self._paths: dict[tuple[int, int], np.ndarray] = {}  # _corners of this plan
+        self._paths: dict[tuple[int, int], np.ndarray] = {}  # _corners per end (the idle mask asks for each end often)
 
     def lines_clear(self, goals_xy: np.ndarray) -> np.ndarray:
-        """For goals (G, 2): True where path_to drives straight there (no blocked pixel on the line of
-        pixels from the robot's to the goal's: line_pixels, the one rule both use)."""
+        """For goals (G, 2): True where path_to drives straight there (no blocked pixel on their line_pixels)."""
         gr, gc = (v - o for v, o in zip(self.maps.to_px(goals_xy), self.window))
         return ~self.blocked[line_pixels(*self.start, gr, gc)].any(axis=1)
 
     def short_plans(self, xy: np.ndarray, yaw: float, goals: np.ndarray,
                     shorter_than_m: float = math.inf) -> tuple[np.ndarray, list[list[tuple[float, float]]]]:
-        """planned_turns of path_to + truncate_path (what plan_command plans) for goals (G, 2) near the
-        robot whose straight line is blocked: (travel, turns), the nearest reachable pixels found at once.
-        A goal whose path's cost or straight line shows it travels at least `shorter_than_m` gets travel
-        inf, no turns, and no path (the path runs from the robot's pixel to its end's through pixel
-        centres, so the truncated one is shorter by at most two half-diagonals and a robot radius; and it
-        is no shorter than the line from the robot to its end, less the truncation)."""
+        """planned_turns of path_to + truncate_path (what plan_command plans) for goals (G, 2) near the robot whose
+        straight line is blocked: (travel, turns), nearest reachable pixels found at once. A goal whose path's cost or
+        straight line shows it travels at least `shorter_than_m` gets travel inf, no turns and no path (the path runs
+        from the robot's pixel to its end's through pixel centres, so the truncated one is shorter by at most two
+        half-diagonals and a robot radius; it is no shorter than the robot-to-end line, less the truncation)."""
         r0, c0 = self.window
         gr, gc = (v - o for v, o in zip(self.maps.to_px(goals), (r0, c0)))
         reach = np.isfinite(self.costs[gr, gc])
@@ -1102,8 +1078,7 @@ class Plan:
         return travel, legs
 
     def _corners(self, end: tuple[int, int]) -> np.ndarray:
-        """World points of the shortest path's turns to a planning pixel, its end included (kept per
-        plan: the idle mask asks for the same ends many times)."""
+        """World points of the shortest path's turns to a planning pixel, its end included (kept per plan: _paths)."""
         if end not in self._paths:
             path = self._search.path(end)  # (K, 2), from the start to `end`
             if len(path) > 2:
@@ -1120,9 +1095,8 @@ class Plan:
         return PlanSearch(self.blocked, self.start)
 
     def nearest_finite(self, gr: np.ndarray, gc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """For planning pixels (G,): the pixel with a path nearest to each, the first in row-major order
-        among equals. The start has a path, so each lies within its distance from the start: only the
-        box holding those disks is searched (the same answer as the whole window)."""
+        """For planning pixels (G,): the pixel with a path nearest to each (row-major first among equals). The start has
+        a path, so each lies within its distance from the start: only the box of those disks is searched."""
         if self._finite is None:
             self._finite = np.isfinite(self.costs)
         sr, sc = self.start
@@ -1140,9 +1114,8 @@ class Plan:
             raise ValueError("goal outside the planning window")
         if not self.blocked[line_pixels(*self.start, np.array([gr]), np.array([gc]))].any():
             return [np.asarray(goal_xy, float)], 0.0
-        end = (gr, gc)
-        if not np.isfinite(self.costs[end]):
-            end = tuple(int(v[0]) for v in self.nearest_finite(np.array([gr]), np.array([gc])))
+        end = (gr, gc) if np.isfinite(self.costs[gr, gc]) else tuple(
+            int(v[0]) for v in self.nearest_finite(np.array([gr]), np.array([gc])))
         pts = self._corners(end).copy()
         end_xy = pts[-1] if end != (gr, gc) else np.asarray(goal_xy, float)
         pts[-1] = end_xy
@@ -1169,13 +1142,11 @@ def decode_states(overhead: np.ndarray, vfm: np.ndarray | None, distance: np.nda
 # =====================================================================================
 # actions, rewards and metrics
 # =====================================================================================
-# In: an action (a pixel of the local map, or a steering heading), the maps and the pose. Out: the
-# valid-action mask, the command's motion (a straight line or a planned path), the step's reward
-# (exploration minus revisit penalty, or the collision penalty) and the episode's GRER, CE and PE.
-# Skip on a first read: the idle mask (Deviations 23) and its view geometry, fenced below.
+# In: an action (a local-map pixel or a steering heading), the maps and pose. Out: the valid-action mask, the command's
+# motion (straight, or a planned path), the step's reward (exploration minus revisit penalty, or the collision penalty),
+# the episode's GRER, CE and PE. Skip on a first read: the idle mask (Deviations 23) and its view geometry (fenced).
 
-NO_MOVE_M = 0.005  # less than this travelled ...
-NO_TURN_DEG = 1.0  # ... and less than this turned is "no movement"
+NO_MOVE_M, NO_TURN_DEG = 0.005, 1.0  # less than this travelled and less than this turned is "no movement"
 # Loops, and what health, selection and the final gate ask of a model (every such criterion, here):
 STUCK_MOVE_M = 0.01  # a command that ends less than this from where it began went nowhere (stuck_streak)
 IDLE_NEW_PX = 10  # ... and one that also sees fewer new pixels than this is idle (a turn back re-sees
@@ -1187,9 +1158,8 @@ HEALTH_SPREAD_MIN = 1e-4  # ... and so is a Q-map flatter than this (median over
 SELECT_MAX_STREAK = 20  # a validated model with a stuck run this long (commands that went nowhere) is not clean
 GATE_MAX_STREAK = 10  # the gate: a shipped model's longest run of commands that went nowhere stays under this ...
 GATE_PLATEAU_MAX = 0.01  # ... and its median share of valid actions tied at the Q-map's max at most this
-# (the gate also asks for 0 failures). A stuck run or a plateau is the kit's fault and stops the run; a failure
-# of a model that kept moving is the method's result (a SAM without a VFM may circle in explored rooms, as the
-# paper says): reported.
+# (and 0 failures). A stuck run or a plateau is the kit's fault and stops the run; a failure of a model that kept moving
+# is the method's result (a SAM without a VFM may circle in explored rooms, as the paper says): reported.
 BACKOFF_MAX_M = 0.05  # after a bump the robot reverses at most this far ...
 BACKOFF_STEP_M = 0.005  # ... in checked steps of this, until it stands outside the configuration space
 # Local pixels that command nothing: the robot would stop a radius short of them without moving and
@@ -1341,18 +1311,16 @@ def episode_metrics(vfm_room: np.ndarray, commands: int, distance_m: float) -> d
     """Section 4.2 on the global VFM: explored px, GRER, CE, and PE (None where distance <= 1 m)."""
     counts = vfm_room[vfm_room > 0].astype(np.int64)
     explored = int(counts.size)
-    grer = float((counts - 1).sum() / explored) if explored else 0.0
     ce, pe = efficiency(explored, commands, distance_m)
-    return {"explored_px": explored, "grer": grer, "ce": ce, "pe": pe}
+    return {"explored_px": explored, "grer": float((counts - 1).sum() / max(explored, 1)), "ce": ce, "pe": pe}
 
 
 # --- Deviations 23: idle commands (mask_idle = false is the paper, which masks nothing of the kind) ---
 # A command the plan says ends within STUCK_MOVE_M of its start and whose scans cannot reveal IDLE_NEW_PX new pixels
 # changes nothing but the visit counts, so it is not an action. The bound is conservative: it never masks a command
 # that can move or reveal. VfmEnv.action_mask leaves them out of the valid actions above with mask_idle (IdleMask).
-IDLE_NEAR_M = ROBOT_RADIUS_M + STUCK_MOVE_M + 1.0 / PIXELS_PER_M  # farther goals always move the robot
-# (a plan travels at least |goal| - max(radius, its shortfall), and the shortfall of a reachable goal
-# is under a radius plus half a pixel diagonal)
+IDLE_NEAR_M = ROBOT_RADIUS_M + STUCK_MOVE_M + 1.0 / PIXELS_PER_M  # farther goals always move the robot (a plan travels
+# at least |goal| - max(radius, its shortfall), and a reachable goal's shortfall is < a radius + half a pixel diagonal)
 SHORT_PLAN_SLACK_PX = math.sqrt(2) + 0.5  # a path from its cost: two half-diagonals (start, goal) and rounding
 SHORT_PLAN_SLACK_M = 1e-7  # a planned travel from its straight line: the legs under 1e-9 m it drops, and rounding
 LOCAL_GOAL_M = np.hypot(LOCAL_FWD_M, LOCAL_RIGHT_M)  # distance of each local pixel's centre from the robot
@@ -1388,8 +1356,7 @@ def planned_turns(xy: np.ndarray, yaw: float, waypoints: list[np.ndarray],
 
 
 HIT_SLACK_M = math.sqrt(0.5) / PIXELS_PER_M  # a hit pixel's centre lies within this of the point its ray marks
-VIEW_RHO_STEP_M = 0.0005  # radial resolution of the view tables (view_table)
-VIEW_BETA_STEP_RAD = math.radians(0.1)  # their angular resolution
+VIEW_RHO_STEP_M, VIEW_BETA_STEP_RAD = 0.0005, math.radians(0.1)  # radial and angular resolution of the view tables
 
 
 def sector_distance(px: np.ndarray, py: np.ndarray, half: float, radius: float) -> np.ndarray:
@@ -1449,9 +1416,7 @@ def hidden_everywhere(points: np.ndarray, obstacles: np.ndarray, xy: np.ndarray,
         which = which[np.hypot(p[:, 0], p[:, 1]) > depth[b] + SHADOW_SLACK_M]
         if not which.size:
             break
-    hidden = np.zeros(len(points), bool)
-    hidden[which] = True
-    return hidden
+    return np.bincount(which, minlength=len(points)) > 0
 
 
 @dataclass
@@ -1488,10 +1453,8 @@ def unseen_near(maps: "Maps", xy: np.ndarray, yaw: float, cfg: Config, moved: bo
     keep = (half >= 0) | (rho <= reach_m)
     orow, ocol = np.nonzero(solid)
     if orow.size and keep.any():
-        obstacles = maps.to_world(orow + r0, ocol + c0)
-        keep[keep] = ~hidden_everywhere(d[keep] + xy, obstacles, xy, yaw)
-    alpha = wrap_angle(np.arctan2(d[keep, 1], d[keep, 0]) - yaw)
-    return Unseen(alpha=alpha, rho=rho[keep], by_hit=by_hit[keep], half=half[keep])
+        keep[keep] = ~hidden_everywhere(d[keep] + xy, maps.to_world(orow + r0, ocol + c0), xy, yaw)
+    return Unseen(wrap_angle(np.arctan2(d[keep, 1], d[keep, 0]) - yaw), rho[keep], by_hit[keep], half[keep])
 
 
 def reveal_bounds(u: Unseen, deltas: np.ndarray, travels: np.ndarray, cfg: Config) -> np.ndarray:
@@ -1556,10 +1519,9 @@ class IdleMask:
         # No full drive is free: keep the headings that can still move STUCK_MOVE_M (checked a step
         # beyond it) before the configuration space, and those whose turn could reveal enough.
         n = cfg.steering_directions
-        moving = steering_free(maps, xy, yaw, n, STUCK_MOVE_M + STEER_CHECK_M)
         turns = np.array([wrap_angle(2 * math.pi * a / n) for a in range(n)])
-        revealing = reveal_bounds(unseen_near(maps, xy, yaw, cfg), turns, np.zeros(n), cfg) >= IDLE_NEW_PX
-        keep = moving | revealing
+        keep = steering_free(maps, xy, yaw, n, STUCK_MOVE_M + STEER_CHECK_M)
+        keep |= reveal_bounds(unseen_near(maps, xy, yaw, cfg), turns, np.zeros(n), cfg) >= IDLE_NEW_PX
         keep &= ~self.seen_idle(maps, xy, yaw, keep, cfg)
         if not keep.any():
             self.fallbacks += 1
@@ -1576,8 +1538,7 @@ def idle_pixels(maps: "Maps", xy: np.ndarray, yaw: float, valid: np.ndarray, cfg
     # Goals the planner drives to straight: a turn to face them, then their distance less a radius.
     travel = np.maximum(LOCAL_GOAL_M.reshape(-1)[cand] - ROBOT_RADIUS_M, 0.0)
     turn = LOCAL_TURN_RAD.reshape(-1)[cand]
-    i, j = np.divmod(cand, LOCAL_PX)
-    goals = local_to_world(xy, yaw, LOCAL_FWD_M[i, j], LOCAL_RIGHT_M[i, j])
+    goals = local_to_world(xy, yaw, LOCAL_FWD_M.reshape(-1)[cand], LOCAL_RIGHT_M.reshape(-1)[cand])
     around = np.flatnonzero(~maps.plan.lines_clear(goals))
     legs: dict[int, list[tuple[float, float]]] = {}  # plans of several turns (rare): the looser bound
     if around.size:
@@ -1612,9 +1573,8 @@ def pose_key(xy: np.ndarray, yaw: float) -> tuple[float, float, float]:
 # =====================================================================================
 # environment
 # =====================================================================================
-# In: a config and an action per step. Out: VfmEnv, the paper's step (plan, drive, scan, reward,
-# observe) as a gymnasium env (vfm/Explore-v0), and each episode's record when it ends.
-# Skip on a first read: Drive's contact and back-off details.
+# In: a config and an action per step. Out: VfmEnv, the paper's step (plan, drive, scan, reward, observe) as a gymnasium
+# env (vfm/Explore-v0); each episode's record when it ends. Skip on a first read: Drive's contact and back-off details.
 
 ENV_ID = "vfm/Explore-v0"  # gym.make(ENV_ID, method=..., config=..., overrides=..., render_mode=...)
 RENDER_FPS = 8  # rgb_array frames per second (the GIFs show a frame for 120 ms)
@@ -1677,18 +1637,14 @@ class Drive:
                 return False
             m.scanned_here = False
             if turning:
-                m.turned_deg += step
-                m.since_scan_deg += step
+                m.turned_deg, m.since_scan_deg = m.turned_deg + step, m.since_scan_deg + step
                 due = m.since_scan_deg + step > self.cfg.scan_every_deg + 1e-9  # never exceed the spacing
             else:
-                m.moved_m += step
-                m.since_scan_m += step
+                m.moved_m, m.since_scan_m = m.moved_m + step, m.since_scan_m + step
                 due = m.since_scan_m + step > self.cfg.scan_every_m + 1e-9
             if due:
-                m.since_scan_deg = 0.0
-                if not turning:
-                    m.since_scan_m = 0.0
-                m.scanned_here = True
+                m.since_scan_deg, m.scanned_here = 0.0, True
+                m.since_scan_m = m.since_scan_m if turning else 0.0
                 if self.env.scan():
                     m.found = True
                     return False
@@ -1730,12 +1686,11 @@ class VfmEnv(gym.Env):
         self._reset_state()
 
     def _reset_state(self) -> None:
-        self.commands, self.distance_m = 0, 0.0
+        self.commands, self.distance_m, self.found, self.done = 0, 0.0, False, False
         self.stuck_now = self.stuck_streak = 0  # consecutive commands so far that went nowhere, the longest such run
         self.barren_now = self.barren_streak = 0  # consecutive barren commands (BARREN_NEW_PX), the longest run
         self.idle = IdleMask()
         self._mask: np.ndarray | None = None  # action_mask() of the current state
-        self.found = self.done = False
         self.state: LocalState | None = None
         self.trail: list[np.ndarray] = []
 
@@ -1782,8 +1737,7 @@ class VfmEnv(gym.Env):
             self.idle.remember(pose, int(action), plan)
         reward = step_reward(self.cfg, motion, new_px, reseen, self.maps.room_px, idle)
         self.refresh()
-        terminated = self.found
-        truncated = not terminated and self.commands >= self.cfg.command_budget
+        terminated, truncated = self.found, not self.found and self.commands >= self.cfg.command_budget
         self.done = terminated or truncated
         info: dict[str, Any] = {"new_px": new_px, "reseen_px": int(reseen.size), "collided": motion.collided,
                                 "no_movement": motion.no_move, "idle": idle, "moved_m": motion.moved_m,
@@ -1812,9 +1766,8 @@ class VfmEnv(gym.Env):
         return decode_states(s.overhead, s.vfm if self.cfg.use_vfm else None, s.distance)
 
     def action_mask(self) -> np.ndarray:
-        """Valid actions (read-only, computed once per state): reachable spatial pixels not on a known
-        obstacle or wall, or steering commands that do not drive into one; with mask_idle, none the
-        plan says is idle, unless no other is left (counted in mask_fallbacks)."""
+        """Valid actions (read-only, computed once per state): reachable spatial pixels not on a known obstacle or wall,
+        or steering commands that do not drive into one; with mask_idle, none the plan says is idle (IdleMask)."""
         if self._mask is None:
             xy, yaw, cfg, steering = self.world.xy, self.world.yaw, self.cfg, self.cfg.action == "steering"
             mask = (steering_free(self.maps, xy, yaw, cfg.steering_directions, cfg.steering_step_m) if steering
@@ -1841,10 +1794,9 @@ class VfmEnv(gym.Env):
     def record(self) -> dict[str, Any]:
         """This episode's metrics so far, as one episodes.jsonl record."""
         m = episode_metrics(self.maps.vfm[self.maps.room], self.commands, self.distance_m)
-        train_seed = self.cfg.train_seed if self.cfg.policy == "learned" else None
-        values = {"method": self.cfg.label, "seed": self.base_seed, "train_seed": train_seed, "episode": self.episode,
-                  "found": self.found, "failed": not self.found, "commands": self.commands,
-                  "distance_m": self.distance_m, "stuck_streak": self.stuck_streak,
+        values = {"method": self.cfg.label, "seed": self.base_seed, "episode": self.episode, "commands": self.commands,
+                  "train_seed": self.cfg.train_seed if self.cfg.policy == "learned" else None, "found": self.found,
+                  "failed": not self.found, "distance_m": self.distance_m, "stuck_streak": self.stuck_streak,
                   "barren_streak": self.barren_streak, "mask_fallbacks": self.mask_fallbacks, **m}
         if self.cfg.shift != NO_SHIFT:  # records of the profile's own world stay as they were
             values["shift"] = self.cfg.shift
@@ -1926,9 +1878,8 @@ class FrontierPolicy:
     def __init__(self) -> None:
         self._episode: tuple[int, int] | None = None
         self.blocked: np.ndarray | None = None  # pixels dropped as goals this episode
-        self._last: tuple[int, int] | None = None
-        self._explored = -1
-        self.goal: tuple[int, int] | None = None  # the frontier pixel aimed at (global row, col)
+        self._explored = -1  # explored pixels when the goal was picked
+        self.goal: tuple[int, int] | None = None  # the frontier pixel aimed at (global row, col): the last trip's goal
 
     def frontier(self, maps: Maps) -> np.ndarray:
         """Frontier pixels worth visiting: floor with an unknown 4-neighbour inside the room."""
@@ -1942,22 +1893,20 @@ class FrontierPolicy:
         """The local spatial action that heads for the nearest frontier."""
         maps, key = env.maps, (env.base_seed, env.episode)
         if self._episode != key:
-            self._episode, self._last, self._explored = key, None, -1
+            self._episode, self.goal, self._explored = key, None, -1
             self.blocked = np.zeros_like(maps.room)
         explored = int(np.count_nonzero(maps.vfm))
-        if self._last is not None and explored <= self._explored:  # the last trip showed nothing new
-            (r, c), (dr, dc) = self._last, _disk_offsets(FRONTIER_BLACKLIST_PX)
+        if self.goal is not None and explored <= self._explored:  # the last trip showed nothing new
+            (r, c), (dr, dc) = self.goal, _disk_offsets(FRONTIER_BLACKLIST_PX)
             self.blocked[clamp(r + dr, 0, maps.n - 1), clamp(c + dc, 0, maps.n - 1)] = True
         self._explored = explored
         fr, fc = np.nonzero(self.frontier(maps) & ~self.blocked)
-        xy = maps.to_world(fr, fc)
-        far = np.hypot(xy[:, 0] - env.world.xy[0], xy[:, 1] - env.world.xy[1]) >= FRONTIER_MIN_GOAL_M
-        fr, fc = fr[far], fc[far]
-        found = self._nearest(env, fr, fc) if fr.size else None
+        far = np.hypot(*(maps.to_world(fr, fc) - env.world.xy).T) >= FRONTIER_MIN_GOAL_M
+        found = self._nearest(env, fr[far], fc[far]) if far.any() else None
         if found is None:  # nothing left to explore that can be reached: wander
-            self._last = self.goal = None
+            self.goal = None
             return random_policy(env, rng)
-        self.goal = self._last = found[0]
+        self.goal = found[0]
         # the action: the farthest point of the path that the local action map still holds
         d, cy, sy = found[1] - env.world.xy, math.cos(env.world.yaw), math.sin(env.world.yaw)
         fwd, right = d[..., 0] * cy + d[..., 1] * sy, d[..., 0] * sy - d[..., 1] * cy  # local_to_world's inverse
@@ -2142,8 +2091,7 @@ class QNet(nn.Module):
         ws = [w, w, 2 * w, 4 * w, 8 * w]  # the stem's width, then each stage's (two blocks a stage)
         self.backbone = nn.Sequential(*[b for c, o in zip(ws, ws[1:]) for b in (BasicBlock(c, o), BasicBlock(o, o))])
         if self.spatial:
-            self.head = nn.ModuleList([nn.Conv2d(8 * w, 2 * w, 1), nn.Conv2d(2 * w, w // 2, 1),
-                                       nn.Conv2d(w // 2, 1, 1)])
+            self.head = nn.ModuleList([nn.Conv2d(c, o, 1) for c, o in ((8 * w, 2 * w), (2 * w, w // 2), (w // 2, 1))])
         else:
             self.fc = nn.Linear(8 * w, n_actions)
 
@@ -2227,8 +2175,7 @@ def encode_states(states: np.ndarray, cfg: Config, device: torch.device) -> torc
     The replay stores this once per state; acting and the health check call it per batch."""
     x = torch.from_numpy(states).to(device).contiguous(memory_format=torch.channels_last)
     if cfg.use_vfm:
-        x = torch.cat([x[:, :VFM_CHANNEL], torch.log1p(x[:, VFM_CHANNEL:VFM_CHANNEL + 1]),
-                       x[:, VFM_CHANNEL + 1:]], dim=1)
+        x = torch.cat([x[:, :VFM_CHANNEL], x[:, VFM_CHANNEL:VFM_CHANNEL + 1].log1p(), x[:, VFM_CHANNEL + 1:]], dim=1)
     if cfg.net_input_px != LOCAL_PX:
         x = F.interpolate(x, size=(cfg.net_input_px, cfg.net_input_px), mode="area")
     return x.to(input_dtype(cfg))
@@ -2319,10 +2266,9 @@ def load_qnet(path: Path, cfg: Config, device: torch.device) -> QNet:
 # =====================================================================================
 # replay and training
 # =====================================================================================
-# In: a config and a run folder. Out: a trained run (checkpoints, a model per checkpoint, train.jsonl,
-# TensorBoard), resumable bit for bit, by double DQN over a replay of encoded states, with health
-# checks (Q spread, dead units, plateau share); then selection on seed 1 ships model.pt.
-# Skip on a first read: the replay's storage layout, signals and the log's resume rules.
+# In: a config and a run folder. Out: a trained run (checkpoints and their models, train.jsonl, TensorBoard), resumable
+# bit for bit, by double DQN over a replay of encoded states, with health checks (Q spread, dead units, plateau share);
+# then selection on seed 1 ships model.pt. Skip on a first read: the replay's layout, signals, the log's resume rules.
 
 TRAIN_STREAM = 2  # random stream of the trainer's own choices (epsilon, replay sampling)
 PROBE_STREAM = 3  # random stream of the health check's fixed probe states
@@ -2346,8 +2292,7 @@ class Replay:
         self.valid = np.zeros((self.n_states, -(-cfg.n_actions // 8)), np.uint8)  # packed valid-action masks
         # s, s2: absolute state numbers of state and next state; moved: metres travelled (the discount's exponent)
         self.s, self.s2, self.action = (np.zeros(capacity, np.int64) for _ in range(3))
-        self.reward, self.moved = (np.zeros(capacity, np.float32) for _ in range(2))
-        self.terminal = np.zeros(capacity, bool)
+        self.reward, self.moved, self.terminal = (np.zeros(capacity, t) for t in (np.float32, np.float32, bool))
         self.states_written = self.written = 0
 
     def __len__(self) -> int:
@@ -2474,17 +2419,15 @@ def health_probes(cfg: Config) -> tuple[np.ndarray, np.ndarray]:
             env.reset(seed=cfg.train_seed, options={"episode": room})
             for _ in range(HEALTH_PROBE_STEPS):
                 probes.append((env.observation(), env.action_mask()))
-                _, _, terminated, truncated, _ = env.step(random_policy(env, rng))
-                if terminated or truncated:
+                if any(env.step(random_policy(env, rng))[2:4]):  # terminated or truncated
                     break
     return np.stack([state for state, _ in probes]), np.stack([mask for _, mask in probes])
 
 
 def plateau_share(q: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Per state, the share of the other valid actions tied exactly with the Q-map's max (where greedy
-    is a random pick among them): 0 when one action holds the max, 1 when every valid action does.
-    The argmax itself is not counted, so the share means the same for 18 headings as for 8000 pixels
-    (counted, the argmax alone would give a steering network with no tie 1/18, over the gate's 0.01)."""
+    """Per state, the share of the other valid actions tied exactly with the Q-map's max (greedy picks among them at
+    random): 0 when one action holds the max, 1 when all valid ones do. Without the argmax the share means the same for
+    18 headings as for 8000 pixels (with it, a steering network with no tie would get 1/18, over the gate's 0.01)."""
     masked = np.where(valid, q, np.nan)
     tied = (masked == np.nanmax(masked, axis=1, keepdims=True)).sum(axis=1)
     return (tied - 1) / np.maximum(valid.sum(axis=1) - 1, 1)
@@ -2499,8 +2442,7 @@ def network_health(net: "QNet", cfg: Config, device: torch.device,
     def hook(name: str, module: nn.Module, inputs: Any, output: torch.Tensor) -> None:
         active[name] = (output > 0).flatten(2).any(dim=2).any(dim=0)  # per channel, over batch and pixels
 
-    # a watched layer with no unit ever active makes the Q-map constant (the head's hidden 1x1 convs; steering: the
-    # pooled features)
+    # a layer with no unit ever active makes the Q-map constant (the head's hidden 1x1 convs; steering: pooled features)
     watched = {"head1": net.head[0], "head2": net.head[1]} if net.spatial else {"features": net.backbone}
     hooks = [m.register_forward_hook(functools.partial(hook, name)) for name, m in watched.items()]
     try:
@@ -2522,10 +2464,8 @@ class Learner:
     def __init__(self, cfg: Config, device: torch.device):
         self.cfg, self.device = cfg, device
         self.net, self.target = (build_qnet(cfg).to(device).to(memory_format=torch.channels_last) for _ in range(2))
-        self.target.load_state_dict(self.net.state_dict())
-        self.target.requires_grad_(False)
-        self.opt = torch.optim.SGD(self.net.parameters(), lr=cfg.lr, momentum=cfg.momentum,
-                                   weight_decay=cfg.weight_decay)
+        self.target.requires_grad_(False).load_state_dict(self.net.state_dict())  # a frozen copy of the online network
+        self.opt = torch.optim.SGD(self.net.parameters(), cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
 
     def update(self, replay: Replay, idx: np.ndarray) -> tuple[float, float]:
         """One double-DQN step on replay slots: returns (Huber loss, max Q(s, a))."""
@@ -2534,9 +2474,8 @@ class Learner:
         action = torch.from_numpy(replay.action[idx]).to(dev)
         reward = torch.from_numpy(replay.reward[idx] * cfg.reward_scale).to(dev)
         discount = torch.from_numpy(step_discount(cfg, replay.moved[idx], replay.terminal[idx])).to(dev)
-        mask = torch.from_numpy(replay.masks(replay.s2[idx])).to(dev)
-        y = double_dqn_targets(q_of_inputs(self.net, s2, cfg), q_of_inputs(self.target, s2, cfg),
-                               reward, discount, mask)
+        y = double_dqn_targets(q_of_inputs(self.net, s2, cfg), q_of_inputs(self.target, s2, cfg), reward, discount,
+                               torch.from_numpy(replay.masks(replay.s2[idx])).to(dev))
         with autocast(cfg, dev):
             q = self.net(s)
         q_sa = q.float().gather(1, action[:, None]).squeeze(1)
@@ -2568,7 +2507,6 @@ class Trainer:
         self.policy = QPolicy(self.learner.net, cfg, device, 1.0)
         self.env, self.probes = training_env(cfg), health_probes(cfg)
         self.step = self.updates = self.episode = 0  # environment steps taken, updates made, training rooms begun
-        self.episode_actions, self.episode_reward, self.episode_losses, self.episode_q = [], 0.0, [], []
         self.slot = self.last_good = -1  # the current state's replay number; the last checkpoint's update count
 
     def begin_episode(self) -> None:
@@ -2642,9 +2580,8 @@ class Trainer:
             for a in data["episode_actions"]:  # the env is deterministic: replaying rebuilds its state
                 self.env.step(int(a))
             self.episode_actions = [int(a) for a in data["episode_actions"]]
-            self.episode_reward = float(data["episode_reward"])
+            self.episode_reward, self.slot = float(data["episode_reward"]), int(data["slot"])
             self.episode_losses, self.episode_q = ([float(v) for v in data[k]] for k in ("episode_losses", "episode_q"))
-            self.slot = int(data["slot"])
         except (KeyError, RuntimeError, ValueError, TypeError) as exc:
             raise KitError(f"{path} is damaged or from another kit version ({type(exc).__name__})") from None
         self.last_good = self.updates
@@ -2764,11 +2701,10 @@ def signals_caught(caught: dict[str, int | None]) -> Iterator[None]:
 
 def train(cfg: Config, out: Path, on_log: Callable[[dict[str, Any]], None] | None = None,
           stop: Callable[[int], bool] = lambda updates: False) -> dict[str, Any]:
-    """Train a method into a run directory (resuming it when it holds a checkpoint); a finished run's
-    model to ship is then the caller's to choose (select_model). The loop is the algorithm (act, store, learn, sync
-    the target); the Trainer holds the run's state, TrainLog reports it. stop(updates), Ctrl-C or SIGTERM end the
-    loop early with a checkpoint ("interrupted"; result["signal"] names the signal). Torch runs cfg.train_threads
-    threads, whatever the machine: the same seed gives the same bytes."""
+    """Train a method into a run directory (resuming its checkpoint, if any); a finished run's model to ship is then the
+    caller's to choose (select_model). The loop is the algorithm; the Trainer holds the run's state, TrainLog reports
+    it. stop(updates), Ctrl-C or SIGTERM end the loop early with a checkpoint ("interrupted"; result["signal"] names the
+    signal). Torch runs cfg.train_threads threads on any machine: the same seed gives the same bytes."""
     caught: dict[str, int | None] = {"signal": None}
     with hold_run_dir(out), torch_threads(cfg.train_threads), signals_caught(caught):
         result = _train_loop(cfg, out, on_log, lambda updates: caught["signal"] is not None or stop(updates))
@@ -2791,7 +2727,7 @@ def _train_loop(cfg: Config, out: Path, on_log: Callable[[dict[str, Any]], None]
             obs, reward, terminated, truncated, info = t.env.step(action)
             t.remember(obs, action, reward, info["moved_m"], terminated)  # store (s, a, r, moved, done, s')
             if t.step > cfg.learning_starts:
-                t.learn()  # one double-DQN update per step once the random phase is over
+                t.learn()  # learn: one double-DQN update per step once the random phase is over
             if t.step % cfg.target_update == 0:  # sync: the online weights into the target network
                 t.learner.target.load_state_dict(t.learner.net.state_dict())
             log.after_step(t.end_episode(terminated) if terminated or truncated else None)
@@ -3162,9 +3098,8 @@ def by_training_run(records: list[dict[str, Any]]) -> dict[Any, list[dict[str, A
 
 
 def score_matrix(records: list[dict[str, Any]], key: str) -> tuple[np.ndarray, list[Any], list[int]]:
-    """A metric as a (training runs, rooms) matrix, with the runs' training seeds and the rooms: one
-    row for RAND and FRONTIER. PE: 'pe_tables' counts an episode of 1 m or less as 0 (the paper's
-    tables), 'pe_text' leaves it out (NaN; the paper's text)."""
+    """A metric as a (training runs, rooms) matrix, with the runs' training seeds and the rooms: one row for RAND and
+    FRONTIER; a null value counts as the metric's null_as (PE: both ways, METRIC_TABLE)."""
     field, missing = METRIC_TABLE[key].field, METRIC_TABLE[key].null_as
     runs: dict[Any, dict[int, float]] = {}
     for k, rs in by_training_run(records).items():
@@ -3206,8 +3141,7 @@ def bootstrap(matrices: list[np.ndarray], stat: Callable[[np.ndarray], np.ndarra
 
 
 def _interval(replicates: np.ndarray) -> tuple[float, float]:
-    lo, hi = np.percentile(replicates, [2.5, 97.5])
-    return float(lo), float(hi)
+    return tuple(map(float, np.percentile(replicates, [2.5, 97.5])))
 
 
 def _nanmean(x: np.ndarray, axis: int | None = None) -> Any:
@@ -3372,9 +3306,8 @@ def _ci(s: dict[str, Any], d: int, low: str = "low", high: str = "high") -> str:
 
 def md_table(header: list[str], rows: Iterable[Iterable[Any]]) -> list[str]:
     """A Markdown table's lines: the header, its rule, a line per row (every table of the kit)."""
-    def line(cells: Iterable[Any]) -> str:
-        return "| " + " | ".join(map(str, cells)) + " |"
-    return [line(header), "|" + "---|" * len(header), *map(line, rows)]
+    lines = ["| " + " | ".join(map(str, cells)) + " |" for cells in (header, *rows)]
+    return [lines[0], "|" + "---|" * len(header), *lines[1:]]
 
 
 def _run_cells(run: dict[str, int | None]) -> list[Any]:
@@ -3387,13 +3320,9 @@ def appendix_markdown(by_method: dict[str, list[dict[str, Any]]]) -> list[str]:
     runs = [METRIC_TABLE[k] for k in RUN_KEYS]
     header = ["method", "train seed", "N", "GRER", "CE", "PE (tables)", "failures",
               *(h for r in runs for h in (f"{r.name}: longest", f"{r.run_of} or more"))]
-    rows = []
-    for m, recs in by_method.items():
-        for k, rs in by_training_run(recs).items():
-            s = summarize(rs)
-            rows.append([m.upper(), "-" if k is None else k, len(rs), _fmt(s["grer"]["mean"], 3),
-                         _fmt(s["ce"]["mean"], 1), _fmt(s["pe_sum_over_n"], 1), s["failures"],
-                         *(c for key in RUN_KEYS for c in _run_cells(s[key]))])
+    rows = ([m.upper(), "-" if k is None else k, len(rs), _fmt(s["grer"]["mean"], 3), _fmt(s["ce"]["mean"], 1),
+             _fmt(s["pe_sum_over_n"], 1), s["failures"], *(c for key in RUN_KEYS for c in _run_cells(s[key]))]
+            for m, recs in by_method.items() for k, rs in by_training_run(recs).items() for s in [summarize(rs)])
     return md_table(header, rows) + [""]
 
 
@@ -3472,13 +3401,18 @@ def save_figure(fig: Any, out: Path) -> None:
         plt.close(fig)
 
 
-def plot_figure_4_1(by_method: dict[str, list[dict[str, Any]]], out: Path) -> None:
-    """Figure 4.1: each method's per-episode GRER, CE and PE sorted low to high; over several
-    training runs the line is their mean at each rank and the band spans the runs."""
+def subplots(*args: Any, **kwargs: Any) -> tuple[Any, Any]:
+    """plt.subplots on matplotlib's off-screen Agg backend (every figure of the kit is a file)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    return plt.subplots(*args, **kwargs)
+
+
+def plot_figure_4_1(by_method: dict[str, list[dict[str, Any]]], out: Path) -> None:
+    """Figure 4.1: each method's per-episode GRER, CE and PE sorted low to high; over several
+    training runs the line is their mean at each rank and the band spans the runs."""
+    fig, axes = subplots(1, 3, figsize=(15, 4.2))
     share = np.linspace(0.0, 1.0, 201)
     for m, recs in by_method.items():
         for ax, key in zip(axes, FIGURE_KEYS):
@@ -3575,7 +3509,6 @@ class Renderer:
         canvas.paste(_resize(img, PANEL_PX), (PANEL_PX, 2 * HEADER_PX))
         for k, (_, chan) in enumerate(panels):
             canvas.paste(_resize(chan, CHANNEL_PX), (k * CHANNEL_PX, HEADER_PX * 3 + PANEL_PX))
-        # what the picture says on top (method, room, progress), above each panel its name
         caption = (f"{env.cfg.label}  seed {env.base_seed}  room {env.episode}  command {env.commands}  explored "
                    f"{int((maps.vfm[maps.room] > 0).sum())} px" + ("  TARGET FOUND" if env.found else ""))
         texts = [((4, 2), caption), ((4, HEADER_PX + 2), "room (truth), explored, path"),
@@ -3697,10 +3630,7 @@ def read_train_log(path: Path) -> list[dict[str, Any]]:
 def plot_training(runs: list[Path], out: Path, window: int = 20) -> None:
     """PNG of episode reward and length against environment steps, one line per run directory (a
     colour per method, a line style per training seed)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    fig, axes = subplots(1, 2, figsize=(12, 4.5))
     seen: dict[str, int] = {}  # label: its runs so far
     for run in runs:
         log = TrainingRun(run).log
@@ -4429,8 +4359,7 @@ def _run_train(a: TrainArgs) -> None:
         _train_with_progress(a.cfg(), run.root, a.workers)
     make_dir(model.parent)
     copy_atomic(run.model, model)
-    # The logs travel with the artifacts at once (WORK's checkpoints are too big to ship, and a
-    # finished stage must not need them): `vfm.py curves --runs artifacts/training/METHOD-tK`.
+    # the records ship at once (WORK's checkpoints are too big to ship, and a finished stage must not need them)
     for name in TrainingRun.SHIPPED:
         copy_atomic(run.root / name, logs / name)
     drop_checkpoint(run)
@@ -4480,14 +4409,11 @@ def _run_gate(a: PlayArgs) -> None:
                   f"the method's result, reported, not a stop ({run_dir.gate})", markup=False, highlight=False)
     for v in (v for v in verdicts if v["barren_alarm"]):
         err.print(barren_alarm(v, a.seed), markup=False, highlight=False)
-    failed = [v for v in verdicts if not v["loop_free"]]
-    if failed:
-        v = failed[0]
-        raise KitError(f"gate: {Path(v['model']).name} failed on {v['rooms']} rooms of seed {a.seed} "
-                       f"({v['failures']} failures, longest stuck run {v['stuck']['longest'] or 0}, "
-                       f"plateau {v['plateau']:.3f}; "
-                       f"needs 0, < {GATE_MAX_STREAK}, <= {GATE_PLATEAU_MAX}): find the cause on seed 1, fix it, "
-                       f"and start the final run again ({run_dir.gate})")
+    if (v := next((v for v in verdicts if not v["loop_free"]), None)) is not None:
+        raise KitError(f"gate: {Path(v['model']).name} failed on {v['rooms']} rooms of seed {a.seed} ({v['failures']} "
+                       f"failures, longest stuck run {v['stuck']['longest'] or 0}, plateau {v['plateau']:.3f}; needs "
+                       f"0, < {GATE_MAX_STREAK}, <= {GATE_PLATEAU_MAX}): find the cause on seed 1, fix it, and start "
+                       f"the final run again ({run_dir.gate})")
 
 
 def _run_gif(a: PlayArgs) -> None:
@@ -4637,8 +4563,7 @@ def paper_tables_cmd(
     config: Path = typer.Option(PROFILE_CONFIG, "--config", "-c", help="the profile the models were trained with"),
     seed: int = typer.Option(9, "--seed", "-s", min=0, help="room seed (the paper's: 9)"),
     episodes: int = typer.Option(200, "--episodes", "-n", min=1, help="episodes per method"),
-    workers: int = WorkersOpt,
-    budget: int | None = BudgetOpt,
+    workers: int = WorkersOpt, budget: int | None = BudgetOpt,
     models: Path | None = typer.Option(None, "--models", help="folder of METHOD-tK.pt models (default: OUT/models)"),
     sets: list[str] = SetOpt,
 ) -> None:
@@ -4646,8 +4571,7 @@ def paper_tables_cmd(
     then write OUT/tables.md, OUT/tables.csv and OUT/figure-4-1.png."""
     if models is not None and not models.is_dir():
         raise KitError(f"--models: no folder '{models}'")
-    cfgs = method_configs(config, {"command_budget": budget, **parse_sets(sets)})
-    files = Artifacts(out, models=models)
+    cfgs, files = method_configs(config, {"command_budget": budget, **parse_sets(sets)}), Artifacts(out, models=models)
     with hold_run_dir(out):
         evals = eval_stages(cfgs, files, seed, episodes, workers)
         for m in (m for m in LEARNED_METHODS if eval_stage_name(m) not in {s.name for s in evals}):
@@ -4774,12 +4698,11 @@ class Reproduction:
     def finish(self, cfgs: dict[str, Config]) -> None:
         """Record package versions, config hashes and the machine (this invocation's; `machines` says
         which machine finished which stage)."""
-        self.report["total_seconds"] = round(self.total_s, 2)
-        self.report["packages"] = {p: importlib.metadata.version(p) for p in KIT_PACKAGES}
-        self.report["python"] = platform.python_version()
-        self.report["config_sha256"] = {m: hashlib.sha256(config_to_toml(c).encode()).hexdigest()
-                                        for m, c in cfgs.items()}
-        self.report["machine"] = {**self.machine, "train_threads": sorted({c.train_threads for c in cfgs.values()})}
+        self.report.update(
+            total_seconds=round(self.total_s, 2), packages={p: importlib.metadata.version(p) for p in KIT_PACKAGES},
+            python=platform.python_version(),
+            config_sha256={m: hashlib.sha256(config_to_toml(c).encode()).hexdigest() for m, c in cfgs.items()},
+            machine={**self.machine, "train_threads": sorted({c.train_threads for c in cfgs.values()})})
         self._save()
 
     def _save(self) -> None:
@@ -4835,8 +4758,7 @@ def ray_connect(address: str) -> Any:
     except ImportError:
         raise KitError("--ray: the ray package is not installed (pip install -r requirements.txt)") from None
     if not ray.is_initialized():
-        # Ray's C++ client logs each failed try to fd 2 while it retries: held back, and shown
-        # only if the connection is made (a failure gets one line).
+        # Ray's C++ client logs each failed try to fd 2: held back, shown only once connected (a failure: one line)
         with tempfile.TemporaryFile() as held, _fds_to(held.fileno(), (2,)):
             try:
                 extra = dict(include_dashboard=False) if address == "local" else {}
@@ -5057,11 +4979,9 @@ def reproduce_cmd(
     work: Path = typer.Option(Path("runs/reproduce"), "--work", help="training runs (large checkpoints)"),
     seed: int = typer.Option(9, "--seed", "-s", min=0, help="evaluation room seed (the paper's: 9)"),
     episodes: int = typer.Option(200, "--episodes", "-n", min=1, help="evaluation episodes per method"),
-    workers: int = WorkersOpt,
-    device: str | None = DeviceOpt,
+    workers: int = WorkersOpt, device: str | None = DeviceOpt,
     updates: int | None = typer.Option(None, "--updates", min=1, help="override total_updates"),
-    budget: int | None = BudgetOpt,
-    sets: list[str] = SetOpt,
+    budget: int | None = BudgetOpt, sets: list[str] = SetOpt,
     ray_address: str | None = typer.Option(None, "--ray", help="run the stages as Ray tasks: ADDRESS of a "
                                            "cluster, 'auto' (the running one) or 'local' (start one here)"),
     train_threads: int | None = typer.Option(None, "--train-threads", min=1,
@@ -5084,8 +5004,7 @@ def reproduce_cmd(
                  **parse_sets(sets)}
     if train_gpus and ray_address is None:
         raise KitError("--train-gpus needs --ray (a local run trains on the config's device)")
-    cfgs = method_configs(config, overrides, reproduce_methods(methods_opt, out))
-    files = PipelineFiles(out, work)
+    cfgs, files = method_configs(config, overrides, reproduce_methods(methods_opt, out)), PipelineFiles(out, work)
     stages = reproduce_stages(cfgs, files, seed, episodes, workers, train_gpus)
     if ray_address is None and (warning := slow_bf16_warning(c for m, c in cfgs.items() if m in LEARNED_METHODS)):
         err.print(warning, markup=False)
@@ -5119,7 +5038,6 @@ def stage_cmd(kind: str = typer.Argument(..., help="a stage kind"),
 # =====================================================================================
 # In: a finished run's models and configs. Out: their evaluations in the named shifted worlds
 # (SHIFTS), shifts.md, shifts.csv and a figure.
-
 
 BASE_WORLD = "base"  # the column of the profile's own world in the shifted-world tables
 
@@ -5165,14 +5083,10 @@ def shift_csv(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str]) ->
 
 def plot_shifts(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str], out: Path) -> None:
     """One panel per metric: each method's mean and 95% interval in the base world and every shift."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     panels = [(k, METRIC_TABLE[k].panel) for k in HEADLINE_KEYS] + [("failures", "failed episodes (%)"),
                                                              ("stuck", "longest stuck run (commands)")]
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 4.2))
-    methods = shift_methods(cells)
-    x = np.arange(len(worlds), dtype=float)
+    fig, axes = subplots(1, len(panels), figsize=(4.2 * len(panels), 4.2))
+    methods, x = shift_methods(cells), np.arange(len(worlds), dtype=float)
     for j, m in enumerate(methods):
         dx = (j - (len(methods) - 1) / 2) * 0.08
         have = [i for i, w in enumerate(worlds) if m in cells[w]]
@@ -5202,8 +5116,7 @@ def run_models(run: EvalRun) -> list[Path]:
         raise KitError(f"{run.source} is missing or not a source.json written by eval") from None
     paths = []
     for m in (m for m in models if m.get("checkpoint")):
-        path = Path(m["checkpoint"])
-        path = path if path.is_file() or path.is_absolute() else KIT_DIR / path
+        path = p if (p := Path(m["checkpoint"])).is_file() or p.is_absolute() else KIT_DIR / p
         if not path.is_file() or file_digest(path) != m.get("sha256"):
             raise KitError(f"{run.root}: its model {m['checkpoint']} is missing or no longer the file it played "
                            "(SHA-256 differs)")
@@ -5247,9 +5160,8 @@ def shifts_cmd(
         records = _evaluate_with_progress(model_factories(cfg, models), seed, episodes, out / name / m, workers)
         worlds.setdefault(name, {})[m] = records
     note = (f"Rooms 0-{episodes - 1} of seed {seed} in every world; the base world is those rooms of "
-            f"{base}/METHOD-seed{seed}/, each shift the same models and configs with SHIFTS[name] over them "
-            f"(the command budget scaled by the room's area). Mean [95% bootstrap interval over training runs "
-            f"and rooms].")
+            f"{base}/METHOD-seed{seed}/, each shift the same models and configs with SHIFTS[name] over them (the "
+            "command budget scaled by the room's area). Mean [95% bootstrap interval over training runs and rooms].")
     with hold_run_dir(out):  # the cells of {world: {method: records}}, the base world first
         cells = {w: {m: shift_cells(recs) for m, recs in by_method.items()} for w, by_method in worlds.items()}
         make_dir(out)
@@ -5299,8 +5211,7 @@ def load_point(name: str, folder: Path, seed: int) -> ScalePoint:
     hand), an evaluation whose summary.json, written once evaluate has played every room, counts all
     its records (an evaluation stopped, or extended and stopped, has none or an older one)."""
     report = read_ledger(folder) or {}
-    stages = report.get("stages", {})
-    files = Artifacts(folder)
+    stages, files = report.get("stages", {}), Artifacts(folder)
 
     def finished(m: str) -> list[dict[str, Any]] | None:
         """The method's records when its evaluation is finished, else None."""
@@ -5317,8 +5228,7 @@ def load_point(name: str, folder: Path, seed: int) -> ScalePoint:
         return recs if summary.get("episodes") == len(recs) else None
 
     played = {m: recs for m in (*SCALE_BASELINES, *SCALE_METHODS) if (recs := finished(m)) is not None}
-    baselines = {m: played[m] for m in SCALE_BASELINES if m in played}
-    records = {m: played[m] for m in SCALE_METHODS if m in played}
+    baselines, records = ({m: played[m] for m in group if m in played} for group in (SCALE_BASELINES, SCALE_METHODS))
     cfg = None
     if records:  # the training records of its first method's first model
         m = next(iter(records))
@@ -5404,9 +5314,8 @@ def scale_markdown(points: list[ScalePoint], shares: dict[str, float], flops: di
     rows += [(f"{base.name} (every point)", m, recs) for m, recs in base.baselines.items()]
     out += md_table(["point", "method", "runs", "N", "GRER", "CE", "PE (tables)", "failures", "longest stuck run"],
                     ([name, m.upper(), len(by_training_run(recs)), c["n"],
-                      *(f"{_fmt(c[k]['mean'], d)} [{_fmt(c[k]['low'], d)}, {_fmt(c[k]['high'], d)}]"
-                        for k in HEADLINE_KEYS for d in [METRIC_TABLE[k].digits]), c["failures"],
-                      c["stuck"]["longest"] or 0]
+                      *(f"{_fmt(c[k]['mean'], d)} {_ci(c[k], d)}" for k in HEADLINE_KEYS
+                        for d in [METRIC_TABLE[k].digits]), c["failures"], c["stuck"]["longest"] or 0]
                      for name, m, recs in rows for c in [shift_cells(recs)]))
     out += ["", "## Each training run: its shipped model's health, and the final gate on seed 1", "",
             *_health_table(points)]
@@ -5425,13 +5334,10 @@ def plot_scale(points: list[ScalePoint], shares: dict[str, float],
                comps: dict[str, dict[tuple[str, str, str], dict[str, Any]]], out: Path) -> None:
     """claims-vs-scale.png: per metric, each pair's paired difference with its 95% interval at every
     point, against the point's training compute as a share of the paper's (log scale)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, len(HEADLINE_KEYS), figsize=(5.2 * len(HEADLINE_KEYS), 4.4))
+    fig, axes = subplots(1, len(HEADLINE_KEYS), figsize=(5.2 * len(HEADLINE_KEYS), 4.4))
     done = [p for p in points if comps[p.name]]
     for ax, key in zip(axes, HEADLINE_KEYS):
-        label = METRIC_TABLE[key].name
+        label, better = METRIC_TABLE[key].name, "below" if METRIC_TABLE[key].lower_is_better else "above"
         for j, (a, b) in enumerate(SCALE_PAIRS):
             have = [p for p in done if (a, b, key) in comps[p.name]]
             c = [comps[p.name][(a, b, key)] for p in have]
@@ -5442,7 +5348,6 @@ def plot_scale(points: list[ScalePoint], shares: dict[str, float],
         for p in done:  # the point's name at the top of the panel, over its x
             ax.annotate(p.name, (shares[p.name], 1.0), xycoords=("data", "axes fraction"), xytext=(0, -12),
                         textcoords="offset points", ha="center", fontsize=8)
-        better = "below" if METRIC_TABLE[key].lower_is_better else "above"
         ax.axhline(0, color="k", lw=0.8)
         ax.axvline(1.0, color="k", lw=0.8, ls=":")  # the paper's training compute: how far the study still is
         ax.set(xscale="log", xlim=(min(shares.values()) / 3, 3.0), title=f"{label}: A - B ({better} 0: A better)",
@@ -5522,8 +5427,7 @@ def bench_env(cfg: Config, steps: int, seed: int = 0) -> dict[str, float]:
 
 def bench_update(cfg: Config, repeats: int) -> float:
     """Median seconds of one double-DQN update (batch and train_threads from the config) after a warm-up update."""
-    learner = Learner(cfg, pick_device(cfg.device))
-    replay = fill_replay(cfg, max(2 * cfg.batch_size, 64), room_seed=0)
+    learner, replay = Learner(cfg, pick_device(cfg.device)), fill_replay(cfg, max(2 * cfg.batch_size, 64), room_seed=0)
     rng, times = np.random.default_rng(0), []
     with torch_threads(cfg.train_threads):
         for _ in range(repeats + 1):
@@ -5556,8 +5460,7 @@ def bench_train_step(cfg: Config, steps: int, ready: Callable[[], Any] = lambda:
     scratch run folder. `ready` runs once, just before the timed steps (runs side by side wait there for each other)."""
     cfg = dataclasses.replace(cfg, learning_starts=max(2 * cfg.batch_size, 64), eps_steps=1,
                               total_updates=steps + BENCH_WARMUP_UPDATES + 1)
-    times: list[float] = []
-    last = [time.perf_counter()]
+    times, last = [], [time.perf_counter()]  # the timed steps' seconds; when the last iteration ended
 
     def tick(updates: int) -> bool:  # train() calls this once per loop iteration
         if updates == BENCH_WARMUP_UPDATES and not times:
@@ -5643,9 +5546,8 @@ def bench_networks(cpu_cfg: Config, paper: Config | None, updates: int, slots: i
     if paper is None:
         return result
     # without native bf16 a paper-size bf16 update runs torch's reference convolutions: minutes, not seconds
-    result["update_s_paper_bf16"] = round(bench_update(dataclasses.replace(paper, precision="bf16"), updates), 3) \
-        if cpu_bf16_native() else None
-    result["update_s_paper_fp32"] = round(bench_update(paper, updates), 3)
+    result.update(update_s_paper_bf16=round(bench_update(dataclasses.replace(paper, precision="bf16"), updates), 3)
+                  if cpu_bf16_native() else None, update_s_paper_fp32=round(bench_update(paper, updates), 3))
     return result
 
 
@@ -5661,15 +5563,13 @@ def bench_cmd(
     """Benchmark the environment, the double-DQN update (its GFLOPS beside the machine's GEMM rate) and
     training steps, one run alone and as many side by side as reproduce would run (medians; each
     training on its config's train_threads); --paper adds the paper network's update."""
-    sam = bench_env(load_config(None, "sam-vfm-sig"), steps)
-    stcom = bench_env(load_config(None, "st-com"), steps)
+    sam, stcom = bench_env(load_config(None, "sam-vfm-sig"), steps), bench_env(load_config(None, "st-com"), steps)
     result: dict[str, Any] = {
         "env_sam_step_ms": round(sam["step_ms"], 3), "env_stcom_step_ms": round(stcom["step_ms"], 3),
         "env_reset_ms": round(sam["reset_ms"], 3), "scans_per_step": round(sam["scans_per_step"], 3),
         "scans_per_step_stcom": round(stcom["scans_per_step"], 3), "steps": sam["steps"],
         "cpu_count": os.cpu_count(), "cores": available_cores(), **cpu_facts()}
-    paper = load_config(None, "sam-vfm-sig")
-    cpu_cfg = load_config(CONFIG_DIR / "cpu.toml", "sam-vfm-sig")
+    paper, cpu_cfg = load_config(None, "sam-vfm-sig"), load_config(CONFIG_DIR / "cpu.toml", "sam-vfm-sig")
     slots = max(available_cores() // cpu_cfg.train_threads, 1)
     result.update(train_threads=cpu_cfg.train_threads, train_slots=slots, eval_threads=EVAL_THREADS)
     for key, c in (("replay_bytes_per_transition", paper), ("replay_bytes_per_transition_cpu", cpu_cfg)):
