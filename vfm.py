@@ -812,11 +812,19 @@ ROBOT_CODE = 4  # overhead code of the robot's own footprint in the local state
 OVERHEAD_LEVELS = np.array([0.0, 0.25, 0.5, 0.75, 1.0], dtype=np.float32)  # channel value per code
 VFM_CHANNEL = 2  # decoded state channels: overhead, robot disk, [VFM], distance
 
-# The robot's disk as a centred boolean structuring element for ndimage (to dilate the reachable set), and as offsets.
-_DISK_R = int(ROBOT_RADIUS_M * PIXELS_PER_M)  # px from the centre to the disk's farthest pixels in a row or column
-_DISK_DR, _DISK_DC = np.mgrid[-_DISK_R:_DISK_R + 1, -_DISK_R:_DISK_R + 1]
-ROBOT_FOOTPRINT = _DISK_DR ** 2 + _DISK_DC ** 2 <= (ROBOT_RADIUS_M * PIXELS_PER_M) ** 2
-CSPACE_DISK = _DISK_DR[ROBOT_FOOTPRINT], _DISK_DC[ROBOT_FOOTPRINT]  # (row, col) offsets of its pixels from its centre
+
+def _disk_offsets(radius_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """The (row, col) offsets from its centre of a disk's pixels (the robot's; FRONTIER's dropped goals)."""
+    r = int(math.ceil(radius_px))
+    dr, dc = np.mgrid[-r:r + 1, -r:r + 1]
+    keep = dr ** 2 + dc ** 2 <= radius_px ** 2
+    return dr[keep], dc[keep]
+
+
+CSPACE_DISK = _disk_offsets(ROBOT_RADIUS_M * PIXELS_PER_M)
+# The robot's disk as a centred boolean structuring element for ndimage, for dilating the reachable set:
+ROBOT_FOOTPRINT = np.zeros((2 * int(np.abs(CSPACE_DISK[0]).max()) + 1,) * 2, bool)
+ROBOT_FOOTPRINT[CSPACE_DISK[0] + len(ROBOT_FOOTPRINT) // 2, CSPACE_DISK[1] + len(ROBOT_FOOTPRINT) // 2] = True
 
 # Local-frame coordinates of the local map's pixel centres: forward (up) and right, metres.
 _LOCAL_IDX = np.arange(LOCAL_PX)

@@ -84,3 +84,18 @@ def test_paper_tables_evaluates_what_it_can_and_names_the_rest(tmp_path, capfd):
     assert vfm.main(["paper-tables", "--out", str(fresh), "--models", str(tmp_path / "nowhere")]) == 2
     err = capfd.readouterr().err
     assert "--models: no folder" in err and "Traceback" not in err
+
+
+def test_frontier_drops_a_goal_that_showed_nothing_new_and_plays_the_committed_room(monkeypatch):
+    """Room 4 of seed 9: one trip of FRONTIER's reveals nothing new, so it drops that goal's disk of pixels and
+    plays on to the very record the shipped run committed (the path no other test takes)."""
+    cfg = vfm.config_from_toml((ROOT / "artifacts/frontier-seed9/config.toml").read_text(), "the shipped FRONTIER")
+    committed = [json.loads(l) for l in (ROOT / "artifacts/frontier-seed9/episodes.jsonl").read_text().splitlines()]
+    dropped, offsets = [], vfm._disk_offsets
+    monkeypatch.setattr(vfm, "_disk_offsets", lambda r: dropped.append(r) or offsets(r))
+    env = vfm.VfmEnv(cfg)
+    try:
+        assert vfm.run_episode(env, vfm.FrontierPolicy(), 9, 4) == committed[4]
+    finally:
+        env.close()
+    assert dropped == [vfm.FRONTIER_BLACKLIST_PX]
