@@ -2892,6 +2892,11 @@ def count_failures(records: list[dict[str, Any]]) -> int:
     """Episodes that reached the command budget without seeing the target."""
     return sum(bool(r["failed"]) for r in records)
 
+def longest(run: dict[str, int | None]) -> int:
+    """A run metric's longest run, 0 where no episode recorded one (what the gate, shifts and scale tables print)."""
+    return run["longest"] or 0
+
+
 
 def run_summary(records: list[dict[str, Any]], key: str) -> dict[str, int | None]:
     """A run metric of the metric table (stuck, barren) over these episodes: the longest run any of them
@@ -4385,7 +4390,7 @@ def gate_verdicts(cfg: Config, checkpoints: list[Path], records: list[dict[str, 
         with torch_threads(EVAL_THREADS):
             plateau = network_health(net, f.cfg, torch.device("cpu"), health_probes(f.cfg))["plateau"]
         fails, stuck, barren = count_failures(recs), run_summary(recs, "stuck"), run_summary(recs, "barren")
-        loop_free = bool(recs) and (stuck["longest"] or 0) < GATE_MAX_STREAK and plateau <= GATE_PLATEAU_MAX
+        loop_free = bool(recs) and longest(stuck) < GATE_MAX_STREAK and plateau <= GATE_PLATEAU_MAX
         out.append({"model": str(f.checkpoint), "train_seed": f.cfg.train_seed, "rooms": len(recs), "failures": fails,
                     "stuck": stuck, "plateau": plateau, "loop_free": loop_free, "passed": loop_free and fails == 0,
                     "barren": barren, "barren_alarm": bool(barren["runs"])})
@@ -4413,13 +4418,13 @@ def _run_gate(a: PlayArgs) -> None:
     atomic_write_text(run_dir.gate, json.dumps(verdicts, indent=1) + "\n")
     for v in (v for v in verdicts if v["loop_free"] and not v["passed"]):
         err.print(f"gate: {Path(v['model']).name} failed {v['failures']} of {v['rooms']} rooms of seed {a.seed} "
-                  f"with no stuck run of {GATE_MAX_STREAK} (longest {v['stuck']['longest'] or 0}) and no plateau: "
+                  f"with no stuck run of {GATE_MAX_STREAK} (longest {longest(v['stuck'])}) and no plateau: "
                   f"the method's result, reported, not a stop ({run_dir.gate})", markup=False, highlight=False)
     for v in (v for v in verdicts if v["barren_alarm"]):
         err.print(barren_alarm(v, a.seed), markup=False, highlight=False)
     if (v := next((v for v in verdicts if not v["loop_free"]), None)) is not None:
         raise KitError(f"gate: {Path(v['model']).name} failed on {v['rooms']} rooms of seed {a.seed} ({v['failures']} "
-                       f"failures, longest stuck run {v['stuck']['longest'] or 0}, plateau {v['plateau']:.3f}; needs "
+                       f"failures, longest stuck run {longest(v['stuck'])}, plateau {v['plateau']:.3f}; needs "
                        f"0, < {GATE_MAX_STREAK}, <= {GATE_PLATEAU_MAX}): find the cause on seed 1, fix it, and start "
                        f"the final run again ({run_dir.gate})")
 
@@ -5075,7 +5080,7 @@ def shift_markdown(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str
         out += table(METRIC_TABLE[key].title, lambda c, key=key, d=METRIC_TABLE[key].digits:
                      f"{_fmt(c[key]['mean'], d)} [{_fmt(c[key]['low'], d)}, {_fmt(c[key]['high'], d)}]")
     out += table("Failures (command budget reached)", lambda c: f"{c['failures']} / {c['n']}")
-    out += table("Longest stuck run (commands in a row that went nowhere)", lambda c: str(c["stuck"]["longest"] or 0))
+    out += table("Longest stuck run (commands in a row that went nowhere)", lambda c: str(longest(c["stuck"])))
     return "\n".join(out)
 
 
@@ -5085,7 +5090,7 @@ def shift_csv(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str]) ->
     for w in worlds:
         for m, c in cells[w].items():
             nums = ",".join(f"{c[k]['mean']:.6g},{c[k]['low']:.6g},{c[k]['high']:.6g}" for k in HEADLINE_KEYS)
-            lines.append(f"{w},{m},{c['n']},{c['failures']},{c['stuck']['longest'] or 0},{nums}")
+            lines.append(f"{w},{m},{c['n']},{c['failures']},{longest(c['stuck'])},{nums}")
     return "\n".join(lines) + "\n"
 
 
@@ -5101,7 +5106,7 @@ def plot_shifts(cells: dict[str, dict[str, dict[str, Any]]], worlds: list[str], 
         for ax, (key, title) in zip(axes, panels):
             if key in ("failures", "stuck"):
                 y = [100 * cells[worlds[i]][m]["failures"] / cells[worlds[i]][m]["n"] if key == "failures"
-                     else cells[worlds[i]][m]["stuck"]["longest"] or 0 for i in have]
+                     else longest(cells[worlds[i]][m]["stuck"]) for i in have]
                 ax.plot(x[have] + dx, y, "o-", ms=4, label=m.upper())
             else:
                 c = [cells[worlds[i]][m][key] for i in have]
@@ -5296,7 +5301,7 @@ def _health_table(points: list[ScalePoint]) -> list[str]:
                 chosen, g = files.training(files.model(m, k)).selected, gates.get(k)
                 s = json.loads(chosen.read_text()) if chosen.is_file() else {}
                 rooms = [r["episode"] for r in played.get(k, [])]
-                cells = ([f"{g['rooms']} ({min(rooms)}-{max(rooms)})", g["failures"], g["stuck"]["longest"] or 0,
+                cells = ([f"{g['rooms']} ({min(rooms)}-{max(rooms)})", g["failures"], longest(g["stuck"]),
                           f"{g['plateau']:.4f}", "yes" if g["passed"] else "NO"] if g else ["-"] * 4 + ["no gate run"])
                 rows.append([p.name, f"{m}-t{k}", f"{s.get('updates', '-')} updates", s.get("healthy", "-"),
                              _fmt(s.get("q_spread"), 3), _fmt(s.get("plateau"), 4), *cells])
@@ -5323,7 +5328,7 @@ def scale_markdown(points: list[ScalePoint], shares: dict[str, float], flops: di
     out += md_table(["point", "method", "runs", "N", "GRER", "CE", "PE (tables)", "failures", "longest stuck run"],
                     ([name, m.upper(), len(by_training_run(recs)), c["n"],
                       *(f"{_fmt(c[k]['mean'], d)} {_ci(c[k], d)}" for k in HEADLINE_KEYS
-                        for d in [METRIC_TABLE[k].digits]), c["failures"], c["stuck"]["longest"] or 0]
+                        for d in [METRIC_TABLE[k].digits]), c["failures"], longest(c["stuck"])]
                      for name, m, recs in rows for c in [shift_cells(recs)]))
     out += ["", "## Each training run: its shipped model's health, and the final gate on seed 1", "",
             *_health_table(points)]
