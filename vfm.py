@@ -1956,29 +1956,31 @@ class AgentError(Exception):
     """An exception inside a plug-in agent: one line (its message, the file and line it came from), exit 1."""
 
 
-def agent_file(spec: str) -> Path:
-    """The file that defines a SPEC's factory (a path, or the module's file); KitError when there is none."""
+def agent_file(spec: str) -> tuple[Path, str | None, str]:
+    """A SPEC's file (where its factory is), module (None: the file is loaded) and factory name; KitError if none."""
     where, _, name = spec.rpartition(":")
     if not where or not name:
         raise KitError(f"--agent {spec!r}: expected package.module:factory or path/to/file.py:factory")
-    if where.endswith(".py") and not Path(where).is_file():
-        raise KitError(f"--agent {spec}: no file {where}")
+    if where.endswith(".py"):
+        if not Path(where).is_file():
+            raise KitError(f"--agent {spec}: no file {where}")
+        return Path(where).resolve(), None, name
     try:
-        found = None if where.endswith(".py") else importlib.util.find_spec(where)
+        found = importlib.util.find_spec(where)
     except (ImportError, ValueError) as exc:
         raise KitError(f"--agent {spec}: cannot import {where} ({exc})") from None
-    if not where.endswith(".py") and (found is None or found.origin is None):
+    if found is None or found.origin is None:
         raise KitError(f"--agent {spec}: no module {where}")
-    return Path(where).resolve() if found is None else Path(found.origin)
+    return Path(found.origin), where, name
 
 
 def load_agent_factory(spec: str) -> Callable[[Config, torch.device], Any]:
     """Import a SPEC's factory (the code runs: the user named it on the command line)."""
-    (where, _, name), path = spec.rpartition(":"), agent_file(spec)
+    path, module_name, name = agent_file(spec)
     try:
-        loader = importlib.util.spec_from_file_location(f"vfm_agent_{path.stem}", path)
-        module = importlib.util.module_from_spec(loader) if where.endswith(".py") else importlib.import_module(where)
-        if where.endswith(".py"):
+        loader = None if module_name else importlib.util.spec_from_file_location(f"vfm_agent_{path.stem}", path)
+        module = importlib.import_module(module_name) if module_name else importlib.util.module_from_spec(loader)
+        if loader is not None:
             loader.loader.exec_module(module)
     except Exception as exc:  # the agent's own import failed: its error, where it came from
         raise agent_error(spec, exc) from None
@@ -1998,8 +2000,7 @@ class AgentPolicy:
     """A plug-in agent as a Policy: reset before each episode, act on the env's observation and mask, checked."""
 
     def __init__(self, spec: str, cfg: Config, device: torch.device):
-        factory = load_agent_factory(spec)
-        self.spec = spec
+        self.spec, factory = spec, load_agent_factory(spec)
         try:
             self.agent = factory(cfg, device)
         except Exception as exc:
@@ -2028,9 +2029,7 @@ def policy_for(cfg: Config, checkpoint: Path | None = None, agent: str | None = 
     """The acting policy: RAND, FRONTIER, a plug-in agent, or epsilon-greedy (eval_epsilon) over a checkpoint."""
     if (agent is None) == (cfg.policy == "agent"):
         raise KitError("policy 'agent' is a plug-in's: eval --agent SPEC --label NAME sets it, with no --checkpoint")
-    if agent is not None:
-        if checkpoint is not None:
-            raise KitError("--agent plays its own policy; give no --checkpoint with it")
+    if agent is not None:  # (agent_factory gives it no checkpoint; eval refuses one beside --agent)
         return AgentPolicy(agent, cfg, pick_device(cfg.device))
     if cfg.policy in ("random", "frontier"):
         if checkpoint is not None:
@@ -2892,10 +2891,10 @@ def count_failures(records: list[dict[str, Any]]) -> int:
     """Episodes that reached the command budget without seeing the target."""
     return sum(bool(r["failed"]) for r in records)
 
+
 def longest(run: dict[str, int | None]) -> int:
     """A run metric's longest run, 0 where no episode recorded one (what the gate, shifts and scale tables print)."""
     return run["longest"] or 0
-
 
 
 def run_summary(records: list[dict[str, Any]], key: str) -> dict[str, int | None]:
@@ -2950,7 +2949,7 @@ def model_source(f: "PolicyFactory") -> dict[str, Any]:
     """What source.json says of a policy: a model's training seed and file hash, or a plug-in agent's SPEC and the
     hash of the file defining its factory (a rerun with another file is refused)."""
     if f.agent is not None:
-        return {"train_seed": None, "agent": f.agent, "sha256": file_digest(agent_file(f.agent))}
+        return {"train_seed": None, "agent": f.agent, "sha256": file_digest(agent_file(f.agent)[0])}
     if f.checkpoint is None:
         return dict.fromkeys(("train_seed", "checkpoint", "sha256"))
     return {"train_seed": f.cfg.train_seed, "checkpoint": str(f.checkpoint), "sha256": file_digest(f.checkpoint)}
@@ -3014,9 +3013,8 @@ def evaluate(factories: list["PolicyFactory"], seed: int, episodes: int, out: Pa
 
 def evaluate_agent(spec: str, cfg: Config, seed: int, episodes: int, out: Path, label: str, workers: int = 1,
                    first: int = 0) -> list[dict[str, Any]]:
-    """A plug-in agent (SPEC: package.module:factory or path/to/file.py:factory; the contract is above
-    AgentError) on rooms first..first+episodes-1 of `seed`, with the method's world and action space (cfg),
-    recorded under `label` as a built-in method's episodes are: what `eval --agent SPEC --label NAME` runs."""
+    """A plug-in agent (SPEC; its contract above AgentError) on rooms first..first+episodes-1 of `seed` in the method's
+    world (cfg), recorded under `label` as a built-in method's episodes are: what `eval --agent SPEC --label` runs."""
     return evaluate([agent_factory(spec, cfg, label)], seed, episodes, out, workers=workers, first=first)
 
 
@@ -3687,11 +3685,10 @@ from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, 
                            TimeElapsedColumn, TimeRemainingColumn)
 from rich.table import Table  # noqa: E402
 
-EXIT_CODES = ("exit codes: 0 done; 1 an OS error (disk full, permissions) or an exception in user code; 2 bad "
-              "input (one line on stderr); 130 / 143 stopped by Ctrl-C / SIGTERM (a rerun resumes)")
-KIT_HELP = "VFM exploration kit: spatial action maps with visit frequency maps (PyBullet)."
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  help=f"{KIT_HELP}\n\n{EXIT_CODES}")
+APP_HELP = ("VFM exploration kit: spatial action maps with visit frequency maps (PyBullet).\n\nexit codes: 0 done; 1 "
+            "an OS error (disk full, permissions) or an exception in user code; 2 bad input (one line on stderr); 130 "
+            "/ 143 stopped by Ctrl-C / SIGTERM (a rerun resumes)")
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False, help=APP_HELP)
 err, out_console = Console(stderr=True, soft_wrap=True), Console(soft_wrap=True)
 
 MethodOpt = typer.Option(..., "--method", "-m", help=f"one of: {', '.join(METHODS)}")
@@ -3985,8 +3982,7 @@ def _cli(version: bool = typer.Option(False, "--version", is_eager=True, callbac
     """The kit's own options, before a command."""
 
 
-# Options renamed so that one name means one thing across commands: (command, old) -> new. The old
-# spelling is refused in one line naming the new one.
+# Options renamed so that a name means one thing in every command: (command, old) -> new, the old refused in a line.
 RENAMED_OPTIONS = {("bench", "--updates"): "--timed-updates", ("scale", "--paper"): "--paper-profile",
                    ("reproduce", "--train-cpus"): "--train-threads"}
 
