@@ -118,6 +118,8 @@ CHOICES = {"method": METHODS, "penalty": PENALTIES.keys(), "action": ACTIONS, "p
            "precision": PRECISIONS, "device": ("auto", "cpu", "cuda"),
            "select_criterion": ("grer-clean", "grer-no-failures", "last"), "discount_by": ("command", "distance"),
            "shift": (NO_SHIFT, *SHIFTS)}  # str fields
+CODE_FIELDS = ("penalty",)  # str fields that may name code of yours instead of a choice ("Code from files")
+WRITTEN_WHEN_SET = ("penalty_sha256",)  # fields config.toml holds only when not their default (older files stay)
 TEST_SEED = 9  # the paper's evaluation rooms: the test set, never used to choose anything
 LABEL_CHARS = re.compile(r"[a-z0-9._-]{1,40}")  # a label names files and table rows
 
@@ -160,7 +162,8 @@ class Config:
     action: str = "spatial"  # "spatial" (128x128 pixel map) or "steering" (fixed headings)
     steering_directions: int = 18  # number of steering headings, evenly spaced, straight ahead first
     steering_step_m: float = 0.25  # length of one steering command
-    penalty: str = "sigmoid"  # revisit penalty: one of PENALTIES (see revisit_penalty)
+    penalty: str = "sigmoid"  # revisit penalty: one of PENALTIES, or your function, FILE.py:NAME (revisit_penalty)
+    penalty_sha256: str = ""  # the SHA-256 of that file (the kit writes it; config.toml holds it only when set)
     collision_penalty: float = 15000.0  # reward for a collision or no movement (replaces the step's)
     idle_is_no_movement: bool = False  # a command that goes nowhere and sees almost nothing new (a turn in a
     # corner) also gets collision_penalty, as the stuck metric counts it (the paper: only no movement does)
@@ -300,7 +303,9 @@ def training_seeds(cfg: Config) -> list[int]:
 
 def validate_config(cfg: Config) -> Config:
     """Raise KitError naming the first field whose value makes no sense (FIELD_RULES, CHOICES, CROSS_RULES)."""
-    choices = ((n, f"choose from {', '.join(a)}") for n, a in CHOICES.items() if getattr(cfg, n) not in a)
+    choices = ((n, f"choose from {', '.join(a)}" + (", or FILE.py:NAME (yours)" if n in CODE_FIELDS else ""))
+               for n, a in CHOICES.items() if getattr(cfg, n) not in a
+               and not (n in CODE_FIELDS and is_code_spec(getattr(cfg, n))))
     fields = ((n, why) for names, test, why in FIELD_RULES for n in names if not test(getattr(cfg, n)))
     cross = ((n, why_of(cfg)) for n, test, why_of in CROSS_RULES if not test(cfg))
     for name, why in (f for fs in (choices, fields, cross) for f in fs):  # (lazy: the first failure raises)
@@ -309,16 +314,21 @@ def validate_config(cfg: Config) -> Config:
 
 
 def load_config(path: Path | None, method: str, overrides: dict[str, Any] | None = None,
-                run_config: bool = False) -> Config:
+                run_config: bool = False, allow_code: bool = False) -> Config:
     """Defaults <- method preset <- TOML file (its base profile first, its [METHOD] table last) <- explicit overrides,
-    validated. run_config: the file is a resolved config.toml saved beside a run, whose method must be `method`."""
+    validated. run_config: the file is a resolved config.toml saved beside a run, whose method must be `method`.
+    Code the file names (a penalty FILE.py:NAME) is refused unless allow_code; the overrides' code is the caller's."""
     cfg = Config().with_method(method)
     data = {} if path is None else _profile_data(path, method if run_config else None)
     values = {key: value for key, value in data.items() if not isinstance(value, dict)} | data.get(method, {})
     explicit = {k: _field_value(k, v, "override") for k, v in (overrides or {}).items() if v is not None}
+    if "penalty_sha256" in explicit:
+        raise KitError("override: penalty_sha256 is the kit's record of the penalty's file, not a setting")
     base = dataclasses.replace(cfg, **values)
     shifted = shift_values(str(explicit.get("shift", base.shift)), base)
-    return validate_config(dataclasses.replace(base, **{**shifted, **explicit}))
+    cfg = validate_config(dataclasses.replace(base, **{**shifted, **explicit}))
+    recorded = values.get("penalty_sha256") if values.get("penalty") == cfg.penalty else None
+    return with_code(cfg, "penalty" in explicit, allow_code, path, recorded)
 
 
 BASE_KEY = "base"  # a profile's line naming the profile it changes (a path relative to the file)
@@ -402,7 +412,8 @@ def parse_sets(items: list[str]) -> dict[str, Any]:
 
 def config_to_toml(cfg: Config) -> str:
     """The resolved config as TOML (what is saved beside every run)."""
-    values = dataclasses.asdict(cfg).items()  # (JSON's true, false and quoted strings are TOML's too)
+    values = [(k, v) for k, v in dataclasses.asdict(cfg).items()  # (JSON's true, false and quoted strings: TOML's)
+              if k not in WRITTEN_WHEN_SET or v != getattr(Config, k)]
     lines = [f"{k} = {json.dumps(v) if isinstance(v, (bool, str)) else repr(v)}" for k, v in values]
     return "\n".join(["# resolved config written by vfm.py; every field, defaults included", *lines]) + "\n"
 
@@ -416,6 +427,91 @@ def config_from_toml(text: str, where: str) -> Config:
     method = str(data.pop("method", ""))
     fields = {key: _field_value(key, value, where) for key, value in data.items()}
     return validate_config(dataclasses.replace(Config().with_method(method), **fields))
+
+
+# --- Code from files (not the paper: your agent, eval --agent SPEC, and your penalty, --set penalty=SPEC) ---
+# A SPEC is package.module:name or path/to/file.py:name. Its code runs when the command line names it, or with
+# ALLOW_CODE_FLAG: a config file or a run folder that names code (a downloaded model's config.toml, say) is refused,
+# as a checkpoint loads its weights only. The file's SHA-256 is written beside every run that ran it (config.toml's
+# penalty_sha256, source.json); a run resumed or replayed with a changed file is refused, naming the file.
+ALLOW_CODE_FLAG = "--allow-code"
+
+
+class PluginError(Exception):
+    """An exception inside your code (an agent, a penalty): one line, its message and the file and line it came from;
+    exit 1."""
+
+
+def is_code_spec(value: str) -> bool:
+    """Whether a config value names code (MODULE:NAME or FILE.py:NAME) rather than a built-in."""
+    where, colon, name = value.rpartition(":")
+    return bool(colon and where and name)
+
+
+def code_file(spec: str, what: str) -> tuple[Path, str | None, str]:
+    """A SPEC's file, module (None: the file is loaded) and name, nothing run; KitError naming `what` if there is none."""
+    where, _, name = spec.rpartition(":")
+    if not where or not name:
+        raise KitError(f"{what} {spec!r}: expected package.module:name or path/to/file.py:name")
+    if where.endswith(".py"):
+        if not Path(where).is_file():
+            raise KitError(f"{what} {spec}: no file {where}")
+        return Path(where).resolve(), None, name
+    try:
+        found = importlib.util.find_spec(where)
+    except (ImportError, ValueError) as exc:
+        raise KitError(f"{what} {spec}: cannot import {where} ({exc})") from None
+    if found is None or found.origin is None:
+        raise KitError(f"{what} {spec}: no module {where}")
+    return Path(found.origin), where, name
+
+
+def code_digest(spec: str, what: str) -> str:
+    """The SHA-256 of the file a SPEC names (read, not run)."""
+    return file_digest(code_file(spec, what)[0])
+
+
+def load_code(spec: str, what: str) -> Callable[..., Any]:
+    """Import a SPEC's callable (its code runs: call this only for code the user asked for)."""
+    path, module_name, name = code_file(spec, what)
+    try:
+        loader = None if module_name else importlib.util.spec_from_file_location(f"vfm_code_{path.stem}", path)
+        module = importlib.import_module(module_name) if module_name else importlib.util.module_from_spec(loader)
+        if loader is not None:
+            loader.loader.exec_module(module)
+    except Exception as exc:  # its own import failed: its error, where it came from
+        raise plugin_error(f"{what.lstrip('-')} {spec}", exc) from None
+    if not callable(found := getattr(module, name, None)):
+        raise KitError(f"{what} {spec}: {path} defines no callable {name!r}")
+    return found
+
+
+def plugin_error(who: str, exc: BaseException) -> PluginError:
+    """Your code's exception as one line: its type and message, and the frame of yours it came from."""
+    frames = [f for f in traceback.extract_tb(exc.__traceback__) if Path(f.filename).resolve() != Path(__file__)]
+    at = f" ({frames[-1].filename}:{frames[-1].lineno})" if frames else ""
+    return PluginError(f"{who}: {type(exc).__name__}: {exc}{at}")
+
+
+def check_digest(spec: str, recorded: str | None, now: str, where: Path) -> None:
+    """KitError when the file of a SPEC that `where` recorded differs from the one there now."""
+    if recorded and recorded != now:
+        raise KitError(f"{code_file(spec, 'code')[0]} changed since {where} recorded it ({spec}: SHA-256 "
+                       f"{recorded[:12]}... then, {now[:12]}... now); restore it, or start a new run in another folder")
+
+
+def with_code(cfg: Config, named: bool, allow: bool, where: Path | None, recorded: str | None) -> Config:
+    """cfg with its penalty file's SHA-256, when its penalty is code: refused unless the command line named it or
+    `allow`, and checked against the digest `where` recorded (a run's config.toml)."""
+    if not is_code_spec(cfg.penalty):
+        return dataclasses.replace(cfg, penalty_sha256="")
+    if not (named or allow):
+        raise KitError(f"{where}: penalty = {cfg.penalty!r} names code ({code_file(cfg.penalty, 'penalty')[0]}); "
+                       f"code named in a config file or a run folder runs only with {ALLOW_CODE_FLAG} (or name it "
+                       f"yourself: --set penalty=...)")
+    now = code_digest(cfg.penalty, "penalty")
+    check_digest(cfg.penalty, recorded, now, where)
+    return dataclasses.replace(cfg, penalty_sha256=now)
 
 
 # =====================================================================================
@@ -521,7 +617,10 @@ class RunFolder:
     def claim(self, cfg: Config) -> None:
         """Create it, or accept one made with this config (the caller writes config.toml once the rest checks out)."""
         make_dir(self.root)
-        if self.config.exists() and self.config.read_text() != config_to_toml(cfg):
+        if self.config.exists() and (held := self.config.read_text()) != config_to_toml(cfg):
+            with contextlib.suppress(tomllib.TOMLDecodeError):  # (a damaged file: the line below says it differs)
+                if (was := tomllib.loads(held)).get("penalty") == cfg.penalty and is_code_spec(cfg.penalty):
+                    check_digest(cfg.penalty, was.get("penalty_sha256"), cfg.penalty_sha256, self.config)
             raise KitError(f"{self.root} holds a run with a different config ({self.config}); use another --out")
 
 
@@ -1219,10 +1318,8 @@ def step_reward(cfg: Config, motion: Motion, new_px: int, reseen_counts: np.ndar
 
 def revisit_penalty(penalty: str, counts: np.ndarray, room_px: int, new_px: int = 0) -> float:
     """Penalty of one action from the updated visit counts f of its re-seen pixels (and its new ones):
-    PENALTIES[penalty](f, room_px, new_px)."""
-    if penalty not in PENALTIES:
-        raise ValueError(f"unknown penalty {penalty!r}")
-    return PENALTIES[penalty](counts.astype(np.float64), room_px, new_px)
+    PENALTIES[penalty](f, room_px, new_px), or your function's where penalty names one (penalty_function)."""
+    return (PENALTIES.get(penalty) or penalty_function(penalty))(counts.astype(np.float64), room_px, new_px)
 
 
 # sigmoid: sum 2 / (1 + e^-f) (the paper's SAM-VFM-SIG). The incremental penalty in three readings:
@@ -1237,6 +1334,28 @@ PENALTIES.update({
     "incremental-mean": lambda f, room, new: float((f.sum() + new) / (f.size + new)) if f.size + new else 0.0,
     "none": lambda f, room, new: 0.0,
 })
+
+
+# --- Your penalty (not the paper: --set penalty=path/to/file.py:NAME, "Code from files") ---
+# NAME(f, room_px, new_px) -> float, as a PENALTIES entry: f, a float64 array, holds the visit counts of the pixels this
+# command saw again (each counted once more for it, so >= 2); room_px is size(G), the pixels inside the walls; new_px
+# the pixels it saw first. It returns the penalty, a finite number the reward subtracts from new_px. Each process
+# loads it once (spawned workers, side-by-side stages and Ray tasks each import the file).
+
+@functools.cache
+def penalty_function(spec: str) -> Callable[[np.ndarray, int, int], float]:
+    """Your revisit penalty, checked: an exception in it, or a value that is not a finite number, is one line."""
+    fn = load_code(spec, "penalty")
+
+    def checked(f: np.ndarray, room_px: int, new_px: int) -> float:
+        try:
+            value = fn(f, room_px, new_px)
+        except Exception as exc:
+            raise plugin_error(f"penalty {spec}", exc) from None
+        if not isinstance(value, (int, float, np.integer, np.floating)) or not math.isfinite(value):
+            raise PluginError(f"penalty {spec}: returned {value!r} for {f.size} re-seen px; expected a finite number")
+        return float(value)
+    return checked
 
 
 def truncate_path(start: np.ndarray, waypoints: list[np.ndarray], shorten_m: float) -> list[np.ndarray]:
@@ -1952,59 +2071,15 @@ class FrontierPolicy:
 # the same bytes with any --workers). The kit adds no epsilon; where no action is valid it acts as for RAND; an action
 # outside the mask is refused. Each worker process builds its own agent from SPEC (on CUDA: one copy per worker).
 
-class AgentError(Exception):
-    """An exception inside a plug-in agent: one line (its message, the file and line it came from), exit 1."""
-
-
-def agent_file(spec: str) -> tuple[Path, str | None, str]:
-    """A SPEC's file (where its factory is), module (None: the file is loaded) and factory name; KitError if none."""
-    where, _, name = spec.rpartition(":")
-    if not where or not name:
-        raise KitError(f"--agent {spec!r}: expected package.module:factory or path/to/file.py:factory")
-    if where.endswith(".py"):
-        if not Path(where).is_file():
-            raise KitError(f"--agent {spec}: no file {where}")
-        return Path(where).resolve(), None, name
-    try:
-        found = importlib.util.find_spec(where)
-    except (ImportError, ValueError) as exc:
-        raise KitError(f"--agent {spec}: cannot import {where} ({exc})") from None
-    if found is None or found.origin is None:
-        raise KitError(f"--agent {spec}: no module {where}")
-    return Path(found.origin), where, name
-
-
-def load_agent_factory(spec: str) -> Callable[[Config, torch.device], Any]:
-    """Import a SPEC's factory (the code runs: the user named it on the command line)."""
-    path, module_name, name = agent_file(spec)
-    try:
-        loader = None if module_name else importlib.util.spec_from_file_location(f"vfm_agent_{path.stem}", path)
-        module = importlib.import_module(module_name) if module_name else importlib.util.module_from_spec(loader)
-        if loader is not None:
-            loader.loader.exec_module(module)
-    except Exception as exc:  # the agent's own import failed: its error, where it came from
-        raise agent_error(spec, exc) from None
-    if not callable(factory := getattr(module, name, None)):
-        raise KitError(f"--agent {spec}: {path} defines no factory {name!r}")
-    return factory
-
-
-def agent_error(spec: str, exc: BaseException) -> AgentError:
-    """The agent's exception as one line: its type and message, and the agent's frame it came from."""
-    frames = [f for f in traceback.extract_tb(exc.__traceback__) if Path(f.filename).resolve() != Path(__file__)]
-    at = f" ({frames[-1].filename}:{frames[-1].lineno})" if frames else ""
-    return AgentError(f"agent {spec}: {type(exc).__name__}: {exc}{at}")
-
-
 class AgentPolicy:
     """A plug-in agent as a Policy: reset before each episode, act on the env's observation and mask, checked."""
 
     def __init__(self, spec: str, cfg: Config, device: torch.device):
-        self.spec, factory = spec, load_agent_factory(spec)
+        self.spec, factory = spec, load_code(spec, "--agent")
         try:
             self.agent = factory(cfg, device)
         except Exception as exc:
-            raise agent_error(spec, exc) from None
+            raise plugin_error(f"agent {spec}", exc) from None
         if not callable(getattr(self.agent, "act", None)):
             raise KitError(f"--agent {spec}: the factory's object has no act(observation, action_mask)")
 
@@ -2018,7 +2093,7 @@ class AgentPolicy:
                 return random_policy(env, rng)
             action = self.agent.act(env.observation(), mask.copy())
         except Exception as exc:
-            raise agent_error(self.spec, exc) from None
+            raise plugin_error(f"agent {self.spec}", exc) from None
         if not isinstance(action, (int, np.integer)) or not 0 <= action < mask.size or not mask[action]:
             raise KitError(f"agent {self.spec}: room {env.episode}, command {env.commands + 1}: action {action!r} "
                            "is not a valid action (see action_mask)")
@@ -2949,7 +3024,7 @@ def model_source(f: "PolicyFactory") -> dict[str, Any]:
     """What source.json says of a policy: a model's training seed and file hash, or a plug-in agent's SPEC and the
     hash of the file defining its factory (a rerun with another file is refused)."""
     if f.agent is not None:
-        return {"train_seed": None, "agent": f.agent, "sha256": file_digest(agent_file(f.agent)[0])}
+        return {"train_seed": None, "agent": f.agent, "sha256": code_digest(f.agent, "--agent")}
     if f.checkpoint is None:
         return dict.fromkeys(("train_seed", "checkpoint", "sha256"))
     return {"train_seed": f.cfg.train_seed, "checkpoint": str(f.checkpoint), "sha256": file_digest(f.checkpoint)}
@@ -2964,8 +3039,11 @@ def prepare_run_dir(out: Path, factories: list["PolicyFactory"], seed: int, epis
     run.claim(cfg)
     sources = [model_source(f) for f in factories]
     if run.source.exists():
-        held = [m.get("sha256") for m in json.loads(run.source.read_text()).get("models", [{}])]
-        if held != [m["sha256"] for m in sources][:len(held)]:
+        held = json.loads(run.source.read_text()).get("models", [{}])
+        for was, now in zip(held, sources):
+            if was.get("agent") is not None and was["agent"] == now.get("agent"):
+                check_digest(now["agent"], was.get("sha256"), now["sha256"], run.source)
+        if [m.get("sha256") for m in held] != [m["sha256"] for m in sources][:len(held)]:
             raise KitError(f"{out} holds episodes of other models ({run.source}); use another --out")
     records = parse_records(run.records, repair_tail=True) if run.records.exists() else []
     for no, rec in enumerate(records, 1):
@@ -2976,7 +3054,8 @@ def prepare_run_dir(out: Path, factories: list["PolicyFactory"], seed: int, epis
                            f"{rec.get('train_seed')} episode {rec['episode']}, not {cfg.label} seed {seed} "
                            f"train_seed {want} episode {episode}; use another --out")
     atomic_write_text(run.config, config_to_toml(cfg))
-    atomic_write_text(run.source, json.dumps({"models": sources}, indent=2) + "\n")
+    code = {"penalty": {"spec": cfg.penalty, "sha256": cfg.penalty_sha256}} if cfg.penalty_sha256 else {}
+    atomic_write_text(run.source, json.dumps({"models": sources, **code}, indent=2) + "\n")
     return records
 
 
@@ -3013,7 +3092,7 @@ def evaluate(factories: list["PolicyFactory"], seed: int, episodes: int, out: Pa
 
 def evaluate_agent(spec: str, cfg: Config, seed: int, episodes: int, out: Path, label: str, workers: int = 1,
                    first: int = 0) -> list[dict[str, Any]]:
-    """A plug-in agent (SPEC; its contract above AgentError) on rooms first..first+episodes-1 of `seed` in the method's
+    """A plug-in agent (SPEC; its contract above AgentPolicy) on rooms first..first+episodes-1 of `seed` in the method's
     world (cfg), recorded under `label` as a built-in method's episodes are: what `eval --agent SPEC --label` runs."""
     return evaluate([agent_factory(spec, cfg, label)], seed, episodes, out, workers=workers, first=first)
 
@@ -3701,26 +3780,30 @@ DeviceOpt = typer.Option(None, "--device", help="cpu, cuda or auto (overrides th
 RunDirOpt = typer.Option(..., "--out", "-o", help="run directory (rerun to resume)")
 WORKERS_HELP = "processes that play episodes side by side (the same bytes with any number)"
 WorkersOpt = typer.Option(2, "--workers", "-w", min=1, help=WORKERS_HELP)
+KeysOpt = typer.Option(["grer"], "--key", help=f"metric to compare (repeat): {', '.join(TABLE_KEYS)}")
 SetOpt = typer.Option([], "--set", help="override a config field, KEY=VALUE (repeat), e.g. --set penalty=none "
                                         "--set label=sig-no-penalty")
+AllowCodeOpt = typer.Option(False, ALLOW_CODE_FLAG, help="run code that a config file or a run folder names (a "
+                            "penalty FILE.py:NAME); without it, only code named on this command line runs")
 
 
 def _config(config: Path | None, method: str, budget: int | None = None, device: str | None = None,
-            sets: list[str] = (), run_config: bool = False, **more: Any) -> Config:
+            sets: list[str] = (), run_config: bool = False, allow_code: bool = False, **more: Any) -> Config:
     overrides = {"command_budget": budget, "device": device, **more, **parse_sets(list(sets))}
-    return load_config(config, method, overrides, run_config)
+    return load_config(config, method, overrides, run_config, allow_code)
 
 
 def _model_config(config: Path | None, method: str, models: list[Path], budget: int | None = None,
-                  device: str | None = None, sets: list[str] = ()) -> Config:
+                  device: str | None = None, sets: list[str] = (), allow_code: bool = False) -> Config:
     """--config when given; else the profile the models were trained with (model_profile), said in
     one line; else the paper's defaults (a model that does not fit them names the profile that does)."""
     profiles = [model_profile(m) for m in models]
     if config is not None or not models or profiles[0] is None:
-        return _config(config, method, budget, device, sets)
-    cfg = _config(profiles[0], method, budget, device, sets, run_config=True)
+        return _config(config, method, budget, device, sets, allow_code=allow_code)
+    cfg = _config(profiles[0], method, budget, device, sets, run_config=True, allow_code=allow_code)
     for model, profile in zip(models[1:], profiles[1:]):
-        other = None if profile is None else _config(profile, method, budget, device, sets, run_config=True)
+        other = None if profile is None else _config(profile, method, budget, device, sets, run_config=True,
+                                                     allow_code=allow_code)
         if other is None or dataclasses.replace(other, **{k: getattr(cfg, k) for k in fields_of("run")}) != cfg:
             raise KitError(f"{model} was not trained with the profile of {models[0]} ({profiles[0]}); pass --config")
     err.print(f"no --config: using {profiles[0]}, the config {models[0]} was trained with")
@@ -3789,13 +3872,14 @@ def eval_cmd(
     agent: str | None = typer.Option(None, "--agent", help="a plug-in agent, package.module:factory or "
                                      "path/to/file.py:factory (its code runs), played in the method's world"),
     label: str | None = typer.Option(None, "--label", help="the records' name of a plug-in agent (not a method's)"),
+    allow_code: bool = AllowCodeOpt,
 ) -> None:
     """Evaluate a method on seeded rooms: DIR/episodes.jsonl, DIR/summary.json, a summary table.
     Without --config, a model is played with the config it was trained with. With --agent, anyone's
     explorer plays the same rooms under --label (the contract: vfm.py, "Plug-in agents")."""
     if (agent is None) != (label is None):
         raise KitError("--agent and --label go together: a plug-in agent and the name its records carry")
-    cfg = _model_config(config, method, checkpoints, budget, device, sets)
+    cfg = _model_config(config, method, checkpoints, budget, device, sets, allow_code)
     if agent is not None and checkpoints:
         raise KitError("--agent plays its own policy; give no --checkpoint with it")
     factories = [agent_factory(agent, cfg, label)] if agent is not None else model_factories(cfg, checkpoints)
@@ -3822,12 +3906,13 @@ def render_cmd(
     max_frames: int = typer.Option(200, "--max-frames", min=2,
                                    help="at most this many frames, spread over the episode"),
     checkpoint: Path | None = CheckpointOpt, device: str | None = DeviceOpt, sets: list[str] = SetOpt,
+    allow_code: bool = AllowCodeOpt,
 ) -> None:
     """Render one episode off-screen as a GIF (room, VFM, state channels, Q-map for learned methods).
     Without --config, a model is played with the config it was trained with."""
     if out.suffix.lower() != ".gif":
         raise KitError(f"--out must name a .gif file, got '{out}'")
-    cfg = _model_config(config, method, [checkpoint] if checkpoint else [], budget, device, sets)
+    cfg = _model_config(config, method, [checkpoint] if checkpoint else [], budget, device, sets, allow_code)
     policy = policy_for(cfg, checkpoint)
     with err.status(f"rendering {cfg.label} seed {seed} room {episode}"):
         result = render_episode(cfg, policy, seed, episode, out, max_frames)
@@ -3890,7 +3975,7 @@ def train_cmd(
     workers: int = WorkersOpt,
     train_seed: int | None = typer.Option(None, "--train-seed", min=0,
                                           help="training seed (network init, replay, exploration, rooms)"),
-    sets: list[str] = SetOpt,
+    sets: list[str] = SetOpt, allow_code: bool = AllowCodeOpt,
 ) -> None:
     """Train a learned method (double DQN) into DIR: checkpoints, a model per checkpoint, train.jsonl
     (episodes and health), TensorBoard; then validate on seed 1 and ship the chosen DIR/model.pt.
@@ -3900,7 +3985,7 @@ def train_cmd(
     if resumed := config is None and run.config.is_file():
         err.print(f"no --config: resuming with {run.config}, the config the run was started with")
     cfg = _config(run.config if resumed else config, method, device=device, sets=sets,
-                  total_updates=updates, train_seed=train_seed, run_config=resumed)
+                  total_updates=updates, train_seed=train_seed, run_config=resumed, allow_code=allow_code)
     if config is None and not resumed and pick_device(cfg.device).type != "cuda":
         raise KitError("without --config, train runs the paper's profile (35,000 updates of the width-64 network: "
                        "days on a CPU) and this machine has no CUDA; pass --config configs/cpu.toml for the CPU "
@@ -3937,18 +4022,42 @@ def compare_cmd(
     a: list[Path] = typer.Option(..., "--a", help="method A's records: run directories or .jsonl files "
                                  "(repeat, e.g. one per training seed)"),
     b: list[Path] = typer.Option(..., "--b", help="method B's records on the same rooms (repeat)"),
-    keys: list[str] = typer.Option(["grer"], "--key", help=f"metric to compare (repeat): {', '.join(TABLE_KEYS)}"),
+    keys: list[str] = KeysOpt,
+    rooms: str | None = typer.Option(None, "--rooms", help="only rooms FIRST-LAST (e.g. 20-99: those both sides "
+                                     "played, or those selection never saw)"),
 ) -> None:
     """Paired comparisons of A against B on the same rooms (an ablation against its base, say): A - B
     with its 95% bootstrap interval over rooms and training runs, P(A better), a verdict; then every run."""
+    ra, rb = one_method_records(a), one_method_records(b)
+    if rooms is not None:
+        first, dash, last = rooms.partition("-")
+        if not (first.isdigit() and dash and last.isdigit() and int(first) <= int(last)):
+            raise KitError(f"--rooms {rooms!r}: expected FIRST-LAST, e.g. 20-99")
+        ra, rb = on_rooms(ra, rb, set(range(int(first), int(last) + 1)))
+    out_console.print("\n".join(comparison_lines(ra, rb, keys)), markup=False, highlight=False)
+
+
+def comparison_lines(ra: list[dict[str, Any]], rb: list[dict[str, Any]], keys: list[str]) -> list[str]:
+    """What compare says of A's records against B's: a line per metric, then every run (appendix_markdown)."""
     if unknown := [key for key in keys if key not in TABLE_KEYS]:
         raise KitError(f"--key: unknown metric '{unknown[0]}'; one of: {', '.join(TABLE_KEYS)}")
-    ra, rb = one_method_records(a), one_method_records(b)
     name_a, name_b = row_name(ra[0]), row_name(rb[0])
     if name_a == name_b:
         raise KitError(f"--a and --b both hold {name_a}; compare two methods (give an ablation a label of its own)")
     lines = [_comparison_line(name_a, name_b, compare(ra, rb, key)) for key in keys] + [""]
-    out_console.print("\n".join(lines + appendix_markdown({name_a: ra, name_b: rb})), markup=False, highlight=False)
+    return lines + appendix_markdown({name_a: ra, name_b: rb})
+
+
+def on_rooms(ra: list[dict[str, Any]], rb: list[dict[str, Any]],
+             rooms: set[int]) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """Both sides' records on these rooms only; KitError naming a side left with none."""
+    out = [r for r in ra if r["episode"] in rooms], [r for r in rb if r["episode"] in rooms]
+    for side, recs, kept in zip("ab", (ra, rb), out):
+        if not kept:
+            played = sorted({r["episode"] for r in recs})
+            raise KitError(f"--{side} ({row_name(recs[0])}) played rooms {played[0]}-{played[-1]}, none of rooms "
+                           f"{min(rooms)}-{max(rooms)}")
+    return out
 
 
 @app.command("curves")
@@ -4007,7 +4116,7 @@ def main(argv: list[str] | None = None) -> int:
     except click.exceptions.Abort:
         err.print("vfm.py: interrupted")
         return 130
-    except AgentError as exc:  # the user's code failed: its own message, where it came from
+    except PluginError as exc:  # the user's code failed: its own message, where it came from
         print(f"vfm.py: error: {exc}", file=sys.stderr)
         return 1
     except (click.ClickException, KitError) as exc:
@@ -4345,6 +4454,7 @@ class PlayArgs:
     workers: int = 1  # episodes in parallel processes
     run_dir: str = ""  # the evaluation's folder (eval, gate)
     gif: str = ""  # the GIF to write (gif: room 0 of the first model)
+    alarm_only: bool = False  # gate: a model that is not loop-free is reported, not a stop (ablate)
 
     cfg = TrainArgs.cfg
 
@@ -4418,7 +4528,11 @@ def _run_gate(a: PlayArgs) -> None:
                   f"the method's result, reported, not a stop ({run_dir.gate})", markup=False, highlight=False)
     for v in (v for v in verdicts if v["barren_alarm"]):
         err.print(barren_alarm(v, a.seed), markup=False, highlight=False)
-    if (v := next((v for v in verdicts if not v["loop_free"]), None)) is not None:
+    for v in (v for v in verdicts if not v["loop_free"] and a.alarm_only):
+        err.print(f"gate alarm: {Path(v['model']).name} is not loop-free on {v['rooms']} rooms of seed {a.seed} "
+                  f"(longest stuck run {longest(v['stuck'])}, plateau {v['plateau']:.3f}): the variant's result, "
+                  f"reported ({run_dir.gate})", markup=False, highlight=False)
+    if not a.alarm_only and (v := next((v for v in verdicts if not v["loop_free"]), None)) is not None:
         raise KitError(f"gate: {Path(v['model']).name} failed on {v['rooms']} rooms of seed {a.seed} ({v['failures']} "
                        f"failures, longest stuck run {longest(v['stuck'])}, plateau {v['plateau']:.3f}; needs "
                        f"0, < {GATE_MAX_STREAK}, <= {GATE_PLATEAU_MAX}): find the cause on seed 1, fix it, and start "
@@ -4485,9 +4599,10 @@ def eval_stage_name(method: str) -> str:
     return f"eval {method}"
 
 
-def method_configs(config: Path, overrides: dict[str, Any], methods: tuple[str, ...] = METHODS) -> dict[str, Config]:
+def method_configs(config: Path, overrides: dict[str, Any], methods: tuple[str, ...] = METHODS,
+                   allow_code: bool = False) -> dict[str, Config]:
     """Each method's config under one profile and overrides, resolved and validated once: what its stages carry."""
-    return {m: load_config(config, m, overrides) for m in methods}
+    return {m: load_config(config, m, overrides, allow_code=allow_code) for m in methods}
 
 
 def _play_args(cfg: Config, checkpoints: list[Path], **more: Any) -> PlayArgs:
@@ -4506,20 +4621,21 @@ def eval_stages(cfgs: dict[str, Config], files: Artifacts, seed: int, episodes: 
         if method in LEARNED_METHODS and not checkpoints:
             continue
         args = _play_args(cfg, checkpoints, seed=seed, episodes=episodes, workers=workers,
-                          run_dir=str(files.evaluation(method, seed).root))
+                          run_dir=str(files.evaluation(cfg.label, seed).root))
         needs = tuple(train_stage_name(p) for p in checkpoints) if chosen else ()  # reproduce trains them
-        stages.append(Stage(eval_stage_name(method), "eval", args, needs, cpus=workers))
+        stages.append(Stage(eval_stage_name(cfg.label), "eval", args, needs, cpus=workers))
     return stages
 
 
 def gate_stages(cfgs: dict[str, Config], files: PipelineFiles, workers: int,
-                chosen: dict[str, list[Path]]) -> list[Stage]:
+                chosen: dict[str, list[Path]], alarm_only: bool = False) -> list[Stage]:
     """A gate stage per learned method with gate_episodes > 0: all its models on gate_episodes rooms of select_seed
-    from room select_episodes on (none that selection played), into OUT/gate/METHOD-seedS, after its trainings."""
-    return [Stage(f"gate {m}", "gate", _play_args(cfg, models, seed=cfg.select_seed, episodes=cfg.gate_episodes,
-                                                  workers=workers, run_dir=str(files.gate(m, cfg.select_seed).root)),
-                  tuple(train_stage_name(p) for p in models), cpus=workers)
-            for m, models in chosen.items() for cfg in [cfgs[m]] if cfg.gate_episodes]
+    from room select_episodes on (none that selection played), into OUT/gate/LABEL-seedS, after its trainings;
+    alarm_only: a model that is not loop-free is said and kept in gate.json, not a stop (an ablation's finding)."""
+    return [Stage(f"gate {cfg.label}", "gate", _play_args(
+        cfg, models, seed=cfg.select_seed, episodes=cfg.gate_episodes, workers=workers, alarm_only=alarm_only,
+        run_dir=str(files.gate(cfg.label, cfg.select_seed).root)), tuple(train_stage_name(p) for p in models),
+        cpus=workers) for m, models in chosen.items() for cfg in [cfgs[m]] if cfg.gate_episodes]
 
 
 def tables_stage(evals: list[Stage], files: Artifacts) -> Stage:
@@ -4535,7 +4651,7 @@ def train_stages(cfgs: dict[str, Config], files: PipelineFiles, train_gpus: floa
     stages = []
     for method, cfg in ((m, c) for m, c in cfgs.items() if m in LEARNED_METHODS):
         for k in training_seeds(cfg):
-            model = files.model(method, k)
+            model = files.model(cfg.label, k)
             args = TrainArgs(config=config_to_toml(validate_config(dataclasses.replace(cfg, train_seed=k))),
                              method=method, run=str(files.work_run(model).root), model=str(model),
                              logs=str(files.training(model).root), workers=cfg.train_threads)
@@ -4574,13 +4690,14 @@ def paper_tables_cmd(
     episodes: int = typer.Option(200, "--episodes", "-n", min=1, help="episodes per method"),
     workers: int = WorkersOpt, budget: int | None = BudgetOpt,
     models: Path | None = typer.Option(None, "--models", help="folder of METHOD-tK.pt models (default: OUT/models)"),
-    sets: list[str] = SetOpt,
+    sets: list[str] = SetOpt, allow_code: bool = AllowCodeOpt,
 ) -> None:
     """Evaluate every method available (RAND, FRONTIER, and learned ones from MODELS/METHOD-tK.pt),
     then write OUT/tables.md, OUT/tables.csv and OUT/figure-4-1.png."""
     if models is not None and not models.is_dir():
         raise KitError(f"--models: no folder '{models}'")
-    cfgs, files = method_configs(config, {"command_budget": budget, **parse_sets(sets)}), Artifacts(out, models=models)
+    cfgs = method_configs(config, {"command_budget": budget, **parse_sets(sets)}, allow_code=allow_code)
+    files = Artifacts(out, models=models)
     with hold_run_dir(out):
         evals = eval_stages(cfgs, files, seed, episodes, workers)
         for m in (m for m in LEARNED_METHODS if eval_stage_name(m) not in {s.name for s in evals}):
@@ -5004,6 +5121,7 @@ def reproduce_cmd(
     methods_opt: str = typer.Option(",".join(METHODS), "--methods",
                                     help="the methods to train and evaluate, comma-separated (a scale point: "
                                          "sam-vfm-sig,sam-vfm,sam), with those OUT's ledger already holds"),
+    allow_code: bool = AllowCodeOpt,
 ) -> None:
     """From nothing to the paper's tables: train the four learned methods (train_seeds runs each),
     evaluate all six (or those of --methods), write tables, figure, GIFs, training curves and
@@ -5013,7 +5131,8 @@ def reproduce_cmd(
                  **parse_sets(sets)}
     if train_gpus and ray_address is None:
         raise KitError("--train-gpus needs --ray (a local run trains on the config's device)")
-    cfgs, files = method_configs(config, overrides, reproduce_methods(methods_opt, out)), PipelineFiles(out, work)
+    cfgs = method_configs(config, overrides, reproduce_methods(methods_opt, out), allow_code)
+    files = PipelineFiles(out, work)
     stages = reproduce_stages(cfgs, files, seed, episodes, workers, train_gpus)
     if ray_address is None and (warning := slow_bf16_warning(c for m, c in cfgs.items() if m in LEARNED_METHODS)):
         err.print(warning, markup=False)
@@ -5040,6 +5159,115 @@ def stage_cmd(kind: str = typer.Argument(..., help="a stage kind"),
     except json.JSONDecodeError as exc:
         raise KitError(f"stage arguments are not JSON ({exc})") from None
     run_stage(kind, parsed)
+
+
+# =====================================================================================
+# ablate
+# =====================================================================================
+# In: a learned method, a variant of its settings (--set fields, a label), a profile. Out: OUT/models/LABEL-tK.pt and
+# OUT/training/LABEL-tK/ per training seed (trained, validated and chosen as the shipped models are), OUT/gate/LABEL-
+# seedS/ (the gate's rooms, the evaluation), OUT/compare.md (the variant against a base on the rooms both played) and
+# the ledger OUT/report.json: reproduce's stages, scheduler and executors, so a rerun resumes after a kill -9.
+
+SHIPPED_ARTIFACTS = KIT_DIR / "artifacts"  # the committed run, whose records are an ablation's default base
+
+
+@dataclass(frozen=True)
+class CompareArgs:
+    """The comparison stage's arguments: the variant's records (a) against the base's (b), the metrics, the file."""
+
+    a: list[str]
+    b: list[str]
+    keys: list[str]
+    out: str
+
+
+def _run_compare(a: CompareArgs) -> None:
+    """compare of a against b on the rooms both played, written to a.out (and shown)."""
+    ra, rb = one_method_records([Path(p) for p in a.a]), one_method_records([Path(p) for p in a.b])
+    both = {r["episode"] for r in ra} & {r["episode"] for r in rb}
+    ra, rb = on_rooms(ra, rb, both or {-1})
+    seeds = {r["seed"] for r in ra}
+    lines = [f"# {row_name(ra[0])} against {row_name(rb[0])}", "",
+             f"On rooms {min(both)}-{max(both)} of seed {', '.join(map(str, seeds))}, the rooms both played "
+             f"({len(both)}); base: {', '.join(a.b)}.", "", *comparison_lines(ra, rb, a.keys)]
+    atomic_write_text(Path(a.out), "\n".join(lines) + "\n")
+    out_console.print("\n".join(lines), markup=False, highlight=False)
+
+
+STAGE_KINDS["compare"] = StageKind(_run_compare, CompareArgs, "outputs", gathers=True)
+
+
+def ablate_stages(cfg: Config, files: PipelineFiles, workers: int, base: list[Path], keys: list[str],
+                  seed: int | None = None, episodes: int = 0) -> list[Stage]:
+    """The variant's trainings (train_seeds of them), its gate (a finding, not a stop: alarm_only), with --seed its
+    evaluation on rooms 0..episodes-1 of that seed after the gate, and the comparison of what it played last."""
+    cfgs = {cfg.method: cfg}
+    trains = train_stages(cfgs, files, 0.0)
+    chosen = {cfg.method: [Path(s.args.model) for s in trains]}
+    gates = gate_stages(cfgs, files, workers, chosen, alarm_only=True)
+    evals = [] if seed is None else [dataclasses.replace(s, needs=s.needs + tuple(g.name for g in gates))
+                                     for s in eval_stages(cfgs, files, seed, episodes, workers, chosen)]
+    played = (evals or gates)[-1]
+    args = CompareArgs(a=[played.args.run_dir], b=[str(p) for p in base], keys=keys, out=str(files.root / "compare.md"))
+    return trains + gates + evals + [Stage("compare", "compare", args, (played.name,))]
+
+
+def ablate_config(config: Path, method: str, label: str, overrides: dict[str, Any], allow_code: bool) -> Config:
+    """The variant's config: the profile, the overrides and its label; KitError for a method that learns nothing, a
+    label of its own method, or no gate to evaluate it on."""
+    if method not in LEARNED_METHODS:
+        raise KitError(f"ablate trains a learned method ({', '.join(LEARNED_METHODS)}); evaluate a variant of "
+                       f"{method} with `vfm.py eval -m {method} --set ... --set label=...`")
+    cfg = load_config(config, method, {**overrides, "label": label}, allow_code=allow_code)
+    if cfg.label == method:
+        raise KitError(f"--label {label}: an ablation of {method} needs a label of its own (its records sit beside "
+                       "the method's in tables and compare)")
+    return cfg
+
+
+@app.command("ablate")
+def ablate_cmd(
+    method: str = MethodOpt,
+    label: str = typer.Option(..., "--label", help="the records' name of the variant (not a method's)"),
+    sets: list[str] = SetOpt, out: Path = RunDirOpt,
+    config: Path = typer.Option(PROFILE_CONFIG, "--config", "-c", help="the profile the variant changes (default: "
+                                "the shipped models')"),
+    base: list[Path] = typer.Option([], "--base", help="the records to compare against (repeat; default: the shipped "
+                                    "models' of METHOD on the same rooms, artifacts/gate/METHOD-seed1)"),
+    train_seed: int | None = typer.Option(None, "--train-seed", min=0, help="training seed of the first run (network "
+                                          "init, replay, exploration, rooms); the profile's train_seeds runs"),
+    updates: int | None = typer.Option(None, "--updates", min=1, help="override total_updates"),
+    seed: int | None = typer.Option(None, "--seed", "-s", min=0, help="room seed: also evaluate every model on "
+                                    "rooms 0..N-1 of it after its gate, compared with artifacts/METHOD-seedS"),
+    episodes: int = typer.Option(200, "--episodes", "-n", min=1, help="episodes per model with --seed"),
+    test_seed: bool = typer.Option(False, "--test-seed", help=f"allow --seed {TEST_SEED}: the paper's test rooms, "
+                                   "for a variant whose every choice is made, evaluated once"),
+    keys: list[str] = KeysOpt, workers: int = WorkersOpt, allow_code: bool = AllowCodeOpt,
+    cores: int = typer.Option(available_cores(), "--cores", min=1, help="cores a local run keeps busy: stages run "
+                              "side by side while their CPUs fit; 1: one at a time, here"),
+) -> None:
+    """Train, validate, choose and gate train_seeds runs of a variant of METHOD (--set fields, --label), exactly as
+    the shipped models are, then compare it against a base on the rooms both played: one folder, resumable."""
+    if seed == TEST_SEED and not test_seed:
+        raise KitError(f"--seed {TEST_SEED}: the paper's test rooms are not for tuning; judge a variant on its gate "
+                       f"(seed 1's rooms), and add --test-seed only to evaluate one whose every choice is made, once")
+    cfg = ablate_config(config, method, label, {"total_updates": updates, "train_seed": train_seed,
+                                                **parse_sets(sets)}, allow_code)
+    if not cfg.gate_episodes and seed is None:
+        raise KitError("gate_episodes = 0 and no --seed: nothing would evaluate the variant")
+    shipped = PipelineFiles(SHIPPED_ARTIFACTS)
+    base = base or [(shipped.gate(method, cfg.select_seed) if seed is None else shipped.evaluation(method, seed)).root]
+    for b in base:
+        records_path(b)  # (a missing base is said before anything trains)
+    files = PipelineFiles(out, out / "work")
+    stages = ablate_stages(cfg, files, workers, base, keys, seed, episodes)
+    with hold_run_dir(out):
+        report = Reproduction(files, config, stages, cores)
+        run_stages(stages, report, InProcess() if cores == 1 else ChildProcesses(cores, files))
+        report.finish({method: cfg})
+    out_console.print(f"ablated {cfg.label} in {report.report['wall_seconds']['total'] / 60:.1f} min of wall-clock "
+                      f"time; wrote {out}/ ({files.root / 'compare.md'})")
 
 
 # =====================================================================================

@@ -93,8 +93,8 @@ def test_bad_agents_and_specs_are_one_line_and_keep_what_was_written(tmp_path, c
     said = capsys.readouterr().err.strip().splitlines()
     line = next(n for n, text in enumerate(path.read_text().splitlines(), 1) if "my agent broke" in text)
     assert said == [f"vfm.py: error: agent {path}:raises: RuntimeError: my agent broke ({path}:{line})"], said
-    for spec, words in ((f"{path}:nothing", "defines no factory 'nothing'"), ("no_such_module_here:make", "no module"),
-                        (f"{tmp_path / 'gone.py'}:make", "no file"), ("make", "expected package.module:factory")):
+    for spec, words in ((f"{path}:nothing", "defines no callable 'nothing'"), ("no_such_module_here:make", "no module"),
+                        (f"{tmp_path / 'gone.py'}:make", "no file"), ("make", "expected package.module:name")):
         assert play(tmp_path, spec, "spec") == 2
         said = capsys.readouterr().err.strip().splitlines()
         assert len(said) == 1 and words in said[0], said

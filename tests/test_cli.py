@@ -339,7 +339,10 @@ def test_atomic_output_keeps_the_old_file_when_a_write_fails(tmp_path):
 OPTION_MEANINGS = {"--budget": "command_budget", "--checkpoint": "of a learned method", "--config": "profile",
                    "--device": "cpu, cuda or auto", "--episodes": "episodes", "--method": "one of:",
                    "--runs": "run directories", "--seed": "room seed", "--set": "override a config field",
-                   "--updates": "total_updates", "--workers": "processes that play episodes"}
+                   "--updates": "total_updates", "--workers": "processes that play episodes",
+                   "--label": "the records' name", "--allow-code": "run code that a config file",
+                   "--key": "metric to compare", "--cores": "cores a local run keeps busy",
+                   "--train-seed": "training seed"}
 WRITES_TO = ("directory", "folder", "file")  # --out: where the command writes, whatever it writes
 
 
