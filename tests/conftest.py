@@ -41,6 +41,27 @@ def train_log_without_clock(path: Path) -> list[dict]:
     return [{k: v for k, v in json.loads(l).items() if k != "steps_per_s"} for l in path.read_text().splitlines()]
 
 
+GATHERED = ("tables.md", "tables.csv", "figure-4-1.png", "training-curves.png", "report.json")  # across methods
+
+
+def same_files_but_clocks(full: Path, part: Path) -> None:
+    """Every file of a run of some methods is byte for byte the file a run of all methods wrote, but
+    for what a clock writes and what gathers across methods; the two ledgers list the stages they
+    share in the same order and under the same machines."""
+    names = sorted(str(p.relative_to(part)) for p in part.rglob("*")  # (TensorBoard names its files by the clock)
+                   if p.is_file() and p.name != ".lock" and not p.name.startswith("events.out.tfevents"))
+    for name in (n for n in names if n not in GATHERED):
+        if name.endswith("train.jsonl"):
+            assert train_log_without_clock(full / name) == train_log_without_clock(part / name), name
+        else:
+            assert (full / name).read_bytes() == (part / name).read_bytes(), name
+    ours, theirs = (json.loads((d / "report.json").read_text()) for d in (full, part))
+    assert all(s["done"] for s in theirs["stages"].values())
+    assert [n for n in ours["stages"] if n in theirs["stages"]] == list(theirs["stages"])
+    assert [[n for n in m["stages"] if n in theirs["stages"]] for m in ours["machines"]] == [
+        m["stages"] for m in theirs["machines"]]
+
+
 SMOKE_ARGS = ["reproduce", "--config", str(ROOT / "configs" / "smoke.toml"), "--out", "art", "--work", "work",
               "--episodes", "2", "--workers", "1", "--updates", "3", "--budget", "12", "--set", "train_seeds=2"]
 ONE_AT_A_TIME = ["--cores", "1"]  # every stage in this process, in ledger order

@@ -24,7 +24,7 @@ def bash_commands(heading: str) -> list[str]:
 
 def at_smoke_scale(command: str, folder: Path) -> list[str]:
     """A README command with the smoke profile for the cpu one, 2 rooms for 20, 20 updates for a
-    training's 200, runs/ under `folder`."""
+    training's 200 (an ablation's: ABLATE_AT_SMOKE_SCALE), runs/ under `folder`, artifacts/ the kit's."""
     args = shlex.split(command)
     assert args[:2] == [".venv/bin/python", "vfm.py"], command
     out = [sys.executable, str(ROOT / "vfm.py")]
@@ -33,26 +33,40 @@ def at_smoke_scale(command: str, folder: Path) -> list[str]:
             arg = str(SMOKE)
         elif arg.startswith("runs/"):
             arg = str(folder / arg)
+        elif arg.startswith("artifacts/"):
+            arg = str(ROOT / arg)
         elif before == "-n":
             arg = "2"
         out.append(arg)
-    return out + (["--updates", "20"] if args[2] == "train" else [])
+    return out + {"train": ["--updates", "20"], "ablate": ABLATE_AT_SMOKE_SCALE}.get(args[2], [])
 
 
-def test_the_ablation_example_runs_as_written_at_smoke_scale(tmp_path):
-    commands = bash_commands("### Ablations")
-    assert len(commands) == 6
-    for command in commands:  # through vfm.main, as `python vfm.py` runs it (tests/test_cli.py runs the process)
-        with contextlib.chdir(ROOT):
+# 2 runs of 20 updates, validated on rooms 0-19 and gated on 20-21 of seed 1 (the shipped gate's first rooms), 10 commands
+ABLATE_AT_SMOKE_SCALE = ["--updates", "20", "--set", "train_seeds=2", "--set", "gate_episodes=2", "--set",
+                         "select_episodes=20", "--set", "command_budget=10"]
+
+
+def test_the_ablation_and_penalty_example_runs_as_written_at_smoke_scale(tmp_path):
+    """The README's my_penalty.py written as shown and its two lines run at smoke scale: the authors' tanh(f/2) penalty,
+    named on the command line, trained under a label (2 runs side by side in child processes, each validated and
+    chosen), gated on rooms 20-21 of seed 1 (spawned workers), compared with the shipped models' gate there, tabled."""
+    heading = "### Your ablation, your penalty"
+    (penalty,) = re.findall(r"```python\n(.*?)```", README.split(heading, 1)[1].split("\n### ", 1)[0], re.S)
+    commands = bash_commands(heading)
+    assert len(commands) == 2
+    with contextlib.chdir(tmp_path):  # (my_penalty.py is relative to where the user stands)
+        (tmp_path / "my_penalty.py").write_text(penalty)
+        for command in commands:
             assert vfm.main(at_smoke_scale(command, tmp_path)[2:]) == 0, command
-    runs = tmp_path / "runs"
-    # each eval had no --config: it played its model with that run's own profile (smoke, and the ablation)
-    assert 'penalty = "none"' in (runs / "sig-no-penalty-seed1" / "config.toml").read_text()
-    assert 'penalty = "sigmoid"' in (runs / "sig-seed1" / "config.toml").read_text()
-    assert (runs / "sig-seed1" / "config.toml").read_text() == (runs / "sig" / "config.toml").read_text()
-    tables = (runs / "ablation" / "tables.md").read_text()
-    assert re.search(r"^\| SIG-NO-PENALTY \| 1 \| 2 \|", tables, re.M)
-    assert re.search(r"^\| SAM-VFM-SIG \| 1 \| 2 \|", tables, re.M)
+    out, digest = tmp_path / "runs" / "sig-tanh", vfm.file_digest(tmp_path / "my_penalty.py")
+    for k in (1000, 1001):
+        assert f'penalty_sha256 = "{digest}"' in (out / "training" / f"sig-tanh-t{k}" / "config.toml").read_text()
+    source = json.loads((out / "gate" / "sig-tanh-seed1" / "source.json").read_text())
+    assert source["penalty"] == {"spec": "my_penalty.py:tanh_half", "sha256": digest}
+    assert "On rooms 20-21 of seed 1, the rooms both played (2)" in (out / "compare.md").read_text()
+    assert "GRER: SIG-TANH - SAM-VFM-SIG = " in (out / "compare.md").read_text()
+    tables = (out / "tables" / "tables.md").read_text()
+    assert re.search(r"^\| SIG-TANH \| 2 \| 4 \|", tables, re.M) and re.search(r"^\| SAM-VFM-SIG \| 5 \| 500 \|", tables, re.M)
 
 
 def test_no_project_file_names_a_path_outside_the_repository():

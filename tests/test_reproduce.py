@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 import vfm
-from conftest import ONE_AT_A_TIME, SMOKE_ARGS, run_in, train_log_without_clock
+from conftest import ONE_AT_A_TIME, SMOKE_ARGS, run_in, same_files_but_clocks, train_log_without_clock
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "configs" / "smoke.toml"
@@ -62,26 +62,6 @@ def test_a_finished_training_stage_keeps_its_records_and_drops_what_only_a_resum
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "resume checkpoint was dropped" in err
     assert (run / "train.jsonl").read_bytes() == log
-
-
-GATHERED = ("tables.md", "tables.csv", "figure-4-1.png", "training-curves.png", "report.json")  # across methods
-
-
-def same_files_but_clocks(full: Path, part: Path) -> None:
-    """Every file of a run of some methods is byte for byte the file a run of all methods wrote, but
-    for what a clock writes and what gathers across methods; the two ledgers list the stages they
-    share in the same order and under the same machines."""
-    names = sorted(str(p.relative_to(part)) for p in part.rglob("*") if p.is_file() and p.name != ".lock")
-    for name in (n for n in names if n not in GATHERED):
-        if name.endswith("train.jsonl"):
-            assert train_log_without_clock(full / name) == train_log_without_clock(part / name), name
-        else:
-            assert (full / name).read_bytes() == (part / name).read_bytes(), name
-    ours, theirs = (json.loads((d / "report.json").read_text()) for d in (full, part))
-    assert all(s["done"] for s in theirs["stages"].values())
-    assert [n for n in ours["stages"] if n in theirs["stages"]] == list(theirs["stages"])
-    assert [[n for n in m["stages"] if n in theirs["stages"]] for m in ours["machines"]] == [
-        m["stages"] for m in theirs["machines"]]
 
 
 def test_the_run_layout_names_every_file_reproduce_writes(smoke_run):
@@ -221,6 +201,16 @@ def test_reproduce_on_ray_writes_what_the_local_run_writes(smoke_run, ray_instan
     assert (tmp_path / "art" / "models" / "sam-t1001.pt").is_file() and (tmp_path / "art" / "rand-seed9").is_dir()
     theirs = json.loads((tmp_path / "art" / "report.json").read_text())
     assert theirs["ray"]["nodes"] == 1 and theirs["ray"]["cpus"] == 2 and theirs["ray"]["wall_seconds"] > 0
+
+
+def test_your_penalty_reaches_a_ray_task_and_its_error_comes_back_as_the_stages_line(ray_instance, tmp_path):
+    (tmp_path / "pen.py").write_text("def boom(f, room_px, new_px):\n    raise RuntimeError('broke on ray')\n")
+    cfg = vfm.load_config(SMOKE, "rand", {"penalty": f"{tmp_path / 'pen.py'}:boom", "command_budget": 6})
+    stage = vfm.Stage("eval rand", "eval", vfm._play_args(cfg, [], seed=1, episodes=1, run_dir=str(tmp_path / "e")))
+    tasks = vfm.RayTasks(ray_instance, {})
+    tasks.start(stage)
+    [(_, seconds, failure)] = tasks.finished()
+    assert seconds is None and failure.startswith(f" on Ray: penalty {cfg.penalty}: RuntimeError: broke on ray ("), failure
 
 
 def test_a_stage_no_ray_node_can_hold_is_refused_before_anything_is_written(ray_instance, tmp_path, capsys):
