@@ -6,14 +6,15 @@ in a PyBullet room explores until it sees a target cube. The file has two halves
 
 The paper's system, in data-flow order (a reader who wants the algorithm stops at the divider):
   config                        Config (defaults: the paper), the named shifted worlds, TOML profiles (a
-                                `base` line names the profile they change) and --set loading, validation
+                                `base` line names the profile they change) and --set loading, validation;
+                                code from files (your agent, your penalty: run only when the command line asks)
   files and run layouts         atomic writes, whole-line appends, one process per run folder; the run
                                 layout (TrainingRun, EvalRun, Artifacts: every path of a run)
   world                         seeded rooms; the PyBullet scene, contacts and sensor rays
   sensing and maps              scans -> overhead map, configuration space, VFM; the planner (specified as
                                 scikit-image's MCP_Geometric); local state
-  actions, rewards and metrics  spatial goals, idle commands, revisit penalties, GRER / CE / PE, stuck and
-                                barren runs, the record schema
+  actions, rewards and metrics  spatial goals, idle commands, revisit penalties (and yours), GRER / CE / PE,
+                                stuck and barren runs, the record schema
   environment                   VfmEnv (gymnasium, registered as vfm/Explore-v0): one command per step
   policies                      RAND, epsilon-greedy over a Q-network, FRONTIER; plug-in agents (eval --agent)
   network                       the input encoding, the ResNet-18 Q-network and its checkpoints
@@ -32,6 +33,7 @@ reverse; tests/test_layout.py checks that):
   reproduce                     paper-tables and reproduce: stages, the final gate, the ledger
                                 (report.json, the machines that ran it) and the executors (this process,
                                 child processes side by side, Ray tasks)
+  ablate                        a variant's runs trained, chosen and gated as shipped, compared against a base
   shifted worlds                the shifts command, its tables and figure
   scale study                   the scale command, its tables and figure
   benchmark                     env step, update and training-step timings (one run alone and runs side
@@ -449,7 +451,7 @@ def is_code_spec(value: str) -> bool:
 
 
 def code_file(spec: str, what: str) -> tuple[Path, str | None, str]:
-    """A SPEC's file, module (None: the file is loaded) and name, nothing run; KitError naming `what` if there is none."""
+    """A SPEC's file, module (None: the file is loaded) and name, nothing run; KitError naming `what` if none."""
     where, _, name = spec.rpartition(":")
     if not where or not name:
         raise KitError(f"{what} {spec!r}: expected package.module:name or path/to/file.py:name")

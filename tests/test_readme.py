@@ -46,27 +46,32 @@ ABLATE_AT_SMOKE_SCALE = ["--updates", "20", "--set", "train_seeds=2", "--set", "
                          "select_episodes=20", "--set", "command_budget=10"]
 
 
-def test_the_ablation_and_penalty_example_runs_as_written_at_smoke_scale(tmp_path):
-    """The README's my_penalty.py written as shown and its two lines run at smoke scale: the authors' tanh(f/2) penalty,
-    named on the command line, trained under a label (2 runs side by side in child processes, each validated and
-    chosen), gated on rooms 20-21 of seed 1 (spawned workers), compared with the shipped models' gate there, tabled."""
-    heading = "### Your ablation, your penalty"
-    (penalty,) = re.findall(r"```python\n(.*?)```", README.split(heading, 1)[1].split("\n### ", 1)[0], re.S)
-    commands = bash_commands(heading)
-    assert len(commands) == 2
+def test_the_ablation_and_penalty_examples_run_as_written_at_smoke_scale(tmp_path):
+    """The README's ablation (SAM-VFM-SIG without its penalty) and its my_penalty.py, the authors' tanh(f/2) named on
+    the command line, each `ablate` at smoke scale (2 runs side by side in child processes, validated and chosen,
+    gated on rooms 20-21 of seed 1 in spawned workers, compared with the shipped models' gate there), then tabled."""
+    section = README.split("### Your ablation, your penalty", 1)[1].split("\n### ", 1)[0]
+    (penalty,) = re.findall(r"```python\n(.*?)```", section, re.S)
+    blocks = [[line.strip() for line in b.replace("\\\n", " ").splitlines() if line.strip()]
+              for b in re.findall(r"```bash\n(.*?)```", section, re.S)]
+    assert [len(b) for b in blocks] == [1, 2]
     with contextlib.chdir(tmp_path):  # (my_penalty.py is relative to where the user stands)
         (tmp_path / "my_penalty.py").write_text(penalty)
-        for command in commands:
+        for command in blocks[0] + blocks[1]:
             assert vfm.main(at_smoke_scale(command, tmp_path)[2:]) == 0, command
-    out, digest = tmp_path / "runs" / "sig-tanh", vfm.file_digest(tmp_path / "my_penalty.py")
-    for k in (1000, 1001):
-        assert f'penalty_sha256 = "{digest}"' in (out / "training" / f"sig-tanh-t{k}" / "config.toml").read_text()
-    source = json.loads((out / "gate" / "sig-tanh-seed1" / "source.json").read_text())
+    runs, digest = tmp_path / "runs", vfm.file_digest(tmp_path / "my_penalty.py")
+    for k in (1000, 1001):  # each run's resolved config: the file's hash where the penalty is code
+        for label, line in (("sig-tanh", f'penalty_sha256 = "{digest}"'), ("sig-no-penalty", 'penalty = "none"')):
+            assert line in (runs / label / "training" / f"{label}-t{k}" / "config.toml").read_text()
+    source = json.loads((runs / "sig-tanh" / "gate" / "sig-tanh-seed1" / "source.json").read_text())
     assert source["penalty"] == {"spec": "my_penalty.py:tanh_half", "sha256": digest}
-    assert "On rooms 20-21 of seed 1, the rooms both played (2)" in (out / "compare.md").read_text()
-    assert "GRER: SIG-TANH - SAM-VFM-SIG = " in (out / "compare.md").read_text()
-    tables = (out / "tables" / "tables.md").read_text()
-    assert re.search(r"^\| SIG-TANH \| 2 \| 4 \|", tables, re.M) and re.search(r"^\| SAM-VFM-SIG \| 5 \| 500 \|", tables, re.M)
+    for label in ("sig-tanh", "sig-no-penalty"):
+        compared = (runs / label / "compare.md").read_text()
+        assert "On rooms 20-21 of seed 1, the rooms both played (2)" in compared
+        assert f"GRER: {label.upper()} - SAM-VFM-SIG = " in compared
+    tables = (runs / "penalties" / "tables.md").read_text()
+    for row in ("SIG-TANH \\| 2 \\| 4", "SIG-NO-PENALTY \\| 2 \\| 4", "SAM-VFM-SIG \\| 5 \\| 500"):
+        assert re.search(rf"^\\| {row} \\|", tables, re.M), row
 
 
 def test_no_project_file_names_a_path_outside_the_repository():
