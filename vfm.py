@@ -3363,7 +3363,8 @@ def _comparison_line(a: str, b: str, c: dict[str, Any]) -> str:
     if c["verdict"] != "inconclusive":
         return line
     need = "no number of runs" if c["runs_needed"] is None else f"~{c['runs_needed']} runs per method"
-    return (line + f" (with {c['runs']} runs it detects +-{c['detectable']:.{d}f} at 80% power; {need} would make "
+    runs = f"{c['runs']} run" + "s" * (c["runs"] != 1)
+    return (line + f" (with {runs} it detects +-{c['detectable']:.{d}f} at 80% power; {need} would make "
             f"a difference this size conclusive)")
 
 
