@@ -55,6 +55,7 @@ import io
 import json
 import math
 import multiprocessing
+import operator
 import os
 import platform
 import queue
@@ -459,6 +460,8 @@ def code_file(spec: str, what: str) -> tuple[Path, str | None, str]:
         if not Path(where).is_file():
             raise KitError(f"{what} {spec}: no file {where}")
         return Path(where).resolve(), None, name
+    if os.getcwd() not in sys.path:  # (a module beside the user, as `python -m` would find it; last in the order)
+        sys.path.append(os.getcwd())
     try:
         found = importlib.util.find_spec(where)
     except (ImportError, ValueError) as exc:
@@ -476,6 +479,8 @@ def code_digest(spec: str, what: str) -> str:
 def load_code(spec: str, what: str) -> Callable[..., Any]:
     """Import a SPEC's callable (its code runs: call this only for code the user asked for)."""
     path, module_name, name = code_file(spec, what)
+    if module_name is None and str(path.parent) not in sys.path:  # (so the file may import its neighbours)
+        sys.path.append(str(path.parent))
     try:
         loader = None if module_name else importlib.util.spec_from_file_location(f"vfm_code_{path.stem}", path)
         module = importlib.import_module(module_name) if module_name else importlib.util.module_from_spec(loader)
@@ -513,6 +518,7 @@ def with_code(cfg: Config, named: bool, allow: bool, where: Path | None, recorde
                        f"yourself: --set penalty=...)")
     now = code_digest(cfg.penalty, "penalty")
     check_digest(cfg.penalty, recorded, now, where)
+    penalty_function(cfg.penalty)  # (imported now: a missing function is said before anything is written)
     return dataclasses.replace(cfg, penalty_sha256=now)
 
 
@@ -1354,9 +1360,13 @@ def penalty_function(spec: str) -> Callable[[np.ndarray, int, int], float]:
             value = fn(f, room_px, new_px)
         except Exception as exc:
             raise plugin_error(f"penalty {spec}", exc) from None
-        if not isinstance(value, (int, float, np.integer, np.floating)) or not math.isfinite(value):
+        try:  # (any real number: a numpy or torch scalar too)
+            number = float(value) if not isinstance(value, (str, bytes)) else math.nan
+        except (TypeError, ValueError):
+            number = math.nan
+        if not math.isfinite(number):
             raise PluginError(f"penalty {spec}: returned {value!r} for {f.size} re-seen px; expected a finite number")
-        return float(value)
+        return number
     return checked
 
 
@@ -2096,10 +2106,14 @@ class AgentPolicy:
             action = self.agent.act(env.observation(), mask.copy())
         except Exception as exc:
             raise plugin_error(f"agent {self.spec}", exc) from None
-        if not isinstance(action, (int, np.integer)) or not 0 <= action < mask.size or not mask[action]:
+        try:  # (an int, or a numpy or torch integer scalar)
+            index = -1 if isinstance(action, (bool, np.bool_)) else operator.index(action)
+        except TypeError:
+            index = -1
+        if not 0 <= index < mask.size or not mask[index]:
             raise KitError(f"agent {self.spec}: room {env.episode}, command {env.commands + 1}: action {action!r} "
                            "is not a valid action (see action_mask)")
-        return int(action)
+        return index
 
 
 def policy_for(cfg: Config, checkpoint: Path | None = None, agent: str | None = None) -> Policy:

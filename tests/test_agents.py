@@ -1,5 +1,6 @@
 """Anyone's explorer on the kit's rooms: a plug-in agent (eval --agent SPEC --label NAME) plays the seeded rooms
 of a method's world, with the records, resume and statistics of a built-in method, and bad agents are one line."""
+import contextlib
 import json
 import textwrap
 from pathlib import Path
@@ -140,3 +141,38 @@ def test_schema_lists_every_record_field_with_its_value_unit_and_meaning(capsys)
     rows = [line.split(" | ") for line in capsys.readouterr().out.splitlines()[2:]]
     assert [r[0].strip("| `") for r in rows] == list(vfm.RECORD_FIELDS)
     assert all(len(r) == 5 and r[3].strip() and len(r[4].strip(" |")) > 10 for r in rows)
+
+
+def test_an_agent_may_return_any_integer_scalar_import_its_neighbours_and_be_a_module_beside_you(tmp_path, capsys):
+    """What an agent written elsewhere tends to do: return a torch or numpy integer, import a helper next to its file,
+    be named as a module of the folder the user stands in; a bool is no action."""
+    (tmp_path / "helper.py").write_text("def first(mask):\n    return mask.nonzero()[0][0]\n")
+    (tmp_path / "scalars.py").write_text(textwrap.dedent('''
+        import torch
+        from helper import first
+
+
+        class Tensor:
+            def act(self, observation, action_mask):
+                return torch.tensor(first(action_mask))
+
+
+        class Bool:
+            def act(self, observation, action_mask):
+                return True
+
+
+        def tensor(cfg, device):
+            return Tensor()
+
+
+        def boolean(cfg, device):
+            return Bool()
+        '''))
+    assert play(tmp_path, f"{tmp_path / 'scalars.py'}:tensor", "tensor", "-w", "1") == 0
+    with contextlib.chdir(tmp_path):
+        assert play(tmp_path, "scalars:tensor", "module", "-w", "1") == 0
+    assert (tmp_path / "tensor" / "episodes.jsonl").read_bytes() == (tmp_path / "module" / "episodes.jsonl").read_bytes()
+    capsys.readouterr()
+    assert play(tmp_path, f"{tmp_path / 'scalars.py'}:boolean", "bool", "-w", "1") == 2
+    assert "action True is not a valid action" in capsys.readouterr().err

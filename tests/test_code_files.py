@@ -35,6 +35,10 @@ def boom(f, room_px, new_px):
 
 def not_a_number(f, room_px, new_px):
     return float("nan")
+
+
+def a_numpy_scalar(f, room_px, new_px):
+    return np.float32(f.sum())
 '''
 
 
@@ -52,6 +56,16 @@ def test_your_penalty_is_called_as_a_built_in_one_and_its_failures_are_one_line(
         vfm.revisit_penalty(f"{tmp_path / 'my_penalty.py'}:boom", f, 100)
     with pytest.raises(vfm.PluginError, match="returned nan for 3 re-seen px; expected a finite number"):
         vfm.revisit_penalty(f"{tmp_path / 'my_penalty.py'}:not_a_number", f, 100)
+    assert vfm.revisit_penalty(f"{tmp_path / 'my_penalty.py'}:a_numpy_scalar", f, 100) == 12.0  # (any real scalar)
+
+
+def test_a_penalty_file_without_the_function_is_refused_before_anything_is_written(tmp_path, capsys):
+    spec = f"{penalty_file(tmp_path)}:tanh"
+    assert vfm.main(["train", "-m", "sam-vfm-sig", "-c", str(SMOKE), "--set", f"penalty={spec}", "--updates", "20",
+                     "-o", str(tmp_path / "run")]) == 2
+    said = capsys.readouterr().err.strip().splitlines()
+    assert said == [f"vfm.py: error: penalty {spec}: {tmp_path / 'my_penalty.py'} defines no callable 'tanh'"], said
+    assert not (tmp_path / "run").exists()
 
 
 def test_a_penalty_named_on_the_command_line_is_hashed_into_config_and_source(tmp_path):
