@@ -172,7 +172,8 @@ def test_an_agent_may_return_any_integer_scalar_import_its_neighbours_and_be_a_m
     assert play(tmp_path, f"{tmp_path / 'scalars.py'}:tensor", "tensor", "-w", "1") == 0
     with contextlib.chdir(tmp_path):
         assert play(tmp_path, "scalars:tensor", "module", "-w", "1") == 0
-    assert (tmp_path / "tensor" / "episodes.jsonl").read_bytes() == (tmp_path / "module" / "episodes.jsonl").read_bytes()
+    played = [(tmp_path / run / "episodes.jsonl").read_bytes() for run in ("tensor", "module")]
+    assert played[0] == played[1]
     capsys.readouterr()
     assert play(tmp_path, f"{tmp_path / 'scalars.py'}:boolean", "bool", "-w", "1") == 2
     assert "action True is not a valid action" in capsys.readouterr().err

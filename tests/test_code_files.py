@@ -89,7 +89,8 @@ def test_your_penalty_runs_in_spawned_workers_and_its_error_comes_back_as_one_li
     argv = ["eval", "-m", "rand", "-c", str(SMOKE), "--set", f"penalty={spec}", "-s", "1", "-n", "2", "--budget", "6"]
     assert vfm.main(argv + ["-w", "2", "-o", str(tmp_path / "two")]) == 1  # each worker imported it and called it
     said = capsys.readouterr().err.strip().splitlines()
-    assert len(said) == 1 and said[0].startswith(f"vfm.py: error: penalty {spec}: RuntimeError: my penalty broke ("), said
+    assert len(said) == 1 and said[0].startswith(f"vfm.py: error: penalty {spec}: RuntimeError: my penalty broke ("), \
+        said
     assert (tmp_path / "two" / "episodes.jsonl").read_text() == ""  # (no record was whole)
 
 
@@ -118,7 +119,8 @@ def test_code_a_run_folder_names_is_refused_unasked_and_a_changed_file_by_name(t
     said = capsys.readouterr().err.strip().splitlines()[-1]
     assert said.startswith(f"vfm.py: error: {download / 'config.toml'}: penalty = ") and "--allow-code" in said, said
     assert not marker.exists() and not (tmp_path / "e").exists()  # nothing ran, nothing was written
-    for argv in (["render", "-m", "sam-vfm-sig", "--checkpoint", str(download / "model.pt"), "-o", str(tmp_path / "g.gif")],
+    gif = str(tmp_path / "g.gif")
+    for argv in (["render", "-m", "sam-vfm-sig", "--checkpoint", str(download / "model.pt"), "-o", gif],
                  ["train", "-m", "sam-vfm-sig", "-o", str(run)]):  # a resume names no code either
         assert vfm.main(argv) == 2 and "--allow-code" in capsys.readouterr().err
     assert not marker.exists()
