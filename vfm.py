@@ -115,6 +115,7 @@ SHIFTS: dict[str, dict[str, Any]] = {
     "room-6m": {"room_size_m": 6.0, "obstacles_min": 1, "obstacles_max": 80},
     "dense": {"obstacles_min": 21, "obstacles_max": 40},  # the 3 m room, spacing rule unchanged
     "short-sensor": {"sensor_range_m": 0.15},
+    "house": {"layout": "house", "room_size_m": 6.0},  # 3-6 rooms behind doorways (house_room), the 6 m budget
 }
 NO_SHIFT = "none"
 CHOICES = {"method": METHODS, "penalty": PENALTIES.keys(), "action": ACTIONS, "policy": POLICIES,
@@ -122,7 +123,8 @@ CHOICES = {"method": METHODS, "penalty": PENALTIES.keys(), "action": ACTIONS, "p
            "select_criterion": ("grer-clean", "grer-no-failures", "last"), "discount_by": ("command", "distance"),
            "shift": (NO_SHIFT, *SHIFTS)}  # str fields
 CODE_FIELDS = ("penalty",)  # str fields that may name code of yours instead of a choice ("Code from files")
-WRITTEN_WHEN_SET = ("penalty_sha256",)  # fields config.toml holds only when not their default (older files stay)
+WRITTEN_WHEN_SET = ("penalty_sha256", "layout", "layout_sha256")  # config.toml holds these only when set (older files
+# stay as they were)
 TEST_SEED = 9  # the paper's evaluation rooms: the test set, never used to choose anything
 LABEL_CHARS = re.compile(r"[a-z0-9._-]{1,40}")  # a label names files and table rows
 
@@ -154,6 +156,9 @@ class Config:
     obstacle_gap_m: float = 0.16  # least free gap between two obstacles and between obstacle and wall
     target_size_m: float = 0.044  # side of the target cube
     min_target_distance_m: float = 0.5  # target spawns at least this far from the robot (never seen at reset)
+    layout: str = ""  # a world of another shape: "" the square room above; "house" the seeded house (shift house);
+    # path/to/plan.toml a plan of yours (README, "Worlds of your own"), which rules over room_size_m and the obstacles
+    layout_sha256: str = ""  # the plan file's SHA-256 (the kit writes it; config.toml holds both only when set)
     # --- sensing ---
     sensor_range_m: float = 0.25  # depth sensor range
     sensor_fov_deg: float = 90.0  # depth sensor horizontal field of view
@@ -294,6 +299,12 @@ CROSS_RULES: list[tuple[str, Callable[[Any], bool], Callable[[Any], str]]] = [
     ("select_every", lambda c: c.select_every % c.checkpoint_every == 0 or c.select_every >= c.total_updates,
      lambda c: f"must be a multiple of checkpoint_every ({c.checkpoint_every}): only checkpoints are saved models"),
     # (else selection skips the models it is due to validate, unsaid; past total_updates only the last is due)
+    ("layout", lambda c: c.layout in ("", HOUSE) or c.layout.endswith(".toml"),
+     lambda c: f"must be '{HOUSE}' or path/to/plan.toml"),
+    ("layout", lambda c: c.layout != HOUSE or c.room_size_m == HOUSE_SIZE_M,
+     lambda c: f"the house is a {HOUSE_SIZE_M:g} x {HOUSE_SIZE_M:g} m plan (shift = house sets it and its budget)"),
+    ("shift", lambda c: c.shift == NO_SHIFT or not c.layout.endswith(".toml"),
+     lambda c: "a plan file is its own world: no shift applies to it (its size and boxes are the plan's)"),
     ("label", lambda c: c.label == c.method or c.label not in METHODS,
      lambda c: f"names another method; an ablation of {c.method} needs a label of its own"),
 ]
@@ -325,13 +336,15 @@ def load_config(path: Path | None, method: str, overrides: dict[str, Any] | None
     data = {} if path is None else _profile_data(path, method if run_config else None)
     values = {key: value for key, value in data.items() if not isinstance(value, dict)} | data.get(method, {})
     explicit = {k: _field_value(k, v, "override") for k, v in (overrides or {}).items() if v is not None}
-    if "penalty_sha256" in explicit:
-        raise KitError("override: penalty_sha256 is the kit's record of the penalty's file, not a setting")
+    if digest := next((k for k in ("penalty_sha256", "layout_sha256") if k in explicit), None):
+        raise KitError(f"override: {digest} is the kit's record of a file, not a setting")
     base = dataclasses.replace(cfg, **values)
     shifted = shift_values(str(explicit.get("shift", base.shift)), base)
     cfg = validate_config(dataclasses.replace(base, **{**shifted, **explicit}))
-    recorded = values.get("penalty_sha256") if values.get("penalty") == cfg.penalty else None
-    return with_code(cfg, "penalty" in explicit, allow_code, path, recorded)
+    recorded = {k: values.get(f"{k}_sha256") if values.get(k) == getattr(cfg, k) else None
+                for k in ("penalty", "layout")}  # (a digest the file recorded, for the file it still names)
+    return with_plan(with_code(cfg, "penalty" in explicit, allow_code, path, recorded["penalty"]), path,
+                     recorded["layout"])
 
 
 BASE_KEY = "base"  # a profile's line naming the profile it changes (a path relative to the file)
@@ -500,11 +513,11 @@ def plugin_error(who: str, exc: BaseException) -> PluginError:
     return PluginError(f"{who}: {type(exc).__name__}: {exc}{at}")
 
 
-def check_digest(spec: str, recorded: str | None, now: str, where: Path) -> None:
-    """KitError when the file of a SPEC that `where` recorded differs from the one there now."""
+def check_digest(file: Path, recorded: str | None, now: str, where: Path) -> None:
+    """KitError when a file (your code, your plan) that `where` recorded differs from the one there now."""
     if recorded and recorded != now:
-        raise KitError(f"{code_file(spec, 'code')[0]} changed since {where} recorded it ({spec}: SHA-256 "
-                       f"{recorded[:12]}... then, {now[:12]}... now); restore it, or start a new run in another folder")
+        raise KitError(f"{file} changed since {where} recorded it (SHA-256 {recorded[:12]}... then, {now[:12]}... "
+                       "now); restore it, or start a new run in another folder")
 
 
 def with_code(cfg: Config, named: bool, allow: bool, where: Path | None, recorded: str | None) -> Config:
@@ -517,9 +530,27 @@ def with_code(cfg: Config, named: bool, allow: bool, where: Path | None, recorde
                        f"code named in a config file or a run folder runs only with {ALLOW_CODE_FLAG} (or name it "
                        f"yourself: --set penalty=...)")
     now = code_digest(cfg.penalty, "penalty")
-    check_digest(cfg.penalty, recorded, now, where)
+    check_digest(code_file(cfg.penalty, "penalty")[0], recorded, now, where)
     penalty_function(cfg.penalty)  # (imported now: a missing function is said before anything is written)
     return dataclasses.replace(cfg, penalty_sha256=now)
+
+
+def with_plan(cfg: Config, where: Path | None, recorded: str | None) -> Config:
+    """cfg with its plan file's SHA-256 where its layout names one: the plan checked now (one line if bad), its digest
+    against the one `where` recorded (plans are data: no flag needed)."""
+    if not cfg.layout.endswith(".toml"):
+        return dataclasses.replace(cfg, layout_sha256="")
+    floor_plan(cfg.layout)
+    layout_room(cfg, np.random.default_rng(0))  # (a plan whose robot reaches no target space is said now, too)
+    now = file_digest(Path(cfg.layout))
+    check_digest(Path(cfg.layout).resolve(), recorded, now, where)
+    return dataclasses.replace(cfg, layout_sha256=now)
+
+
+def recorded_files(cfg: Config) -> list[tuple[str, Path]]:
+    """The config's fields that name a file whose SHA-256 it records (penalty, layout), with the file."""
+    return ([("penalty", code_file(cfg.penalty, "penalty")[0])] if cfg.penalty_sha256 else []) + (
+        [("layout", Path(cfg.layout).resolve())] if cfg.layout_sha256 else [])
 
 
 # =====================================================================================
@@ -627,8 +658,10 @@ class RunFolder:
         make_dir(self.root)
         if self.config.exists() and (held := self.config.read_text()) != config_to_toml(cfg):
             with contextlib.suppress(tomllib.TOMLDecodeError):  # (a damaged file: the line below says it differs)
-                if (was := tomllib.loads(held)).get("penalty") == cfg.penalty and is_code_spec(cfg.penalty):
-                    check_digest(cfg.penalty, was.get("penalty_sha256"), cfg.penalty_sha256, self.config)
+                was = tomllib.loads(held)
+                for key, file in recorded_files(cfg):
+                    if was.get(key) == getattr(cfg, key):
+                        check_digest(file, was.get(f"{key}_sha256"), getattr(cfg, f"{key}_sha256"), self.config)
             raise KitError(f"{self.root} holds a run with a different config ({self.config}); use another --out")
 
 
@@ -758,12 +791,29 @@ SCENE_GROUP, ROBOT_GROUP = 1, 2  # PyBullet collision filter groups: sensor rays
 
 @dataclass(frozen=True)
 class Room:
-    """One sampled room: obstacle centres, target centre and the robot's start pose."""
+    """One sampled room: obstacle centres, target centre and the robot's start pose (and a plan's boxes)."""
 
     obstacles: np.ndarray  # (N, 2) obstacle centres, metres
     target: np.ndarray  # (2,) target centre
     robot_xy: np.ndarray  # (2,) robot centre at spawn
     robot_yaw: float  # robot heading at spawn, radians
+    boxes: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 4)))  # (K, 4) a plan's boxes and
+    # interior walls: centre x, y and half-extents x, y, metres (none in the paper's rooms)
+
+
+def interior_half(cfg: Config) -> tuple[float, float]:
+    """Half the interior's width (x) and depth (y), metres: the square room's, or a plan's (layout)."""
+    if cfg.layout and cfg.layout != HOUSE:
+        return floor_plan(cfg.layout).half_m
+    return cfg.room_size_m / 2, cfg.room_size_m / 2
+
+
+def room_boxes(cfg: Config, room: Room) -> list[tuple[float, float, float, float]]:
+    """What the robot can touch but the walls, as axis-aligned boxes (centre x, y, half-extents x, y): the cubes,
+    the plan's boxes, the target."""
+    h, th = cfg.obstacle_size_m / 2, cfg.target_size_m / 2
+    return ([(float(x), float(y), h, h) for x, y in room.obstacles] + [tuple(map(float, b)) for b in room.boxes]
+            + [(float(room.target[0]), float(room.target[1]), th, th)])
 
 
 def _square_distance(points: np.ndarray, centres: np.ndarray, half: float) -> np.ndarray:
@@ -775,6 +825,8 @@ def _square_distance(points: np.ndarray, centres: np.ndarray, half: float) -> np
 def sample_room(cfg: Config, seed: int, index: int) -> Room:
     """Room `index` of seed `seed`: a function of (seed, index) alone, collision-free by construction."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, index, ROOM_STREAM]))
+    if cfg.layout:
+        return layout_room(cfg, rng)
     half, size = cfg.room_size_m / 2, cfg.obstacle_size_m
     n = int(rng.integers(cfg.obstacles_min, cfg.obstacles_max + 1))
     lim = half - cfg.obstacle_gap_m - size / 2
@@ -805,6 +857,231 @@ def sample_room(cfg: Config, seed: int, index: int) -> Room:
     return Room(obstacles=obstacles, target=target, robot_xy=robot_xy, robot_yaw=yaw)
 
 
+# --- Worlds of your own (not the paper: layout = path/to/plan.toml, or the seeded house) ---
+# A plan file (README, "Worlds of your own"): interior_m = [width, depth] inside the outer walls, any [[box]] tables
+# (centre_m, half_m: axis-aligned, interior walls are thin ones), an optional [robot] (xy_m, yaw_deg) and [target]
+# (xy_m). What is not fixed is drawn per room seed in free space, and the target always lies within reach of the
+# robot: the free configuration space at the maps' resolution (8-connected, as the planner) joins them (reachable).
+PLAN_KEYS = {"interior_m": "[width, depth]", "box": "[[box]] tables", "robot": "[robot]", "target": "[target]"}
+HOUSE, HOUSE_SIZE_M = "house", 6.0  # the seeded house (shift house): its outer walls' interior, metres
+HOUSE_ROOM_M, HOUSE_CORRIDOR_M = (1.5, 3.0), (0.8, 1.2)  # a room's sides, the corridor's width (wall centre lines)
+HOUSE_DOOR_M, HOUSE_WALL_M = (0.4, 0.7), 0.06  # doorway widths (>= 0.3 m), interior wall thickness
+HOUSE_CUBES = 3  # at most this many obstacle cubes per room (obstacle_size_m, the gap rule from walls and cubes)
+REACH_M = 0.02  # the target is within reach when a free pixel lies this close to its cube's side
+
+
+@dataclass(frozen=True)
+class FloorPlan:
+    """A plan file, checked: the interior's half-extents, its boxes, and the spawns it fixes (None: drawn)."""
+
+    half_m: tuple[float, float]
+    boxes: np.ndarray  # (K, 4): centre x, y, half-extents x, y
+    robot: tuple[np.ndarray, float | None] | None = None  # (xy, yaw in radians or None: drawn)
+    target: np.ndarray | None = None
+
+
+def _pair(value: Any, what: str) -> np.ndarray:
+    """Two finite numbers, or KitError naming `what`."""
+    if not (isinstance(value, list) and len(value) == 2 and all(map(_finite_number, value))):
+        raise KitError(f"{what} must be two numbers, [x, y] in metres; got {value!r}")
+    return np.array(value, float)
+
+
+def _table(value: Any, keys: dict[str, bool], what: str) -> dict[str, Any]:
+    """A TOML table with these keys (True: required), or KitError naming the key."""
+    if not isinstance(value, dict):
+        raise KitError(f"{what} must be a table ({', '.join(keys)})")
+    if unknown := sorted(set(value) - set(keys)):
+        raise KitError(f"{what}: unknown key '{unknown[0]}' (it holds {', '.join(keys)})")
+    if missing := [k for k, required in keys.items() if required and k not in value]:
+        raise KitError(f"{what}: no {missing[0]}")
+    return value
+
+
+@functools.cache
+def floor_plan(path: str) -> FloorPlan:
+    """The plan a file holds, checked (one KitError line naming the key, the box or the spawn)."""
+    where = f"plan {path}"
+    try:
+        data = _table(tomllib.loads(Path(path).read_bytes().decode()), dict.fromkeys(PLAN_KEYS, False), where)
+    except FileNotFoundError:
+        raise KitError(f"{where}: no such file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise KitError(f"{where} is not valid TOML: {exc}") from None
+    size = _pair(data.get("interior_m"), f"{where}: interior_m")
+    if not ((size >= 1.0) & (size <= 20.0)).all():
+        raise KitError(f"{where}: interior_m {size.tolist()} must lie in [1, 20] m a side (what the maps hold)")
+    boxes = []
+    for i, box in enumerate(data.get("box", [])):
+        box = _table(box, {"centre_m": True, "half_m": True}, f"{where}: box {i}")
+        centre, half = _pair(box["centre_m"], f"{where}: box {i} centre_m"), _pair(box["half_m"], f"{where}: box {i}")
+        if (half <= 0).any() or (np.abs(centre) + half > size / 2 + 1e-9).any():
+            raise KitError(f"{where}: box {i} (centre_m {centre.tolist()}, half_m {half.tolist()}) reaches outside "
+                           f"the walls (interior {size.tolist()} m, centred on 0, 0) or has no size")
+        boxes.append([*centre, *half])
+    plan = FloorPlan((float(size[0] / 2), float(size[1] / 2)), np.array(boxes, float).reshape(-1, 4))
+    return _fixed_spawns(plan, data, where)
+
+
+def _fixed_spawns(plan: FloorPlan, data: dict[str, Any], where: str) -> FloorPlan:
+    """The plan with the robot and target it fixes, each checked clear of walls, boxes and each other."""
+    robot = target = None
+    if "robot" in data:
+        spec = _table(data["robot"], {"xy_m": True, "yaw_deg": False}, f"{where}: [robot]")
+        xy, yaw = _pair(spec["xy_m"], f"{where}: [robot] xy_m"), spec.get("yaw_deg")
+        if yaw is not None and not _finite_number(yaw):
+            raise KitError(f"{where}: [robot] yaw_deg must be a number of degrees; got {yaw!r}")
+        if _clearance(plan.half_m, plan.boxes, xy) <= ROBOT_RADIUS_M + SPAWN_CLEARANCE_M:
+            raise KitError(f"{where}: the robot at {xy.tolist()} overlaps a wall or a box")
+        robot = (xy, None if yaw is None else math.radians(yaw))
+    if "target" in data:
+        xy = _pair(_table(data["target"], {"xy_m": True}, f"{where}: [target]")["xy_m"], f"{where}: [target] xy_m")
+        if _clearance(plan.half_m, plan.boxes, xy) <= 0.05:
+            raise KitError(f"{where}: the target at {xy.tolist()} overlaps a wall or a box")
+        if robot is not None and np.hypot(*(xy - robot[0])) <= ROBOT_RADIUS_M + 0.05:
+            raise KitError(f"{where}: the robot at {robot[0].tolist()} and the target at {xy.tolist()} overlap")
+        target = xy
+    plan = dataclasses.replace(plan, robot=robot, target=target)
+    if robot is not None and target is not None and not Reach(plan.half_m, plan.boxes, robot[0])(target, 0.022):
+        raise KitError(f"{where}: the target at {target.tolist()} cannot be reached from the robot at "
+                       f"{robot[0].tolist()} (the free space between them is shut)")
+    return plan
+
+
+def _clearance(half: tuple[float, float], boxes: np.ndarray, xy: np.ndarray) -> float:
+    """Distance from a point to the nearest wall face or box (negative outside the interior)."""
+    d = np.maximum(np.abs(xy[None] - boxes[:, :2]) - boxes[:, 2:], 0.0)
+    return float(min(half[0] - abs(xy[0]), half[1] - abs(xy[1]), *np.hypot(d[:, 0], d[:, 1])))
+
+
+def layout_room(cfg: Config, rng: np.random.Generator) -> Room:
+    """A room of a plan file or of the house: its boxes (and the house's cubes), and the spawns the plan does not fix
+    drawn in free space, the target min_target_distance_m from the robot and within its reach (Reach)."""
+    if cfg.layout == HOUSE:
+        walls, rooms = house_walls(rng, cfg.room_size_m)
+        plan = FloorPlan((cfg.room_size_m / 2,) * 2, walls)
+        cubes = house_cubes(rng, cfg, rooms)
+    else:
+        plan, cubes = floor_plan(cfg.layout), np.zeros((0, 2))
+    solid = np.vstack([plan.boxes, np.column_stack([cubes, np.full((len(cubes), 2), cfg.obstacle_size_m / 2)])])
+    th = cfg.target_size_m / 2
+    for _ in range(100):
+        xy, yaw = plan.robot or (None, None)
+        xy = _free_point(rng, plan.half_m, solid, ROBOT_RADIUS_M + SPAWN_CLEARANCE_M) if xy is None else xy
+        yaw, reach = float(rng.uniform(-math.pi, math.pi)) if yaw is None else yaw, Reach(plan.half_m, solid, xy)
+        for _ in range(1 if plan.target is not None else 200):
+            target = plan.target if plan.target is not None else _free_point(rng, plan.half_m, solid, th * 1.5 + 0.01)
+            far = plan.target is not None or np.hypot(*(target - xy)) >= cfg.min_target_distance_m
+            if far and reach(target, th):
+                return Room(obstacles=cubes, target=target, robot_xy=xy, robot_yaw=yaw, boxes=plan.boxes)
+        if plan.robot is not None:
+            break
+    raise KitError(f"layout {cfg.layout}: no target within reach of the robot (the free space is shut or too small)")
+
+
+def house_cubes(rng: np.random.Generator, cfg: Config, rooms: list[tuple[float, ...]]) -> np.ndarray:
+    """Up to HOUSE_CUBES cubes per room of the house, obstacle_gap_m from its walls and from each other."""
+    size, cubes = cfg.obstacle_size_m, np.zeros((0, 2))
+    for x0, y0, x1, y1 in rooms:
+        margin = HOUSE_WALL_M / 2 + cfg.obstacle_gap_m + size / 2
+        for _ in range(int(rng.integers(0, HOUSE_CUBES + 1))):
+            for _ in range(100):
+                c = np.array([rng.uniform(x0 + margin, x1 - margin), rng.uniform(y0 + margin, y1 - margin)])
+                if len(cubes) == 0 or np.abs(cubes - c).max(axis=1).min() >= size + cfg.obstacle_gap_m:
+                    cubes = np.vstack([cubes, c])
+                    break
+    return cubes
+
+
+def _free_point(rng: np.random.Generator, half: tuple[float, float], solid: np.ndarray, margin: float) -> np.ndarray:
+    """A point more than `margin` from the walls and every box."""
+    for _ in range(10000):
+        pt = np.array([rng.uniform(-(half[0] - margin), half[0] - margin),
+                       rng.uniform(-(half[1] - margin), half[1] - margin)])
+        if _clearance(half, solid, pt) > margin:
+            return pt
+    raise KitError("could not place the robot and target in free space; the plan leaves none")
+
+
+class Reach:
+    """What the robot at `start` can drive up to: its free configuration space at the maps' resolution (the walls and
+    boxes grown by ROBOT_RADIUS_M, 8-connected as the planner); a cube is within reach when a pixel of it lies within
+    REACH_M of the cube's sides."""
+
+    def __init__(self, half: tuple[float, float], boxes: np.ndarray, start: np.ndarray):
+        self.cols = (np.arange(int(2 * half[0] * PIXELS_PER_M)) + 0.5) / PIXELS_PER_M - half[0]
+        self.rows = half[1] - (np.arange(int(2 * half[1] * PIXELS_PER_M)) + 0.5) / PIXELS_PER_M
+        free = ((half[0] - np.abs(self.cols[None, :]) > ROBOT_RADIUS_M)
+                & (half[1] - np.abs(self.rows[:, None]) > ROBOT_RADIUS_M))
+        for bx, by, bhx, bhy in boxes:  # each box on its own window of the grid
+            r, c = self._window(by, bhy + ROBOT_RADIUS_M, self.rows), self._window(bx, bhx + ROBOT_RADIUS_M, self.cols)
+            dx = np.maximum(np.abs(self.cols[c][None, :] - bx) - bhx, 0)
+            dy = np.maximum(np.abs(self.rows[r][:, None] - by) - bhy, 0)
+            free[r, c] &= np.hypot(dx, dy) > ROBOT_RADIUS_M
+        labels, _ = ndimage.label(free, structure=np.ones((3, 3), bool))
+        at = labels[int((half[1] - start[1]) * PIXELS_PER_M), int((start[0] + half[0]) * PIXELS_PER_M)]
+        self.mine = (labels == at) & (at > 0)
+
+    @staticmethod
+    def _window(centre: float, half: float, axis: np.ndarray) -> slice:
+        inside = np.nonzero(np.abs(axis - centre) <= half)[0]
+        return slice(int(inside[0]), int(inside[-1]) + 1) if inside.size else slice(0, 0)
+
+    def __call__(self, goal: np.ndarray, goal_half: float) -> bool:
+        reach = goal_half + ROBOT_RADIUS_M + REACH_M
+        return bool(self.mine[self._window(goal[1], reach, self.rows), self._window(goal[0], reach, self.cols)].any())
+
+
+def house_walls(rng: np.random.Generator, size_m: float) -> tuple[np.ndarray, list[tuple[float, ...]]]:
+    """A seeded house: a corridor of HOUSE_CORRIDOR_M across the square, a strip of rooms on each side (2-3 rooms of
+    HOUSE_ROOM_M a side each), a doorway from every room to the corridor and, by a coin, one to the next room; turned
+    a quarter by a coin. (interior wall boxes (K, 4), rooms as (x0, y0, x1, y1))."""
+    lo, hi = HOUSE_ROOM_M
+    half, corridor = size_m / 2, float(rng.uniform(*HOUSE_CORRIDOR_M))
+    left = float(rng.uniform(max(lo, size_m - corridor - hi), min(hi, size_m - corridor - lo)))
+    xa, xb = -half + left, -half + left + corridor  # the corridor's walls
+    walls, rooms = [], []
+    for x0, x1, at in ((-half, xa, xa), (xb, half, xb)):  # each strip: its rooms along y, their doors
+        ys = _house_cuts(rng, size_m)
+        doors = []
+        for y0, y1 in zip(ys[:-1], ys[1:]):
+            rooms.append((x0, y0, x1, y1))
+            doors.append(_doorway(rng, y0, y1))
+        walls += _wall_boxes(0, at, -half, half, doors)
+        for y in ys[1:-1]:  # between two rooms of the strip
+            walls += _wall_boxes(1, y, x0, x1, [_doorway(rng, x0, x1)] if rng.random() < 0.5 else [])
+    walls, rooms = np.array(walls, float).reshape(-1, 4), [tuple(map(float, r)) for r in rooms]
+    if rng.random() < 0.5:  # the corridor across y instead: swap x and y
+        walls, rooms = walls[:, [1, 0, 3, 2]], [(y0, x0, y1, x1) for x0, y0, x1, y1 in rooms]
+    return walls, rooms
+
+
+def _house_cuts(rng: np.random.Generator, length: float) -> list[float]:
+    """Where a strip's rooms meet: 2 or 3 rooms of HOUSE_ROOM_M along it (2 only when two fit), ends included."""
+    lo, hi = HOUSE_ROOM_M
+    if length <= 2 * hi and (length < 3 * lo or rng.random() < 0.5):
+        first = float(rng.uniform(max(lo, length - hi), min(hi, length - lo)))
+        return [-length / 2, -length / 2 + first, length / 2]
+    first = float(rng.uniform(lo, min(hi, length - 2 * lo)))
+    second = float(rng.uniform(max(lo, length - first - hi), min(hi, length - first - lo)))
+    return [-length / 2, -length / 2 + first, -length / 2 + first + second, length / 2]
+
+
+def _doorway(rng: np.random.Generator, a: float, b: float) -> tuple[float, float]:
+    """A doorway of HOUSE_DOOR_M within [a, b], 0.15 m from either end."""
+    width = float(rng.uniform(*HOUSE_DOOR_M))
+    mid = float(rng.uniform(a + 0.15 + width / 2, b - 0.15 - width / 2))
+    return mid - width / 2, mid + width / 2
+
+
+def _wall_boxes(axis: int, at: float, b0: float, b1: float,
+               doors: list[tuple[float, float]]) -> list[tuple[float, ...]]:
+    """A wall on the line x = at (axis 0) or y = at (axis 1) from b0 to b1, with gaps at its doorways, as boxes."""
+    edges = [b0, *(e for d in sorted(doors) for e in d), b1]
+    boxes = [(at, (s0 + s1) / 2, HOUSE_WALL_M / 2, (s1 - s0) / 2) for s0, s1 in zip(edges[::2], edges[1::2]) if s1 > s0]
+    return boxes if axis == 0 else [(y, x, hy, hx) for x, y, hx, hy in boxes]
+
+
 class World:
     """The PyBullet side: an explicit DIRECT client holding walls, obstacles, target and robot."""
 
@@ -820,10 +1097,11 @@ class World:
         """Rebuild the scene for a room (resetSimulation keeps no state between episodes)."""
         c, cfg = self.client, self.cfg
         c.resetSimulation()
-        half, t = cfg.room_size_m / 2, WALL_THICKNESS_M
-        wall_half = [[half + t, t / 2, WALL_HEIGHT_M / 2]] * 2 + [[t / 2, half + t, WALL_HEIGHT_M / 2]] * 2
-        wall_pos = [[0, half + t / 2, WALL_HEIGHT_M / 2], [0, -half - t / 2, WALL_HEIGHT_M / 2],
-                    [half + t / 2, 0, WALL_HEIGHT_M / 2], [-half - t / 2, 0, WALL_HEIGHT_M / 2]]
+        (hx, hy), t = interior_half(cfg), WALL_THICKNESS_M
+        self.half = (hx, hy)
+        wall_half = [[hx + t, t / 2, WALL_HEIGHT_M / 2]] * 2 + [[t / 2, hy + t, WALL_HEIGHT_M / 2]] * 2
+        wall_pos = [[0, hy + t / 2, WALL_HEIGHT_M / 2], [0, -hy - t / 2, WALL_HEIGHT_M / 2],
+                    [hx + t / 2, 0, WALL_HEIGHT_M / 2], [-hx - t / 2, 0, WALL_HEIGHT_M / 2]]
         walls = c.createCollisionShapeArray([pb.GEOM_BOX] * 4, halfExtents=wall_half, collisionFramePositions=wall_pos)
         self.static_ids = [c.createMultiBody(0, walls)]
         if n := len(room.obstacles):
@@ -831,9 +1109,13 @@ class World:
             shape = c.createCollisionShapeArray([pb.GEOM_BOX] * n, halfExtents=[[h, h, h]] * n,
                                                 collisionFramePositions=[[x, y, h] for x, y in room.obstacles])
             self.static_ids.append(c.createMultiBody(0, shape))
-        # what the robot can touch, as axis-aligned squares (centre x, y, half side): see collides
-        self.squares = [(float(x), float(y), cfg.obstacle_size_m / 2) for x, y in room.obstacles]
-        self.squares.append((float(room.target[0]), float(room.target[1]), cfg.target_size_m / 2))
+        if k := len(room.boxes):
+            shape = c.createCollisionShapeArray([pb.GEOM_BOX] * k, halfExtents=[[hx_, hy_, WALL_HEIGHT_M / 2] for
+                                                                              _, _, hx_, hy_ in room.boxes],
+                                                collisionFramePositions=[[x, y, WALL_HEIGHT_M / 2] for x, y, _, _ in
+                                                                         room.boxes])
+            self.static_ids.append(c.createMultiBody(0, shape))
+        self.boxes = room_boxes(cfg, room)  # what the robot can touch but the walls: see collides
         self.clear = (0.0, 0.0, -1.0)  # (x, y, r): no contact is possible within r of (x, y); none known yet
         th = cfg.target_size_m / 2
         self.target_id = c.createMultiBody(0, c.createCollisionShape(pb.GEOM_BOX, halfExtents=[th, th, th]),
@@ -864,9 +1146,9 @@ class World:
         if math.hypot(self.xy[0] - cx, self.xy[1] - cy) < r:
             return False
         x, y = float(self.xy[0]), float(self.xy[1])
-        gap = self.cfg.room_size_m / 2 - max(abs(x), abs(y))  # to the nearest wall face, obstacle or target (any yaw)
-        for sx, sy, h in self.squares:
-            gap = min(gap, math.hypot(max(abs(x - sx) - h, 0.0), max(abs(y - sy) - h, 0.0)))
+        gap = min(self.half[0] - abs(x), self.half[1] - abs(y))  # to the nearest wall face, box or target (any yaw)
+        for sx, sy, hx, hy in self.boxes:
+            gap = min(gap, math.hypot(max(abs(x - sx) - hx, 0.0), max(abs(y - sy) - hy, 0.0)))
         free = gap - ROBOT_HULL_RADIUS_M - CONTACT_CUSHION_M
         self.clear = (x, y, free)
         if free > 0:
@@ -989,15 +1271,16 @@ class Maps:
 
     def __init__(self, cfg: Config):
         self.cfg = cfg
-        half = cfg.room_size_m / 2
-        self.extent_m = half + MAP_MARGIN_M
+        hx, hy = interior_half(cfg)
+        self.extent_m = max(hx, hy) + MAP_MARGIN_M  # (a square grid: the rotated local crops need no other case)
         self.n = int(math.ceil(2 * self.extent_m * PIXELS_PER_M))
         centres = -self.extent_m + (np.arange(self.n) + 0.5) / PIXELS_PER_M
         self.col_x, self.row_y = centres, -centres  # x of each column's pixel centres, y of each row's (row 0: top, +y)
-        inside = np.abs(centres) < half
-        self.room = inside[:, None] & inside[None, :]  # G: the room's interior pixels, a centred square
+        in_rows, in_cols = np.abs(centres) < hy, np.abs(centres) < hx
+        self.room = in_rows[:, None] & in_cols[None, :]  # G: the interior's pixels, boxes included
         self.room_px = int(self.room.sum())
-        self.room_span = (int(np.argmax(inside)), len(inside) - int(np.argmax(inside[::-1])))  # rows (= cols) of G
+        self.room_span = tuple(int(i) for inside in (in_rows, in_cols)  # G's rows and cols: r0, r1, c0, c1
+                               for i in (np.argmax(inside), len(inside) - np.argmax(inside[::-1])))
         self.seg, self.vfm = np.zeros((self.n, self.n), np.uint8), np.zeros((self.n, self.n), np.uint16)
         self.cspace, self.seen_action = np.zeros((self.n, self.n), bool), np.zeros((self.n, self.n), bool)
         self.plan = Plan(self, (0, 0), np.zeros((1, 1), bool), (0, 0), np.zeros((1, 1)), np.ones((1, 1), bool))
@@ -2060,9 +2343,9 @@ class FrontierPolicy:
         """The frontier pixel nearest by path on the configuration space (Dijkstra stops at the first
         one it reaches) and the path to it in world coordinates; None if none is reachable."""
         maps = env.maps
-        lo, hi = maps.room_span
-        r0 = c0 = lo - 2
-        blocked, start = maps.passable(env.world.xy, r0, hi + 2, c0, hi + 2)
+        r0, r1, c0, c1 = maps.room_span
+        r0, c0 = r0 - 2, c0 - 2
+        blocked, start = maps.passable(env.world.xy, r0, r1 + 2, c0, c1 + 2)
         ok = ~blocked[fr - r0, fc - c0]
         if not ok.any():
             return None
@@ -3058,7 +3341,7 @@ def prepare_run_dir(out: Path, factories: list["PolicyFactory"], seed: int, epis
         held = json.loads(run.source.read_text()).get("models", [{}])
         for was, now in zip(held, sources):
             if was.get("agent") is not None and was["agent"] == now.get("agent"):
-                check_digest(now["agent"], was.get("sha256"), now["sha256"], run.source)
+                check_digest(code_file(now["agent"], "--agent")[0], was.get("sha256"), now["sha256"], run.source)
         if [m.get("sha256") for m in held] != [m["sha256"] for m in sources][:len(held)]:
             raise KitError(f"{out} holds episodes of other models ({run.source}); use another --out")
     records = parse_records(run.records, repair_tail=True) if run.records.exists() else []
@@ -3070,8 +3353,8 @@ def prepare_run_dir(out: Path, factories: list["PolicyFactory"], seed: int, epis
                            f"{rec.get('train_seed')} episode {rec['episode']}, not {cfg.label} seed {seed} "
                            f"train_seed {want} episode {episode}; use another --out")
     atomic_write_text(run.config, config_to_toml(cfg))
-    code = {"penalty": {"spec": cfg.penalty, "sha256": cfg.penalty_sha256}} if cfg.penalty_sha256 else {}
-    atomic_write_text(run.source, json.dumps({"models": sources, **code}, indent=2) + "\n")
+    files = {k: {"file": getattr(cfg, k), "sha256": getattr(cfg, f"{k}_sha256")} for k, _ in recorded_files(cfg)}
+    atomic_write_text(run.source, json.dumps({"models": sources, **files}, indent=2) + "\n")
     return records
 
 
@@ -3587,15 +3870,14 @@ class Renderer:
         self.env, self.show_q = env, show_q and env.cfg.action == "spatial"
         self.room = room = env.room  # the room this renderer's ground truth was drawn from
         assert room is not None
-        maps, cfg, half = env.maps, env.cfg, env.cfg.room_size_m / 2
-        rows, cols = (np.nonzero(np.abs(v) < half + WALL_THICKNESS_M)[0] for v in (maps.row_y, maps.col_x))
-        self.win = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+        maps, cfg, (hx, hy) = env.maps, env.cfg, interior_half(env.cfg)
+        rows, cols = (np.nonzero(np.abs(v) < max(hx, hy) + WALL_THICKNESS_M)[0] for v in (maps.row_y, maps.col_x))
+        self.win = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))  # (square: a plan's sides may differ)
         x, y = maps.col_x[self.win[1]][None, :], maps.row_y[self.win[0]][:, None]
-        self.truth = truth = np.where((np.abs(x) < half) & (np.abs(y) < half), 0, 2).astype(np.uint8)
-        h, th = cfg.obstacle_size_m / 2, cfg.target_size_m / 2
-        for ox, oy in room.obstacles:  # at most obstacles_max squares, each a vectorised mask
-            truth[(np.abs(x - ox) <= h) & (np.abs(y - oy) <= h)] = 1
-        truth[(np.abs(x - room.target[0]) <= th) & (np.abs(y - room.target[1]) <= th)] = 3
+        self.truth = truth = np.where((np.abs(x) < hx) & (np.abs(y) < hy), 0, 2).astype(np.uint8)
+        *solid, target = room_boxes(cfg, room)  # (each box a vectorised mask)
+        for code, (bx, by, bhx, bhy) in [(1, b) for b in solid] + [(3, target)]:
+            truth[(np.abs(x - bx) <= bhx) & (np.abs(y - by) <= bhy)] = code
         self.extent = (cols[0], rows[0], PANEL_PX / len(cols))  # for world -> panel coordinates: origin, scale
 
     def _to_panel(self, xy: np.ndarray) -> list[tuple[float, float]]:
@@ -5813,16 +6095,19 @@ def bench_cmd(
                                 "the cpu one and 10x as many training steps of the cpu profile (0: skip)"),
     paper_size: bool = typer.Option(False, "--paper", help="also time the paper-size network's update (fp32, "
                                     "and bf16 where native): minutes on a 2-core machine"),
+    sets: list[str] = SetOpt,
 ) -> None:
     """Benchmark the environment, the double-DQN update (its GFLOPS beside the machine's GEMM rate) and
     training steps, one run alone and as many side by side as reproduce would run (medians; each
-    training on its config's train_threads); --paper adds the paper network's update."""
-    sam, stcom = bench_env(load_config(None, "sam-vfm-sig"), steps), bench_env(load_config(None, "st-com"), steps)
+    training on its config's train_threads); --paper adds the paper network's update; --set changes the env's world
+    (e.g. --set shift=house)."""
+    world = parse_sets(sets)
+    sam, stcom = (bench_env(load_config(None, m, world), steps) for m in ("sam-vfm-sig", "st-com"))
     result: dict[str, Any] = {
         "env_sam_step_ms": round(sam["step_ms"], 3), "env_stcom_step_ms": round(stcom["step_ms"], 3),
         "env_reset_ms": round(sam["reset_ms"], 3), "scans_per_step": round(sam["scans_per_step"], 3),
         "scans_per_step_stcom": round(stcom["scans_per_step"], 3), "steps": sam["steps"],
-        "cpu_count": os.cpu_count(), "cores": available_cores(), **cpu_facts()}
+        "cpu_count": os.cpu_count(), "cores": available_cores(), **cpu_facts(), "env_sets": list(sets)}
     paper, cpu_cfg = load_config(None, "sam-vfm-sig"), load_config(CONFIG_DIR / "cpu.toml", "sam-vfm-sig")
     slots = max(available_cores() // cpu_cfg.train_threads, 1)
     result.update(train_threads=cpu_cfg.train_threads, train_slots=slots, eval_threads=EVAL_THREADS)

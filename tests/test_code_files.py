@@ -77,7 +77,7 @@ def test_a_penalty_named_on_the_command_line_is_hashed_into_config_and_source(tm
     out = tmp_path / "eval"
     assert vfm.main(["eval", "-m", "rand", "-c", str(SMOKE), "--set", f"penalty={spec}", "-s", "1", "-n", "1",
                      "--budget", "6", "-o", str(out)]) == 0
-    assert json.loads((out / "source.json").read_text())["penalty"] == {"spec": spec, "sha256": cfg.penalty_sha256}
+    assert json.loads((out / "source.json").read_text())["penalty"] == {"file": spec, "sha256": cfg.penalty_sha256}
     with pytest.raises(vfm.KitError, match="penalty_sha256 is the kit's record"):
         vfm.load_config(SMOKE, "rand", {"penalty": spec, "penalty_sha256": "0" * 64})
     with pytest.raises(vfm.KitError, match="choose from sigmoid, .*, or FILE.py:NAME"):

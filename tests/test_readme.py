@@ -64,7 +64,7 @@ def test_the_ablation_and_penalty_examples_run_as_written_at_smoke_scale(tmp_pat
         for label, line in (("sig-tanh", f'penalty_sha256 = "{digest}"'), ("sig-no-penalty", 'penalty = "none"')):
             assert line in (runs / label / "training" / f"{label}-t{k}" / "config.toml").read_text()
     source = json.loads((runs / "sig-tanh" / "gate" / "sig-tanh-seed1" / "source.json").read_text())
-    assert source["penalty"] == {"spec": "my_penalty.py:tanh_half", "sha256": digest}
+    assert source["penalty"] == {"file": "my_penalty.py:tanh_half", "sha256": digest}
     for label in ("sig-tanh", "sig-no-penalty"):
         compared = (runs / label / "compare.md").read_text()
         assert "On rooms 20-21 of seed 1, the rooms both played (2)" in compared

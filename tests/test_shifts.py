@@ -28,7 +28,8 @@ def test_each_shift_is_a_valid_config_that_draws_its_rooms(name):
     cfg = vfm.load_config(SMOKE, "rand", {"shift": name})
     for i in range(6):
         room = vfm.sample_room(cfg, 9, i)
-        assert cfg.obstacles_min <= len(room.obstacles) <= cfg.obstacles_max
+        if cfg.layout != vfm.HOUSE:  # (the house draws its own cubes, room by room: tests/test_worlds.py)
+            assert cfg.obstacles_min <= len(room.obstacles) <= cfg.obstacles_max
         assert (abs(room.obstacles) < cfg.room_size_m / 2).all() and (abs(room.robot_xy) < cfg.room_size_m / 2).all()
 
 
