@@ -10,7 +10,8 @@ The paper's system, in data-flow order (a reader who wants the algorithm stops a
                                 code from files (your agent, your penalty: run only when the command line asks)
   files and run layouts         atomic writes, whole-line appends, one process per run folder; the run
                                 layout (TrainingRun, EvalRun, Artifacts: every path of a run)
-  world                         seeded rooms; the PyBullet scene, contacts and sensor rays
+  world                         seeded rooms (and worlds of your own: plan files, the seeded house); the
+                                PyBullet scene, contacts and sensor rays
   sensing and maps              scans -> overhead map, configuration space, VFM; the planner (specified as
                                 scikit-image's MCP_Geometric); local state
   actions, rewards and metrics  spatial goals, idle commands, revisit penalties (and yours), GRER / CE / PE,
@@ -157,7 +158,8 @@ class Config:
     target_size_m: float = 0.044  # side of the target cube
     min_target_distance_m: float = 0.5  # target spawns at least this far from the robot (never seen at reset)
     layout: str = ""  # a world of another shape: "" the square room above; "house" the seeded house (shift house);
-    # path/to/plan.toml a plan of yours (README, "Worlds of your own"), which rules over room_size_m and the obstacles
+    # path/to/plan.toml a plan of yours (README, "Other worlds: shifted, and your own"), which rules over room_size_m
+    # and the obstacles
     layout_sha256: str = ""  # the plan file's SHA-256 (the kit writes it; config.toml holds both only when set)
     # --- sensing ---
     sensor_range_m: float = 0.25  # depth sensor range
@@ -733,7 +735,8 @@ class Artifacts:
 # =====================================================================================
 # In: the config's world fields and a (seed, room) pair. Out: a Room (obstacles, target, the robot's pose) drawn from
 # that pair alone, its PyBullet scene on the env's own client, the robot's drives with their contacts, and depth scans
-# (each ray's distance and what it hit). Skip on a first read: the fd plumbing that mutes PyBullet's C output.
+# (each ray's distance and what it hit). Skip on a first read: worlds of your own (fenced after sample_room) and the fd
+# plumbing that mutes PyBullet's C output.
 
 @contextlib.contextmanager
 def _fds_to(target: int, fds: tuple[int, ...]) -> Iterator[None]:
@@ -858,10 +861,11 @@ def sample_room(cfg: Config, seed: int, index: int) -> Room:
 
 
 # --- Worlds of your own (not the paper: layout = path/to/plan.toml, or the seeded house) ---
-# A plan file (README, "Worlds of your own"): interior_m = [width, depth] inside the outer walls, any [[box]] tables
-# (centre_m, half_m: axis-aligned, interior walls are thin ones), an optional [robot] (xy_m, yaw_deg) and [target]
-# (xy_m). What is not fixed is drawn per room seed in free space, and the target always lies within reach of the
-# robot: the free configuration space at the maps' resolution (8-connected, as the planner) joins them (reachable).
+# A plan file (README, "Other worlds: shifted, and your own"): interior_m = [width, depth] inside the outer walls,
+# any [[box]] tables (centre_m, half_m: axis-aligned; interior walls are thin ones), an optional [robot] (xy_m,
+# yaw_deg) and [target] (xy_m). What is not fixed is drawn per room seed in free space, and the target always lies
+# within reach of the robot: the free configuration space at the maps' resolution (8-connected, as the planner) joins
+# them (Reach).
 PLAN_KEYS = {"interior_m": "[width, depth]", "box": "[[box]] tables", "robot": "[robot]", "target": "[target]"}
 HOUSE, HOUSE_SIZE_M = "house", 6.0  # the seeded house (shift house): its outer walls' interior, metres
 HOUSE_ROOM_M, HOUSE_CORRIDOR_M = (1.5, 3.0), (0.8, 1.2)  # a room's sides, the corridor's width (wall centre lines)
@@ -971,7 +975,8 @@ def layout_room(cfg: Config, rng: np.random.Generator) -> Room:
         yaw, reach = float(rng.uniform(-math.pi, math.pi)) if yaw is None else yaw, Reach(plan.half_m, solid, xy)
         for _ in range(1 if plan.target is not None else 200):
             target = plan.target if plan.target is not None else _free_point(rng, plan.half_m, solid, th * 1.5 + 0.01)
-            far = plan.target is not None or np.hypot(*(target - xy)) >= cfg.min_target_distance_m
+            far = plan.robot is not None and plan.target is not None or (  # (both fixed: the plan's own choice)
+                np.hypot(*(target - xy)) >= cfg.min_target_distance_m)
             if far and reach(target, th):
                 return Room(obstacles=cubes, target=target, robot_xy=xy, robot_yaw=yaw, boxes=plan.boxes)
         if plan.robot is not None:

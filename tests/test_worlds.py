@@ -123,3 +123,27 @@ def test_every_doorway_of_a_house_is_at_least_0_3_m_wide():
                 ends = sorted((c - h, c + h) for c, h in zip(line[:, 1 - axis], line[:, 3 - axis]))
                 gaps = [b0 - a1 for (_, a1), (b0, _) in zip(ends[:-1], ends[1:]) if b0 - a1 > 1e-9]
                 assert all(g >= 0.3 for g in gaps), (i, axis, at, gaps)
+
+
+def test_bench_times_the_env_in_a_world_of_your_own(capsys):
+    assert vfm.main(["bench", "--json", "--steps", "10", "--timed-updates", "0", "--set", f"layout={HALL}"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["env_sets"] == [f"layout={HALL}"] and data["env_sam_step_ms"] > 0 and data["env_stcom_step_ms"] > 0
+
+
+def test_a_fixed_target_keeps_a_drawn_robot_min_target_distance_m_away(tmp_path):
+    path = plan(tmp_path, "interior_m = [1.0, 2.0]\n[target]\nxy_m = [0.0, 0.0]\n")
+    cfg = vfm.load_config(SMOKE, "rand", {"layout": str(path)})
+    for i in range(20):
+        room = vfm.sample_room(cfg, 1, i)
+        assert room.target.tolist() == [0.0, 0.0] and np.hypot(*room.robot_xy) >= cfg.min_target_distance_m
+
+
+def test_gym_make_takes_a_plan_through_its_overrides():
+    import gymnasium as gym
+    env = gym.make(vfm.ENV_ID, method="rand", config=str(SMOKE), overrides={"layout": str(HALL)})
+    obs, _ = env.reset(seed=1)
+    assert obs.shape[1:] == (128, 128) and env.unwrapped.maps.room_px == 256 * 640
+    mask = env.unwrapped.action_mask()
+    env.step(int(np.flatnonzero(mask)[0]))
+    env.close()
