@@ -41,9 +41,9 @@ def at_smoke_scale(command: str, folder: Path) -> list[str]:
     return out + {"train": ["--updates", "20"], "ablate": ABLATE_AT_SMOKE_SCALE}.get(args[2], [])
 
 
-# 2 runs of 20 updates, validated on rooms 0-19 and gated on 20-21 of seed 1 (the shipped gate's first rooms), 10 commands
+# 2 runs of 20 updates, validated on rooms 0-19 and gated on 20-21 of seed 1 (the shipped gate's first rooms), 4 commands
 ABLATE_AT_SMOKE_SCALE = ["--updates", "20", "--set", "train_seeds=2", "--set", "gate_episodes=2", "--set",
-                         "select_episodes=20", "--set", "command_budget=10"]
+                         "select_episodes=20", "--set", "command_budget=4"]
 
 
 def test_the_ablation_and_penalty_examples_run_as_written_at_smoke_scale(tmp_path):
@@ -57,8 +57,8 @@ def test_the_ablation_and_penalty_examples_run_as_written_at_smoke_scale(tmp_pat
     assert [len(b) for b in blocks] == [1, 2]
     with contextlib.chdir(tmp_path):  # (my_penalty.py is relative to where the user stands)
         (tmp_path / "my_penalty.py").write_text(penalty)
-        for command in blocks[0] + blocks[1]:
-            assert vfm.main(at_smoke_scale(command, tmp_path)[2:]) == 0, command
+        for command, more in [(blocks[0][0], ["--cores", "1"])] + [(c, []) for c in blocks[1]]:  # (the penalty's
+            assert vfm.main(at_smoke_scale(command, tmp_path)[2:] + more) == 0, command  # stages side by side)
     runs, digest = tmp_path / "runs", vfm.file_digest(tmp_path / "my_penalty.py")
     for k in (1000, 1001):  # each run's resolved config: the file's hash where the penalty is code
         for label, line in (("sig-tanh", f'penalty_sha256 = "{digest}"'), ("sig-no-penalty", 'penalty = "none"')):
