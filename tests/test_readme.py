@@ -57,8 +57,9 @@ def test_the_ablation_and_penalty_examples_run_as_written_at_smoke_scale(tmp_pat
     assert [len(b) for b in blocks] == [1, 2]
     with contextlib.chdir(tmp_path):  # (my_penalty.py is relative to where the user stands)
         (tmp_path / "my_penalty.py").write_text(penalty)
-        for command, more in [(blocks[0][0], ["--cores", "1"])] + [(c, []) for c in blocks[1]]:  # (the penalty's
-            assert vfm.main(at_smoke_scale(command, tmp_path)[2:] + more) == 0, command  # stages side by side)
+        here = ["--cores", "1", "-w", "1"]  # the first in this process; the penalty's stages side by side
+        for command, more in [(blocks[0][0], here)] + [(c, []) for c in blocks[1]]:
+            assert vfm.main(at_smoke_scale(command, tmp_path)[2:] + more) == 0, command
     runs, digest = tmp_path / "runs", vfm.file_digest(tmp_path / "my_penalty.py")
     for k in (1000, 1001):  # each run's resolved config: the file's hash where the penalty is code
         for label, line in (("sig-tanh", f'penalty_sha256 = "{digest}"'), ("sig-no-penalty", 'penalty = "none"')):
