@@ -338,15 +338,12 @@ def load_config(path: Path | None, method: str, overrides: dict[str, Any] | None
     data = {} if path is None else _profile_data(path, method if run_config else None)
     values = {key: value for key, value in data.items() if not isinstance(value, dict)} | data.get(method, {})
     explicit = {k: _field_value(k, v, "override") for k, v in (overrides or {}).items() if v is not None}
-    if digest := next((k for k in ("penalty_sha256", "layout_sha256") if k in explicit), None):
+    if digest := next((f"{k}_sha256" for k in FILE_FIELDS if f"{k}_sha256" in explicit), None):
         raise KitError(f"override: {digest} is the kit's record of a file, not a setting")
     base = dataclasses.replace(cfg, **values)
     shifted = shift_values(str(explicit.get("shift", base.shift)), base)
     cfg = validate_config(dataclasses.replace(base, **{**shifted, **explicit}))
-    recorded = {k: values.get(f"{k}_sha256") if values.get(k) == getattr(cfg, k) else None
-                for k in ("penalty", "layout")}  # (a digest the file recorded, for the file it still names)
-    return with_plan(with_code(cfg, "penalty" in explicit, allow_code, path, recorded["penalty"]), path,
-                     recorded["layout"])
+    return with_files(cfg, values, "penalty" in explicit or allow_code, path)
 
 
 BASE_KEY = "base"  # a profile's line naming the profile it changes (a path relative to the file)
@@ -522,37 +519,43 @@ def check_digest(file: Path, recorded: str | None, now: str, where: Path) -> Non
                        "now); restore it, or start a new run in another folder")
 
 
-def with_code(cfg: Config, named: bool, allow: bool, where: Path | None, recorded: str | None) -> Config:
-    """cfg with its penalty file's SHA-256, when its penalty is code: refused unless the command line named it or
-    `allow`, and checked against the digest `where` recorded (a run's config.toml)."""
-    if not is_code_spec(cfg.penalty):
-        return dataclasses.replace(cfg, penalty_sha256="")
-    if not (named or allow):
-        raise KitError(f"{where}: penalty = {cfg.penalty!r} names code ({code_file(cfg.penalty, 'penalty')[0]}); "
-                       f"code named in a config file or a run folder runs only with {ALLOW_CODE_FLAG} (or name it "
-                       f"yourself: --set penalty=...)")
-    now = code_digest(cfg.penalty, "penalty")
-    check_digest(code_file(cfg.penalty, "penalty")[0], recorded, now, where)
-    penalty_function(cfg.penalty)  # (imported now: a missing function is said before anything is written)
-    return dataclasses.replace(cfg, penalty_sha256=now)
+FILE_FIELDS = ("penalty", "layout")  # fields that may name a file (your code, your plan), hashed into KEY_sha256
 
 
-def with_plan(cfg: Config, where: Path | None, recorded: str | None) -> Config:
-    """cfg with its plan file's SHA-256 where its layout names one: the plan checked now (one line if bad), its digest
-    against the one `where` recorded (plans are data: no flag needed)."""
-    if not cfg.layout.endswith(".toml"):
-        return dataclasses.replace(cfg, layout_sha256="")
-    floor_plan(cfg.layout)
-    layout_room(cfg, np.random.default_rng(0))  # (a plan whose robot reaches no target space is said now, too)
-    now = file_digest(Path(cfg.layout))
-    check_digest(Path(cfg.layout).resolve(), recorded, now, where)
-    return dataclasses.replace(cfg, layout_sha256=now)
+def field_file(cfg: Config, key: str) -> Path | None:
+    """The file a FILE_FIELDS field names (a penalty FILE.py:NAME or module:NAME, a plan.toml), or None: a built-in."""
+    value = getattr(cfg, key)
+    if key == "penalty":
+        return code_file(value, "penalty")[0] if is_code_spec(value) else None
+    return Path(value).resolve() if value.endswith(".toml") else None
+
+
+def with_files(cfg: Config, values: dict[str, Any], run_code: bool, where: Path | None) -> Config:
+    """cfg with the SHA-256 of each file its fields name, checked against the one `values` (a run's config.toml)
+    recorded for it; code refused unless run_code (named on the command line, or ALLOW_CODE_FLAG); each file used
+    once now, so a bad one is one line before anything is written."""
+    for key in FILE_FIELDS:
+        if (file := field_file(cfg, key)) is None:
+            cfg = dataclasses.replace(cfg, **{f"{key}_sha256": ""})
+            continue
+        if key == "penalty" and not run_code:
+            raise KitError(f"{where}: penalty = {cfg.penalty!r} names code ({file}); code named in a config file or a "
+                           f"run folder runs only with {ALLOW_CODE_FLAG} (or name it yourself: --set penalty=...)")
+        if not file.is_file():
+            raise KitError(f"{key} {getattr(cfg, key)}: no such file")
+        now = file_digest(file)
+        check_digest(file, values.get(f"{key}_sha256") if values.get(key) == getattr(cfg, key) else None, now, where)
+        if key == "penalty":
+            penalty_function(cfg.penalty)  # (imported now: a missing function is said before anything is written)
+        else:
+            layout_room(cfg, np.random.default_rng(0))  # (a plan whose robot reaches no target space, said now)
+        cfg = dataclasses.replace(cfg, **{f"{key}_sha256": now})
+    return cfg
 
 
 def recorded_files(cfg: Config) -> list[tuple[str, Path]]:
-    """The config's fields that name a file whose SHA-256 it records (penalty, layout), with the file."""
-    return ([("penalty", code_file(cfg.penalty, "penalty")[0])] if cfg.penalty_sha256 else []) + (
-        [("layout", Path(cfg.layout).resolve())] if cfg.layout_sha256 else [])
+    """The fields whose file's SHA-256 the config records, with the file."""
+    return [(k, field_file(cfg, k)) for k in FILE_FIELDS if getattr(cfg, f"{k}_sha256")]
 
 
 # =====================================================================================
