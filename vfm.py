@@ -116,7 +116,8 @@ SHIFTS: dict[str, dict[str, Any]] = {
     "room-6m": {"room_size_m": 6.0, "obstacles_min": 1, "obstacles_max": 80},
     "dense": {"obstacles_min": 21, "obstacles_max": 40},  # the 3 m room, spacing rule unchanged
     "short-sensor": {"sensor_range_m": 0.15},
-    "house": {"layout": "house", "room_size_m": 6.0},  # 3-6 rooms behind doorways (house_room), the 6 m budget
+    "house": {"layout": "house", "room_size_m": 6.0, "idle_spot_memory": True},  # 3-6 rooms behind doorways
+    # (house_room), the 6 m budget
 }
 NO_SHIFT = "none"
 CHOICES = {"method": METHODS, "penalty": PENALTIES.keys(), "action": ACTIONS, "policy": POLICIES,
@@ -124,8 +125,8 @@ CHOICES = {"method": METHODS, "penalty": PENALTIES.keys(), "action": ACTIONS, "p
            "select_criterion": ("grer-clean", "grer-no-failures", "last"), "discount_by": ("command", "distance"),
            "shift": (NO_SHIFT, *SHIFTS)}  # str fields
 CODE_FIELDS = ("penalty",)  # str fields that may name code of yours instead of a choice ("Code from files")
-WRITTEN_WHEN_SET = ("penalty_sha256", "layout", "layout_sha256")  # config.toml holds these only when set (older files
-# stay as they were)
+WRITTEN_WHEN_SET = ("penalty_sha256", "layout", "layout_sha256", "idle_spot_memory")  # config.toml holds these
+# only when set (older files stay as they were)
 TEST_SEED = 9  # the paper's evaluation rooms: the test set, never used to choose anything
 LABEL_CHARS = re.compile(r"[a-z0-9._-]{1,40}")  # a label names files and table rows
 
@@ -179,6 +180,8 @@ class Config:
     # corner) also gets collision_penalty, as the stuck metric counts it (the paper: only no movement does)
     mask_idle: bool = True  # no action the plan says is idle (ends < 1 cm away, can reveal < 10 new px): README
     # Deviations 23 (the paper masks nothing of the kind); false: the paper's valid actions only
+    idle_spot_memory: bool = False  # with mask_idle (no effect without): a never-seen pixel a scan from this very
+    # spot had in reach and did not mark is not counted again there (Deviations 23; on in the house: its thin walls)
     command_budget: int = 500  # commands before an evaluation episode is truncated and counted as failed
     shift: str = "none"  # a shifted world (SHIFTS) laid over the rest of the config; "none": the profile's own
     train_command_budget: int = 500  # commands before a training episode is cut (bootstrapped, not terminal)
@@ -1861,9 +1864,11 @@ class Unseen:
     half: np.ndarray
 
 
-def unseen_near(maps: "Maps", xy: np.ndarray, yaw: float, cfg: Config, moved: bool = False) -> Unseen:
+def unseen_near(maps: "Maps", xy: np.ndarray, yaw: float, cfg: Config, moved: bool = False,
+                scanned: tuple[float, ...] = ()) -> Unseen:
     """The Unseen pixels a command that stays within STUCK_MOVE_M of this pose could mark: turning on
-    the spot here (moved=False), or from anywhere within STUCK_MOVE_M (moved=True, a looser bound)."""
+    the spot here (moved=False), or from anywhere within STUCK_MOVE_M (moved=True, a looser bound); less those a
+    scan from this spot at a heading in `scanned` had within reach (IdleMask.spots)."""
     (vis_half, vis_r), (hit_half, hit_r) = sensor_sectors(cfg)
     slack = STUCK_MOVE_M if moved else 0.0
     vis, hit = view_table(vis_half, vis_r, slack), view_table(hit_half, hit_r, HIT_SLACK_M + slack)
@@ -1881,10 +1886,13 @@ def unseen_near(maps: "Maps", xy: np.ndarray, yaw: float, cfg: Config, moved: bo
     half = np.where(k < len(vis), vis[np.minimum(k, len(vis) - 1)], -1.0)
     half = np.where(by_hit & (k < len(hit)), np.maximum(half, hit[np.minimum(k, len(hit) - 1)]), half)
     keep = (half >= 0) | (rho <= reach_m)
+    bearing = np.arctan2(d[:, 1], d[:, 0])
+    for h in scanned:
+        keep &= np.abs(wrap_angle(bearing - h)) > half
     orow, ocol = np.nonzero(solid)
     if orow.size and keep.any():
         keep[keep] = ~hidden_everywhere(d[keep] + xy, maps.to_world(orow + r0, ocol + c0), xy, yaw)
-    return Unseen(wrap_angle(np.arctan2(d[keep, 1], d[keep, 0]) - yaw), rho[keep], by_hit[keep], half[keep])
+    return Unseen(wrap_angle(bearing[keep] - yaw), rho[keep], by_hit[keep], half[keep])
 
 
 def reveal_bounds(u: Unseen, deltas: np.ndarray, travels: np.ndarray, cfg: Config) -> np.ndarray:
@@ -1915,15 +1923,24 @@ def reveal_bounds(u: Unseen, deltas: np.ndarray, travels: np.ndarray, cfg: Confi
 class IdleMask:
     """The idle commands of one episode (Deviations 23) off the valid ones: those the plan says are idle
     (idle_pixels; a heading with no free drive, for steering), and those that were idle before from the very pose with
-    the same plan (the world is fixed). If every valid action is idle, all are kept, and counted (fallbacks)."""
+    the same plan (the world is fixed). If every valid action is idle, all are kept, and counted (fallbacks).
+    With spot_memory (idle_spot_memory), the headings idle turns on the spot scanned from each spot (`spots`)."""
 
-    def __init__(self) -> None:
+    def __init__(self, spot_memory: bool = False) -> None:
         self.seen: dict[tuple[float, float, float], dict[int, bytes]] = {}  # pose -> idle command -> its plan
+        self.spots: dict[tuple[float, ...], set[float]] | None = {} if spot_memory else None  # spot -> headings
         self.fallbacks = 0
 
-    def remember(self, pose: tuple[float, float, float], action: int, plan: tuple[list[np.ndarray], Any]) -> None:
-        """A command that turned out idle from this pose with this plan."""
+    def remember(self, pose: tuple[float, float, float], action: int, plan: tuple[list[np.ndarray], Any],
+                 end: tuple[float, float, float]) -> None:
+        """A command that turned out idle from this pose with this plan, and ended at `end`."""
         self.seen.setdefault(pose, {})[action] = plan_signature(*plan)
+        if self.spots is not None and end[:2] == pose[:2]:  # a turn on the spot: a scan at each end
+            self.spots.setdefault(pose[:2], set()).update((pose[2], end[2]))
+
+    def scanned(self, xy: np.ndarray) -> tuple[float, ...]:
+        """The headings (radians) idle turns scanned from this very spot."""
+        return tuple(sorted(self.spots.get(pose_key(xy, 0.0)[:2], ()))) if self.spots else ()
 
     def seen_idle(self, maps: "Maps", xy: np.ndarray, yaw: float, allowed: np.ndarray, cfg: Config) -> np.ndarray:
         """Allowed commands that were idle before from this very pose with the same plan as now."""
@@ -1937,7 +1954,7 @@ class IdleMask:
         """The paper's valid actions less the idle ones: spatial pixels (flat), or steering headings whose drive is
         free; all kept where all are idle (counted in fallbacks; an empty steering mask lets the env try any one)."""
         if cfg.action != "steering":
-            idle = idle_pixels(maps, xy, yaw, valid, cfg)
+            idle = idle_pixels(maps, xy, yaw, valid, cfg, self.scanned(xy))
             idle |= self.seen_idle(maps, xy, yaw, valid & ~idle, cfg)
             if idle.any() and not (valid & ~idle).any():
                 self.fallbacks += 1
@@ -1951,16 +1968,19 @@ class IdleMask:
         n = cfg.steering_directions
         turns = np.array([wrap_angle(2 * math.pi * a / n) for a in range(n)])
         keep = steering_free(maps, xy, yaw, n, STUCK_MOVE_M + STEER_CHECK_M)
-        keep |= reveal_bounds(unseen_near(maps, xy, yaw, cfg), turns, np.zeros(n), cfg) >= IDLE_NEW_PX
+        unseen = unseen_near(maps, xy, yaw, cfg, scanned=self.scanned(xy))
+        keep |= reveal_bounds(unseen, turns, np.zeros(n), cfg) >= IDLE_NEW_PX
         keep &= ~self.seen_idle(maps, xy, yaw, keep, cfg)
         if not keep.any():
             self.fallbacks += 1
         return keep
 
 
-def idle_pixels(maps: "Maps", xy: np.ndarray, yaw: float, valid: np.ndarray, cfg: Config) -> np.ndarray:
+def idle_pixels(maps: "Maps", xy: np.ndarray, yaw: float, valid: np.ndarray, cfg: Config,
+                scanned: tuple[float, ...] = ()) -> np.ndarray:
     """Valid spatial actions (flat) the plan says are idle: they travel under STUCK_MOVE_M and no
-    heading they pass can bring IDLE_NEW_PX never-seen room pixels into the sensor's reach."""
+    heading they pass can bring IDLE_NEW_PX never-seen room pixels into the sensor's reach (less those
+    scanned from here: unseen_near)."""
     idle = np.zeros_like(valid)
     cand = np.flatnonzero(valid & LOCAL_NEAR.reshape(-1))
     if cand.size == 0:
@@ -1982,7 +2002,8 @@ def idle_pixels(maps: "Maps", xy: np.ndarray, yaw: float, valid: np.ndarray, cfg
     quiet, single = still.copy(), still.copy()
     single[list(legs)] = False
     if single.any():
-        quiet[single] = reveal_bounds(unseen_near(maps, xy, yaw, cfg), turn[single], travel[single], cfg) < IDLE_NEW_PX
+        unseen = unseen_near(maps, xy, yaw, cfg, scanned=scanned)
+        quiet[single] = reveal_bounds(unseen, turn[single], travel[single], cfg) < IDLE_NEW_PX
     if still[list(legs)].any():  # pixels within `half` of some heading their turns pass (ends included) come into view
         u = unseen_near(maps, xy, yaw, cfg, moved=True)
         for k, leg in legs.items():
@@ -2119,7 +2140,7 @@ class VfmEnv(gym.Env):
         self.commands, self.distance_m, self.found, self.done = 0, 0.0, False, False
         self.stuck_now = self.stuck_streak = 0  # consecutive commands so far that went nowhere, the longest such run
         self.barren_now = self.barren_streak = 0  # consecutive barren commands (BARREN_NEW_PX), the longest run
-        self.idle = IdleMask()
+        self.idle = IdleMask(self.cfg.idle_spot_memory)
         self._mask: np.ndarray | None = None  # action_mask() of the current state
         self.state: LocalState | None = None
         self.trail: list[np.ndarray] = []
@@ -2164,7 +2185,7 @@ class VfmEnv(gym.Env):
         # the revisit penalties, Deviations 22), but only the paper's reward is the default.
         idle = went_nowhere and new_px < IDLE_NEW_PX
         if idle:  # the same plan from the same pose is idle again (the world is fixed; fewer pixels are new)
-            self.idle.remember(pose, int(action), plan)
+            self.idle.remember(pose, int(action), plan, pose_key(self.world.xy, self.world.yaw))
         reward = step_reward(self.cfg, motion, new_px, reseen, self.maps.room_px, idle)
         self.refresh()
         terminated, truncated = self.found, not self.found and self.commands >= self.cfg.command_budget

@@ -242,3 +242,45 @@ def test_the_reveal_bound_counts_what_a_turn_on_the_spot_sees(empty_cfg):
         twin.close()
         assert info["new_px"] <= bound
     env.close()
+
+
+CORNER_PLAN = """interior_m = [1.0, 1.0]
+[[box]]  # a thin interior wall 0.11 m in front of the robot, which stands 0.11 m from the outer wall
+centre_m = [0.0, -0.2]
+half_m = [0.5, 0.03]
+[robot]
+xy_m = [0.39, -0.06]
+yaw_deg = -90.0
+[target]
+xy_m = [-0.3, 0.3]
+"""
+
+
+def turns_in_a_corner(tmp_path, spot_memory: bool) -> list[bool]:
+    """Twelve allowed turns on the spot (goal pixels 3-6 cm away, 10-35 degrees off), alternating sides, facing a
+    thin wall in a corner: whether each was idle."""
+    (tmp_path / "corner.toml").write_text(CORNER_PLAN)
+    over = {"layout": str(tmp_path / "corner.toml"), "idle_spot_memory": spot_memory}
+    env = vfm.VfmEnv(vfm.load_config(vfm.CONFIG_DIR / "cpu.toml", "sam-vfm-sig", over))
+    env.reset(seed=1, options={"episode": 0})
+    turn, near = np.degrees(np.abs(vfm.LOCAL_TURN_RAD.reshape(-1))), vfm.LOCAL_GOAL_M.reshape(-1)
+    turns = np.flatnonzero((near > 0.03) & (near < 0.06) & (turn > 10) & (turn < 35))
+    idle = []
+    for k in range(12):
+        allowed = turns[env.action_mask()[turns]]
+        _, _, _, _, info = env.step(int(allowed[k % len(allowed)] if k % 2 else allowed[-1 - k % len(allowed)]))
+        assert info["moved_m"] < vfm.STUCK_MOVE_M
+        idle.append(info["idle"])
+    env.close()
+    return idle
+
+
+def test_behind_a_thin_wall_a_spot_remembers_what_its_scans_had_in_reach(tmp_path):
+    """The house's defect: the unseen pixels just behind a known thin wall's face lie within a hit's reach, so the
+    bound keeps letting turns through that see nothing; with idle_spot_memory, after one idle turn on a spot what
+    its scans had in reach there is not counted again, and every turn the mask then allows sees something new."""
+    assert sum(turns_in_a_corner(tmp_path, False)) >= 3
+    assert turns_in_a_corner(tmp_path, True) == [False, True] + [False] * 10
+    house = vfm.load_config(vfm.CONFIG_DIR / "cpu.toml", "sam-vfm-sig", {"shift": "house"})
+    assert house.idle_spot_memory and "idle_spot_memory = true" in vfm.config_to_toml(house)
+    assert "idle_spot_memory" not in vfm.config_to_toml(vfm.load_config(vfm.CONFIG_DIR / "cpu.toml", "sam-vfm-sig"))
