@@ -723,6 +723,11 @@ class Artifacts:
         found = [(int(m.group(1)), p) for p in self.models.glob(f"{method}-t*.pt") if (m := name.fullmatch(p.name))]
         return [p for _, p in sorted(found)]
 
+    @staticmethod
+    def seed_of(model: Path) -> int:
+        """The training seed a model's name says (MODELS/METHOD-tK.pt)."""
+        return int(model.stem.rsplit("-t", 1)[1])
+
     def training(self, model: Path) -> TrainingRun:
         """The training records of a shipped model (TrainingRun.SHIPPED): OUT/training/METHOD-tK."""
         return TrainingRun(self.root / "training" / model.stem)
@@ -4752,6 +4757,8 @@ class Stage:
     needs: tuple[str, ...] = ()  # stages whose outputs this one reads
     cpus: int = 1  # cores it uses (a training: torch threads; an evaluation: its worker processes)
     gpus: float = 0.0  # GPUs it uses (a training on cuda)
+    seeds: tuple[int, ...] = ()  # a learned method's gate or evaluation: the training seeds of the models it plays
+    of: tuple[int, ...] = ()  # ... and all of the method's (the ledger's entry is done once every one is merged in)
 
 
 @dataclass(frozen=True)
@@ -4839,17 +4846,92 @@ def barren_alarm(verdict: dict[str, Any], seed: int) -> str:
             f"{seed} (longest {barren['longest']}): a loop that moves, reported, not a stop")
 
 
+def play_parts(a: PlayArgs, first: int = 0, judge: Callable[[PolicyFactory, EvalRun], Any] | None = None) -> None:
+    """Play a stage's models on its rooms into its folder: RAND's or FRONTIER's at once; a learned method's one model
+    at a time, each into a part folder of its own (judged there by `judge`, the gate) merged into the method's
+    (merge_part): the files one run of all of them writes, whichever of a point's models a run plays."""
+    cfg, into = a.cfg(), EvalRun(Path(a.run_dir))
+    if not a.checkpoints:
+        _evaluate_with_progress(model_factories(cfg, []), a.seed, a.episodes, into.root, a.workers, first)
+        return
+    for f in model_factories(cfg, a.paths()):
+        part = EvalRun(into.root / PARTS_DIR / f"t{f.cfg.train_seed}")
+        if not part.root.exists() and merged_already(into, f, a.episodes):  # (a part left behind: merged again)
+            continue
+        _evaluate_with_progress([f], a.seed, a.episodes, part.root, a.workers, first)
+        if judge is not None:
+            judge(f, part)
+        merge_part(part, into)
+
+
+def merged_already(into: EvalRun, f: PolicyFactory, episodes: int) -> bool:
+    """Whether a method's folder holds all `episodes` records of this model (merge_part): a rerun skips it. One that
+    holds another model of its training seed is refused."""
+    held = json.loads(into.source.read_text())["models"] if into.source.exists() else []
+    was = next((m for m in held if m["train_seed"] == f.cfg.train_seed), None)
+    if was is None:
+        return False
+    if was["sha256"] != model_source(f)["sha256"]:
+        raise KitError(f"{into.root} holds episodes of another model of training seed {f.cfg.train_seed} "
+                       f"({into.source}); use another --out")
+    return sum(r["train_seed"] == f.cfg.train_seed for r in parse_records(into.records)) == episodes
+
+
+PARTS_DIR = "parts"  # a method's folder holds its models' part folders while they are played (merge_part)
+
+
+def merge_part(part: EvalRun, into: EvalRun) -> None:
+    """One model's evaluation (a folder of it alone) into its method's folder as one run of all its models writes
+    it: records, models and gate verdicts in training-seed order, the first model's config, the summary of all (a
+    folder of another config is refused); then the part goes (a rerun merges again: the same files)."""
+    with hold_run_dir(into.root):
+        _merge_part(part, into)
+    shutil.rmtree(part.root)
+    with contextlib.suppress(OSError):
+        part.root.parent.rmdir()  # (once the last part is in)
+
+
+def _merge_part(part: EvalRun, into: EvalRun) -> None:
+    mine, new = json.loads(part.source.read_text()), parse_records(part.records)
+    seed = mine["models"][0]["train_seed"]
+    held = parse_records(into.records) if into.records.exists() else []
+    if into.config.exists() and _without_seed(into.config.read_text()) != _without_seed(part.config.read_text()):
+        raise KitError(f"{into.root} holds a run with a different config ({into.config}); use another --out")
+    records = _merged(held, seed, new)
+    atomic_write_text(into.records, "".join(json.dumps(r) + "\n" for r in records))
+    was = json.loads(into.source.read_text())["models"] if into.source.exists() else []
+    atomic_write_text(into.source, json.dumps({**mine, "models": _merged(was, seed, mine["models"])}, indent=2) + "\n")
+    if part.gate.exists():
+        was = json.loads(into.gate.read_text()) if into.gate.exists() else []
+        atomic_write_text(into.gate, json.dumps(_merged(was, seed, json.loads(part.gate.read_text())), indent=1) + "\n")
+    if seed <= min((r["train_seed"] for r in held), default=seed):
+        atomic_write_text(into.config, part.config.read_text())
+    atomic_write_text(into.summary, json.dumps(summarize(records), indent=2) + "\n")
+
+
+def _merged(held: list[dict[str, Any]], seed: int, mine: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Entries of a method's models (records, sources, verdicts: each names its train_seed): those of the other
+    models and `mine`, in training-seed order (a model's own keep theirs: rooms in order)."""
+    return sorted([v for v in held if v["train_seed"] != seed] + mine, key=lambda v: v["train_seed"])
+
+
+def _without_seed(config_text: str) -> str:
+    """A resolved config but its train_seed line: what a method's models share."""
+    return re.sub(r"(?m)^train_seed = .*$", "", config_text)
+
+
 def _run_gate(a: PlayArgs) -> None:
     """The final gate (an alarm, not a filter): every model that would ship plays gate_episodes rooms of
     select_seed that selection never played (from room select_episodes on); one with a stuck run or a
     plateau stops reproduce, to be fixed on seed 1 and the run restarted; failures of a loop-free model
     are said in one line and kept in gate.json."""
-    cfg = a.cfg()
-    _evaluate_with_progress(model_factories(cfg, a.paths()), a.seed, a.episodes, Path(a.run_dir), a.workers,
-                            first=cfg.select_episodes)
-    run_dir = EvalRun(Path(a.run_dir))
-    verdicts = gate_verdicts(cfg, a.paths(), parse_records(run_dir.records))
-    atomic_write_text(run_dir.gate, json.dumps(verdicts, indent=1) + "\n")
+    cfg, run_dir = a.cfg(), EvalRun(Path(a.run_dir))
+
+    def judge(f: PolicyFactory, part: EvalRun) -> None:
+        verdict = gate_verdicts(cfg, [f.checkpoint], parse_records(part.records))
+        atomic_write_text(part.gate, json.dumps(verdict, indent=1) + "\n")
+    play_parts(a, cfg.select_episodes, judge)
+    verdicts = [v for v in json.loads(run_dir.gate.read_text()) if Path(v["model"]) in a.paths()]
     for v in (v for v in verdicts if v["loop_free"] and not v["passed"]):
         err.print(f"gate: {Path(v['model']).name} failed {v['failures']} of {v['rooms']} rooms of seed {a.seed} "
                   f"with no stuck run of {GATE_MAX_STREAK} (longest {longest(v['stuck'])}) and no plateau: "
@@ -4884,8 +4966,7 @@ class StageKind:
 
 
 STAGE_KINDS: dict[str, StageKind] = {
-    "train": StageKind(_run_train, TrainArgs, "train"), "eval": StageKind(lambda a: _evaluate_with_progress(
-        model_factories(a.cfg(), a.paths()), a.seed, a.episodes, Path(a.run_dir), a.workers), PlayArgs, "eval"),
+    "train": StageKind(_run_train, TrainArgs, "train"), "eval": StageKind(play_parts, PlayArgs, "eval"),
     "gate": StageKind(_run_gate, PlayArgs, "eval"),
     "tables": StageKind(lambda a: write_tables([Path(p) for p in a.runs], Path(a.out)), GatherArgs, "outputs", True),
     "gif": StageKind(_run_gif, PlayArgs, "outputs"),
@@ -4951,8 +5032,14 @@ def eval_stages(cfgs: dict[str, Config], files: Artifacts, seed: int, episodes: 
         args = _play_args(cfg, checkpoints, seed=seed, episodes=episodes, workers=workers,
                           run_dir=str(files.evaluation(cfg.label, seed).root))
         needs = tuple(train_stage_name(p) for p in checkpoints) if chosen else ()  # reproduce trains them
-        stages.append(Stage(eval_stage_name(cfg.label), "eval", args, needs, cpus=workers))
+        stages.append(Stage(eval_stage_name(cfg.label), "eval", args, needs, cpus=workers,
+                            **model_seeds(cfg, checkpoints)))
     return stages
+
+
+def model_seeds(cfg: Config, models: list[Path]) -> dict[str, tuple[int, ...]]:
+    """A learned method's gate or evaluation stage's seeds (those of its models) and of (all its training seeds)."""
+    return {"seeds": tuple(map(Artifacts.seed_of, models)), "of": tuple(training_seeds(cfg))} if models else {}
 
 
 def gate_stages(cfgs: dict[str, Config], files: PipelineFiles, workers: int,
@@ -4963,7 +5050,8 @@ def gate_stages(cfgs: dict[str, Config], files: PipelineFiles, workers: int,
     return [Stage(f"gate {cfg.label}", "gate", _play_args(
         cfg, models, seed=cfg.select_seed, episodes=cfg.gate_episodes, workers=workers, alarm_only=alarm_only,
         run_dir=str(files.gate(cfg.label, cfg.select_seed).root)), tuple(train_stage_name(p) for p in models),
-        cpus=workers) for m, models in chosen.items() for cfg in [cfgs[m]] if cfg.gate_episodes]
+        cpus=workers, **model_seeds(cfg, models))
+        for m, models in chosen.items() for cfg in [cfgs[m]] if cfg.gate_episodes]
 
 
 def tables_stage(evals: list[Stage], files: Artifacts) -> Stage:
@@ -5007,6 +5095,30 @@ def reproduce_stages(cfgs: dict[str, Config], files: PipelineFiles, seed: int, e
         stages.append(Stage("curves", "curves", GatherArgs(runs=[s.args.logs for s in trains], out=str(files.curves)),
                             tuple(s.name for s in trains)))
     return stages
+
+
+def point_part(stages: list[Stage], only: set[int]) -> list[Stage]:
+    """reproduce's stages (reproduce_stages) for the models of some of the learned methods' training seeds: their
+    trainings, gates and evaluations of them alone (merged into the methods' folders: play_parts), the baselines,
+    the tables, a method's GIF where its first model is among them, and the curves of every training shipped so
+    far; each such run leaves the point's files as one run of all of it writes them."""
+    part, model_of = [], {s.name: Path(s.args.model) for s in stages if s.kind == "train"}
+    for s in stages:
+        if s.kind == "train" and Artifacts.seed_of(model_of[s.name]) not in only:
+            continue
+        if s.kind in ("gate", "eval", "gif") and s.args.checkpoints:
+            mine = [p for p in s.args.paths() if Artifacts.seed_of(p) in only]
+            if not mine or (s.kind == "gif" and mine[0] != s.args.paths()[0]):
+                continue
+            s = dataclasses.replace(s, args=dataclasses.replace(s.args, checkpoints=[str(p) for p in mine]),
+                                    needs=tuple(n for n in s.needs if n not in model_of or model_of[n] in mine),
+                                    seeds=tuple(map(Artifacts.seed_of, mine)) if s.seeds else ())
+        if s.kind == "curves":
+            runs = [r for r in s.args.runs if Path(r, "train.jsonl").exists() or Artifacts.seed_of(Path(r)) in only]
+            s = dataclasses.replace(s, args=dataclasses.replace(s.args, runs=runs),
+                                    needs=tuple(n for n in s.needs if Artifacts.seed_of(model_of[n]) in only))
+        part.append(s)
+    return part
 
 
 @app.command("paper-tables")
@@ -5068,17 +5180,21 @@ class Reproduction:
     """The reproduce pipeline's ledger: which stages are done and how long each took, in
     OUT/report.json, so a rerun skips finished stages and resumes an interrupted one."""
 
-    def __init__(self, files: PipelineFiles, config: Path, stages: list[Stage], cores: int | None = None):
+    def __init__(self, files: PipelineFiles, config: Path, stages: list[Stage], cores: int | None = None,
+                 order: list[str] | None = None):
         self.path = files.ledger
         make_dir(files.root)
         self.report: dict[str, Any] = read_ledger(files.root) or {"stages": {}}
         self.report["profile"] = str(config)
         earlier = self.report["stages"]  # the ledger lists the stages in the local run's order, however they run
-        self.report["stages"] = {s.name: earlier.get(s.name, {"done": False, "seconds": 0.0}) for s in stages}
+        names = [*(order or []), *(s.name for s in stages)]  # (order: the whole point's, of which this run is part)
+        self.report["stages"] = {n: earlier.get(n, {"done": False, "seconds": 0.0}) for n in names if n in earlier
+                                 or n in {s.name for s in stages}}
         self.report["stages"].update((n, e) for n, e in earlier.items() if n not in self.report["stages"])
+        self.seeds = {s.name: (s.seeds, s.of) for s in stages if s.seeds}  # a method's models: those this run plays
         self.gathers = {s.name: list(s.needs) for s in stages if STAGE_KINDS[s.kind].gathers}
         for name, needs in self.gathers.items():  # a stage that gathers others' outputs is redone when they change
-            if self.report["stages"][name].get("needs") != needs:
+            if self.report["stages"][name].get("needs") != needs or not all(self.done(n) for n in needs):
                 self.report["stages"][name]["done"] = False
         self.phase_of = {s.name: STAGE_KINDS[s.kind].phase for s in stages}
         self.wall_before = dict(self.report.get("wall_seconds", {}))  # earlier invocations' wall-clock
@@ -5089,14 +5205,22 @@ class Reproduction:
                         "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}
 
     def done(self, name: str) -> bool:
-        """Whether a stage has finished (in this run or an earlier one)."""
-        return bool(self.report["stages"][name]["done"])
+        """Whether a stage has finished (in this run or an earlier one); a method's gate or evaluation: for the models
+        this run plays (its entry lists the training seeds merged so far; it is done once all are)."""
+        entry = self.report["stages"][name]
+        if name in self.seeds and "seeds" in entry:
+            return set(self.seeds[name][0]) <= set(entry["seeds"])
+        return bool(entry["done"])
 
     def record(self, name: str, seconds: float, done: bool = True) -> None:
         """Add a stage's seconds (summed across resumes) and whether it finished, and its span of
         wall-clock time (it ended now); saved at once."""
         entry = self.report["stages"][name]
         entry["done"] = done
+        if done and name in self.seeds:
+            seeds, of = self.seeds[name]
+            entry["seeds"] = sorted({*entry.get("seeds", ()), *seeds})
+            entry["done"] = set(of) <= set(entry["seeds"])
         if done and name in self.gathers:
             entry["needs"] = self.gathers[name]  # what it gathered, so a run with more redoes it
         entry["seconds"] = round(entry["seconds"] + seconds, 2)
@@ -5449,6 +5573,9 @@ def reproduce_cmd(
     methods_opt: str = typer.Option(",".join(METHODS), "--methods",
                                     help="the methods to train and evaluate, comma-separated (a scale point: "
                                          "sam-vfm-sig,sam-vfm,sam), with those OUT's ledger already holds"),
+    only: list[int] = typer.Option([], "--train-seed", help="only the models of this training seed (repeat): their "
+                                   "trainings, gates and evaluations, merged into OUT's folders as one run of all "
+                                   "writes them (a point run a few models a session)"),
     allow_code: bool = AllowCodeOpt,
 ) -> None:
     """From nothing to the paper's tables: train the four learned methods (train_seeds runs each),
@@ -5461,13 +5588,17 @@ def reproduce_cmd(
         raise KitError("--train-gpus needs --ray (a local run trains on the config's device)")
     cfgs = method_configs(config, overrides, reproduce_methods(methods_opt, out), allow_code)
     files = PipelineFiles(out, work)
-    stages = reproduce_stages(cfgs, files, seed, episodes, workers, train_gpus)
+    point = reproduce_stages(cfgs, files, seed, episodes, workers, train_gpus)
+    for k, (m, cfg) in ((k, mc) for k in only for mc in cfgs.items() if mc[0] in LEARNED_METHODS):
+        if k not in training_seeds(cfg):
+            raise KitError(f"--train-seed {k}: not a training seed of {m} ({', '.join(map(str, training_seeds(cfg)))})")
+    stages = point_part(point, set(only)) if only else point
     if ray_address is None and (warning := slow_bf16_warning(c for m, c in cfgs.items() if m in LEARNED_METHODS)):
         err.print(warning, markup=False)
     ray = None if ray_address is None else ray_connect(ray_address)  # connected and checked before anything is written
     info = None if ray is None else ray_capacity(ray, stages, ray_address)
     with hold_run_dir(out):
-        report = Reproduction(files, config, stages, cores if ray is None else None)
+        report = Reproduction(files, config, stages, cores if ray is None else None, [s.name for s in point])
         run_stages(stages, report, RayTasks(ray, info) if ray else InProcess() if cores == 1 else
                    ChildProcesses(cores, files))
         report.finish(cfgs)
@@ -5780,9 +5911,9 @@ def load_point(name: str, folder: Path, seed: int) -> ScalePoint:
 
     def finished(m: str) -> list[dict[str, Any]] | None:
         """The method's records when its evaluation is finished, else None."""
-        run = files.evaluation(m, seed)
-        if not run.records.is_file() or (stages and not stages.get(eval_stage_name(m), {}).get("done")):
-            return None
+        run, entry = files.evaluation(m, seed), stages.get(eval_stage_name(m), {})
+        if not run.records.is_file() or (stages and not entry.get("done") and not entry.get("seeds")):
+            return None  # (a point run some models at a time: each merged model's records are whole)
         recs = parse_records(run.records)
         if stages:
             return recs
@@ -5832,8 +5963,10 @@ def _points_table(points: list[ScalePoint], shares: dict[str, float], flops: dic
         changes += f" (not evaluated yet: {', '.join(p.missing)})" if p.missing else ""
         runs = sorted({len(by_training_run(r)) for r in p.records.values()})
         rooms = sorted({len(rs) for r in p.records.values() for rs in by_training_run(r).values()})
+        of = p.train_cfg.train_seeds  # (a point still running shows how far it is)
         rows.append([p.name, f"`{p.folder}`", changes, f"{flops[p.name] / 1e9:.1f}", p.train_cfg.total_updates,
-                     f"1/{1 / x:,.0f}" if (x := shares[p.name]) < 1 else f"{x:.2f}x", "/".join(map(str, runs)),
+                     f"1/{1 / x:,.0f}" if (x := shares[p.name]) < 1 else f"{x:.2f}x",
+                     "/".join(str(n) if n == of else f"{n} of {of}" for n in runs),
                      "/".join(map(str, rooms)), _point_time(p.report)])
     return md_table(["point", "folder", f"changes from {base.name}", "GFLOP per update", "updates",
                      "training compute, share of the paper's", "runs per method", "rooms per run", "time"], rows)

@@ -306,6 +306,13 @@ def test_the_gate_plays_the_rooms_after_the_validations_and_eval_first_room_repl
     assert (tmp_path / "replay" / "episodes.jsonl").read_bytes() == files.gate("sam", 1).records.read_bytes()
     assert vfm.main(argv) == 0  # a rerun resumes after the last room it holds: nothing more to play
     assert vfm.main(argv[:argv.index("--first-room")] + argv[argv.index("--first-room") + 2:]) == 2  # rooms 0, 1: refused
+    assert (tmp_path / "replay" / "summary.json").read_bytes() == files.gate("sam", 1).summary.read_bytes()
+    apart = vfm.PipelineFiles(tmp_path / "apart", tmp_path / "work")
+    for model in models[::-1]:  # a model at a time (a point over sessions), the later seed first: the same files
+        (gate,) = vfm.gate_stages(cfgs, apart, 1, {"sam": [model]})
+        vfm.run_stage(gate.kind, gate.args)
+    for name in ("episodes.jsonl", "source.json", "gate.json", "config.toml", "summary.json"):
+        assert (apart.gate("sam", 1).root / name).read_bytes() == (files.gate("sam", 1).root / name).read_bytes(), name
 
 
 def test_a_stuck_run_or_a_plateau_at_the_gate_stops_the_run_and_failures_alone_are_reported(smoke_run, tmp_path,
@@ -395,3 +402,28 @@ def test_a_stage_that_ends_beside_a_failed_one_is_recorded_done(tmp_path):
         vfm.run_stages(stages, ledger, TwoAtOnce())
     report = json.loads((tmp_path / "report.json").read_text())
     assert report["stages"]["eval a"]["done"] is False and report["stages"]["eval b"]["done"] is True
+
+
+def test_a_point_run_a_model_a_session_merges_into_what_one_run_of_it_writes(smoke_run, tmp_path, capsys):
+    """`--train-seed` a session at a time, nothing carried over but OUT (the work folder and the models go): SAM's
+    trainings, gate, seed-9 evaluation and ledger end as the whole run's, byte for byte but clocks; meanwhile the
+    ledger says how far the point is, and a seed the point does not train is one line."""
+    args, art = SMOKE_ARGS + ONE_AT_A_TIME + ["--methods", "sam"], tmp_path / "art"
+    assert run_in(tmp_path, args + ["--train-seed", "1000"]) == 0
+    report = json.loads((art / "report.json").read_text())
+    assert report["stages"]["eval sam"] == {"done": False, "seconds": report["stages"]["eval sam"]["seconds"],
+                                            "seeds": [1000]}
+    assert "train sam-t1001" not in report["stages"] and report["stages"]["gif sam"]["done"]
+    assert {r["train_seed"] for r in vfm.parse_records(art / "sam-seed9" / "episodes.jsonl")} == {1000}
+    point = vfm.load_point("S", art, 9)  # the scale study tables a point still running as partial
+    md = vfm.scale_markdown([point], {"S": 1e-4}, {"S": 1e9}, {"S": vfm.scale_comparisons(point)}, "note")
+    assert set(point.records) == {"sam"} and "| 1 of 2 | 2 |" in md
+    shutil.rmtree(tmp_path / "work")
+    (art / "models" / "sam-t1000.pt").unlink()
+    assert run_in(tmp_path, args + ["--train-seed", "1001"]) == 0
+    same_files_but_clocks(smoke_run / "art", art)
+    assert not list(art.rglob(vfm.PARTS_DIR))
+    capsys.readouterr()
+    assert run_in(tmp_path, args + ["--train-seed", "1002"]) == 2
+    assert capsys.readouterr().err.strip() == ("vfm.py: error: --train-seed 1002: not a training seed of sam "
+                                               "(1000, 1001)")

@@ -155,7 +155,7 @@ def test_a_point_whose_evaluation_has_not_finished_is_not_tabled_as_a_result(poi
     half = tmp_path / "s1"
     shutil.copytree(points / "s1", half)
     report = json.loads((half / "report.json").read_text())
-    report["stages"]["eval sam"]["done"] = False  # as the ledger stands while `eval sam` plays its rooms
+    report["stages"]["eval sam"] = {"done": False, "seconds": 0.0}  # the ledger while `eval sam` first plays
     (half / "report.json").write_text(json.dumps(report))
     p = vfm.load_point("S1", half, 9)
     assert p.missing == ["sam"] and set(p.records) == {"sam-vfm-sig", "sam-vfm"}
