@@ -4846,10 +4846,10 @@ def barren_alarm(verdict: dict[str, Any], seed: int) -> str:
             f"{seed} (longest {barren['longest']}): a loop that moves, reported, not a stop")
 
 
-def play_parts(a: PlayArgs, first: int = 0, judge: Callable[[PolicyFactory, EvalRun], Any] | None = None) -> None:
+def play_parts(a: PlayArgs, first: int = 0) -> None:
     """Play a stage's models on its rooms into its folder: RAND's or FRONTIER's at once; a learned method's one model
-    at a time, each into a part folder of its own (judged there by `judge`, the gate) merged into the method's
-    (merge_part): the files one run of all of them writes, whichever of a point's models a run plays."""
+    at a time, each into a part folder of its own merged into the method's (merge_part): the files one run of all of
+    them writes, whichever of a point's models a run plays."""
     cfg, into = a.cfg(), EvalRun(Path(a.run_dir))
     if not a.checkpoints:
         _evaluate_with_progress(model_factories(cfg, []), a.seed, a.episodes, into.root, a.workers, first)
@@ -4859,8 +4859,6 @@ def play_parts(a: PlayArgs, first: int = 0, judge: Callable[[PolicyFactory, Eval
         if not part.root.exists() and merged_already(into, f, a.episodes):  # (a part left behind: merged again)
             continue
         _evaluate_with_progress([f], a.seed, a.episodes, part.root, a.workers, first)
-        if judge is not None:
-            judge(f, part)
         merge_part(part, into)
 
 
@@ -4882,8 +4880,8 @@ PARTS_DIR = "parts"  # a method's folder holds its models' part folders while th
 
 def merge_part(part: EvalRun, into: EvalRun) -> None:
     """One model's evaluation (a folder of it alone) into its method's folder as one run of all its models writes
-    it: records, models and gate verdicts in training-seed order, the first model's config, the summary of all (a
-    folder of another config is refused); then the part goes (a rerun merges again: the same files)."""
+    it: records and models in training-seed order, the first model's config, the summary of all (a folder of another
+    config is refused); then the part goes (a rerun merges again: the same files)."""
     with hold_run_dir(into.root):
         _merge_part(part, into)
     shutil.rmtree(part.root)
@@ -4897,22 +4895,20 @@ def _merge_part(part: EvalRun, into: EvalRun) -> None:
     held = parse_records(into.records) if into.records.exists() else []
     if into.config.exists() and _without_seed(into.config.read_text()) != _without_seed(part.config.read_text()):
         raise KitError(f"{into.root} holds a run with a different config ({into.config}); use another --out")
-    records = _merged(held, seed, new)
+    records = _merged(held, new)
     atomic_write_text(into.records, "".join(json.dumps(r) + "\n" for r in records))
     was = json.loads(into.source.read_text())["models"] if into.source.exists() else []
-    atomic_write_text(into.source, json.dumps({**mine, "models": _merged(was, seed, mine["models"])}, indent=2) + "\n")
-    if part.gate.exists():
-        was = json.loads(into.gate.read_text()) if into.gate.exists() else []
-        atomic_write_text(into.gate, json.dumps(_merged(was, seed, json.loads(part.gate.read_text())), indent=1) + "\n")
+    atomic_write_text(into.source, json.dumps({**mine, "models": _merged(was, mine["models"])}, indent=2) + "\n")
     if seed <= min((r["train_seed"] for r in held), default=seed):
         atomic_write_text(into.config, part.config.read_text())
     atomic_write_text(into.summary, json.dumps(summarize(records), indent=2) + "\n")
 
 
-def _merged(held: list[dict[str, Any]], seed: int, mine: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Entries of a method's models (records, sources, verdicts: each names its train_seed): those of the other
-    models and `mine`, in training-seed order (a model's own keep theirs: rooms in order)."""
-    return sorted([v for v in held if v["train_seed"] != seed] + mine, key=lambda v: v["train_seed"])
+def _merged(held: list[dict[str, Any]], mine: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Entries of a method's models (records, sources, verdicts: each names its train_seed): those `held` of the
+    models `mine` has none of, and `mine`, in training-seed order (a model's own keep theirs: rooms in order)."""
+    seeds = {v["train_seed"] for v in mine}
+    return sorted([v for v in held if v["train_seed"] not in seeds] + mine, key=lambda v: v["train_seed"])
 
 
 def _without_seed(config_text: str) -> str:
@@ -4926,12 +4922,10 @@ def _run_gate(a: PlayArgs) -> None:
     plateau stops reproduce, to be fixed on seed 1 and the run restarted; failures of a loop-free model
     are said in one line and kept in gate.json."""
     cfg, run_dir = a.cfg(), EvalRun(Path(a.run_dir))
-
-    def judge(f: PolicyFactory, part: EvalRun) -> None:
-        verdict = gate_verdicts(cfg, [f.checkpoint], parse_records(part.records))
-        atomic_write_text(part.gate, json.dumps(verdict, indent=1) + "\n")
-    play_parts(a, cfg.select_episodes, judge)
-    verdicts = [v for v in json.loads(run_dir.gate.read_text()) if Path(v["model"]) in a.paths()]
+    play_parts(a, cfg.select_episodes)
+    verdicts = gate_verdicts(cfg, a.paths(), parse_records(run_dir.records))
+    held = json.loads(run_dir.gate.read_text()) if run_dir.gate.exists() else []  # (the point's other models)
+    atomic_write_text(run_dir.gate, json.dumps(_merged(held, verdicts), indent=1) + "\n")
     for v in (v for v in verdicts if v["loop_free"] and not v["passed"]):
         err.print(f"gate: {Path(v['model']).name} failed {v['failures']} of {v['rooms']} rooms of seed {a.seed} "
                   f"with no stuck run of {GATE_MAX_STREAK} (longest {longest(v['stuck'])}) and no plateau: "
@@ -5101,7 +5095,10 @@ def point_part(stages: list[Stage], only: set[int]) -> list[Stage]:
     """reproduce's stages (reproduce_stages) for the models of some of the learned methods' training seeds: their
     trainings, gates and evaluations of them alone (merged into the methods' folders: play_parts), the baselines,
     the tables, a method's GIF where its first model is among them, and the curves of every training shipped so
-    far; each such run leaves the point's files as one run of all of it writes them."""
+    far; each such run leaves the point's files as one run of all of it writes them. A seed it lacks: KitError."""
+    for s in (s for s in stages if s.of and not only <= set(s.of)):
+        raise KitError(f"--train-seed {min(only - set(s.of))}: not a training seed of {s.args.method} "
+                       f"({', '.join(map(str, s.of))})")
     part, model_of = [], {s.name: Path(s.args.model) for s in stages if s.kind == "train"}
     for s in stages:
         if s.kind == "train" and Artifacts.seed_of(model_of[s.name]) not in only:
@@ -5113,10 +5110,11 @@ def point_part(stages: list[Stage], only: set[int]) -> list[Stage]:
             s = dataclasses.replace(s, args=dataclasses.replace(s.args, checkpoints=[str(p) for p in mine]),
                                     needs=tuple(n for n in s.needs if n not in model_of or model_of[n] in mine),
                                     seeds=tuple(map(Artifacts.seed_of, mine)) if s.seeds else ())
-        if s.kind == "curves":
+        if s.kind == "curves":  # (the trainings of earlier runs are done in the ledger)
             runs = [r for r in s.args.runs if Path(r, "train.jsonl").exists() or Artifacts.seed_of(Path(r)) in only]
+            names = {Path(r).name for r in runs}
             s = dataclasses.replace(s, args=dataclasses.replace(s.args, runs=runs),
-                                    needs=tuple(n for n in s.needs if Artifacts.seed_of(model_of[n]) in only))
+                                    needs=tuple(n for n in s.needs if model_of[n].stem in names))
         part.append(s)
     return part
 
@@ -5573,9 +5571,10 @@ def reproduce_cmd(
     methods_opt: str = typer.Option(",".join(METHODS), "--methods",
                                     help="the methods to train and evaluate, comma-separated (a scale point: "
                                          "sam-vfm-sig,sam-vfm,sam), with those OUT's ledger already holds"),
-    only: list[int] = typer.Option([], "--train-seed", help="only the models of this training seed (repeat): their "
-                                   "trainings, gates and evaluations, merged into OUT's folders as one run of all "
-                                   "writes them (a point run a few models a session)"),
+    only: list[int] = typer.Option([], "--train-seed", min=0,
+                                   help="only the models of this training seed (repeat): their trainings, gates and "
+                                        "evaluations, merged into OUT's folders as one run of all writes them (a "
+                                        "point run a few models a session)"),
     allow_code: bool = AllowCodeOpt,
 ) -> None:
     """From nothing to the paper's tables: train the four learned methods (train_seeds runs each),
@@ -5589,9 +5588,6 @@ def reproduce_cmd(
     cfgs = method_configs(config, overrides, reproduce_methods(methods_opt, out), allow_code)
     files = PipelineFiles(out, work)
     point = reproduce_stages(cfgs, files, seed, episodes, workers, train_gpus)
-    for k, (m, cfg) in ((k, mc) for k in only for mc in cfgs.items() if mc[0] in LEARNED_METHODS):
-        if k not in training_seeds(cfg):
-            raise KitError(f"--train-seed {k}: not a training seed of {m} ({', '.join(map(str, training_seeds(cfg)))})")
     stages = point_part(point, set(only)) if only else point
     if ray_address is None and (warning := slow_bf16_warning(c for m, c in cfgs.items() if m in LEARNED_METHODS)):
         err.print(warning, markup=False)

@@ -423,6 +423,11 @@ def test_a_point_run_a_model_a_session_merges_into_what_one_run_of_it_writes(smo
     assert run_in(tmp_path, args + ["--train-seed", "1001"]) == 0
     same_files_but_clocks(smoke_run / "art", art)
     assert not list(art.rglob(vfm.PARTS_DIR))
+    whole, ours = ({n: {k: v for k, v in e.items() if k != "seconds"} for n, e in json.loads(
+        (d / "report.json").read_text())["stages"].items()} for d in (smoke_run / "art", art))
+    assert all(ours[n] == whole[n] for n in ours if n not in ("tables", "curves"))  # (they gather every method there)
+    assert ours["eval sam"]["seeds"] == [1000, 1001]
+    assert ours["curves"]["needs"] == ["train sam-t1000", "train sam-t1001"]
     capsys.readouterr()
     assert run_in(tmp_path, args + ["--train-seed", "1002"]) == 2
     assert capsys.readouterr().err.strip() == ("vfm.py: error: --train-seed 1002: not a training seed of sam "
