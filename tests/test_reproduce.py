@@ -215,8 +215,9 @@ def test_your_penalty_reaches_a_ray_task_and_its_error_comes_back_as_the_stages_
 
 def test_a_stage_no_ray_node_can_hold_is_refused_before_anything_is_written(ray_instance, tmp_path, capsys):
     assert run_in(tmp_path, SMOKE_ARGS + ["--ray", "auto", "--train-threads", "4"]) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "asks for 4 CPUs" in err and "has 2 CPUs" in err
+    err = [line for line in capsys.readouterr().err.strip().splitlines()  # (Ray may still be forwarding what an
+           if "(ray_stage_task pid=" not in line]  # earlier test's tasks printed, in lines of its own)
+    assert len(err) == 1 and "asks for 4 CPUs" in err[0] and "has 2 CPUs" in err[0]
     assert not (tmp_path / "art").exists()
 
 
