@@ -5835,7 +5835,7 @@ def shifts_cmd(
     names: list[str] = typer.Option([], "--shift", help=f"a shifted world (repeat; default all: {', '.join(SHIFTS)})"),
     episodes: int = typer.Option(50, "--episodes", "-n", min=1, help="episodes per method and world: rooms 0..N-1"),
     seed: int = typer.Option(TEST_SEED, "--seed", "-s", min=0, help="room seed of the finished run"),
-    workers: int = WorkersOpt,
+    workers: int = WorkersOpt, allow_code: bool = AllowCodeOpt,
 ) -> None:
     """Play every method of a finished run (its models, its config) in shifted worlds on the same rooms;
     one table per metric (the base world and each shift) and a figure. Rerun to resume."""
@@ -5846,7 +5846,7 @@ def shifts_cmd(
     if not runs:
         raise KitError(f"{base} holds no finished METHOD-seed{seed}/ evaluation")
     worlds = {BASE_WORLD: base_world(runs, episodes)}
-    plans = {(name, m): (load_config(run.config, m, {"shift": name}, run_config=True), run_models(run))
+    plans = {(name, m): (load_config(run.config, m, {"shift": name}, True, allow_code), run_models(run))
              for name in names for m, run in runs.items()}  # every config and model checked before any episode
     for (name, m), (cfg, models) in plans.items():
         records = _evaluate_with_progress(model_factories(cfg, models), seed, episodes, out / name / m, workers)
@@ -5896,7 +5896,7 @@ def parse_point(text: str) -> tuple[str, Path]:
     return name.strip(), Path(folder.strip())
 
 
-def load_point(name: str, folder: Path, seed: int) -> ScalePoint:
+def load_point(name: str, folder: Path, seed: int, allow_code: bool = False) -> ScalePoint:
     """A point's records, its first training config and its ledger; a method whose evaluation is not
     there or not finished yet is missing (a half-played run is not a result). Finished: by the ledger of
     a reproduce into the folder; in a folder without one (a paper-tables output, eval runs laid out by
@@ -5925,7 +5925,7 @@ def load_point(name: str, folder: Path, seed: int) -> ScalePoint:
     if records:  # the training records of its first method's first model
         m = next(iter(records))
         k = next(iter(by_training_run(records[m])))
-        cfg = load_config(files.training(files.model(m, k)).config, m, run_config=True)
+        cfg = load_config(files.training(files.model(m, k)).config, m, run_config=True, allow_code=allow_code)
     return ScalePoint(name, folder, records, [m for m in SCALE_METHODS if m not in records], baselines, cfg, report)
 
 
@@ -6061,13 +6061,14 @@ def scale_cmd(
                              "the default is the committed one"),
     paper: Path = typer.Option(CONFIG_DIR / "paper.toml", "--paper-profile",
                                help="the profile whose training compute is 1"),
+    allow_code: bool = AllowCodeOpt,
 ) -> None:
     """The scale study's tables and figure: claims 1-2 (the paired comparisons of SAM-VFM-SIG, SAM-VFM
     and SAM) at each point, against its training compute as a share of the paper's."""
     parsed = [parse_point(t) for t in points]
     if len({n for n, _ in parsed}) != len(parsed):
         raise KitError("--point: two points share a name")
-    loaded = [load_point(n, f, seed) for n, f in parsed]
+    loaded = [load_point(n, f, seed, allow_code) for n, f in parsed]
     if loaded[0].train_cfg is None:
         raise KitError(f"the base point {loaded[0].folder} holds no {'/'.join(SCALE_METHODS)}-seed{seed}/ evaluation")
     note = (f"The design was fixed before any run (artifacts/README.md): each point changes one axis of the base "

@@ -146,3 +146,19 @@ def test_a_changed_agent_file_is_refused_on_resume_by_name(tmp_path, capsys):
     said = capsys.readouterr().err.strip().splitlines()
     assert len(said) == 1 and f"{agent} changed since {tmp_path / 'e' / 'source.json'} recorded it" in said[0], said
     assert len((tmp_path / "e" / "episodes.jsonl").read_text().splitlines()) == 1  # what was played stays
+
+
+def test_shifts_over_a_run_whose_config_names_code_needs_allow_code(tmp_path, capsys, monkeypatch):
+    """`shifts` plays a finished run with its own configs: code one of them names runs only with --allow-code."""
+    spec = f"{penalty_file(tmp_path)}:tanh_half"
+    base = tmp_path / "base"
+    assert vfm.main(["eval", "-m", "rand", "-c", str(SMOKE), "--set", f"penalty={spec}", "-s", "9", "-n", "1",
+                     "--budget", "6", "-o", str(base / "rand-seed9")]) == 0
+    vfm.penalty_function.cache_clear()
+    marker = tmp_path / "marker"
+    monkeypatch.setenv("VFM_TEST_MARKER", str(marker))
+    shifts = ["shifts", "--from", str(base), "-o", str(tmp_path / "s"), "--shift", "dense", "-n", "1", "-w", "1"]
+    capsys.readouterr()
+    assert vfm.main(shifts) == 2 and "--allow-code" in capsys.readouterr().err.strip().splitlines()[-1]
+    assert not marker.exists() and not (tmp_path / "s").exists()
+    assert vfm.main(shifts + ["--allow-code"]) == 0 and (tmp_path / "s" / "dense" / "rand" / "episodes.jsonl").exists()
