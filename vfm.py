@@ -4854,17 +4854,19 @@ def play_parts(a: PlayArgs, first: int = 0) -> None:
     if not a.checkpoints:
         _evaluate_with_progress(model_factories(cfg, []), a.seed, a.episodes, into.root, a.workers, first)
         return
+    if into.config.exists() and _without_seed(into.config.read_text()) != _without_seed(config_to_toml(cfg)):
+        raise KitError(f"{into.root} holds a run with a different config ({into.config}); use another --out")
     for f in model_factories(cfg, a.paths()):
         part = EvalRun(into.root / PARTS_DIR / f"t{f.cfg.train_seed}")
         if not part.root.exists() and merged_already(into, f, a.episodes):  # (a part left behind: merged again)
             continue
         _evaluate_with_progress([f], a.seed, a.episodes, part.root, a.workers, first)
-        merge_part(part, into)
+        merge_part(part, into, a.episodes)
 
 
 def merged_already(into: EvalRun, f: PolicyFactory, episodes: int) -> bool:
-    """Whether a method's folder holds all `episodes` records of this model (merge_part): a rerun skips it. One that
-    holds another model of its training seed is refused."""
+    """Whether a method's folder holds this model's records (merge_part): a rerun skips it. One that holds another
+    model of its training seed, or another number of its rooms, is refused."""
     held = json.loads(into.source.read_text())["models"] if into.source.exists() else []
     was = next((m for m in held if m["train_seed"] == f.cfg.train_seed), None)
     if was is None:
@@ -4872,25 +4874,28 @@ def merged_already(into: EvalRun, f: PolicyFactory, episodes: int) -> bool:
     if was["sha256"] != model_source(f)["sha256"]:
         raise KitError(f"{into.root} holds episodes of another model of training seed {f.cfg.train_seed} "
                        f"({into.source}); use another --out")
-    return sum(r["train_seed"] == f.cfg.train_seed for r in parse_records(into.records)) == episodes
+    if (n := sum(r["train_seed"] == f.cfg.train_seed for r in parse_records(into.records))) != episodes:
+        raise KitError(f"{into.records} holds {n} episodes of training seed {f.cfg.train_seed}, not {episodes}: "
+                       f"play its models on as many rooms, or choose another --out")
+    return True
 
 
 PARTS_DIR = "parts"  # a method's folder holds its models' part folders while they are played (merge_part)
 
 
-def merge_part(part: EvalRun, into: EvalRun) -> None:
+def merge_part(part: EvalRun, into: EvalRun, episodes: int) -> None:
     """One model's evaluation (a folder of it alone) into its method's folder as one run of all its models writes
     it: records and models in training-seed order, the first model's config, the summary of all (a folder of another
     config is refused); then the part goes (a rerun merges again: the same files)."""
     with hold_run_dir(into.root):
-        _merge_part(part, into)
+        _merge_part(part, into, episodes)
     shutil.rmtree(part.root)
     with contextlib.suppress(OSError):
         part.root.parent.rmdir()  # (once the last part is in)
 
 
-def _merge_part(part: EvalRun, into: EvalRun) -> None:
-    mine, new = json.loads(part.source.read_text()), parse_records(part.records)
+def _merge_part(part: EvalRun, into: EvalRun, episodes: int) -> None:
+    mine, new = json.loads(part.source.read_text()), parse_records(part.records)[:episodes]  # (as evaluate counts)
     seed = mine["models"][0]["train_seed"]
     held = parse_records(into.records) if into.records.exists() else []
     if into.config.exists() and _without_seed(into.config.read_text()) != _without_seed(part.config.read_text()):
@@ -5110,11 +5115,10 @@ def point_part(stages: list[Stage], only: set[int]) -> list[Stage]:
             s = dataclasses.replace(s, args=dataclasses.replace(s.args, checkpoints=[str(p) for p in mine]),
                                     needs=tuple(n for n in s.needs if n not in model_of or model_of[n] in mine),
                                     seeds=tuple(map(Artifacts.seed_of, mine)) if s.seeds else ())
-        if s.kind == "curves":  # (the trainings of earlier runs are done in the ledger)
+        if s.kind == "curves":  # (every training shipped so far; redone after this run's)
             runs = [r for r in s.args.runs if Path(r, "train.jsonl").exists() or Artifacts.seed_of(Path(r)) in only]
-            names = {Path(r).name for r in runs}
             s = dataclasses.replace(s, args=dataclasses.replace(s.args, runs=runs),
-                                    needs=tuple(n for n in s.needs if model_of[n].stem in names))
+                                    needs=tuple(n for n in s.needs if Artifacts.seed_of(model_of[n]) in only))
         part.append(s)
     return part
 
@@ -5205,7 +5209,7 @@ class Reproduction:
     def done(self, name: str) -> bool:
         """Whether a stage has finished (in this run or an earlier one); a method's gate or evaluation: for the models
         this run plays (its entry lists the training seeds merged so far; it is done once all are)."""
-        entry = self.report["stages"][name]
+        entry = self.report["stages"].get(name, {"done": False})  # (a need no run of this ledger has: not done)
         if name in self.seeds and "seeds" in entry:
             return set(self.seeds[name][0]) <= set(entry["seeds"])
         return bool(entry["done"])

@@ -1,4 +1,5 @@
 """The reproduce pipeline on the smoke profile, its resumption, and the Docker image's recipe."""
+import dataclasses
 import json
 import re
 import shutil
@@ -314,6 +315,12 @@ def test_the_gate_plays_the_rooms_after_the_validations_and_eval_first_room_repl
         vfm.run_stage(gate.kind, gate.args)
     for name in ("episodes.jsonl", "source.json", "gate.json", "config.toml", "summary.json"):
         assert (apart.gate("sam", 1).root / name).read_bytes() == (files.gate("sam", 1).root / name).read_bytes(), name
+    more = dataclasses.replace(gate.args, episodes=3)  # a model merged on 2 rooms is not played on 3 over them
+    with pytest.raises(vfm.KitError, match="holds 2 episodes of training seed 1000, not 3"):
+        vfm.run_stage(gate.kind, more)
+    other = dataclasses.replace(gate.args, config=vfm.config_to_toml(dataclasses.replace(cfgs["sam"], gamma=0.5)))
+    with pytest.raises(vfm.KitError, match="holds a run with a different config"):  # refused before any room
+        vfm.run_stage(gate.kind, other)
 
 
 def test_a_stuck_run_or_a_plateau_at_the_gate_stops_the_run_and_failures_alone_are_reported(smoke_run, tmp_path,
@@ -428,7 +435,7 @@ def test_a_point_run_a_model_a_session_merges_into_what_one_run_of_it_writes(smo
         (d / "report.json").read_text())["stages"].items()} for d in (smoke_run / "art", art))
     assert all(ours[n] == whole[n] for n in ours if n not in ("tables", "curves"))  # (they gather every method there)
     assert ours["eval sam"]["seeds"] == [1000, 1001]
-    assert ours["curves"]["needs"] == ["train sam-t1000", "train sam-t1001"]
+    assert ours["curves"]["needs"] == ["train sam-t1001"]  # (what made it redo: this run's training)
     capsys.readouterr()
     assert run_in(tmp_path, args + ["--train-seed", "1002"]) == 2
     assert capsys.readouterr().err.strip() == ("vfm.py: error: --train-seed 1002: not a training seed of sam "
