@@ -857,18 +857,27 @@ def sample_room(cfg: Config, seed: int, index: int) -> Room:
         raise KitError(f"could not place {n} obstacles with gap {cfg.obstacle_gap_m} m; "
                        "lower obstacles_max or obstacle_gap_m")
 
-    def free_point(margin: float, away_from: np.ndarray | None, away: float) -> np.ndarray:
-        for _ in range(10000):  # a point `margin` from the walls and the obstacles, `away` from away_from
-            pt = rng.uniform(-(half - margin), half - margin, 2)
-            clear = not len(obstacles) or _square_distance(pt[None], obstacles, size / 2).min() > margin
-            if clear and (away_from is None or np.hypot(*(pt - away_from)) >= away):
-                return pt
-        raise KitError("could not place the robot and target in free space; "
-                       "lower obstacles_max or min_target_distance_m")
+    def spawn(margin: float, away_from: np.ndarray | None = None, away: float = 0.0) -> np.ndarray:
+        """A point `margin` from the walls and the obstacles, `away` from away_from."""
+        return free_point(rng, (half, half), margin, lambda pt: (
+            (not len(obstacles) or _square_distance(pt[None], obstacles, size / 2).min() > margin)
+            and (away_from is None or np.hypot(*(pt - away_from)) >= away)),
+            "lower obstacles_max or min_target_distance_m")
 
-    robot_xy, yaw = free_point(ROBOT_RADIUS_M + SPAWN_CLEARANCE_M, None, 0.0), float(rng.uniform(-math.pi, math.pi))
-    target = free_point(cfg.target_size_m / math.sqrt(2) + 0.01, robot_xy, cfg.min_target_distance_m)
+    robot_xy, yaw = spawn(ROBOT_RADIUS_M + SPAWN_CLEARANCE_M), float(rng.uniform(-math.pi, math.pi))
+    target = spawn(cfg.target_size_m / math.sqrt(2) + 0.01, robot_xy, cfg.min_target_distance_m)
     return Room(obstacles=obstacles, target=target, robot_xy=robot_xy, robot_yaw=yaw)
+
+
+def free_point(rng: np.random.Generator, half: tuple[float, float], margin: float,
+               clear: Callable[[np.ndarray], bool], fix: str) -> np.ndarray:
+    """A point drawn uniformly at least `margin` inside the walls (x, then y) until `clear` takes it; after 10,000
+    draws, KitError saying how to `fix` the room."""
+    lim = np.array(half) - margin
+    for _ in range(10000):
+        if clear(pt := rng.uniform(-lim, lim)):
+            return pt
+    raise KitError(f"could not place the robot and target in free space; {fix}")
 
 
 # --- Worlds of your own (not the paper: layout = path/to/plan.toml, or the seeded house) ---
@@ -1010,13 +1019,8 @@ def house_cubes(rng: np.random.Generator, cfg: Config, rooms: list[tuple[float, 
 
 
 def _free_point(rng: np.random.Generator, half: tuple[float, float], solid: np.ndarray, margin: float) -> np.ndarray:
-    """A point more than `margin` from the walls and every box."""
-    for _ in range(10000):
-        pt = np.array([rng.uniform(-(half[0] - margin), half[0] - margin),
-                       rng.uniform(-(half[1] - margin), half[1] - margin)])
-        if _clearance(half, solid, pt) > margin:
-            return pt
-    raise KitError("could not place the robot and target in free space; the plan leaves none")
+    """A point more than `margin` from the walls and every box (free_point)."""
+    return free_point(rng, half, margin, lambda pt: _clearance(half, solid, pt) > margin, "the plan leaves none")
 
 
 class Reach:
@@ -1891,13 +1895,14 @@ def unseen_near(maps: "Maps", xy: np.ndarray, yaw: float, cfg: Config, moved: bo
     half = np.where(k < len(vis), vis[np.minimum(k, len(vis) - 1)], -1.0)
     half = np.where(by_hit & (k < len(hit)), np.maximum(half, hit[np.minimum(k, len(hit) - 1)]), half)
     keep = (half >= 0) | (rho <= reach_m)
-    bearing = np.arctan2(d[:, 1], d[:, 0])
-    for h in scanned:
-        keep &= np.abs(wrap_angle(bearing - h)) > half
+    if scanned:  # (idle_spot_memory, after an idle turn here: rare, so the bearings of all only then)
+        bearing = np.arctan2(d[:, 1], d[:, 0])
+        for h in scanned:
+            keep &= np.abs(wrap_angle(bearing - h)) > half
     orow, ocol = np.nonzero(solid)
     if orow.size and keep.any():
         keep[keep] = ~hidden_everywhere(d[keep] + xy, maps.to_world(orow + r0, ocol + c0), xy, yaw)
-    return Unseen(wrap_angle(bearing[keep] - yaw), rho[keep], by_hit[keep], half[keep])
+    return Unseen(wrap_angle(np.arctan2(d[keep, 1], d[keep, 0]) - yaw), rho[keep], by_hit[keep], half[keep])
 
 
 def reveal_bounds(u: Unseen, deltas: np.ndarray, travels: np.ndarray, cfg: Config) -> np.ndarray:
@@ -4885,8 +4890,8 @@ PARTS_DIR = "parts"  # a method's folder holds its models' part folders while th
 
 def merge_part(part: EvalRun, into: EvalRun, episodes: int) -> None:
     """One model's evaluation (a folder of it alone) into its method's folder as one run of all its models writes
-    it: records and models in training-seed order, the first model's config, the summary of all (a folder of another
-    config is refused); then the part goes (a rerun merges again: the same files)."""
+    it: records and models in training-seed order, the first model's config, the summary of all (play_parts refused
+    a folder of another config first); then the part goes (a rerun merges again: the same files)."""
     with hold_run_dir(into.root):
         _merge_part(part, into, episodes)
     shutil.rmtree(part.root)
@@ -4897,9 +4902,7 @@ def merge_part(part: EvalRun, into: EvalRun, episodes: int) -> None:
 def _merge_part(part: EvalRun, into: EvalRun, episodes: int) -> None:
     mine, new = json.loads(part.source.read_text()), parse_records(part.records)[:episodes]  # (as evaluate counts)
     seed = mine["models"][0]["train_seed"]
-    held = parse_records(into.records) if into.records.exists() else []
-    if into.config.exists() and _without_seed(into.config.read_text()) != _without_seed(part.config.read_text()):
-        raise KitError(f"{into.root} holds a run with a different config ({into.config}); use another --out")
+    held = parse_records(into.records) if into.records.exists() else []  # (its config: checked by play_parts)
     records = _merged(held, new)
     atomic_write_text(into.records, "".join(json.dumps(r) + "\n" for r in records))
     was = json.loads(into.source.read_text())["models"] if into.source.exists() else []
