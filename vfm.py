@@ -5554,6 +5554,18 @@ def run_stages(stages: list[Stage], report: Reproduction, executor: Executor) ->
     executor.finish(report)
 
 
+def stage_executor(ray_address: str | None, stages: list[Stage], cores: int, files: PipelineFiles,
+                   train_gpus: float = 0.0) -> tuple[Executor, int | None]:
+    """Where stages run: as Ray tasks (the cluster connected and checked before anything is written), in this
+    process (cores 1) or in child processes side by side; and the cores a local run keeps busy (None on Ray)."""
+    if train_gpus and ray_address is None:
+        raise KitError("--train-gpus needs --ray (a local run trains on the config's device)")
+    if ray_address is None:
+        return (InProcess() if cores == 1 else ChildProcesses(cores, files)), cores
+    ray = ray_connect(ray_address)
+    return RayTasks(ray, ray_capacity(ray, stages, ray_address)), None
+
+
 @app.command("reproduce")
 def reproduce_cmd(
     config: Path = typer.Option(PROFILE_CONFIG, "--config", "-c", help="profile: configs/cpu.toml or paper.toml"),
@@ -5590,20 +5602,16 @@ def reproduce_cmd(
     as Ray tasks with --ray): the same files whatever the parallelism."""
     overrides = {"device": device, "total_updates": updates, "command_budget": budget, "train_threads": train_threads,
                  **parse_sets(sets)}
-    if train_gpus and ray_address is None:
-        raise KitError("--train-gpus needs --ray (a local run trains on the config's device)")
     cfgs = method_configs(config, overrides, reproduce_methods(methods_opt, out), allow_code)
     files = PipelineFiles(out, work)
     point = reproduce_stages(cfgs, files, seed, episodes, workers, train_gpus)
     stages = point_part(point, set(only)) if only else point
     if ray_address is None and (warning := slow_bf16_warning(c for m, c in cfgs.items() if m in LEARNED_METHODS)):
         err.print(warning, markup=False)
-    ray = None if ray_address is None else ray_connect(ray_address)  # connected and checked before anything is written
-    info = None if ray is None else ray_capacity(ray, stages, ray_address)
+    executor, cores_used = stage_executor(ray_address, stages, cores, files, train_gpus)
     with hold_run_dir(out):
-        report = Reproduction(files, config, stages, cores if ray is None else None, [s.name for s in point])
-        run_stages(stages, report, RayTasks(ray, info) if ray else InProcess() if cores == 1 else
-                   ChildProcesses(cores, files))
+        report = Reproduction(files, config, stages, cores_used, [s.name for s in point])
+        run_stages(stages, report, executor)
         report.finish(cfgs)
     print_tables(files, wrote=False)
     out_console.print(f"reproduced in {report.report['wall_seconds']['total'] / 60:.1f} min of wall-clock time "
@@ -5726,7 +5734,7 @@ def ablate_cmd(
     stages = ablate_stages(cfg, files, workers, base, keys, seed, episodes)
     with hold_run_dir(out):
         report = Reproduction(files, config, stages, cores)
-        run_stages(stages, report, InProcess() if cores == 1 else ChildProcesses(cores, files))
+        run_stages(stages, report, stage_executor(None, stages, cores, files)[0])
         report.finish({method: cfg})
     out_console.print(f"ablated {cfg.label} in {report.report['wall_seconds']['total'] / 60:.1f} min of wall-clock "
                       f"time; wrote {out}/ ({files.root / 'compare.md'})")
