@@ -719,9 +719,8 @@ class Artifacts:
 
     def shipped(self, method: str) -> list[Path]:
         """A learned method's models in the models folder, by training seed."""
-        name = re.compile(rf"{re.escape(method)}-t(\d+)\.pt")
-        found = [(int(m.group(1)), p) for p in self.models.glob(f"{method}-t*.pt") if (m := name.fullmatch(p.name))]
-        return [p for _, p in sorted(found)]
+        name = re.compile(rf"{re.escape(method)}-t\d+\.pt")
+        return sorted((p for p in self.models.glob(f"{method}-t*.pt") if name.fullmatch(p.name)), key=self.seed_of)
 
     @staticmethod
     def seed_of(model: Path) -> int:
