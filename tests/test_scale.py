@@ -196,6 +196,26 @@ def test_the_health_table_says_which_rooms_each_gate_played(points, tmp_path):
     assert all(r.endswith("no gate run |") for r in rows[2:] if "| sam-t1000 |" not in r)
 
 
+def test_scale_over_a_point_whose_config_names_code_needs_allow_code(points, tmp_path, capsys, monkeypatch):
+    """`scale` reads each point's training config: a penalty file one of them names runs only with --allow-code."""
+    point, marker, penalty = tmp_path / "s1", tmp_path / "marker", tmp_path / "my_penalty.py"
+    shutil.copytree(points / "s1", point)
+    penalty.write_text(f"from pathlib import Path\nPath({str(marker)!r}).write_text('imported')\n\n\n"
+                       "def half(f, room_px, new_px):\n    return float(f.sum() / 2)\n")
+    files = vfm.Artifacts(point)
+    config = files.training(files.model("sam-vfm-sig", 1000)).config
+    assert 'penalty = "sigmoid"\n' in config.read_text()
+    config.write_text(config.read_text().replace('penalty = "sigmoid"\n', f'penalty = "{penalty}:half"\n'
+                                                 f'penalty_sha256 = "{vfm.file_digest(penalty)}"\n'))
+    vfm.penalty_function.cache_clear()
+    args = ["scale", "-p", f"S0={points / 'art'}", "-p", f"S1={point}", "-o", str(tmp_path / "study"),
+            "--paper-profile", str(CPU)]
+    capsys.readouterr()
+    assert vfm.main(args) == 2 and "--allow-code" in capsys.readouterr().err.strip().splitlines()[-1]
+    assert not marker.exists() and not (tmp_path / "study").exists()
+    assert vfm.main(args + ["--allow-code"]) == 0 and (tmp_path / "study" / "scale.md").is_file()
+
+
 @pytest.mark.parametrize("args, message", [
     (["-p", "S0"], "--point 'S0' is not NAME=DIR"),
     (["-p", "S0=art", "-p", "S0=s1"], "two points share a name"),
