@@ -6004,6 +6004,11 @@ def _health_table(points: list[ScalePoint]) -> list[str]:
                      "gate longest stuck", "gate plateau", "gate passed"], rows)
 
 
+def _one_run(c: dict[str, Any]) -> str:
+    """A comparison of one training run per method: its interval spans rooms only, so it says so (an anecdote)."""
+    return " (1 run: rooms only)" if c["runs"] < 2 else ""
+
+
 def scale_markdown(points: list[ScalePoint], shares: dict[str, float], flops: dict[str, float],
                    comps: dict[str, dict[tuple[str, str, str], dict[str, Any]]], note: str) -> str:
     """The scale study's tables: the points, the paired comparisons of claims 1-2 at each, every
@@ -6012,9 +6017,10 @@ def scale_markdown(points: list[ScalePoint], shares: dict[str, float], flops: di
     out = ["# Scale study: claims 1 and 2 at more training compute", "", note, "", "## Points", "",
            *_points_table(points, shares, flops), "", "## Paired comparisons on the same rooms", "",
            "A - B: the difference of the means [95% paired bootstrap interval over runs and rooms], and the verdict "
-           "on \"A is better than B\" (GRER: lower is better; CE, PE: higher).", ""]
+           "on \"A is better than B\" (GRER: lower is better; CE, PE: higher). A point with one training run per method "
+           "so far has an interval over rooms only: its verdict is marked, an anecdote until its other runs land.", ""]
     out += md_table(["comparison", *names], ([f"{METRIC_TABLE[key].name}: {a.upper()} - {b.upper()}", *(
-        f"{c['diff']:+.{d}f} [{c['low']:+.{d}f}, {c['high']:+.{d}f}] {c['verdict']}"
+        f"{c['diff']:+.{d}f} [{c['low']:+.{d}f}, {c['high']:+.{d}f}] {c['verdict']}" + _one_run(c)
         if (c := comps[n].get((a, b, key))) else "-" for n in names)]
         for key in HEADLINE_KEYS for d in [METRIC_TABLE[key].digits] for a, b in SCALE_PAIRS))
     out += ["", "## Each method: mean [95% interval] over training runs and rooms", ""]

@@ -147,6 +147,9 @@ def test_the_scale_study_tables_every_point_against_its_training_compute(points,
             assert int(r["runs"]) == (2 if p.name == "S0" else 1)
             assert float(r["compute_share"]) == pytest.approx(share[p.name], rel=1e-5)
     assert share["S1"] > share["S0"]  # twice the width costs more per update
+    cells = {r.split(" | ")[0]: r.split(" | ")[1:3] for r in md.splitlines() if r.startswith("| GRER: ")}
+    assert all(not at_s0.endswith("(1 run: rooms only)") and at_s1.endswith("(1 run: rooms only)")
+               for at_s0, at_s1 in cells.values()) and len(cells) == 3  # one run is an anecdote: the table says so
     assert md.count("no gate run") == 2 * 3 + 3  # the smoke profile has no gate; every training run is listed
     assert (out / "claims-vs-scale.png").stat().st_size > 10_000
 
