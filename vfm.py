@@ -6017,8 +6017,9 @@ def scale_markdown(points: list[ScalePoint], shares: dict[str, float], flops: di
     out = ["# Scale study: claims 1 and 2 at more training compute", "", note, "", "## Points", "",
            *_points_table(points, shares, flops), "", "## Paired comparisons on the same rooms", "",
            "A - B: the difference of the means [95% paired bootstrap interval over runs and rooms], and the verdict "
-           "on \"A is better than B\" (GRER: lower is better; CE, PE: higher). A point with one training run per method "
-           "so far has an interval over rooms only: its verdict is marked, an anecdote until its other runs land.", ""]
+           "on \"A is better than B\" (GRER: lower is better; CE, PE: higher). A point with one training run per "
+           "method so far has an interval over rooms only: its verdict is marked, an anecdote until its other runs "
+           "land.", ""]
     out += md_table(["comparison", *names], ([f"{METRIC_TABLE[key].name}: {a.upper()} - {b.upper()}", *(
         f"{c['diff']:+.{d}f} [{c['low']:+.{d}f}, {c['high']:+.{d}f}] {c['verdict']}" + _one_run(c)
         if (c := comps[n].get((a, b, key))) else "-" for n in names)]
@@ -6044,6 +6045,11 @@ def scale_csv(points: list[ScalePoint], shares: dict[str, float],
     return "\n".join(["point,compute_share,a,b,metric,runs,diff,low,high,p_better,verdict", *lines]) + "\n"
 
 
+def point_label(name: str, comps: dict[tuple[str, str, str], dict[str, Any]]) -> str:
+    """A point's name on the plot, "(1 run)" beside it while it has one training run a method (drawn hollow)."""
+    return name + (" (1 run)" if comps and min(c["runs"] for c in comps.values()) < 2 else "")
+
+
 def plot_scale(points: list[ScalePoint], shares: dict[str, float],
                comps: dict[str, dict[tuple[str, str, str], dict[str, Any]]], out: Path) -> None:
     """claims-vs-scale.png: per metric, each pair's paired difference with its 95% interval at every
@@ -6053,22 +6059,25 @@ def plot_scale(points: list[ScalePoint], shares: dict[str, float],
     for ax, key in zip(axes, HEADLINE_KEYS):
         label, better = METRIC_TABLE[key].name, "below" if METRIC_TABLE[key].lower_is_better else "above"
         for j, (a, b) in enumerate(SCALE_PAIRS):
-            have = [p for p in done if (a, b, key) in comps[p.name]]
+            have = sorted((p for p in done if (a, b, key) in comps[p.name]), key=lambda p: shares[p.name])
             c = [comps[p.name][(a, b, key)] for p in have]
             x = np.array([shares[p.name] for p in have]) * 10 ** ((j - 1) * 0.05)  # side by side, not on top
             y = np.array([v["diff"] for v in c])
             bars = np.array([[v["diff"] - v["low"] for v in c], [v["high"] - v["diff"] for v in c]]).reshape(2, -1)
-            ax.errorbar(x, y, yerr=bars, fmt="o-", ms=4, capsize=3, label=f"{a.upper()} - {b.upper()}")
+            line = ax.errorbar(x, y, yerr=bars, fmt="o-", ms=4, capsize=3, label=f"{a.upper()} - {b.upper()}")
+            one = np.array([v["runs"] < 2 for v in c], bool)  # rooms-only intervals: hollow, not to be read as claims
+            ax.plot(x[one], y[one], "o", ms=7, mew=1.5, mfc="white", mec=line.lines[0].get_color(), zorder=3)
         for p in done:  # the point's name at the top of the panel, over its x
-            ax.annotate(p.name, (shares[p.name], 1.0), xycoords=("data", "axes fraction"), xytext=(0, -12),
-                        textcoords="offset points", ha="center", fontsize=8)
+            ax.annotate(point_label(p.name, comps[p.name]), (shares[p.name], 1.0), xycoords=("data", "axes fraction"),
+                        xytext=(0, -4), textcoords="offset points", ha="center", va="top", fontsize=8)
         ax.axhline(0, color="k", lw=0.8)
         ax.axvline(1.0, color="k", lw=0.8, ls=":")  # the paper's training compute: how far the study still is
         ax.set(xscale="log", xlim=(min(shares.values()) / 3, 3.0), title=f"{label}: A - B ({better} 0: A better)",
                xlabel="training compute, share of the paper's (dotted: the paper's)")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
-    fig.suptitle("Claims 1-2 against training compute: paired difference and 95% interval over runs and rooms")
+    fig.suptitle("Claims 1-2 against training compute: paired difference and 95% interval over runs and rooms "
+                 "(hollow: one run a method so far, an interval over rooms only)")
     save_figure(fig, out)
 
 

@@ -152,6 +152,8 @@ def test_the_scale_study_tables_every_point_against_its_training_compute(points,
                for at_s0, at_s1 in cells.values()) and len(cells) == 3  # one run is an anecdote: the table says so
     assert md.count("no gate run") == 2 * 3 + 3  # the smoke profile has no gate; every training run is listed
     assert (out / "claims-vs-scale.png").stat().st_size > 10_000
+    labels = {p.name: vfm.point_label(p.name, vfm.scale_comparisons(p)) for p in (s0, s1)}
+    assert labels == {"S0": "S0", "S1": "S1 (1 run)"}  # the plot names the anecdote too
 
 
 def test_a_point_whose_evaluation_has_not_finished_is_not_tabled_as_a_result(points, tmp_path):
