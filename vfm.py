@@ -6004,9 +6004,9 @@ def _health_table(points: list[ScalePoint]) -> list[str]:
                      "gate longest stuck", "gate plateau", "gate passed"], rows)
 
 
-def _one_run(c: dict[str, Any]) -> str:
-    """A comparison of one training run per method: its interval spans rooms only, so it says so (an anecdote)."""
-    return " (1 run: rooms only)" if c["runs"] < 2 else ""
+def rooms_only(c: dict[str, Any]) -> bool:
+    """A comparison of one training run a method: its interval spans rooms only (an anecdote, marked as one)."""
+    return c["runs"] < 2
 
 
 def scale_markdown(points: list[ScalePoint], shares: dict[str, float], flops: dict[str, float],
@@ -6021,7 +6021,8 @@ def scale_markdown(points: list[ScalePoint], shares: dict[str, float], flops: di
            "method so far has an interval over rooms only: its verdict is marked, an anecdote until its other runs "
            "land.", ""]
     out += md_table(["comparison", *names], ([f"{METRIC_TABLE[key].name}: {a.upper()} - {b.upper()}", *(
-        f"{c['diff']:+.{d}f} [{c['low']:+.{d}f}, {c['high']:+.{d}f}] {c['verdict']}" + _one_run(c)
+        f"{c['diff']:+.{d}f} [{c['low']:+.{d}f}, {c['high']:+.{d}f}] {c['verdict']}"
+        + " (1 run: rooms only)" * rooms_only(c)
         if (c := comps[n].get((a, b, key))) else "-" for n in names)]
         for key in HEADLINE_KEYS for d in [METRIC_TABLE[key].digits] for a, b in SCALE_PAIRS))
     out += ["", "## Each method: mean [95% interval] over training runs and rooms", ""]
@@ -6047,7 +6048,7 @@ def scale_csv(points: list[ScalePoint], shares: dict[str, float],
 
 def point_label(name: str, comps: dict[tuple[str, str, str], dict[str, Any]]) -> str:
     """A point's name on the plot, "(1 run)" beside it while it has one training run a method (drawn hollow)."""
-    return name + (" (1 run)" if comps and min(c["runs"] for c in comps.values()) < 2 else "")
+    return name + " (1 run)" * any(map(rooms_only, comps.values()))
 
 
 def plot_scale(points: list[ScalePoint], shares: dict[str, float],
@@ -6065,7 +6066,7 @@ def plot_scale(points: list[ScalePoint], shares: dict[str, float],
             y = np.array([v["diff"] for v in c])
             bars = np.array([[v["diff"] - v["low"] for v in c], [v["high"] - v["diff"] for v in c]]).reshape(2, -1)
             line = ax.errorbar(x, y, yerr=bars, fmt="o-", ms=4, capsize=3, label=f"{a.upper()} - {b.upper()}")
-            one = np.array([v["runs"] < 2 for v in c], bool)  # rooms-only intervals: hollow, not to be read as claims
+            one = np.array([rooms_only(v) for v in c], bool)  # hollow: not to be read as claims
             ax.plot(x[one], y[one], "o", ms=7, mew=1.5, mfc="white", mec=line.lines[0].get_color(), zorder=3)
         for p in done:  # the point's name at the top of the panel, over its x
             ax.annotate(point_label(p.name, comps[p.name]), (shares[p.name], 1.0), xycoords=("data", "axes fraction"),
