@@ -14,6 +14,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 import vfm
 from conftest import ONE_AT_A_TIME, run_in
+from test_code_files import penalty_file
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "configs" / "smoke.toml"
@@ -203,14 +204,13 @@ def test_the_health_table_says_which_rooms_each_gate_played(points, tmp_path):
 
 def test_scale_over_a_point_whose_config_names_code_needs_allow_code(points, tmp_path, capsys, monkeypatch):
     """`scale` reads each point's training config: a penalty file one of them names runs only with --allow-code."""
-    point, marker, penalty = tmp_path / "s1", tmp_path / "marker", tmp_path / "my_penalty.py"
+    point, marker, penalty = tmp_path / "s1", tmp_path / "marker", penalty_file(tmp_path)
+    monkeypatch.setenv("VFM_TEST_MARKER", str(marker))
     shutil.copytree(points / "s1", point)
-    penalty.write_text(f"from pathlib import Path\nPath({str(marker)!r}).write_text('imported')\n\n\n"
-                       "def half(f, room_px, new_px):\n    return float(f.sum() / 2)\n")
     files = vfm.Artifacts(point)
     config = files.training(files.model("sam-vfm-sig", 1000)).config
     assert 'penalty = "sigmoid"\n' in config.read_text()
-    config.write_text(config.read_text().replace('penalty = "sigmoid"\n', f'penalty = "{penalty}:half"\n'
+    config.write_text(config.read_text().replace('penalty = "sigmoid"\n', f'penalty = "{penalty}:tanh_half"\n'
                                                  f'penalty_sha256 = "{vfm.file_digest(penalty)}"\n'))
     vfm.penalty_function.cache_clear()
     args = ["scale", "-p", f"S0={points / 'art'}", "-p", f"S1={point}", "-o", str(tmp_path / "study"),
