@@ -3616,7 +3616,7 @@ def compare(a: list[dict[str, Any]], b: list[dict[str, Any]], key: str) -> dict[
     if len(seeds) > 1:  # rooms 0-99 of seed 1 and of seed 9 share their numbers, not their rooms
         raise KitError(f"{names}: records of room seeds {', '.join(map(str, seeds))}; a paired comparison is on one "
                        "seed's rooms")
-    (ma, _, rooms_a), (mb, _, rooms_b) = score_matrix(a, key), score_matrix(b, key)
+    (ma, ka, rooms_a), (mb, kb, rooms_b) = score_matrix(a, key), score_matrix(b, key)
     if rooms_a != rooms_b:
         raise KitError(f"{names} played different rooms; a paired comparison needs the same")
     reps = bootstrap([ma, mb], _nanmean_rows)
@@ -3629,6 +3629,7 @@ def compare(a: list[dict[str, Any]], b: list[dict[str, Any]], key: str) -> dict[
     diff, p_better = float(_nanmean(ma) - _nanmean(mb)), float(_nanmean(wins))  # (NaN: a side with no defined value)
     return {"key": key, "diff": diff, "low": lo, "high": hi, "p_better": p_better,
             "verdict": "holds" if better_side else ("does not hold" if worse_side else "inconclusive"),
+            "trained_runs": min((len(k) for k in (ka, kb) if k != [None]), default=None),  # RAND's and FRONTIER's: None
             **power(diff, lo, hi, min(ma.shape[0], mb.shape[0]))}
 
 
@@ -3642,6 +3643,14 @@ def power(diff: float, low: float, high: float, runs: int) -> dict[str, Any]:
     half = (high - low) / 2
     needed = math.ceil(runs * (half / abs(diff)) ** 2) if diff != 0 and math.isfinite(half / diff) else None
     return {"runs": runs, "detectable": (Z_95 + Z_80) / Z_95 * half, "runs_needed": needed}
+
+
+ROOMS_ONLY = " (1 run: rooms only)"  # the mark of a verdict from one training run a method: an anecdote, not a claim
+
+
+def rooms_only(c: dict[str, Any]) -> bool:
+    """A comparison with one training run of a trained side: its interval spans rooms only (an anecdote, marked)."""
+    return c["trained_runs"] == 1
 
 
 def combine(verdicts: list[str]) -> str:
@@ -3694,7 +3703,7 @@ def _comparison_line(a: str, b: str, c: dict[str, Any]) -> str:
     if math.isnan(c["diff"]):
         return f"{name}: {a.upper()} - {b.upper()} is undefined (a side with no defined value): inconclusive"
     line = (f"{name}: {a.upper()} - {b.upper()} = {c['diff']:+.{d}f} [{c['low']:+.{d}f}, {c['high']:+.{d}f}], "
-            f"P({a.upper()} better) = {c['p_better']:.2f}: {c['verdict']}")
+            f"P({a.upper()} better) = {c['p_better']:.2f}: {c['verdict']}" + ROOMS_ONLY * rooms_only(c))
     if c["verdict"] != "inconclusive":
         return line
     need = "no number of runs" if c["runs_needed"] is None else f"~{c['runs_needed']} runs per method"
@@ -3703,29 +3712,32 @@ def _comparison_line(a: str, b: str, c: dict[str, Any]) -> str:
             f"a difference this size conclusive)")
 
 
-def paper_claims(by_method: dict[str, list[dict[str, Any]]]) -> list[tuple[str, str | None, list[str]]]:
-    """The paper's four claims, each tested on the same rooms: (claim, verdict, the comparisons
-    behind it). verdict: holds, does not hold, inconclusive; None when a method it needs has no runs."""
+def paper_claims(by_method: dict[str, list[dict[str, Any]]]) -> list[tuple[str, str | None, list[str], bool]]:
+    """The paper's four claims, each tested on the same rooms: (claim, verdict, the comparisons behind it, whether it
+    rests on one training run of a method: rooms_only). verdict: holds, does not hold, inconclusive; None when a method
+    it needs has no runs."""
     sig, others = "sam-vfm-sig", ("sam-vfm", "sam", "st-com")  # the paper's four, named: not the kit's list
     specs = [("SAM-VFM-SIG has the lowest GRER and the highest CE and PE of the four learned methods",
               [(sig, m, k) for k in HEADLINE_KEYS for m in others]),
              ("SAM-VFM and SAM-VFM-SIG have lower GRER than SAM", [(sig, "sam", "grer"), ("sam-vfm", "sam", "grer")]),
              ("every learned method beats RAND on GRER and CE",
               [(m, "rand", k) for m in (sig, *others) for k in ("grer", "ce")])]
-    out: list[tuple[str, str | None, list[str]]] = []
+    out: list[tuple[str, str | None, list[str], bool]] = []
     for text, pairs in specs:
         if missing := sorted({m for a, b, _ in pairs for m in (a, b) if m not in by_method}, key=METHODS.index):
-            out.append((text, None, [f"not checked: no runs for {', '.join(m.upper() for m in missing)}"]))
+            out.append((text, None, [f"not checked: no runs for {', '.join(m.upper() for m in missing)}"], False))
             continue
         done = [(a, b, compare(by_method[a], by_method[b], k)) for a, b, k in pairs]
-        out.append((text, combine([c["verdict"] for _, _, c in done]), [_comparison_line(a, b, c) for a, b, c in done]))
+        out.append((text, combine([c["verdict"] for _, _, c in done]), [_comparison_line(a, b, c) for a, b, c in done],
+                    any(rooms_only(c) for _, _, c in done)))
     text = "SAM-VFM-SIG fails 0 of its episodes"
     if sig not in by_method:
-        return out + [(text, None, ["not checked: no runs for SAM-VFM-SIG"])]
-    recs, fails = by_method[sig], count_failures(by_method[sig])
-    runs = ", ".join(f"t{k}: {count_failures(rs)}" for k, rs in by_training_run(recs).items() if k is not None)
+        return out + [(text, None, ["not checked: no runs for SAM-VFM-SIG"], False)]
+    recs, fails, runs = by_method[sig], count_failures(by_method[sig]), by_training_run(by_method[sig])
+    each = ", ".join(f"t{k}: {count_failures(rs)}" for k, rs in runs.items() if k is not None)
     return out + [(text, "holds" if fails == 0 else "does not hold",
-                   [f"{fails} of {len(recs)} episodes failed" + (f" ({runs})" if runs else "")])]
+                   [f"{fails} of {len(recs)} episodes failed" + (f" ({each})" if each else "")],
+                   len(runs) == 1 and None not in runs)]
 
 
 def _ci(s: dict[str, Any], d: int, low: str = "low", high: str = "high") -> str:
@@ -3787,8 +3799,8 @@ def tables_markdown(rows: dict[str, dict[str, Any]], by_method: dict[str, list[d
             "probability that a training run of the first method beats one of the second in a room. A claim "
             "holds when every interval lies on its side of 0, does not hold when one lies on the other side, "
             "and is inconclusive otherwise.", ""]
-    for i, (claim, verdict, lines) in enumerate(paper_claims(by_method), 1):
-        out.append(f"{i}. {claim}: **{verdict}**" if verdict else f"{i}. {claim}: {lines[0]}")
+    for i, (claim, verdict, lines, one_run) in enumerate(paper_claims(by_method), 1):
+        out.append(f"{i}. {claim}: **{verdict}**" + ROOMS_ONLY * one_run if verdict else f"{i}. {claim}: {lines[0]}")
         out += [f"   - {line}" for line in (lines if verdict else [])]
     out += ["", "Sources: " + ", ".join(f"{m}: `{p}`" for m, p in source.items()), ""]
     return "\n".join(out)
@@ -6004,11 +6016,6 @@ def _health_table(points: list[ScalePoint]) -> list[str]:
                      "gate longest stuck", "gate plateau", "gate passed"], rows)
 
 
-def rooms_only(c: dict[str, Any]) -> bool:
-    """A comparison of one training run a method: its interval spans rooms only (an anecdote, marked as one)."""
-    return c["runs"] < 2
-
-
 def scale_markdown(points: list[ScalePoint], shares: dict[str, float], flops: dict[str, float],
                    comps: dict[str, dict[tuple[str, str, str], dict[str, Any]]], note: str) -> str:
     """The scale study's tables: the points, the paired comparisons of claims 1-2 at each, every
@@ -6022,7 +6029,7 @@ def scale_markdown(points: list[ScalePoint], shares: dict[str, float], flops: di
            "land.", ""]
     out += md_table(["comparison", *names], ([f"{METRIC_TABLE[key].name}: {a.upper()} - {b.upper()}", *(
         f"{c['diff']:+.{d}f} [{c['low']:+.{d}f}, {c['high']:+.{d}f}] {c['verdict']}"
-        + " (1 run: rooms only)" * rooms_only(c)
+        + ROOMS_ONLY * rooms_only(c)
         if (c := comps[n].get((a, b, key))) else "-" for n in names)]
         for key in HEADLINE_KEYS for d in [METRIC_TABLE[key].digits] for a, b in SCALE_PAIRS))
     out += ["", "## Each method: mean [95% interval] over training runs and rooms", ""]

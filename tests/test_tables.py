@@ -167,7 +167,7 @@ def test_a_method_in_two_inputs_is_refused(tmp_path, capsys):
 def test_the_authors_evaluation_shows_all_four_claims_and_tables_md_says_so(tmp_path):
     by_method, _ = vfm.load_runs([AUTHORS])
     claims = vfm.paper_claims(by_method)
-    assert [verdict for _, verdict, _ in claims] == ["holds"] * 4
+    assert [verdict for _, verdict, _, _ in claims] == ["holds"] * 4
     assert any(l.startswith("GRER: SAM-VFM-SIG - SAM-VFM = -0.337 [") for l in claims[0][2])
     assert claims[3][2] == ["0 of 200 episodes failed"]
     assert vfm.main(["tables", "--runs", str(AUTHORS), "--out", str(tmp_path)]) == 0
@@ -195,11 +195,33 @@ def test_a_claim_that_fails_is_reported_with_its_numbers():
     c1, c2, c3, c4 = vfm.paper_claims(by_method)
     assert c2[1] == "does not hold" and any(l.startswith("GRER: SAM-VFM - SAM = +") and l.endswith("does not hold")
                                             for l in c2[2])
-    assert c4 == ("SAM-VFM-SIG fails 0 of its episodes", "does not hold", ["2 of 200 episodes failed"])
+    assert c4 == ("SAM-VFM-SIG fails 0 of its episodes", "does not hold", ["2 of 200 episodes failed"], False)
     del by_method["st-com"]
     c1, c2, c3, c4 = vfm.paper_claims(by_method)
     assert c1[1] is None and c1[2] == ["not checked: no runs for ST-COM"] and c3[1] is None
     assert c2[1] == "does not hold" and c4[1] == "does not hold"  # these need no ST-COM
+
+
+def test_a_verdict_on_one_training_run_is_marked_an_anecdote_in_its_line_and_its_claim(tmp_path):
+    """One training run of a trained method spans rooms only: every verdict resting on it says so; RAND, never
+    trained, marks nothing; the authors' file (no training seed recorded) marks nothing."""
+    rooms, share = np.random.default_rng(0).gamma(2.0, 0.5, 200), {"sam-vfm-sig": 0.5, "sam-vfm": 0.7, "sam": 1.0,
+                                                                    "st-com": 1.2, "rand": 3.0}
+    runs = {"rand": (np.ones((1, 1)), (None,)), "one": (np.ones((1, 1)), (1000,)),
+            "three": (np.array([[0.9], [1.0], [1.1]]), (1, 2, 3))}
+
+    def method(m: str, n: str) -> list[dict]:  # the better a method's GRER, the better its CE and PE
+        recs = _records(m, rooms[None] * share[m] * runs[n][0], runs[n][1])
+        return [{**r, "ce": 100 / r["grer"], "pe": 500 / r["grer"]} for r in recs]
+
+    for n, marked in (("one", True), ("three", False)):
+        by_method = {m: method(m, "rand" if m == "rand" else n) for m in share}
+        claims = vfm.paper_claims(by_method)
+        assert [c[3] for c in claims] == [marked] * 4
+        assert all(line.endswith("(1 run: rooms only)") == marked for c in claims[:3] for line in c[2])
+        md = vfm.tables_markdown({}, by_method, {})
+        assert md.count(": **holds** (1 run: rooms only)") == 4 * marked and md.count(": **holds**") == 4
+    assert not any(c[3] for c in vfm.paper_claims(vfm.load_runs([AUTHORS])[0]))
 
 
 def test_tables_of_several_training_runs_show_each_run_and_the_aggregate(tmp_path):
