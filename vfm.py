@@ -3627,10 +3627,10 @@ def compare(a: list[dict[str, Any]], b: list[dict[str, Any]], key: str) -> dict[
         wins = np.where(np.isnan(x) | np.isnan(y), np.nan, (x > y) + 0.5 * (x == y))
     better_side, worse_side = (hi < 0, lo > 0) if sign < 0 else (lo > 0, hi < 0)
     diff, p_better = float(_nanmean(ma) - _nanmean(mb)), float(_nanmean(wins))  # (NaN: a side with no defined value)
+    trained = min((len(k) for k in (ka, kb) if k != [None]), default=None)  # the fewest runs of a trained side
     return {"key": key, "diff": diff, "low": lo, "high": hi, "p_better": p_better,
             "verdict": "holds" if better_side else ("does not hold" if worse_side else "inconclusive"),
-            "trained_runs": min((len(k) for k in (ka, kb) if k != [None]), default=None),  # RAND's and FRONTIER's: None
-            **power(diff, lo, hi, min(ma.shape[0], mb.shape[0]))}
+            "trained_runs": trained, **power(diff, lo, hi, trained or 1)}
 
 
 Z_95, Z_80 = 1.959964, 0.841621  # a two-sided 5% test (z_0.975) with 80% power (z_0.8)
@@ -3799,9 +3799,12 @@ def tables_markdown(rows: dict[str, dict[str, Any]], by_method: dict[str, list[d
             "probability that a training run of the first method beats one of the second in a room. A claim "
             "holds when every interval lies on its side of 0, does not hold when one lies on the other side, "
             "and is inconclusive otherwise.", ""]
-    for i, (claim, verdict, lines, one_run) in enumerate(paper_claims(by_method), 1):
+    for i, (claim, verdict, lines, one_run) in enumerate(claims := paper_claims(by_method), 1):
         out.append(f"{i}. {claim}: **{verdict}**" + ROOMS_ONLY * one_run if verdict else f"{i}. {claim}: {lines[0]}")
         out += [f"   - {line}" for line in (lines if verdict else [])]
+    if any(one_run for *_, one_run in claims):
+        out += ["", f"{ROOMS_ONLY.strip()}: the verdict rests on one training run of a method, so its interval spans "
+                "rooms, not training runs: an anecdote until more runs land."]
     out += ["", "Sources: " + ", ".join(f"{m}: `{p}`" for m, p in source.items()), ""]
     return "\n".join(out)
 

@@ -202,7 +202,7 @@ def test_a_claim_that_fails_is_reported_with_its_numbers():
     assert c2[1] == "does not hold" and c4[1] == "does not hold"  # these need no ST-COM
 
 
-def test_a_verdict_on_one_training_run_is_marked_an_anecdote_in_its_line_and_its_claim(tmp_path):
+def test_a_verdict_on_one_training_run_is_marked_an_anecdote_in_its_line_and_its_claim():
     """One training run of a trained method spans rooms only: every verdict resting on it says so; RAND, never
     trained, marks nothing; the authors' file (no training seed recorded) marks nothing."""
     rooms, share = np.random.default_rng(0).gamma(2.0, 0.5, 200), {"sam-vfm-sig": 0.5, "sam-vfm": 0.7, "sam": 1.0,
@@ -221,6 +221,12 @@ def test_a_verdict_on_one_training_run_is_marked_an_anecdote_in_its_line_and_its
         assert all(line.endswith("(1 run: rooms only)") == marked for c in claims[:3] for line in c[2])
         md = vfm.tables_markdown({}, by_method, {})
         assert md.count(": **holds** (1 run: rooms only)") == 4 * marked and md.count(": **holds**") == 4
+        assert ("\n(1 run: rooms only): the verdict rests on one training run" in md) == marked
+        vs_rand = vfm.compare(by_method["st-com"], by_method["rand"], "grer")  # power counts the trained side's runs
+        assert vs_rand["runs"] == vs_rand["trained_runs"] == (1 if marked else 3)
+    both_untrained = vfm.compare(method("rand", "rand"), [{**r, "method": "frontier"} for r in method("rand", "rand")],
+                                 "grer")
+    assert both_untrained["trained_runs"] is None and both_untrained["runs"] == 1 and not vfm.rooms_only(both_untrained)
     assert not any(c[3] for c in vfm.paper_claims(vfm.load_runs([AUTHORS])[0]))
 
 
