@@ -3627,7 +3627,7 @@ def compare(a: list[dict[str, Any]], b: list[dict[str, Any]], key: str) -> dict[
         wins = np.where(np.isnan(x) | np.isnan(y), np.nan, (x > y) + 0.5 * (x == y))
     better_side, worse_side = (hi < 0, lo > 0) if sign < 0 else (lo > 0, hi < 0)
     diff, p_better = float(_nanmean(ma) - _nanmean(mb)), float(_nanmean(wins))  # (NaN: a side with no defined value)
-    trained = min((len(k) for k in (ka, kb) if k != [None]), default=None)  # the fewest runs of a trained side
+    trained = trained_runs(ka, kb)
     return {"key": key, "diff": diff, "low": lo, "high": hi, "p_better": p_better,
             "verdict": "holds" if better_side else ("does not hold" if worse_side else "inconclusive"),
             "trained_runs": trained, **power(diff, lo, hi, trained or 1)}
@@ -3646,6 +3646,13 @@ def power(diff: float, low: float, high: float, runs: int) -> dict[str, Any]:
 
 
 ROOMS_ONLY = " (1 run: rooms only)"  # the mark of a verdict from one training run a method: an anecdote, not a claim
+ROOMS_ONLY_NOTE = (f"{ROOMS_ONLY.strip()}: the verdict rests on one training run of a method, so its interval spans "
+                   "rooms, not training runs: an anecdote until more runs land.")  # under a table that shows the mark
+
+
+def trained_runs(*seeds: list[Any]) -> int | None:
+    """The fewest training runs of the trained sides, given by their seeds (RAND, FRONTIER: [None]); else None."""
+    return min((len(k) for k in seeds if k != [None]), default=None)
 
 
 def rooms_only(c: dict[str, Any]) -> bool:
@@ -3737,7 +3744,7 @@ def paper_claims(by_method: dict[str, list[dict[str, Any]]]) -> list[tuple[str, 
     each = ", ".join(f"t{k}: {count_failures(rs)}" for k, rs in runs.items() if k is not None)
     return out + [(text, "holds" if fails == 0 else "does not hold",
                    [f"{fails} of {len(recs)} episodes failed" + (f" ({each})" if each else "")],
-                   len(runs) == 1 and None not in runs)]
+                   trained_runs(list(runs)) == 1)]
 
 
 def _ci(s: dict[str, Any], d: int, low: str = "low", high: str = "high") -> str:
@@ -3802,9 +3809,7 @@ def tables_markdown(rows: dict[str, dict[str, Any]], by_method: dict[str, list[d
     for i, (claim, verdict, lines, one_run) in enumerate(claims := paper_claims(by_method), 1):
         out.append(f"{i}. {claim}: **{verdict}**" + ROOMS_ONLY * one_run if verdict else f"{i}. {claim}: {lines[0]}")
         out += [f"   - {line}" for line in (lines if verdict else [])]
-    if any(one_run for *_, one_run in claims):
-        out += ["", f"{ROOMS_ONLY.strip()}: the verdict rests on one training run of a method, so its interval spans "
-                "rooms, not training runs: an anecdote until more runs land."]
+    out += ["", ROOMS_ONLY_NOTE] * any(one_run for *_, one_run in claims)
     out += ["", "Sources: " + ", ".join(f"{m}: `{p}`" for m, p in source.items()), ""]
     return "\n".join(out)
 
@@ -6027,14 +6032,13 @@ def scale_markdown(points: list[ScalePoint], shares: dict[str, float], flops: di
     out = ["# Scale study: claims 1 and 2 at more training compute", "", note, "", "## Points", "",
            *_points_table(points, shares, flops), "", "## Paired comparisons on the same rooms", "",
            "A - B: the difference of the means [95% paired bootstrap interval over runs and rooms], and the verdict "
-           "on \"A is better than B\" (GRER: lower is better; CE, PE: higher). A point with one training run per "
-           "method so far has an interval over rooms only: its verdict is marked, an anecdote until its other runs "
-           "land.", ""]
+           "on \"A is better than B\" (GRER: lower is better; CE, PE: higher).", ""]
     out += md_table(["comparison", *names], ([f"{METRIC_TABLE[key].name}: {a.upper()} - {b.upper()}", *(
         f"{c['diff']:+.{d}f} [{c['low']:+.{d}f}, {c['high']:+.{d}f}] {c['verdict']}"
         + ROOMS_ONLY * rooms_only(c)
         if (c := comps[n].get((a, b, key))) else "-" for n in names)]
         for key in HEADLINE_KEYS for d in [METRIC_TABLE[key].digits] for a, b in SCALE_PAIRS))
+    out += ["", ROOMS_ONLY_NOTE] * any(rooms_only(c) for n in names for c in comps[n].values())
     out += ["", "## Each method: mean [95% interval] over training runs and rooms", ""]
     rows = [(p.name, m, recs) for p in points for m, recs in p.records.items()]
     rows += [(f"{base.name} (every point)", m, recs) for m, recs in base.baselines.items()]

@@ -151,6 +151,7 @@ def test_the_scale_study_tables_every_point_against_its_training_compute(points,
     cells = {r.split(" | ")[0]: r.split(" | ")[1:3] for r in md.splitlines() if r.startswith("| GRER: ")}
     assert all(not at_s0.endswith("(1 run: rooms only)") and at_s1.endswith("(1 run: rooms only)")
                for at_s0, at_s1 in cells.values()) and len(cells) == 3  # one run is an anecdote: the table says so
+    assert vfm.ROOMS_ONLY_NOTE in md  # and says what the mark means
     assert md.count("no gate run") == 2 * 3 + 3  # the smoke profile has no gate; every training run is listed
     assert (out / "claims-vs-scale.png").stat().st_size > 10_000
     labels = {p.name: vfm.point_label(p.name, vfm.scale_comparisons(p)) for p in (s0, s1)}
